@@ -1,0 +1,119 @@
+"""``harness solve``: exact N-step MPC solves for scripts (JSON) and people (a table)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import click
+
+from harness.cliutil import BadInput, parse_floats, parse_int_list, parse_key_values, read_jsonl
+from harness.problems import Problem, ProblemError, get_problem
+from solvers import Solution, SolverError, get_solver
+
+
+def problem_and_solver(problem: str, solver: str, options: tuple[str, ...]) -> tuple[Problem, Any]:
+    """Resolve ``--problem``/``--solver``/``--solver-option`` or raise :class:`BadInput`."""
+    try:
+        pb = get_problem(problem)
+        return pb, get_solver(solver, pb, parse_key_values(options, "--solver-option"))
+    except (ProblemError, SolverError) as err:
+        raise BadInput(str(err)) from None
+
+
+def solve_record(pb: Problem, solver: Any, x0: Any, ref: Any, horizon: int) -> dict[str, Any]:
+    sol: Solution = solver.solve(x0, ref, horizon)
+    return {**sol.as_dict(), "problem": pb.name}
+
+
+def print_table(records: list[dict[str, Any]]) -> None:
+    click.echo(f"{'N':>3} {'u0':>12} {'cost':>12} {'status':<22} {'iter':>5} {'time [ms]':>10}")
+    for r in records:
+        click.echo(
+            f"{r['horizon']:>3} {r['u'][0]:>12.6f} {r['cost']:>12.6f} {r['status']:<22} "
+            f"{r['iterations']:>5} {r['solve_time_s'] * 1e3:>10.3f}"
+        )
+
+
+@click.command()
+@click.option(
+    "--problem",
+    default="vehicle",
+    show_default=True,
+    help="Problem spec, e.g. vehicle or vehicle:mass=1650,mu=0.8.",
+)
+@click.option(
+    "--solver",
+    default="ipopt",
+    show_default=True,
+    help="ipopt, bonmin, fatrop or sqpmethod (or a registered one).",
+)
+@click.option(
+    "--solver-option",
+    "solver_options",
+    multiple=True,
+    metavar="KEY=VALUE",
+    help="Solver option, repeatable (tol=1e-10 goes to ipopt.tol).",
+)
+@click.option("--x0", help="Initial state, comma-separated (vehicle: y,phi,v_y,omega).")
+@click.option("--ref", help="References r_1..r_N, comma-separated; r_i is the reference for x_i.")
+@click.option(
+    "--horizon", "--horizons", "horizons", help="N, a range A-B or a list (default: number of --ref values)."
+)
+@click.option(
+    "--input",
+    "input_path",
+    type=click.Path(path_type=Path),
+    help="Batch mode: JSON Lines with x0, ref, optional horizon and id.",
+)
+@click.option("--json", "as_json", is_flag=True, help="Print a JSON array instead of a table.")
+def solve(problem, solver, solver_options, x0, ref, horizons, input_path, as_json) -> None:
+    """Solve N-step MPC problems exactly.
+
+    One point: --x0 and --ref, with --horizon 1-15 for all horizons at once.
+    Batch: --input FILE.jsonl writes JSON Lines (one per line and horizon, id echoed);
+    bad lines are reported on stderr and skipped, the rest is still solved.
+
+    Exit codes: 0 all solves succeeded, 1 a solve failed, 2 bad input.
+    """
+    pb, slv = problem_and_solver(problem, solver, solver_options)
+    wanted = parse_int_list(horizons) if horizons else None
+    if input_path is not None:
+        sys.exit(_solve_batch(pb, slv, input_path, wanted))
+    if x0 is None or ref is None:
+        raise BadInput("give --x0 and --ref, or --input FILE.jsonl")
+    x0_v, ref_v = parse_floats(x0, "--x0"), parse_floats(ref, "--ref")
+    try:
+        records = [solve_record(pb, slv, x0_v, ref_v, n) for n in (wanted or [len(ref_v)])]
+    except ProblemError as err:
+        raise BadInput(str(err)) from None
+    if as_json:
+        click.echo(json.dumps(records))
+    else:
+        print_table(records)
+    sys.exit(0 if all(r["success"] for r in records) else 1)
+
+
+def _solve_batch(pb: Problem, slv: Any, path: Path, wanted: list[int] | None) -> int:
+    bad = failed = 0
+    for number, obj, error in read_jsonl(path):
+        try:
+            if error:
+                raise ProblemError(error)
+            if "x0" not in obj or "ref" not in obj:
+                raise ProblemError("needs keys x0 and ref")
+            line_h = obj.get("horizon")
+            hs = parse_int_list(str(line_h)) if line_h is not None else (wanted or [len(obj["ref"])])
+            for n in hs:
+                record = solve_record(pb, slv, obj["x0"], obj["ref"], n)
+                if "id" in obj:
+                    record = {"id": obj["id"], **record}
+                failed += not record["success"]
+                click.echo(json.dumps(record))
+        except (ProblemError, BadInput, TypeError, ValueError) as err:
+            bad += 1
+            message = err.message if isinstance(err, BadInput) else str(err)
+            click.echo(f"Error: {path}:{number}: {message}", err=True)
+    return 2 if bad else (1 if failed else 0)

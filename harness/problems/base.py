@@ -1,0 +1,147 @@
+"""The optimal control problem contract shared by solvers, training and checks.
+
+A problem is a discrete-time system ``x_{i+1} = step(x_i, u_i)`` with a stage
+cost ``utility(x_i, r_i, u_{i-1})`` (the paper's ``l``), both written once
+against an :class:`~harness.ops.Ops` namespace. Everything else here (rollouts,
+costs, the CasADi functions) is derived from those two methods.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from abc import ABC, abstractmethod
+from functools import cached_property
+from typing import Any
+
+import casadi
+import numpy as np
+
+from harness.ops import Ops, casadi_ops, numpy_ops
+
+
+class ProblemError(ValueError):
+    """A problem spec, parameter or input that cannot be used."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Params:
+    """Base for a problem's parameters; subclasses are frozen dataclasses."""
+
+    def replace(self, **overrides: Any) -> Params:
+        names = {f.name for f in dataclasses.fields(self)}
+        unknown = sorted(set(overrides) - names)
+        if unknown:
+            raise ProblemError(
+                f"unknown parameter(s) {', '.join(unknown)}; known: {', '.join(sorted(names))}"
+            )
+        try:
+            values = {k: float(v) for k, v in overrides.items()}
+        except (TypeError, ValueError) as err:
+            raise ProblemError(f"parameter values must be numbers: {err}") from None
+        return dataclasses.replace(self, **values)
+
+    def as_dict(self) -> dict[str, float]:
+        return dataclasses.asdict(self)
+
+
+class Problem(ABC):
+    """A finite-horizon tracking problem ``min sum_i l(x_i, r_i, u_{i-1})``."""
+
+    name: str
+    n_x: int
+    n_u: int
+    n_r: int = 1
+    state_names: tuple[str, ...]
+    #: Box the default sampler draws ``x0`` from; also used to normalise inputs.
+    x0_low: np.ndarray
+    x0_high: np.ndarray
+    #: Range references are expected to span (input normalisation).
+    ref_low: float = -2.0
+    ref_high: float = 2.0
+
+    def __init__(self, params: Params) -> None:
+        self.params = params
+
+    # -- the single source of truth -------------------------------------------------
+    @abstractmethod
+    def step(self, x: Any, u: Any, ops: Ops) -> Any:
+        """Next state ``x_{i+1} = f(x_i, u_i)``."""
+
+    @abstractmethod
+    def utility(self, x_next: Any, r: Any, u: Any, ops: Ops) -> Any:
+        """Stage cost ``l(x_i, r_i, u_{i-1})`` of reaching ``x_next`` with control ``u``."""
+
+    @property
+    @abstractmethod
+    def dt(self) -> float:
+        """Sampling period in seconds."""
+
+    @property
+    @abstractmethod
+    def u_max(self) -> np.ndarray:
+        """Upper control bound, shape ``(n_u,)``; the lower bound is ``-u_max``."""
+
+    @property
+    def u_min(self) -> np.ndarray:
+        return -self.u_max
+
+    # -- derived ----------------------------------------------------------------------
+    def with_params(self, **overrides: Any) -> Problem:
+        """The same problem with some parameters changed (e.g. a mismatched plant)."""
+        return type(self)(self.params.replace(**overrides))
+
+    @property
+    def spec(self) -> dict[str, Any]:
+        """JSON-able identity: name and every parameter (for manifests and checkpoints)."""
+        return {"name": self.name, "params": self.params.as_dict()}
+
+    def rollout(self, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """States ``x_0..x_N`` (numpy, batched): ``x0 (..., n_x)``, ``u (..., N, n_u)``."""
+        xs = [np.asarray(x0, dtype=float)]
+        for i in range(u.shape[-2]):
+            xs.append(self.step(xs[-1], u[..., i, :], numpy_ops))
+        return np.stack(xs, axis=-2)
+
+    def stage_costs(self, x0: np.ndarray, u: np.ndarray, r: np.ndarray) -> np.ndarray:
+        """``l(x_i, r_i, u_{i-1})`` for i = 1..N (numpy, batched), shape ``(..., N)``."""
+        x = self.rollout(x0, u)
+        return self.utility(x[..., 1:, :], np.asarray(r)[..., : u.shape[-2], :], u, numpy_ops)
+
+    def cost(self, x0: np.ndarray, u: np.ndarray, r: np.ndarray) -> np.ndarray:
+        """``V = sum_i l(x_i, r_i, u_{i-1})`` of a control sequence from ``x0``."""
+        return self.stage_costs(x0, u, r).sum(axis=-1)
+
+    @cached_property
+    def casadi_step(self) -> casadi.Function:
+        """``f(x, u)`` as an SX CasADi Function (used by the NLPs and code generation)."""
+        x = casadi.SX.sym("x", self.n_x)
+        u = casadi.SX.sym("u", self.n_u)
+        return casadi.Function("f", [x, u], [self.step(x, u, casadi_ops)], ["x", "u"], ["x_next"])
+
+    @cached_property
+    def casadi_utility(self) -> casadi.Function:
+        """``l(x_next, r, u)`` as an SX CasADi Function."""
+        x = casadi.SX.sym("x", self.n_x)
+        r = casadi.SX.sym("r", self.n_r)
+        u = casadi.SX.sym("u", self.n_u)
+        return casadi.Function(
+            "l", [x, r, u], [self.utility(x, r, u, casadi_ops)], ["x_next", "r", "u"], ["l"]
+        )
+
+    def check_point(self, x0: Any, ref: Any, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+        """Validate one ``(x0, r)`` for an N-step problem; return them as float arrays.
+
+        ``x0`` has ``n_x`` finite numbers; ``ref`` has at least ``horizon`` finite
+        references (``r_i`` is the reference for ``x_i``, i = 1..N).
+        """
+        x0 = np.asarray(x0, dtype=float).reshape(-1)
+        if x0.shape != (self.n_x,):
+            raise ProblemError(f"x0 needs {self.n_x} values ({', '.join(self.state_names)}), got {x0.size}")
+        if not np.all(np.isfinite(x0)):
+            raise ProblemError(f"x0 must be finite, got {x0.tolist()}")
+        ref = np.asarray(ref, dtype=float).reshape(-1, self.n_r)
+        if ref.shape[0] < horizon:
+            raise ProblemError(f"horizon {horizon} needs {horizon} reference values, got {ref.shape[0]}")
+        if not np.all(np.isfinite(ref)):
+            raise ProblemError("reference values must be finite")
+        return x0, ref

@@ -1,0 +1,85 @@
+"""Linear-quadratic tracking: the vehicle linearised at the origin.
+
+Small angles and linear tires (``F = C (delta - slip)``) give ``x+ = A x + B u``
+with the vehicle's own utility. Its N-step optimum has a closed form (the
+condensed KKT system below), which makes it the harness's oracle: every solver
+and every check must reproduce :meth:`LinearVehicle.optimal_controls`.
+The control bound is wide so it never binds on the default sampling box.
+"""
+
+from __future__ import annotations
+
+from functools import cached_property
+from typing import Any
+
+import numpy as np
+
+from harness.ops import Ops
+from harness.problems.base import Problem
+from harness.problems.vehicle import VehicleParams, tracking_utility
+
+
+class LinearVehicle(Problem):
+    name = "lq"
+    n_x = 4
+    n_u = 1
+    state_names = ("y", "phi", "v_y", "omega")
+    x0_low = np.array([-1.5, -0.15, -0.5, -0.3])
+    x0_high = np.array([1.5, 0.15, 0.5, 0.3])
+
+    def __init__(self, params: VehicleParams | None = None) -> None:
+        super().__init__(params or VehicleParams(u_max=10.0))
+
+    @property
+    def dt(self) -> float:
+        return self.params.dt
+
+    @property
+    def u_max(self) -> np.ndarray:
+        return np.array([self.params.u_max])
+
+    @cached_property
+    def matrices(self) -> tuple[np.ndarray, np.ndarray]:
+        """Discrete ``(A, B)`` of the Euler-discretised linear bicycle model."""
+        p = self.params
+        cf, cr, vx = p.Cf, p.Cr, p.vx
+        a_c = np.array(
+            [
+                [0.0, vx, 1.0, 0.0],
+                [0.0, 0.0, 0.0, 1.0],
+                [0.0, 0.0, -(cf + cr) / (p.mass * vx), (-cf * p.a + cr * p.b) / (p.mass * vx) - vx],
+                [0.0, 0.0, (-cf * p.a + cr * p.b) / (p.Iz * vx), -(cf * p.a**2 + cr * p.b**2) / (p.Iz * vx)],
+            ]
+        )
+        b_c = np.array([[0.0], [0.0], [cf / p.mass], [cf * p.a / p.Iz]])
+        return np.eye(4) + p.dt * a_c, p.dt * b_c
+
+    def step(self, x: Any, u: Any, ops: Ops) -> Any:
+        a, b = self.matrices
+        return ops.matvec(a, x) + ops.matvec(b, u)
+
+    def utility(self, x_next: Any, r: Any, u: Any, ops: Ops) -> Any:
+        return tracking_utility(self.params, x_next, r, u, ops)
+
+    def optimal_controls(self, x0: np.ndarray, ref: np.ndarray, horizon: int) -> np.ndarray:
+        """Exact N-step optimum ``u*_{0..N-1}``, batched: ``x0 (B, 4)``, ``ref (B, >=N, 1)``.
+
+        Condensing ``X = Phi x0 + Gamma U`` turns the problem into the unconstrained
+        quadratic ``U' H U + 2 U' g`` whose minimiser is ``U* = -H^-1 g``.
+        """
+        a, b = self.matrices
+        p, n = self.params, horizon
+        x0 = np.atleast_2d(np.asarray(x0, dtype=float))
+        ref = np.asarray(ref, dtype=float).reshape(x0.shape[0], -1)[:, :n]
+        powers = [np.linalg.matrix_power(a, i) for i in range(n + 1)]
+        phi = np.vstack(powers[1:])  # (4N, 4)
+        gamma = np.zeros((4 * n, n))
+        for i in range(1, n + 1):
+            for j in range(i):
+                gamma[4 * (i - 1) : 4 * i, j : j + 1] = powers[i - 1 - j] @ b
+        q = np.diag([1.0, 0.0, 0.0, p.w_omega])
+        q_bar = np.kron(np.eye(n), q)
+        e_y = np.kron(np.eye(n), np.array([[1.0], [0.0], [0.0], [0.0]]))  # (4N, N)
+        h = gamma.T @ q_bar @ gamma + p.w_u * np.eye(n)
+        g = gamma.T @ (q_bar @ phi @ x0.T - e_y @ ref.T)  # (N, B)
+        return -np.linalg.solve(h, g).T[..., None]  # (B, N, 1)

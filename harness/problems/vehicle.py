@@ -1,0 +1,107 @@
+"""The paper's example: vehicle lateral path tracking with Fiala tires.
+
+State ``x = [y, phi, v_y, omega]``, control ``u = delta`` (front wheel angle),
+explicit Euler at ``1/dt`` Hz. Cornering stiffnesses are positive and the tire
+force is ``F = -C tan(alpha) (...)``, which is the paper's ``k = -C`` written in
+the ``F = k alpha`` convention: positive steering gives positive lateral force.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import numpy as np
+
+from harness.ops import Ops
+from harness.problems.base import Params, Problem
+
+
+@dataclasses.dataclass(frozen=True)
+class VehicleParams(Params):
+    vx: float = 16.0  # longitudinal speed [m/s]
+    mass: float = 1500.0  # [kg]
+    a: float = 1.14  # CG to front axle [m]
+    b: float = 1.40  # CG to rear axle [m]
+    Iz: float = 2420.0  # yaw inertia [kg m^2]
+    mu: float = 1.0  # tire-road friction
+    g: float = 9.81  # [m/s^2]
+    Cf: float = 88000.0  # front cornering stiffness [N/rad]
+    Cr: float = 94000.0  # rear cornering stiffness [N/rad]
+    dt: float = 0.05  # sampling period [s] (20 Hz)
+    u_max: float = 0.2  # steering bound [rad]
+    w_u: float = 10.0  # control weight in the utility
+    w_omega: float = 1.0  # yaw-rate weight in the utility
+
+
+def tracking_utility(p: VehicleParams, x_next: Any, r: Any, u: Any, ops: Ops) -> Any:
+    """``l = (y_i - r_i)^2 + w_u u_{i-1}^2 + w_omega omega_i^2`` (the paper's utility)."""
+    y, _, _, omega = ops.split(x_next)
+    (ref,) = ops.split(r)
+    (delta,) = ops.split(u)
+    return (y - ref) ** 2 + p.w_u * delta**2 + p.w_omega * omega**2
+
+
+def fiala_force(alpha: Any, stiffness: float, mu_fz: float, ops: Ops) -> Any:
+    """Fiala lateral force; saturates at ``mu Fz`` beyond the sliding slip angle."""
+    t = ops.tan(alpha)
+    linear_region = (
+        -stiffness * t * (stiffness**2 * t**2 / (27 * mu_fz**2) - stiffness * ops.abs(t) / (3 * mu_fz) + 1)
+    )
+    alpha_slide = np.arctan(3 * mu_fz / stiffness)
+    return ops.where(ops.abs(alpha) <= alpha_slide, linear_region, -mu_fz * ops.sign(alpha))
+
+
+class Vehicle(Problem):
+    name = "vehicle"
+    n_x = 4
+    n_u = 1
+    state_names = ("y", "phi", "v_y", "omega")
+    x0_low = np.array([-1.5, -0.15, -0.5, -0.3])
+    x0_high = np.array([1.5, 0.15, 0.5, 0.3])
+
+    def __init__(self, params: VehicleParams | None = None) -> None:
+        super().__init__(params or VehicleParams())
+
+    @property
+    def dt(self) -> float:
+        return self.params.dt
+
+    @property
+    def u_max(self) -> np.ndarray:
+        return np.array([self.params.u_max])
+
+    def tire_forces(self, x: Any, u: Any, ops: Ops) -> tuple[Any, Any]:
+        """Front and rear lateral forces ``(F_yf, F_yr)``."""
+        p = self.params
+        _, _, vy, omega = ops.split(x)
+        (delta,) = ops.split(u)
+        fz_f = p.b / (p.a + p.b) * p.mass * p.g
+        fz_r = p.a / (p.a + p.b) * p.mass * p.g
+        alpha_f = ops.atan((vy + p.a * omega) / p.vx) - delta
+        alpha_r = ops.atan((vy - p.b * omega) / p.vx)
+        return (
+            fiala_force(alpha_f, p.Cf, p.mu * fz_f, ops),
+            fiala_force(alpha_r, p.Cr, p.mu * fz_r, ops),
+        )
+
+    def derivative(self, x: Any, u: Any, ops: Ops) -> Any:
+        """Continuous-time ``dx/dt`` (the finer plant integrates this with RK4)."""
+        p = self.params
+        _, phi, vy, omega = ops.split(x)
+        (delta,) = ops.split(u)
+        f_yf, f_yr = self.tire_forces(x, u, ops)
+        return ops.join(
+            [
+                p.vx * ops.sin(phi) + vy * ops.cos(phi),
+                omega,
+                (f_yf * ops.cos(delta) + f_yr) / p.mass - p.vx * omega,
+                (p.a * f_yf * ops.cos(delta) - p.b * f_yr) / p.Iz,
+            ]
+        )
+
+    def step(self, x: Any, u: Any, ops: Ops) -> Any:
+        return x + self.dt * self.derivative(x, u, ops)
+
+    def utility(self, x_next: Any, r: Any, u: Any, ops: Ops) -> Any:
+        return tracking_utility(self.params, x_next, r, u, ops)

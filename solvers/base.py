@@ -1,0 +1,61 @@
+"""The exact-solver contract: one ``solve`` per (x0, r, N), one :class:`Solution` back."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+
+class SolverError(ValueError):
+    """A solver name, option or input that cannot be used."""
+
+
+@dataclass
+class Solution:
+    """An N-step solve. ``u (N, n_u)``; ``x (N+1, n_x)`` is the model rollout of ``u`` from ``x0``.
+
+    ``cost`` is ``V = sum_i l(x_i, r_i, u_{i-1})`` of the returned (bounded) controls.
+    ``success`` is the solver's own verdict; a failed solve keeps its last iterate.
+    ``bound_violation`` is how far the raw iterate left ``[u_min, u_max]`` before clipping.
+    """
+
+    u: np.ndarray
+    x: np.ndarray
+    cost: float
+    status: str
+    success: bool
+    iterations: int
+    solve_time_s: float
+    solver: str = ""
+    bound_violation: float = 0.0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def horizon(self) -> int:
+        return int(self.u.shape[0])
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-able record (the keys `harness solve --json` prints)."""
+        return {
+            "horizon": self.horizon,
+            "u": self.u.reshape(-1).tolist(),
+            "x": self.x.tolist(),
+            "cost": float(self.cost),
+            "status": self.status,
+            "success": bool(self.success),
+            "iterations": int(self.iterations),
+            "solve_time_s": float(self.solve_time_s),
+            "solver": self.solver,
+        }
+
+
+class Solver(Protocol):
+    """An exact N-step MPC solver for one problem."""
+
+    name: str
+
+    def solve(self, x0: np.ndarray, ref: np.ndarray, horizon: int, warm: Solution | None = None) -> Solution:
+        """Solve the ``horizon``-step problem from ``x0`` with ``ref[:horizon]``."""
+        ...

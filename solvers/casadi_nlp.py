@@ -1,0 +1,193 @@
+"""Exact N-step MPC through CasADi's ``nlpsol`` (ipopt, bonmin, fatrop, sqpmethod).
+
+The NLP is multiple shooting over ``w = [u_0, x_1, u_1, x_2, ..., u_{N-1}, x_N]`` with
+``p = [x0, r_1..r_N]``, built once per horizon in SX from the problem's own
+``step`` and ``utility``. That stage-wise ordering is what fatrop's structure
+detection needs, and it gives every plugin the same problem.
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from typing import Any
+
+import casadi
+import numpy as np
+
+from harness.problems import Problem
+from solvers.base import Solution, SolverError
+from solvers.silence import captured_stdout
+
+_QUIET_QP = {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False}
+
+#: Defaults per plugin: quiet, and controls that never leave their bounds.
+PLUGIN_DEFAULTS: dict[str, dict[str, Any]] = {
+    "ipopt": {
+        "ipopt.print_level": 0,
+        "ipopt.sb": "yes",
+        "ipopt.bound_relax_factor": 0.0,
+        "ipopt.tol": 1e-10,
+    },
+    "bonmin": {
+        "bonmin.print_level": 0,
+        "bonmin.bb_log_level": 0,
+        "bonmin.nlp_log_level": 0,
+        "bonmin.bound_relax_factor": 0.0,
+    },
+    # fatrop has no bound_relax_factor: its ~1e-8 excursions are clipped and reported.
+    "fatrop": {"structure_detection": "auto", "fatrop.print_level": 0, "fatrop.tol": 1e-10},
+    "sqpmethod": {
+        "convexify_strategy": "eigen-reflect",
+        "qpsol": "qrqp",
+        "qpsol_options": _QUIET_QP,
+        "print_header": False,
+        "print_iteration": False,
+        "print_status": False,
+        "tol_pr": 1e-9,
+        "tol_du": 1e-9,
+        "max_iter": 200,
+    },
+}
+#: nlpsol options common to every plugin (passed at the top level, never prefixed).
+_GENERIC_OPTIONS = {"print_time", "expand", "error_on_fail", "verbose", "bound_consistency"}
+
+
+def parse_option_value(text: str) -> Any:
+    """``"1e-10"`` -> 1e-10, ``"50"`` -> 50, ``"true"`` -> True, anything else stays text."""
+    low = text.strip().lower()
+    if low in ("true", "false"):
+        return low == "true"
+    for cast in (int, float):
+        try:
+            return cast(text)
+        except ValueError:
+            pass
+    return text
+
+
+def plugin_options(plugin: str, overrides: dict[str, Any]) -> dict[str, Any]:
+    """Defaults merged with user options; bare keys go to the plugin (``tol`` -> ``ipopt.tol``)."""
+    opts: dict[str, Any] = {"print_time": False, **PLUGIN_DEFAULTS[plugin]}
+    top_level = set(casadi.nlpsol_options(plugin)) | _GENERIC_OPTIONS
+    for key, value in overrides.items():
+        if plugin != "sqpmethod" and "." not in key and key not in top_level:
+            key = f"{plugin}.{key}"
+        opts[key] = parse_option_value(value) if isinstance(value, str) else value
+    return opts
+
+
+class CasadiSolver:
+    """One nlpsol plugin for one problem; NLPs are cached per horizon."""
+
+    def __init__(self, problem: Problem, plugin: str, options: dict[str, Any] | None = None) -> None:
+        if plugin not in PLUGIN_DEFAULTS:
+            raise SolverError(f"unknown CasADi plugin {plugin!r}")
+        self.problem = problem
+        self.name = plugin
+        self.user_options = dict(options or {})
+        self.options = plugin_options(plugin, self.user_options)
+        self._nlps: dict[int, tuple[casadi.Function, np.ndarray, np.ndarray]] = {}
+        # Fail now, not mid-dataset, on a bad option (fatrop only checks them when called).
+        self.solve(np.zeros(problem.n_x), np.zeros((1, problem.n_r)), 1)
+
+    def _nlp(self, horizon: int) -> tuple[casadi.Function, np.ndarray, np.ndarray]:
+        if horizon in self._nlps:
+            return self._nlps[horizon]
+        pb = self.problem
+        nx, nu, nr = pb.n_x, pb.n_u, pb.n_r
+        p = casadi.SX.sym("p", nx + horizon * nr)
+        x_k, cost, w, g, lbw, ubw = p[:nx], 0, [], [], [], []
+        for k in range(horizon):
+            u_k = casadi.SX.sym(f"u{k}", nu)
+            x_next = pb.casadi_step(x_k, u_k)
+            cost += pb.casadi_utility(x_next, p[nx + k * nr : nx + (k + 1) * nr], u_k)
+            x_k = casadi.SX.sym(f"x{k + 1}", nx)
+            w += [u_k, x_k]
+            g.append(x_k - x_next)
+            lbw += [*pb.u_min, *[-np.inf] * nx]
+            ubw += [*pb.u_max, *[np.inf] * nx]
+        g = casadi.vertcat(*g)
+        opts = dict(self.options)
+        if self.name == "fatrop":
+            opts["equality"] = [True] * g.shape[0]
+        try:
+            fn = casadi.nlpsol(
+                f"{self.name}_N{horizon}",
+                self.name,
+                {"x": casadi.vertcat(*w), "p": p, "f": cost, "g": g},
+                opts,
+            )
+        except RuntimeError as err:
+            raise SolverError(f"{self.name}: bad options {self.user_options}: {_last_line(err)}") from None
+        self._nlps[horizon] = (fn, np.array(lbw), np.array(ubw))
+        return self._nlps[horizon]
+
+    def initial_guess(self, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Stack controls and their model rollout into ``w`` (a feasible start)."""
+        x = self.problem.rollout(x0, u)
+        return np.concatenate([np.concatenate([u[k], x[k + 1]]) for k in range(u.shape[0])])
+
+    def solve(self, x0: np.ndarray, ref: np.ndarray, horizon: int, warm: Solution | None = None) -> Solution:
+        pb = self.problem
+        x0, ref = pb.check_point(x0, ref, horizon)
+        fn, lbw, ubw = self._nlp(horizon)
+        u_guess = np.zeros((horizon, pb.n_u)) if warm is None else _fit(warm.u, horizon)
+        w0 = self.initial_guess(x0, np.clip(u_guess, pb.u_min, pb.u_max))
+        args = {
+            "x0": w0,
+            "p": np.concatenate([x0, ref[:horizon].reshape(-1)]),
+            "lbx": lbw,
+            "ubx": ubw,
+            "lbg": 0,
+            "ubg": 0,
+        }
+        try:
+            if self.name == "bonmin":
+                with captured_stdout() as printed:
+                    start = time.perf_counter()
+                    out = fn(**args)
+                    elapsed = time.perf_counter() - start
+                iterations = _bonmin_iterations(printed[0])
+            else:
+                start = time.perf_counter()
+                out = fn(**args)
+                elapsed = time.perf_counter() - start
+                iterations = None
+        except RuntimeError as err:
+            raise SolverError(f"{self.name}: {_last_line(err)}") from None
+        stats = fn.stats()
+        w = np.asarray(out["x"]).reshape(horizon, pb.n_u + pb.n_x)
+        u_raw = w[:, : pb.n_u]
+        u = np.clip(u_raw, pb.u_min, pb.u_max)
+        violation = float(np.max(np.abs(u_raw - u)))
+        return Solution(
+            u=u,
+            x=pb.rollout(x0, u),
+            cost=float(pb.cost(x0, u, ref[:horizon])),
+            status=str(stats.get("return_status", "unknown")),
+            success=bool(stats.get("success", False)),
+            iterations=int(stats.get("iter_count", -1) if iterations is None else iterations),
+            solve_time_s=elapsed,
+            solver=self.name,
+            bound_violation=violation,
+        )
+
+
+def _fit(u: np.ndarray, horizon: int) -> np.ndarray:
+    """A warm-start control sequence cut or padded (repeating the last) to ``horizon``."""
+    u = np.asarray(u, dtype=float)
+    if u.shape[0] >= horizon:
+        return u[:horizon]
+    return np.concatenate([u, np.repeat(u[-1:], horizon - u.shape[0], axis=0)])
+
+
+def _bonmin_iterations(printed: str) -> int:
+    """Iterations from bonmin's ``NLP0014I ... OPT <obj> <it> <time>`` line (-1 if absent)."""
+    found = re.findall(r"NLP0014I\s+\d+\s+\S+\s+\S+\s+(\d+)", printed)
+    return int(found[-1]) if found else -1
+
+
+def _last_line(err: Exception) -> str:
+    """CasADi errors carry a stack of context lines; the last one says what went wrong."""
+    return str(err).strip().splitlines()[-1]

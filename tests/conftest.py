@@ -1,0 +1,22 @@
+import numpy as np
+import pytest
+
+from harness.problems import get_problem
+
+
+@pytest.fixture(scope="session")
+def vehicle():
+    return get_problem("vehicle")
+
+
+@pytest.fixture(scope="session")
+def lq():
+    return get_problem("lq")
+
+
+def sample_points(problem, n, horizon=15, seed=0):
+    """Points from the problem's x0 box with references in its reference range."""
+    rng = np.random.default_rng(seed)
+    x0 = rng.uniform(problem.x0_low, problem.x0_high, size=(n, problem.n_x))
+    ref = rng.uniform(-1.5, 1.5, size=(n, horizon, problem.n_r))
+    return x0, ref
