@@ -1,0 +1,26 @@
+"""Solver-comparison and verification harness for learned (recurrent) MPC.
+
+Python entry points (imported lazily): ``harness.get_problem``, ``harness.load_dataset``,
+``harness.load_policy``.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_LAZY = {
+    "get_problem": "harness.problems:get_problem",
+    "load_dataset": "harness.dataset:load_dataset",
+    "load_policy": "policies:load_policy",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _LAZY:
+        raise AttributeError(f"module 'harness' has no attribute {name!r}")
+    module, _, attr = _LAZY[name].partition(":")
+    return getattr(importlib.import_module(module), attr)
+
+
+__all__ = list(_LAZY)

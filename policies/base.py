@@ -1,0 +1,50 @@
+"""The policy contract every backend implements, learned or exact.
+
+``controls(x0, ref)`` takes ``x0 (B, n_x)`` and ``ref (B, C, n_r)`` and returns
+``(B, C, n_u)`` where column ``c-1`` approximates ``u0*^c(x0, r_1..r_c)``, the first
+optimal control of the c-step problem. A recurrent (anytime) policy fills every
+column in one pass; a fixed-horizon one may only answer for its own horizon.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from harness.problems import Problem
+
+
+class PolicyError(ValueError):
+    """A policy spec, file or input that cannot be used (the CLI exits 2)."""
+
+
+@runtime_checkable
+class Policy(Protocol):
+    name: str
+    #: the problem it controls (its ``spec["name"]`` is checked against datasets)
+    problem: Problem
+    #: the largest number of cycles (horizon) it can answer for
+    max_cycles: int
+
+    def controls(self, x0: np.ndarray, ref: np.ndarray) -> np.ndarray: ...
+
+
+def check_inputs(policy: Policy, x0: np.ndarray, ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Shape and finiteness checks every backend shares; returns float64 arrays."""
+    pb = policy.problem
+    x0 = np.asarray(x0, dtype=float)
+    ref = np.asarray(ref, dtype=float)
+    if x0.ndim != 2 or x0.shape[1] != pb.n_x:
+        raise PolicyError(f"x0 must have shape (B, {pb.n_x}), got {x0.shape}")
+    if ref.ndim == 2 and pb.n_r == 1:
+        ref = ref[..., None]
+    if ref.ndim != 3 or ref.shape[0] != x0.shape[0] or ref.shape[2] != pb.n_r:
+        raise PolicyError(f"ref must have shape ({x0.shape[0]}, C, {pb.n_r}), got {ref.shape}")
+    if ref.shape[1] < 1 or ref.shape[1] > policy.max_cycles:
+        raise PolicyError(
+            f"{policy.name} answers for 1..{policy.max_cycles} cycles, asked for {ref.shape[1]}"
+        )
+    if not (np.all(np.isfinite(x0)) and np.all(np.isfinite(ref))):
+        raise PolicyError("x0 and ref must be finite (got NaN or inf)")
+    return x0, ref
