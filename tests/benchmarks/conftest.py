@@ -1,0 +1,61 @@
+"""Shared fixtures for the timing benchmarks, and the machine facts every JSON report carries.
+
+The benchmark set is fixed (the same sampled points every run) so that runs on different
+machines, or before and after a change, compare like with like.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+from importlib.metadata import PackageNotFoundError, version
+
+import numpy as np
+import pytest
+
+from harness.problems import Problem, get_problem
+from harness.sampling import make_sampler
+
+#: Horizons N (and cycle counts c) every table compares at.
+HORIZONS = (1, 3, 5, 7, 10, 15)
+#: Points per benchmark: the timed calls cycle through them.
+POINTS = 5
+_VERSIONED = ("casadi", "numpy", "torch", "onnxruntime", "pytest-benchmark")
+
+
+def cpu_model() -> str:
+    """The CPU's marketing name (``platform.processor()`` is often empty on Linux)."""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _version(name: str) -> str:
+    try:
+        return version(name)
+    except PackageNotFoundError:
+        return "absent"
+
+
+def pytest_benchmark_update_machine_info(config, machine_info):
+    """Load and versions: a timing is only comparable with the conditions it was taken under."""
+    machine_info["cpu_model"] = cpu_model()
+    machine_info["cpu_count"] = os.cpu_count()
+    machine_info["load_average"] = list(os.getloadavg())
+    machine_info["versions"] = {name: _version(name) for name in _VERSIONED}
+
+
+@pytest.fixture(scope="session")
+def bench_problem() -> Problem:
+    return get_problem("vehicle")
+
+
+@pytest.fixture(scope="session")
+def bench_points(bench_problem) -> tuple[np.ndarray, np.ndarray]:
+    """``POINTS`` points of the default sampler (seed 0), references for ``max(HORIZONS) + 1`` steps."""
+    return make_sampler(bench_problem, n_ref=max(HORIZONS) + 1).sample(0, range(POINTS))
