@@ -1,0 +1,1 @@
+"""Checks of datasets and policies; each returns a JSON-able report section."""

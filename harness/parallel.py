@@ -1,0 +1,86 @@
+"""One way to run work in parallel: a local process pool or a ``dask.distributed`` cluster.
+
+Both are ``concurrent.futures.Executor``s, so dataset builds, data checks and closed-loop
+runs submit the same tasks either way. Tasks are plain module-level functions of plain
+values; workers keep built solvers in :func:`cached_solver` so each NLP is built once per
+process, not once per task.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import os
+from collections.abc import Callable, Iterator
+from concurrent.futures import Executor, Future, ProcessPoolExecutor, as_completed
+from contextlib import contextmanager
+from typing import Any
+
+from harness.problems import get_problem
+from solvers import Solver, get_solver
+
+
+class InlineExecutor(Executor):
+    """Runs each task at submit time in this process (``workers=1``: no start-up, easy debugging)."""
+
+    def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Future:
+        future: Future = Future()
+        try:
+            future.set_result(fn(*args, **kwargs))
+        except BaseException as err:  # handed to the caller through the future, as a pool would
+            future.set_exception(err)
+        return future
+
+
+@contextmanager
+def executor(workers: int | None = None, scheduler: str | None = None) -> Iterator[Executor]:
+    """An executor for ``workers`` local processes (default: all cores) or a Dask ``scheduler``.
+
+    ``scheduler`` is an address such as ``tcp://host:8786`` (or a ``LocalCluster``'s); the
+    cluster's own workers are used and ``workers`` is ignored. ``workers=1`` runs in-process.
+    """
+    if scheduler:
+        from distributed import Client
+
+        with Client(scheduler) as client:
+            yield client.get_executor()
+        return
+    workers = workers or os.cpu_count() or 1
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    if workers == 1:
+        yield InlineExecutor()
+        return
+    # "spawn": CasADi and torch hold threads and handles that a fork would copy half-way.
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+    try:
+        yield pool
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+_SOLVERS: dict[str, Solver] = {}
+
+
+def cached_solver(problem_spec: dict[str, Any], solver: str, options: dict[str, Any] | None = None) -> Solver:
+    """The solver for ``(problem, solver, options)`` built once per process (NLPs are costly)."""
+    key = json.dumps([problem_spec, solver, options or {}], sort_keys=True)
+    if key not in _SOLVERS:
+        _SOLVERS[key] = get_solver(solver, get_problem(problem_spec), options)
+    return _SOLVERS[key]
+
+
+def run_tasks(ex: Executor, fn: Callable[[Any], Any], tasks: dict[Any, Any]) -> Iterator[tuple[Any, Any]]:
+    """``(key, fn(task))`` for every task, in order of completion.
+
+    In-process executors run one task per step, so the caller can save each result before
+    the next one starts (a kill then loses at most one task). Pools and clusters get every
+    task at once and queue them themselves.
+    """
+    if isinstance(ex, InlineExecutor):
+        for key, task in tasks.items():
+            yield key, fn(task)
+        return
+    futures = {ex.submit(fn, task): key for key, task in tasks.items()}
+    for future in as_completed(futures):
+        yield futures[future], future.result()
