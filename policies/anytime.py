@@ -1,0 +1,191 @@
+"""The anytime controller: as many recurrent cycles as the time budget of a control step allows.
+
+The paper's adaptivity: with a budget ``T`` per step, run cycle after cycle and apply
+``pi^k`` for the largest ``k`` whose cycles fit. Cycle and output costs are not known in
+advance (the machine is shared, caches are cold or warm), so they are estimated online
+from the cycles just run; a cycle starts only if it and the output are expected to fit.
+A cycle that takes longer than expected is the only way to overrun, so the overrun is
+at most one cycle (plus the output).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from policies.base import Policy, PolicyError
+
+
+@runtime_checkable
+class RecurrentStepper(Protocol):
+    """A recurrent policy evaluated one cycle at a time, for one state (batch 1)."""
+
+    max_cycles: int
+
+    def start(self, x0: np.ndarray) -> None:
+        """``h_0 = 0`` for the state ``x0 (n_x,)``."""
+
+    def cycle(self, r: np.ndarray) -> None:
+        """``h_c`` from ``h_{c-1}`` and the reference ``r_c (n_r,)``."""
+
+    def output(self) -> np.ndarray:
+        """``pi^c = u_max tanh(head(h_c))`` for the current ``c``, shape ``(n_u,)``."""
+
+
+class CostEstimate:
+    """Online estimate of a duration: smoothed mean plus four smoothed deviations.
+
+    The rule TCP uses for its retransmission timeout (Jacobson/Karels): it follows a
+    drifting cost within a few samples and stays above the usual jitter, so an
+    estimate is rarely too low, and never for long.
+    """
+
+    def __init__(self, initial_s: float | None = None, gain: float = 0.125) -> None:
+        self.mean = initial_s
+        self.deviation = 0.0 if initial_s is None else initial_s / 2
+        self.gain = gain
+
+    def update(self, seconds: float) -> None:
+        if self.mean is None:
+            self.mean, self.deviation = seconds, seconds / 2
+            return
+        self.deviation += self.gain * (abs(seconds - self.mean) - self.deviation)
+        self.mean += self.gain * (seconds - self.mean)
+
+    @property
+    def value(self) -> float:
+        """Expected worst case; 0 before the first sample (the first cycle always runs)."""
+        return 0.0 if self.mean is None else self.mean + 4 * self.deviation
+
+
+@dataclass(frozen=True)
+class StepRecord:
+    """What one control step did: ``cycles`` = k, and where the time went."""
+
+    cycles: int
+    elapsed_s: float
+    budget_s: float
+    longest_cycle_s: float
+
+    @property
+    def missed(self) -> bool:
+        """The control came later than the budget."""
+        return self.elapsed_s > self.budget_s
+
+    @property
+    def overrun_s(self) -> float:
+        return max(0.0, self.elapsed_s - self.budget_s)
+
+
+class AnytimeController:
+    """Runs a :class:`RecurrentStepper` for as many cycles as fit a budget and applies ``pi^k``.
+
+    ``clock`` is a monotonic clock in seconds (injectable for deterministic tests). At
+    least ``min_cycles`` cycles always run: a control is always returned, possibly late.
+    """
+
+    def __init__(
+        self,
+        stepper: RecurrentStepper,
+        clock: Callable[[], float] = time.perf_counter,
+        min_cycles: int = 1,
+        cycle_estimate: CostEstimate | None = None,
+        output_estimate: CostEstimate | None = None,
+    ) -> None:
+        if not 1 <= min_cycles <= stepper.max_cycles:
+            raise PolicyError(f"min_cycles must be in 1..{stepper.max_cycles}, got {min_cycles}")
+        self.stepper = stepper
+        self.clock = clock
+        self.min_cycles = min_cycles
+        self.cycle_cost = cycle_estimate or CostEstimate()
+        self.output_cost = output_estimate or CostEstimate()
+
+    def warm_up(self, x0: np.ndarray, ref: np.ndarray, steps: int = 3) -> None:
+        """Seed the cost estimates with a few unbudgeted steps, as a controller does before it starts.
+
+        Until the output has been timed once its cost is unknown, and the first budgeted
+        step could overrun by the output on top of one cycle.
+        """
+        for _ in range(steps):
+            self.control(x0, ref, budget_s=np.inf)
+
+    def control(self, x0: np.ndarray, ref: np.ndarray, budget_s: float) -> tuple[np.ndarray, StepRecord]:
+        """``pi^k(x0, r_1..r_k)`` with the largest ``k <= len(ref)`` that fits ``budget_s``."""
+        ref = np.asarray(ref, dtype=float)
+        limit = min(self.stepper.max_cycles, ref.shape[0])
+        clock, step = self.clock, self.stepper
+        t0 = clock()
+        step.start(x0)
+        k, longest = 0, 0.0
+        while k < limit:
+            now = clock()
+            if k >= self.min_cycles and now - t0 + self.cycle_cost.value + self.output_cost.value > budget_s:
+                break
+            step.cycle(ref[k])
+            took = clock() - now
+            self.cycle_cost.update(took)
+            longest = max(longest, took)
+            k += 1
+        before_output = clock()
+        u = step.output()
+        end = clock()
+        self.output_cost.update(end - before_output)
+        return u, StepRecord(k, end - t0, budget_s, longest)
+
+
+def recurrent_stepper(policy: Policy, backend: str = "auto") -> RecurrentStepper:
+    """A stepper for an RMPC policy: ``native`` (compiled C), ``torch``, or ``auto`` (native if it builds).
+
+    Wrappers that keep the wrapped policy as ``.policy`` (e.g. a bounds monitor) are unwrapped.
+    """
+    from policies.rmpc import RMPCPolicy
+
+    inner = policy
+    while not isinstance(inner, RMPCPolicy) and hasattr(inner, "policy"):
+        inner = inner.policy
+    if not isinstance(inner, RMPCPolicy):
+        raise PolicyError(f"the anytime controller needs a recurrent (rmpc) policy, got {policy.name!r}")
+    if backend in ("auto", "native"):
+        from policies.native import NativeError, NativeRMPC
+
+        try:
+            return NativeRMPC(inner)
+        except NativeError:
+            if backend == "native":
+                raise
+    elif backend != "torch":
+        raise PolicyError(f"unknown stepper backend {backend!r}; use auto, native or torch")
+    return TorchStepper(inner)
+
+
+class TorchStepper:
+    """One GRU cycle per call through the policy's own torch modules (slow, but needs no compiler)."""
+
+    def __init__(self, policy: Policy) -> None:
+        import torch
+
+        self.torch = torch
+        self.net = policy.net
+        self.max_cycles = policy.max_cycles
+        self._x = None
+        self._h = None
+
+    def start(self, x0: np.ndarray) -> None:
+        torch = self.torch
+        with torch.no_grad():
+            self._x = self.net.x_norm(torch.as_tensor(np.asarray(x0), dtype=torch.float32)).view(1, 1, -1)
+        self._h = None
+
+    def cycle(self, r: np.ndarray) -> None:
+        torch = self.torch
+        with torch.no_grad():
+            rn = self.net.r_norm(torch.as_tensor(np.asarray(r), dtype=torch.float32)).view(1, 1, -1)
+            _, self._h = self.net.gru(torch.cat([self._x, rn], dim=-1), self._h)
+
+    def output(self) -> np.ndarray:
+        with self.torch.no_grad():
+            return self.net.output(self._h[0, 0]).double().numpy()
