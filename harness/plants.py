@@ -1,0 +1,96 @@
+"""Plants for closed-loop runs: the system the controller acts on, which may differ from its model.
+
+The paper's HIL plant differs from the training model; these specs reproduce that gap while the
+model (and exact MPC) stays nominal. Spec syntax:
+
+``model``
+    the nominal model itself (``problem.step``).
+``NAME:key=value,...``
+    the same model with other parameters, e.g. ``vehicle:mass=1650,mu=0.8``; ``NAME`` must be the
+    model's problem name.
+``rk4[:substeps=K][,key=value,...]``
+    a finer integration of the continuous-time model ``problem.derivative(x, u, ops)``: ``K``
+    classical Runge-Kutta steps (default 10) per sampling period with a zero-order hold on ``u``;
+    extra ``key=value`` pairs change parameters too (``rk4:substeps=20,mu=0.8``).
+
+Costs are always evaluated with the model's utility (the plant only moves the state).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from harness.ops import numpy_ops
+from harness.problems import Problem, ProblemError, parse_overrides
+
+
+class PlantError(ValueError):
+    """A plant spec that cannot be used with the model (the CLI exits 2)."""
+
+
+@dataclass(frozen=True)
+class Plant:
+    """``step(x, u)`` of the simulated system (numpy, batched on the leading axes)."""
+
+    spec: str
+    dynamics: Problem  # the model with the plant's parameters
+    substeps: int = 0  # 0: the model's own discrete step; K > 0: K RK4 steps of ``derivative``
+
+    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        if not self.substeps:
+            return self.dynamics.step(x, u, numpy_ops)
+        h = self.dynamics.dt / self.substeps
+        f = self.dynamics.derivative
+        for _ in range(self.substeps):
+            k1 = f(x, u, numpy_ops)
+            k2 = f(x + 0.5 * h * k1, u, numpy_ops)
+            k3 = f(x + 0.5 * h * k2, u, numpy_ops)
+            k4 = f(x + h * k3, u, numpy_ops)
+            x = x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        return x
+
+
+def _with_params(model: Problem, overrides: dict[str, str], spec: str) -> Problem:
+    try:
+        return model.with_params(**overrides) if overrides else model
+    except ProblemError as err:
+        raise PlantError(f"plant {spec!r}: {err}") from None
+
+
+def parse_plant(spec: str, model: Problem) -> Plant:
+    """The plant a spec names for ``model`` (see the module docstring), or :class:`PlantError`."""
+    name, _, rest = spec.strip().partition(":")
+    try:
+        overrides = parse_overrides(rest)
+    except ProblemError as err:
+        raise PlantError(f"plant {spec!r}: {err}") from None
+    if name == "model" and not overrides:
+        return Plant(spec, model)
+    if name == "rk4":
+        if not hasattr(model, "derivative"):
+            raise PlantError(f"plant {spec!r}: problem {model.name!r} has no continuous-time model")
+        try:
+            substeps = int(overrides.pop("substeps", "10"))
+        except ValueError:
+            raise PlantError(f"plant {spec!r}: substeps must be an integer") from None
+        if substeps < 1:
+            raise PlantError(f"plant {spec!r}: substeps must be >= 1")
+        return Plant(spec, _with_params(model, overrides, spec), substeps)
+    if name == model.name:
+        return Plant(spec, _with_params(model, overrides, spec))
+    raise PlantError(
+        f"unknown plant {spec!r} for problem {model.name!r}; use model, "
+        f"{model.name}:key=value,... or rk4:substeps=K"
+    )
+
+
+def default_plants(model: Problem) -> list[str]:
+    """The mismatched plants ``--checks plant`` uses without ``--plant``: perturbed and finer."""
+    specs = []
+    if {"mass", "mu"} <= set(model.params.as_dict()):
+        specs.append(f"{model.name}:mass=1650,mu=0.8")
+    if hasattr(model, "derivative"):
+        specs.append("rk4:substeps=10")
+    return specs

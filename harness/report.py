@@ -1,0 +1,209 @@
+"""Verification reports: confidence intervals, tables, figures, ``report.json`` and ``report.md``.
+
+Every check returns a *section*: a JSON-able dict with ``passed``, ``summary`` (rows for the
+PASS/FAIL tables), ``figures`` (PNG names relative to the report directory) and its own
+details. This module turns sections into the terminal table, the Markdown report and the JSON
+file, so every check (including ones from other modules) renders the same way. Schema:
+``docs/report-schema.md``.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import math
+import platform
+from collections.abc import Sequence
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+import numpy as np
+from scipy import stats
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402  (after choosing the non-interactive backend)
+
+#: report.json ``schema`` value; bump when a documented key changes meaning
+SCHEMA = "harness.verify/1"
+_VERSIONED = ("rmpc-harness", "numpy", "scipy", "casadi", "torch", "matplotlib")
+
+
+def mean_ci(values: np.ndarray, level: float = 0.95) -> tuple[float, float, float]:
+    """Mean and Student-t confidence interval; a single value or no spread gives a zero-width one."""
+    v = np.asarray(values, dtype=float).reshape(-1)
+    if v.size == 0:
+        return math.nan, math.nan, math.nan
+    mean = float(v.mean())
+    sem = float(stats.sem(v)) if v.size > 1 else 0.0
+    if not np.isfinite(sem) or sem == 0.0:
+        return mean, mean, mean
+    lo, hi = stats.t.interval(level, df=v.size - 1, loc=mean, scale=sem)
+    return mean, float(lo), float(hi)
+
+
+def cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def header(**fields: Any) -> dict[str, Any]:
+    """Report header: the caller's fields plus versions, date (UTC), CPU and Python."""
+    versions = {}
+    for package in _VERSIONED:
+        try:
+            versions[package] = version(package)
+        except PackageNotFoundError:
+            versions[package] = "not installed"
+    return {
+        **fields,
+        "versions": versions,
+        "python": platform.python_version(),
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "cpu": cpu_name(),
+    }
+
+
+def _cell(value: Any) -> str:
+    if isinstance(value, bool):
+        return "PASS" if value else "FAIL"
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    return str(value)
+
+
+def format_table(rows: Sequence[dict[str, Any]], markdown: bool = False) -> str:
+    """Rows of one section as an aligned text table (booleans print as PASS/FAIL)."""
+    if not rows:
+        return "(no rows)"
+    keys = list(dict.fromkeys(k for row in rows for k in row))
+    cells = [[_cell(row.get(k)) for k in keys] for row in rows]
+    if markdown:
+        lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
+        return "\n".join(lines + ["| " + " | ".join(c) + " |" for c in cells])
+    widths = [max(len(k), *(len(c[i]) for c in cells)) for i, k in enumerate(keys)]
+    lines = ["  ".join(k.rjust(w) for k, w in zip(keys, widths, strict=True))]
+    return "\n".join(
+        lines + ["  ".join(c.rjust(w) for c, w in zip(row, widths, strict=True)) for row in cells]
+    )
+
+
+def plot_series(
+    path: Path,
+    x: Sequence[float],
+    series: Sequence[dict[str, Any]],
+    xlabel: str,
+    ylabel: str,
+    title: str,
+    threshold: float | None = None,
+    logy: bool = False,
+) -> str:
+    """Lines with optional CI bands (``{"label", "y", "lo", "hi"}``); returns the file name."""
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    for s in series:
+        (line,) = ax.plot(x, s["y"], marker="o", ms=3, label=s["label"])
+        if s.get("lo") is not None:
+            ax.fill_between(x, s["lo"], s["hi"], color=line.get_color(), alpha=0.25, lw=0)
+    if threshold is not None:
+        ax.axhline(threshold, color="k", ls="--", lw=1, label=f"threshold {threshold:g}")
+    if logy:  # symlog: exact policies score 0 or ~1e-16, which a log axis cannot show
+        ax.set_yscale("symlog", linthresh=1e-6)
+        values = np.concatenate(
+            [np.asarray(s["lo" if s.get("lo") is not None else "y"], float) for s in series]
+        )
+        if np.all(values[np.isfinite(values)] >= 0):
+            ax.set_ylim(bottom=0)
+    ax.set(xlabel=xlabel, ylabel=ylabel, title=title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path).name
+
+
+def plot_tracking(path: Path, t: np.ndarray, ref: np.ndarray, runs: dict[int, dict[str, np.ndarray]]) -> str:
+    """Tracking (y vs r) and control per cycle count ``c``: policy against exact MPC.
+
+    ``runs[c]`` holds ``y_policy``, ``y_mpc`` (T+1,) and ``u_policy``, ``u_mpc`` (T,).
+    """
+    cs = sorted(runs)
+    fig, axes = plt.subplots(2, len(cs), figsize=(3.2 * len(cs), 5), squeeze=False, sharex=True)
+    for j, c in enumerate(cs):
+        run = runs[c]
+        ax = axes[0, j]
+        ax.plot(t, ref, "k--", lw=1, label="r")
+        ax.plot(t, run["y_mpc"], lw=1.5, label="MPC")
+        ax.plot(t, run["y_policy"], lw=1, label="policy")
+        ax.set_title(f"c = {c}")
+        ax.set_ylabel("y [m]" if j == 0 else "")
+        axes[1, j].step(t[:-1], run["u_mpc"], where="post", lw=1.5, label="MPC")
+        axes[1, j].step(t[:-1], run["u_policy"], where="post", lw=1, label="policy")
+        axes[1, j].set_xlabel("t [s]")
+        axes[1, j].set_ylabel("u" if j == 0 else "")
+    axes[0, 0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return Path(path).name
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    raise TypeError(f"not JSON-able: {type(value).__name__}")
+
+
+def _finite(value: Any) -> Any:
+    """NaN/inf become null so report.json is strict JSON."""
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def render_markdown(report: dict[str, Any]) -> str:
+    """The human-readable report: header, then one section per check with its table and figures."""
+    head = report["header"]
+    lines = [
+        f"# Verification report: {'PASS' if report['passed'] else 'FAIL'}",
+        "",
+        f"- policy: `{head.get('policy')}`",
+        f"- dataset: `{head.get('dataset')}` (hash `{head.get('dataset_hash')}`)",
+        f"- problem: `{json.dumps(head.get('problem'))}`",
+        f"- versions: {', '.join(f'{k} {v}' for k, v in head['versions'].items())}; python {head['python']}",
+        f"- date: {head['date']}; CPU: {head['cpu']}",
+        f"- command options: `{json.dumps(report.get('options', {}))}`",
+        "",
+    ]
+    for name, section in report["checks"].items():
+        lines += [f"## {name}: {'PASS' if section['passed'] else 'FAIL'}", ""]
+        if section.get("description"):
+            lines += [section["description"], ""]
+        lines += [format_table(section["summary"], markdown=True), ""]
+        lines += [f"![{name}]({fig})" for fig in section.get("figures", [])]
+        lines.append("")
+    return "\n".join(lines)
+
+
+def write_report(report: dict[str, Any], out: Path) -> tuple[Path, Path]:
+    """Write ``report.json`` and ``report.md`` under ``out`` (figures are already there)."""
+    out.mkdir(parents=True, exist_ok=True)
+    clean = _finite(json.loads(json.dumps(report, default=_json_default)))
+    json_path, md_path = out / "report.json", out / "report.md"
+    json_path.write_text(json.dumps(clean, indent=2, allow_nan=False) + "\n")
+    md_path.write_text(render_markdown(clean))
+    return json_path, md_path

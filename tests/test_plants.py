@@ -1,0 +1,82 @@
+"""Plants for closed-loop runs: specs, parameter mismatch and the RK4 integration of derivative()."""
+
+import numpy as np
+import pytest
+import scipy.linalg
+
+from harness.ops import numpy_ops
+from harness.plants import PlantError, default_plants, parse_plant
+from harness.problems import LinearVehicle
+
+
+class ContinuousLinearVehicle(LinearVehicle):
+    """lq with the continuous-time model its Euler step discretises (so RK4 has an exact answer)."""
+
+    def derivative(self, x, u, ops):
+        a, b = self.matrices
+        return ops.matvec((a - np.eye(4)) / self.dt, x) + ops.matvec(b / self.dt, u)
+
+
+def test_model_plant_is_the_problem_step(vehicle):
+    x, u = np.array([[0.5, 0.02, -0.1, 0.05]]), np.array([[0.1]])
+    plant = parse_plant("model", vehicle)
+    assert np.array_equal(plant.step(x, u), vehicle.step(x, u, numpy_ops))
+
+
+def test_perturbed_plant_changes_parameters_not_the_model(vehicle):
+    plant = parse_plant("vehicle:mass=1650,mu=0.8", vehicle)
+    assert plant.dynamics.params.mass == 1650 and plant.dynamics.params.mu == 0.8
+    assert vehicle.params.mass == 1500
+    x, u = np.array([[0.5, 0.02, -0.1, 0.05]]), np.array([[0.15]])
+    assert not np.allclose(plant.step(x, u), vehicle.step(x, u, numpy_ops))
+
+
+def test_rk4_matches_the_exact_discretisation_of_a_linear_model():
+    pb = ContinuousLinearVehicle()
+    a, b = pb.matrices
+    a_c, b_c = (a - np.eye(4)) / pb.dt, b / pb.dt
+    m = scipy.linalg.expm(np.block([[a_c, b_c], [np.zeros((1, 5))]]) * pb.dt)
+    x = np.random.default_rng(0).uniform(pb.x0_low, pb.x0_high, size=(5, 4))
+    u = np.linspace(-0.2, 0.2, 5)[:, None]
+    exact = x @ m[:4, :4].T + u @ m[:4, 4:].T
+    assert np.max(np.abs(parse_plant("rk4:substeps=100", pb).step(x, u) - exact)) < 1e-10
+
+
+def test_rk4_is_fourth_order_and_differs_from_euler(vehicle):
+    x, u = np.array([[0.5, 0.1, -0.4, 0.3]]), np.array([[0.2]])
+    fine = parse_plant("rk4:substeps=200", vehicle).step(x, u)
+    err = {k: np.max(np.abs(parse_plant(f"rk4:substeps={k}", vehicle).step(x, u) - fine)) for k in (2, 4)}
+    assert 10 < err[2] / err[4] < 22  # 2^4 = 16
+    assert np.max(np.abs(vehicle.step(x, u, numpy_ops) - fine)) > 100 * err[2]
+
+
+def test_rk4_with_parameter_overrides(vehicle):
+    plant = parse_plant("rk4:substeps=5,mu=0.8", vehicle)
+    assert plant.substeps == 5 and plant.dynamics.params.mu == 0.8
+
+
+@pytest.mark.parametrize(
+    "spec, message",
+    [
+        ("bicycle", "unknown plant"),
+        ("lq:mass=1650", "unknown plant"),
+        ("vehicle:mass=heavy", "must be numbers"),
+        ("vehicle:colour=1", "unknown parameter"),
+        ("rk4:substeps=0", "substeps must be >= 1"),
+        ("rk4:substeps=two", "substeps must be an integer"),
+        ("vehicle:mass", "expected key=value"),
+    ],
+)
+def test_bad_plant_specs_are_refused(vehicle, spec, message):
+    with pytest.raises(PlantError, match=message):
+        parse_plant(spec, vehicle)
+
+
+def test_rk4_needs_a_continuous_time_model(lq):
+    with pytest.raises(PlantError, match="no continuous-time model"):
+        parse_plant("rk4", lq)
+
+
+def test_default_plants(vehicle, lq):
+    assert default_plants(vehicle) == ["vehicle:mass=1650,mu=0.8", "rk4:substeps=10"]
+    assert default_plants(lq) == ["lq:mass=1650,mu=0.8"]
