@@ -1,6 +1,8 @@
 """Datasets of exact optimal controls: build (resumable, parallel), load, describe, check.
 
-A dataset is a directory of Parquet part files plus ``dataset.json``. Part ``k`` holds
+A dataset is a directory with ``dataset.json`` and Parquet part files under ``parts/``
+(``parts/part-00000.parquet``, ...; pandas, polars, DuckDB and Dask read that folder, or the
+glob ``parts/*.parquet``, directly). Part ``k`` holds
 samples ``[k P, (k+1) P)`` (``P`` = ``part_size``), one row per (sample, horizon, solver):
 
 =============  =========================  ==================================================
@@ -223,8 +225,13 @@ def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
+#: parts live in their own folder so that ``pandas.read_parquet(DIR / "parts")`` and friends read it
+PARTS = "parts"
+
+
 def part_name(k: int) -> str:
-    return f"part-{k:05d}.parquet"
+    """Part ``k``'s path relative to the dataset directory (the manifest's key)."""
+    return f"{PARTS}/part-{k:05d}.parquet"
 
 
 def read_manifest(path: str | Path) -> dict[str, Any]:
@@ -279,7 +286,7 @@ def _open_dataset(out: Path, spec: dict[str, Any], n_parts: int, points_path: st
         return manifest
     if out.exists() and any(out.iterdir()):
         raise DatasetError(f"{out} exists, is not empty and holds no {MANIFEST}; choose another --out")
-    out.mkdir(parents=True, exist_ok=True)
+    (out / PARTS).mkdir(parents=True, exist_ok=True)
     manifest = {
         "format": FORMAT,
         "spec": spec,
@@ -309,7 +316,7 @@ def _reconcile(out: Path, manifest: dict[str, Any], expected: dict[int, tuple[in
     temporary files go; a listed part whose hash does not match is redone; a complete
     part renamed into place just before a kill (not yet listed) is adopted.
     """
-    for tmp in out.glob(".part-*.tmp"):
+    for tmp in (out / PARTS).glob(".part-*.tmp"):
         tmp.unlink()
     parts = manifest["parts"]
     for k, (first, last, rows) in expected.items():
