@@ -13,6 +13,8 @@ COMMANDS = {
     "verify": "harness.commands.verify:verify",
     "build-dataset": "harness.commands.dataset:build_dataset_cmd",
     "dataset": "harness.commands.dataset:dataset",
+    "train": "harness.commands.train:train",
+    "export": "harness.commands.export:export",
 }
 
 

@@ -36,21 +36,35 @@ def zero(arg: str, problem: Problem | None) -> Policy:
     return ZeroPolicy(_need_problem("zero", problem))
 
 
-def _not_yet(kind: str) -> PolicyError:
-    return PolicyError(f"policy kind {kind!r} is not available in this build")
-
-
 def rmpc(arg: str, problem: Problem | None) -> Policy:
-    raise _not_yet("rmpc")
+    """``rmpc:PATH``: a checkpoint from ``harness train`` (torch)."""
+    from policies.rmpc import load_rmpc
+
+    return load_rmpc(_need_path("rmpc", arg), problem)
 
 
 def mlp(arg: str, problem: Problem | None) -> Policy:
-    raise _not_yet("mlp")
+    """``mlp:PATH``: the fixed-horizon baseline from ``harness train --policy mlp``."""
+    from policies.mlp import load_mlp
+
+    return load_mlp(_need_path("mlp", arg), problem)
 
 
 def onnx(arg: str, problem: Problem | None) -> Policy:
-    raise _not_yet("onnx")
+    """``onnx:PATH``: a model from ``harness export --format onnx`` (ONNX Runtime)."""
+    from policies.onnx_backend import load_onnx
+
+    return load_onnx(_need_path("onnx", arg), problem)
 
 
 def casadi(arg: str, problem: Problem | None) -> Policy:
-    raise _not_yet("casadi")
+    """``casadi:PATH``: a serialized CasADi Function from ``harness export --format casadi``."""
+    from policies.casadi_backend import load_casadi
+
+    return load_casadi(_need_path("casadi", arg), problem)
+
+
+def _need_path(kind: str, arg: str) -> str:
+    if not arg:
+        raise PolicyError(f"policy kind {kind!r} needs a file: {kind}:PATH")
+    return arg

@@ -1,0 +1,213 @@
+"""``harness train``: the paper's Algorithm 1 (or the balanced variant, or the mlp baseline)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import click
+import torch
+
+from harness.cliutil import BadInput, parse_int_list
+from harness.problems import ProblemError, get_problem
+from harness.sampling import load_spec
+from policies.base import PolicyError
+from policies.rmpc import parse_arch
+from policies.training import OBJECTIVES, Evaluator, RunResult, Trainer, TrainSettings
+
+#: options a resumed run takes from its checkpoint; giving a different value is an error
+FIXED_ON_RESUME = ("problem", "sampler", "policy_kind", "horizon", "arch", "objective", "lr", "batch", "seed")
+
+
+def parse_duration(text: str | None) -> float | None:
+    """``90``, ``90s``, ``20m`` or ``1.5h`` -> seconds."""
+    if text is None:
+        return None
+    scale = {"s": 1, "m": 60, "h": 3600}.get(text[-1:].lower(), None)
+    try:
+        value = float(text[:-1] if scale else text) * (scale or 1)
+    except ValueError:
+        raise BadInput(f"--time-limit must look like 90, 90s, 20m or 1.5h, got {text!r}") from None
+    if not value > 0:
+        raise BadInput("--time-limit must be positive")
+    return value
+
+
+def run_paths(out: Path, runs: int) -> list[Path]:
+    return [out] if runs == 1 else [out.with_name(f"{out.stem}-run{r}{out.suffix}") for r in range(runs)]
+
+
+def settings_from_options(opts: dict[str, Any], seed: int) -> TrainSettings:
+    pb = get_problem(opts["problem"])
+    kind = opts["policy_kind"]
+    horizons = parse_int_list(opts["horizon"]) if opts["horizon"] else [15]
+    return TrainSettings(
+        problem=pb.spec,
+        sampler=load_spec(opts["sampler"]),
+        kind=kind,
+        arch=parse_arch(opts["arch"]),
+        horizons=tuple(horizons),
+        objective=opts["objective"],
+        balanced_fraction=opts["balanced_fraction"],
+        lr=opts["lr"],
+        batch=opts["batch"],
+        seed=seed,
+    )
+
+
+def check_resume_options(ctx: click.Context, trainer: Trainer, opts: dict[str, Any]) -> None:
+    """A resumed run continues the stored settings; an explicit different one is refused."""
+    given = [
+        k for k in FIXED_ON_RESUME if ctx.get_parameter_source(k) == click.core.ParameterSource.COMMANDLINE
+    ]
+    if not given:
+        return
+    wanted = settings_from_options(opts, opts["seed"]).as_dict()
+    stored = trainer.settings.as_dict()
+    names = {"policy_kind": "kind", "horizon": "horizons"}
+    clash = [k for k in given if wanted[names.get(k, k)] != stored[names.get(k, k)]]
+    if clash:
+        flags = ", ".join("--" + ("policy" if k == "policy_kind" else k) for k in clash)
+        raise BadInput(f"the checkpoint was trained with other {flags}; drop them to resume it exactly")
+
+
+@click.command()
+@click.option("--problem", default="vehicle", show_default=True, help="Problem spec, e.g. vehicle:mass=1650.")
+@click.option(
+    "--sampler",
+    type=click.Path(path_type=Path),
+    help="Sampler TOML for x0 and references (default: the problem's, as in datasets/vehicle.toml).",
+)
+@click.option(
+    "--policy",
+    "policy_kind",
+    type=click.Choice(["rmpc", "mlp"]),
+    default="rmpc",
+    show_default=True,
+    help="rmpc: the recurrent policy; mlp: the fixed-horizon baseline (one network per --horizon).",
+)
+@click.option("--horizon", help="rmpc: N_max (default 15); mlp: the horizons, e.g. 5,10,15.")
+@click.option(
+    "--arch",
+    default="paper",
+    show_default=True,
+    help="paper (GRU 128, 4x128 ReLU head), small (GRU 64, 2x64), or gru=64,head=64x2,act=relu.",
+)
+@click.option(
+    "--objective",
+    type=click.Choice(OBJECTIVES),
+    default="paper",
+    show_default=True,
+    help="paper: Algorithm 1 as written; balanced: part of each batch restarts at a random step.",
+)
+@click.option(
+    "--balanced-fraction",
+    type=click.FloatRange(0, 1),
+    default=0.5,
+    show_default=True,
+    help="Share of each batch that restarts (balanced objective).",
+)
+@click.option("--lr", type=float, default=2e-4, show_default=True, help="Adam learning rate.")
+@click.option("--batch", type=click.IntRange(1), default=256, show_default=True, help="Batch size.")
+@click.option(
+    "--iterations", type=click.IntRange(1), default=10000, show_default=True, help="Total iterations per run."
+)
+@click.option("--time-limit", help="Stop each run after this long (90s, 20m, 1h); the checkpoint is kept.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the first run.")
+@click.option(
+    "--runs", type=click.IntRange(1), default=1, show_default=True, help="Runs with seeds seed, seed+1, ..."
+)
+@click.option(
+    "--eval-dataset",
+    type=click.Path(path_type=Path),
+    help="Dataset (harness dataset) to compute e_N per horizon on every --eval-every iterations.",
+)
+@click.option("--eval-every", type=click.IntRange(1), default=250, show_default=True, help="Log period.")
+@click.option(
+    "--log", "log_path", type=click.Path(path_type=Path), help="JSON Lines training log (default: OUT.jsonl)."
+)
+@click.option(
+    "--out",
+    type=click.Path(path_type=Path),
+    help="Checkpoint path (default checkpoints/KIND-PROBLEM.pt; -runR is added for several runs).",
+)
+@click.option(
+    "--resume",
+    type=click.Path(path_type=Path),
+    help="Continue this checkpoint exactly (weights, optimizer, RNG, iteration count).",
+)
+@click.option(
+    "--checkpoint-every", type=click.IntRange(1), default=500, show_default=True, help="Save period."
+)
+@click.option("--threads", type=click.IntRange(1), default=2, show_default=True, help="torch threads.")
+@click.pass_context
+def train(ctx: click.Context, **opts: Any) -> None:
+    """Train a policy by minimising the MPC cost through the differentiable dynamics.
+
+    \b
+    Paper set-up:   harness train --arch paper --objective paper
+    Fast, accurate: harness train --arch small --objective balanced --lr 1e-3
+
+    Writes a checkpoint (weights + JSON config, loadable as rmpc:PATH or mlp:PATH) and a
+    JSON Lines log with the loss and, with --eval-dataset, e_N per horizon over wall time.
+    """
+    quiet = bool((ctx.obj or {}).get("quiet"))
+    torch.set_num_threads(opts["threads"])
+    time_limit = parse_duration(opts["time_limit"])
+    try:
+        if opts["resume"] is not None:
+            if opts["runs"] != 1:
+                raise BadInput("--resume continues one run; drop --runs")
+            trainer = Trainer.resume(opts["resume"])
+            check_resume_options(ctx, trainer, opts)
+            trainers = [trainer]
+            outs = [opts["out"] or opts["resume"]]
+        else:
+            trainers = [Trainer(settings_from_options(opts, opts["seed"] + r)) for r in range(opts["runs"])]
+            kind, name = opts["policy_kind"], trainers[0].problem.name
+            outs = run_paths(opts["out"] or Path("checkpoints") / f"{kind}-{name}.pt", opts["runs"])
+        evaluator = None
+        if opts["eval_dataset"] is not None:
+            evaluator = Evaluator.from_dataset(opts["eval_dataset"], trainers[0].problem)
+    except (PolicyError, ProblemError, OSError) as err:
+        raise BadInput(str(err)) from None
+    except ValueError as err:  # a dataset that cannot be read
+        raise BadInput(str(err).splitlines()[0]) from None
+
+    log_path = opts["log_path"] or outs[0].with_suffix(".jsonl")
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    with open(log_path, "a" if opts["resume"] else "w") as log_file:
+        for r, (trainer, out) in enumerate(zip(trainers, outs, strict=True)):
+            meta = {"run": r, "seed": trainer.settings.seed, "objective": trainer.settings.objective}
+
+            def log(rec: dict[str, Any], meta: dict[str, Any] = meta) -> None:
+                log_file.write(json.dumps({**meta, **rec}) + "\n")
+                log_file.flush()
+
+            try:
+                result = trainer.run(
+                    opts["iterations"],
+                    time_limit=time_limit,
+                    evaluator=evaluator,
+                    eval_every=opts["eval_every"],
+                    log=log,
+                    checkpoint_path=out,
+                    checkpoint_every=opts["checkpoint_every"],
+                    quiet=quiet,
+                    label=f"run {r}" if len(trainers) > 1 else "train",
+                )
+            except PolicyError as err:
+                raise BadInput(f"{err}; the last good weights are in {out}") from None
+            closing_note(r, trainer, result, out)
+    click.echo(f"log: {log_path}")
+
+
+def closing_note(run: int, trainer: Trainer, result: RunResult, out: Path) -> None:
+    click.echo(
+        f"run {run} (seed {trainer.settings.seed}): {result.iterations} iterations this session, "
+        f"{trainer.iteration} in total, {result.it_per_s:.2f} it/s ({torch.get_num_threads()} threads), "
+        f"stopped: {result.stopped}; checkpoint {out}"
+    )
+    if result.last_eval:
+        click.echo("  " + "  ".join(f"e_{n}={e:.2%}" for n, e in sorted(result.last_eval.items())))

@@ -1,0 +1,78 @@
+"""The fixed-horizon feed-forward baseline the paper compares against: one network per N.
+
+Network ``N`` maps ``[x0, r_1..r_N]`` to the whole control sequence ``u_0..u_{N-1}`` and is
+trained on the N-step cost itself (the classic approximate-MPC set-up). As a policy it
+answers only for the horizons it has a network for: the other columns are NaN, so a
+check that needs them sees that they are missing instead of a made-up value.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from harness.problems import Problem
+from policies.checkpoint import load_checkpoint
+from policies.rmpc import Arch, Normaliser, TorchPolicy, default_box, mlp_head, problem_of, restore
+
+
+class MLPNet(nn.Module):
+    """``(x0, r_1..r_N) -> u_0..u_{N-1}`` for one horizon N, bounded by ``u_max tanh``."""
+
+    def __init__(self, n_x: int, n_r: int, u_max: np.ndarray, horizon: int, arch: Arch, box: dict):
+        super().__init__()
+        self.horizon, self.n_u = horizon, len(u_max)
+        self.x_norm = Normaliser(box["x_low"], box["x_high"])
+        self.r_norm = Normaliser(box["r_low"], box["r_high"])
+        self.body = mlp_head(n_x + horizon * n_r, arch.head, arch.activation, horizon * self.n_u)
+        self.register_buffer("u_max", torch.tensor(np.asarray(u_max, dtype=np.float32)))
+
+    def sequence(self, x0: Tensor, ref: Tensor) -> Tensor:
+        """``(B, N, n_u)``: the open-loop controls the N-step objective rolls out."""
+        inp = torch.cat([self.x_norm(x0), self.r_norm(ref[:, : self.horizon]).flatten(1)], dim=-1)
+        return self.u_max * torch.tanh(self.body(inp).view(-1, self.horizon, self.n_u))
+
+
+class MLPBank(nn.Module):
+    """One :class:`MLPNet` per horizon; ``forward`` fills column N-1 from network N, NaN elsewhere."""
+
+    def __init__(self, problem: Problem, horizons: list[int], arch: Arch, box: dict | None = None) -> None:
+        super().__init__()
+        self.arch, self.box, self.horizons = arch, box or default_box(problem), sorted(horizons)
+        self.nets = nn.ModuleDict(
+            {
+                str(n): MLPNet(problem.n_x, problem.n_r, problem.u_max, n, arch, self.box)
+                for n in self.horizons
+            }
+        )
+
+    def forward(self, x0: Tensor, ref: Tensor) -> Tensor:
+        cycles = ref.shape[1]
+        out = torch.full((x0.shape[0], cycles, len(self.nets[str(self.horizons[0])].u_max)), float("nan"))
+        for n in self.horizons:
+            if n <= cycles:
+                out[:, n - 1] = self.nets[str(n)].sequence(x0, ref)[:, 0]
+        return out
+
+
+class MLPPolicy(TorchPolicy):
+    """The ``mlp:PATH`` backend."""
+
+    def __init__(self, net: MLPBank, problem: Problem, name: str = "mlp") -> None:
+        self.net = net.eval()
+        self.problem = problem
+        self.max_cycles = max(net.horizons)
+        self.name = name
+
+
+def load_mlp(path: str | Path, problem: Problem | None = None) -> MLPPolicy:
+    """``mlp:PATH``: a checkpoint written by ``harness train --policy mlp``."""
+    path = Path(path)
+    ckpt = load_checkpoint(path, "mlp")
+    pb = problem_of(ckpt.config, problem, path)
+    arch, box = Arch.from_dict(ckpt.config["arch"]), ckpt.config["box"]
+    bank = restore(lambda: MLPBank(pb, list(ckpt.config["horizons"]), arch, box), ckpt, path)
+    return MLPPolicy(bank, pb, f"mlp:{path}")

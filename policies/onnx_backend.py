@@ -1,0 +1,41 @@
+"""``onnx:PATH``: a policy exported by ``harness export --format onnx``, run by ONNX Runtime.
+
+The model's cycle axis is dynamic; ``max_cycles`` (the N_max it was trained for) comes from
+the ``PATH.json`` written next to it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from harness.problems import Problem
+from policies.base import PolicyError, check_inputs
+from policies.export import read_meta
+
+
+class OnnxPolicy:
+    def __init__(self, path: Path, problem: Problem | None = None, threads: int = 1) -> None:
+        import onnxruntime
+
+        meta, self.problem = read_meta(path, problem)
+        options = onnxruntime.SessionOptions()
+        options.intra_op_num_threads = threads
+        try:
+            self.session = onnxruntime.InferenceSession(
+                str(path), options, providers=["CPUExecutionProvider"]
+            )
+        except Exception as err:  # onnxruntime raises its own untyped errors for bad files
+            raise PolicyError(f"{path} is not a loadable ONNX model: {err}".splitlines()[0]) from None
+        self.max_cycles = int(meta["cycles"])
+        self.name = f"onnx:{path}"
+
+    def controls(self, x0: np.ndarray, ref: np.ndarray) -> np.ndarray:
+        x0, ref = check_inputs(self, x0, ref)
+        (u,) = self.session.run(None, {"x0": x0.astype(np.float32), "ref": ref.astype(np.float32)})
+        return u.astype(float)
+
+
+def load_onnx(path: str | Path, problem: Problem | None = None) -> OnnxPolicy:
+    return OnnxPolicy(Path(path), problem)

@@ -1,0 +1,198 @@
+"""The recurrent RMPC policy: one GRU cycle per horizon step, every horizon in one pass.
+
+``h_0 = 0``, ``h_c = GRU([x0, r_c], h_{c-1})``, ``u^c = u_max tanh(head(h_c))``: column
+``c-1`` approximates the first optimal control of the c-step problem, and because the
+recurrence is causal, the first c columns of a C-cycle call equal a c-cycle call (the
+anytime property). Inputs are normalised to [-1, 1] by the sampling box the policy was
+trained on, which is stored with the weights.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from harness.problems import Problem, ProblemError, get_problem
+from policies.base import PolicyError, check_inputs
+from policies.checkpoint import Checkpoint, CheckpointError, check_problem, load_checkpoint
+
+ACTIVATIONS = {"relu": nn.ReLU, "elu": nn.ELU, "tanh": nn.Tanh, "gelu": nn.GELU}
+
+
+@dataclass(frozen=True)
+class Arch:
+    """Network shape: GRU width, hidden layers of the head, their activation."""
+
+    hidden: int = 128
+    head: tuple[int, ...] = (128, 128, 128, 128)
+    activation: str = "relu"
+
+    def as_dict(self) -> dict[str, Any]:
+        return {**asdict(self), "head": list(self.head)}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Arch:
+        return cls(int(d["hidden"]), tuple(int(w) for w in d["head"]), str(d["activation"]))
+
+
+#: named architectures; ``paper`` is the paper's (4 x 128 ReLU head), ``small`` trains fast
+PRESETS = {
+    "paper": Arch(),
+    "small": Arch(hidden=64, head=(64, 64)),
+}
+
+
+def parse_arch(text: str) -> Arch:
+    """``paper``, ``small`` or ``gru=64,head=64x2,act=relu`` (``head=128/64`` lists widths)."""
+    if text in PRESETS:
+        return PRESETS[text]
+    fields = dict(PRESETS["small"].as_dict())
+    try:
+        for key, _, value in (kv.strip().partition("=") for kv in text.split(",") if kv.strip()):
+            if key == "gru":
+                fields["hidden"] = int(value)
+            elif key == "head":
+                width, x, depth = value.partition("x")
+                fields["head"] = [int(width)] * int(depth) if x else [int(w) for w in value.split("/")]
+            elif key == "act":
+                fields["activation"] = value
+            else:
+                raise ValueError(f"unknown key {key!r}")
+    except ValueError as err:
+        raise PolicyError(
+            f"bad architecture {text!r} ({err}); use {', '.join(PRESETS)} or gru=64,head=64x2,act=relu"
+        ) from None
+    arch = Arch.from_dict(fields)
+    if arch.activation not in ACTIVATIONS or arch.hidden < 1 or any(w < 1 for w in arch.head):
+        raise PolicyError(
+            f"bad architecture {text!r}: activation one of {', '.join(ACTIVATIONS)}, widths >= 1"
+        )
+    return arch
+
+
+def default_box(problem: Problem) -> dict[str, list[float]]:
+    """The normalisation box: the problem's x0 sampling box and reference range."""
+    return {
+        "x_low": list(map(float, problem.x0_low)),
+        "x_high": list(map(float, problem.x0_high)),
+        "r_low": [float(problem.ref_low)] * problem.n_r,
+        "r_high": [float(problem.ref_high)] * problem.n_r,
+    }
+
+
+def mlp_head(n_in: int, widths: tuple[int, ...], activation: str, n_out: int) -> nn.Sequential:
+    """Hidden layers with ``activation``, then a linear output (tanh scaling is the caller's)."""
+    layers: list[nn.Module] = []
+    for w in widths:
+        layers += [nn.Linear(n_in, w), ACTIVATIONS[activation]()]
+        n_in = w
+    layers.append(nn.Linear(n_in, n_out))
+    return nn.Sequential(*layers)
+
+
+class Normaliser(nn.Module):
+    """Maps a box to [-1, 1]; stored as buffers so exports carry it."""
+
+    def __init__(self, low: list[float], high: list[float]) -> None:
+        super().__init__()
+        low_t, high_t = torch.tensor(low), torch.tensor(high)
+        half = (high_t - low_t) / 2
+        self.register_buffer("mid", (high_t + low_t) / 2)
+        self.register_buffer("inv_half", 1.0 / torch.where(half > 0, half, torch.ones_like(half)))
+
+    def forward(self, v: Tensor) -> Tensor:
+        return (v - self.mid) * self.inv_half
+
+
+class RMPCNet(nn.Module):
+    """``(x0 (B, n_x), ref (B, C, n_r)) -> (B, C, n_u)``; column c-1 answers the c-step problem."""
+
+    def __init__(self, n_x: int, n_r: int, u_max: np.ndarray, arch: Arch, box: dict[str, list[float]]):
+        super().__init__()
+        self.arch, self.box = arch, box
+        self.x_norm = Normaliser(box["x_low"], box["x_high"])
+        self.r_norm = Normaliser(box["r_low"], box["r_high"])
+        self.gru = nn.GRU(n_x + n_r, arch.hidden, batch_first=True)
+        self.head = mlp_head(arch.hidden, arch.head, arch.activation, len(u_max))
+        self.register_buffer("u_max", torch.tensor(np.asarray(u_max, dtype=np.float32)))
+
+    def hidden_states(self, x0: Tensor, ref: Tensor) -> Tensor:
+        """``h_1..h_C``, shape ``(B, C, hidden)``."""
+        xn = self.x_norm(x0).unsqueeze(1).expand(-1, ref.shape[1], -1)
+        out, _ = self.gru(torch.cat([xn, self.r_norm(ref)], dim=-1))
+        return out
+
+    def output(self, h: Tensor) -> Tensor:
+        return self.u_max * torch.tanh(self.head(h))
+
+    def forward(self, x0: Tensor, ref: Tensor) -> Tensor:
+        return self.output(self.hidden_states(x0, ref))
+
+    def last(self, x0: Tensor, ref: Tensor) -> Tensor:
+        """Only the final column ``pi^C`` (what training needs), ``(B, n_u)``."""
+        return self.output(self.hidden_states(x0, ref)[:, -1])
+
+
+def build_net(problem: Problem, arch: Arch, box: dict[str, list[float]] | None = None) -> RMPCNet:
+    return RMPCNet(problem.n_x, problem.n_r, problem.u_max, arch, box or default_box(problem))
+
+
+class TorchPolicy:
+    """numpy in, numpy out around a torch module; shared by the RMPC and MLP backends."""
+
+    name: str
+    problem: Problem
+    max_cycles: int
+    net: nn.Module
+
+    def controls(self, x0: np.ndarray, ref: np.ndarray) -> np.ndarray:
+        x0, ref = check_inputs(self, x0, ref)
+        with torch.no_grad():
+            u = self.net(torch.as_tensor(x0, dtype=torch.float32), torch.as_tensor(ref, dtype=torch.float32))
+        return u.double().numpy()
+
+
+class RMPCPolicy(TorchPolicy):
+    """The ``rmpc:PATH`` backend; ``max_cycles`` is the N_max it was trained for."""
+
+    def __init__(self, net: RMPCNet, problem: Problem, max_cycles: int, name: str = "rmpc") -> None:
+        self.net = net.eval()
+        self.problem = problem
+        self.max_cycles = int(max_cycles)
+        self.name = name
+
+
+def problem_of(config: dict[str, Any], problem: Problem | None, path: Path) -> Problem:
+    """The checkpoint's problem, or ``problem`` after checking it is the same one."""
+    check_problem(config, problem, path)
+    try:
+        return problem or get_problem(config["problem"])
+    except ProblemError as err:
+        raise CheckpointError(f"{path}: {err}") from None
+
+
+def restore(build: Callable[[], nn.Module], ckpt: Checkpoint, path: Path) -> nn.Module:
+    """Build the network a checkpoint's config describes and load its weights (shapes must match)."""
+    try:
+        net = build()
+        net.load_state_dict(ckpt.weights, strict=True)
+    except (KeyError, TypeError, ValueError, RuntimeError) as err:
+        raise CheckpointError(
+            f"{path}: weights do not match the stored architecture: {err}".splitlines()[0]
+        ) from None
+    return net
+
+
+def load_rmpc(path: str | Path, problem: Problem | None = None) -> RMPCPolicy:
+    """``rmpc:PATH``: a checkpoint written by ``harness train``."""
+    path = Path(path)
+    ckpt = load_checkpoint(path, "rmpc")
+    pb = problem_of(ckpt.config, problem, path)
+    net = restore(lambda: build_net(pb, Arch.from_dict(ckpt.config["arch"]), ckpt.config["box"]), ckpt, path)
+    return RMPCPolicy(net, pb, ckpt.config["horizon"], f"rmpc:{path}")

@@ -1,0 +1,327 @@
+"""Algorithm 1 of the paper (and a horizon-balanced variant), checkpoints and exact resume.
+
+Paper objective: draw ``x0`` and ``r_1..r_Nmax``; for ``i = 1..Nmax`` apply
+``u_{i-1} = pi^{Nmax-i+1}(x_{i-1}, r_{i..Nmax})`` (the policy rerun from ``h_0`` at each new
+state with the remaining references), step the differentiable dynamics and add
+``l(x_i, r_i, u_{i-1})``; minimise the batch mean of the sum with Adam. Every sub-rollout
+is one batched GRU call over the whole batch.
+
+That objective only evaluates ``pi^c`` at ``x_{Nmax-c}``, a state earlier controls have
+already regulated, so short horizons rarely see the ``x0`` distribution. ``balanced``
+starts a fraction of each batch at a random step ``s`` from its fresh ``x0`` (steps before
+``s`` are skipped), so every horizon is trained on fresh states too.
+
+The ``mlp`` baseline trains network N on the N-step cost of its open-loop sequence.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+from tqdm import tqdm
+
+from harness.metrics import policy_error
+from harness.ops import torch_ops
+from harness.problems import Problem, get_problem
+from harness.sampling import Sampler, make_sampler
+from policies.base import Policy, PolicyError
+from policies.checkpoint import Checkpoint, CheckpointError, load_checkpoint, save_checkpoint, versions
+from policies.mlp import MLPBank, MLPPolicy
+from policies.rmpc import Arch, RMPCPolicy, build_net, default_box, restore
+
+OBJECTIVES = ("paper", "balanced")
+KINDS = ("rmpc", "mlp")
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    """Everything that defines a training run (stored in the checkpoint)."""
+
+    problem: dict[str, Any]
+    sampler: dict[str, Any] = field(default_factory=lambda: {"reference": {"family": "sine"}})
+    kind: str = "rmpc"
+    arch: Arch = Arch()
+    #: rmpc: ``[N_max]``; mlp: one network per listed horizon
+    horizons: tuple[int, ...] = (15,)
+    objective: str = "paper"
+    balanced_fraction: float = 0.5
+    lr: float = 2e-4
+    batch: int = 256
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.kind not in KINDS:
+            raise PolicyError(f"unknown policy kind {self.kind!r}; train one of {', '.join(KINDS)}")
+        if self.objective not in OBJECTIVES:
+            raise PolicyError(f"unknown objective {self.objective!r}; use {' or '.join(OBJECTIVES)}")
+        if self.kind == "mlp" and self.objective != "paper":
+            raise PolicyError("the mlp baseline trains on its N-step cost; --objective balanced is for rmpc")
+        if self.kind == "rmpc" and len(self.horizons) != 1:
+            raise PolicyError("rmpc trains one N_max (a single --horizon)")
+        if not self.horizons or min(self.horizons) < 1:
+            raise PolicyError("horizons must be >= 1")
+        if not 0.0 <= self.balanced_fraction <= 1.0:
+            raise PolicyError("balanced fraction must be in [0, 1]")
+        if self.batch < 1 or not (self.lr > 0 and math.isfinite(self.lr)):
+            raise PolicyError("batch must be >= 1 and lr a positive number")
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "problem": self.problem,
+            "sampler": self.sampler,
+            "kind": self.kind,
+            "arch": self.arch.as_dict(),
+            "horizons": list(self.horizons),
+            "objective": self.objective,
+            "balanced_fraction": self.balanced_fraction,
+            "lr": self.lr,
+            "batch": self.batch,
+            "seed": self.seed,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TrainSettings:
+        return cls(**{**d, "arch": Arch.from_dict(d["arch"]), "horizons": tuple(d["horizons"])})
+
+
+def rmpc_objective(net: Any, problem: Problem, x0: Tensor, ref: Tensor, starts: Tensor | None) -> Tensor:
+    """Batch mean of ``sum_i l(x_i, r_i, u_{i-1})`` with ``u_{i-1} = pi^{N-i+1}(x_{i-1}, r_{i..N})``.
+
+    ``starts`` (B,) gives each row's first step (1 = the paper's rollout); before it the
+    row holds its ``x0`` and adds no cost, so ``pi^{N-s+1}`` meets a fresh state.
+    """
+    ops = torch_ops()
+    x, total = x0, torch.zeros(x0.shape[0])
+    for i in range(1, ref.shape[1] + 1):
+        u = net.last(x, ref[:, i - 1 :])
+        x_next = problem.step(x, u, ops)
+        cost = problem.utility(x_next, ref[:, i - 1], u, ops)
+        if starts is None:
+            x, total = x_next, total + cost
+        else:
+            active = starts <= i
+            x = torch.where(active[:, None], x_next, x)
+            total = total + torch.where(active, cost, torch.zeros_like(cost))
+    return total.mean()
+
+
+def mlp_objective(bank: MLPBank, problem: Problem, x0: Tensor, ref: Tensor) -> Tensor:
+    """Sum over the bank's horizons of the mean N-step cost of network N's sequence."""
+    ops = torch_ops()
+    total = torch.zeros(())
+    for n in bank.horizons:
+        u = bank.nets[str(n)].sequence(x0, ref)
+        x = x0
+        for i in range(n):
+            x = problem.step(x, u[:, i], ops)
+            total = total + problem.utility(x, ref[:, i], u[:, i], ops).mean()
+    return total
+
+
+@dataclass
+class Evaluator:
+    """``e_N`` of a policy on fixed points with known first optimal controls ``u0[N] (S, n_u)``."""
+
+    x0: np.ndarray
+    ref: np.ndarray
+    u0: dict[int, np.ndarray]
+
+    def __call__(self, policy: Policy) -> dict[int, float]:
+        cycles = min(policy.max_cycles, self.ref.shape[1], max(self.u0))
+        wanted = {n: u for n, u in self.u0.items() if n <= cycles}
+        u = policy.controls(self.x0, self.ref[:, :cycles])
+        return policy_error(wanted, u)
+
+    @classmethod
+    def from_dataset(cls, path: Path, problem: Problem) -> Evaluator:
+        from harness.dataset import load_dataset
+
+        data = load_dataset(path)
+        if data.problem.spec != problem.spec:
+            raise PolicyError(
+                f"eval dataset {path} is for {json.dumps(data.problem.spec)}, not {json.dumps(problem.spec)}"
+            )
+        return cls(np.asarray(data.x0), np.asarray(data.ref), data.u0())
+
+
+@dataclass
+class RunResult:
+    iterations: int
+    it_per_s: float
+    stopped: str  # "done", "time-limit" or "interrupted"
+    last_eval: dict[int, float] | None
+    checkpoint: Path | None
+
+
+class Trainer:
+    """One training run; ``Trainer.resume(path)`` continues one exactly."""
+
+    def __init__(self, settings: TrainSettings) -> None:
+        self.settings = settings
+        self.problem = get_problem(settings.problem)
+        self.sampler: Sampler = make_sampler(self.problem, settings.sampler, n_ref=max(settings.horizons))
+        low, high = self.sampler.x0_box
+        self.box = {**default_box(self.problem), "x_low": low.tolist(), "x_high": high.tolist()}
+        torch.manual_seed(settings.seed)
+        self.net = self._build()
+        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=settings.lr)
+        self.rng = np.random.default_rng(settings.seed)
+        self.iteration = 0
+        self.wall_s = 0.0
+
+    def _build(self) -> torch.nn.Module:
+        s = self.settings
+        if s.kind == "mlp":
+            return MLPBank(self.problem, list(s.horizons), s.arch, self.box)
+        return build_net(self.problem, s.arch, self.box)
+
+    # -- one step ------------------------------------------------------------------------
+    def batch(self) -> tuple[Tensor, Tensor, Tensor | None]:
+        s = self.settings
+        x0, ref = self.sampler.draw(self.rng, s.batch)
+        starts = None
+        if s.objective == "balanced":
+            n_max = s.horizons[0]
+            restart = self.rng.random(s.batch) < s.balanced_fraction
+            starts = torch.as_tensor(np.where(restart, self.rng.integers(1, n_max + 1, s.batch), 1))
+        return torch.as_tensor(x0, dtype=torch.float32), torch.as_tensor(ref, dtype=torch.float32), starts
+
+    def loss(self, x0: Tensor, ref: Tensor, starts: Tensor | None) -> Tensor:
+        if self.settings.kind == "mlp":
+            return mlp_objective(self.net, self.problem, x0, ref)
+        return rmpc_objective(self.net, self.problem, x0, ref, starts)
+
+    def step(self) -> float:
+        """One Adam step; a non-finite loss raises before the weights are touched."""
+        loss = self.loss(*self.batch())
+        if not torch.isfinite(loss):
+            raise PolicyError(f"training diverged at iteration {self.iteration + 1} (loss {float(loss)})")
+        self.optimizer.zero_grad()
+        loss.backward()
+        self.optimizer.step()
+        self.iteration += 1
+        return float(loss.detach())
+
+    def policy(self) -> Policy:
+        if self.settings.kind == "mlp":
+            return MLPPolicy(self.net, self.problem)
+        return RMPCPolicy(self.net, self.problem, self.settings.horizons[0])
+
+    # -- checkpoints ----------------------------------------------------------------------
+    def checkpoint(self) -> Checkpoint:
+        s = self.settings
+        config = {
+            "kind": s.kind,
+            "problem": self.problem.spec,
+            "arch": s.arch.as_dict(),
+            "box": self.box,
+            "training": {**s.as_dict(), "iteration": self.iteration, "wall_s": self.wall_s},
+            "versions": versions(),
+        }
+        config["horizon" if s.kind == "rmpc" else "horizons"] = (
+            s.horizons[0] if s.kind == "rmpc" else list(s.horizons)
+        )
+        resume = {
+            "optimizer": self.optimizer.state_dict(),
+            "numpy_rng": json.dumps(self.rng.bit_generator.state),
+            "torch_rng": torch.get_rng_state(),
+        }
+        return Checkpoint(config, self.net.state_dict(), resume)
+
+    @classmethod
+    def resume(cls, path: Path) -> Trainer:
+        ckpt = load_checkpoint(path)
+        if not ckpt.resume:
+            raise CheckpointError(f"{path} has no optimizer/RNG state to resume from")
+        try:
+            settings = TrainSettings.from_dict(
+                {k: v for k, v in ckpt.config["training"].items() if k not in ("iteration", "wall_s")}
+            )
+        except (KeyError, TypeError) as err:
+            raise CheckpointError(f"{path}: no usable training settings ({err})") from None
+        trainer = cls(settings)
+        trainer.net = restore(trainer._build, ckpt, Path(path))
+        trainer.optimizer = torch.optim.Adam(trainer.net.parameters(), lr=settings.lr)
+        trainer.optimizer.load_state_dict(ckpt.resume["optimizer"])
+        trainer.rng.bit_generator.state = json.loads(ckpt.resume["numpy_rng"])
+        torch.set_rng_state(ckpt.resume["torch_rng"])
+        trainer.iteration = int(ckpt.config["training"]["iteration"])
+        trainer.wall_s = float(ckpt.config["training"]["wall_s"])
+        return trainer
+
+    # -- the loop -------------------------------------------------------------------------
+    def run(
+        self,
+        iterations: int,
+        *,
+        time_limit: float | None = None,
+        evaluator: Callable[[Policy], dict[int, float]] | None = None,
+        eval_every: int = 250,
+        log: Callable[[dict[str, Any]], None] | None = None,
+        checkpoint_path: Path | None = None,
+        checkpoint_every: int | None = None,
+        quiet: bool = False,
+        label: str = "",
+    ) -> RunResult:
+        """Train until ``iterations`` in total (resumed runs count what they had), or the time limit.
+
+        Every ``eval_every`` iterations (and at the end) logs the mean loss since the last
+        record and, with an ``evaluator``, ``e_N`` per horizon. The checkpoint is written
+        every ``checkpoint_every`` iterations and always on the way out, even on Ctrl-C.
+        """
+        start_it, session_t0 = self.iteration, time.perf_counter()
+        losses: list[float] = []
+        last_eval, stopped = None, "done"
+        bar = tqdm(total=iterations, initial=self.iteration, disable=quiet, desc=label or "train", unit="it")
+
+        def record() -> None:
+            nonlocal last_eval
+            rec: dict[str, Any] = {"iteration": self.iteration, "wall_s": round(self.wall_s, 3)}
+            if losses:
+                rec["loss"] = float(np.mean(losses))
+            if evaluator is not None:
+                last_eval = evaluator(self.policy())
+                rec["e_N"] = {str(n): e for n, e in last_eval.items()}
+                bar.set_postfix(
+                    loss=f"{rec.get('loss', float('nan')):.4g}", e_max=f"{max(last_eval.values()):.2%}"
+                )
+            losses.clear()
+            if log is not None:
+                log(rec)
+
+        try:
+            while self.iteration < iterations:
+                if time_limit is not None and time.perf_counter() - session_t0 >= time_limit:
+                    stopped = "time-limit"
+                    break
+                t0 = time.perf_counter()
+                loss = self.step()
+                self.wall_s += time.perf_counter() - t0
+                losses.append(loss)
+                bar.update(1)
+                if evaluator is None:
+                    bar.set_postfix(loss=f"{loss:.4g}")
+                if self.iteration % eval_every == 0:
+                    record()
+                if checkpoint_path and checkpoint_every and self.iteration % checkpoint_every == 0:
+                    save_checkpoint(checkpoint_path, self.checkpoint())
+        except KeyboardInterrupt:
+            stopped = "interrupted"
+        finally:
+            bar.close()
+            if losses or (evaluator is not None and last_eval is None):
+                record()
+            if checkpoint_path is not None:
+                save_checkpoint(checkpoint_path, self.checkpoint())
+        elapsed = time.perf_counter() - session_t0
+        done = self.iteration - start_it
+        return RunResult(done, done / elapsed if elapsed > 0 else 0.0, stopped, last_eval, checkpoint_path)
