@@ -18,20 +18,27 @@ from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
-import matplotlib
 import numpy as np
-from scipy import stats
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402  (after choosing the non-interactive backend)
 
 #: report.json ``schema`` value; bump when a documented key changes meaning
 SCHEMA = "harness.verify/1"
 _VERSIONED = ("rmpc-harness", "numpy", "scipy", "casadi", "torch", "matplotlib")
 
 
+def _pyplot() -> Any:
+    """matplotlib on the file-only Agg backend, imported on first use (workers never pay for it)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
 def mean_ci(values: np.ndarray, level: float = 0.95) -> tuple[float, float, float]:
     """Mean and Student-t confidence interval; a single value or no spread gives a zero-width one."""
+    from scipy import stats
+
     v = np.asarray(values, dtype=float).reshape(-1)
     if v.size == 0:
         return math.nan, math.nan, math.nan
@@ -107,6 +114,7 @@ def plot_series(
     logy: bool = False,
 ) -> str:
     """Lines with optional CI bands (``{"label", "y", "lo", "hi"}``); returns the file name."""
+    plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6, 3.6))
     for s in series:
         (line,) = ax.plot(x, s["y"], marker="o", ms=3, label=s["label"])
@@ -135,6 +143,7 @@ def plot_tracking(path: Path, t: np.ndarray, ref: np.ndarray, runs: dict[int, di
 
     ``runs[c]`` holds ``y_policy``, ``y_mpc`` (T+1,) and ``u_policy``, ``u_mpc`` (T,).
     """
+    plt = _pyplot()
     cs = sorted(runs)
     fig, axes = plt.subplots(2, len(cs), figsize=(3.2 * len(cs), 5), squeeze=False, sharex=True)
     for j, c in enumerate(cs):

@@ -1,0 +1,77 @@
+"""Check 5: every control a policy returns lies in ``[u_min, u_max]``; one violation fails.
+
+:class:`BoundsMonitor` wraps the policy for the whole verify run, so the controls of every
+other check (dataset inputs, Bellman rollouts, closed loops) are checked too, not a sample.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from policies.base import Policy
+
+
+class BoundsMonitor:
+    """A :class:`~policies.base.Policy` that forwards to ``policy`` and records bound violations.
+
+    A non-finite control counts as a violation (it is not inside any bound).
+    """
+
+    def __init__(self, policy: Policy, tol: float = 1e-9) -> None:
+        self.policy = policy
+        self.name = policy.name
+        self.problem = policy.problem
+        self.max_cycles = policy.max_cycles
+        self.tol = tol
+        self.controls_checked = 0
+        self.violations = 0
+        self.worst_excess = 0.0
+        self.u_seen_min = np.full(policy.problem.n_u, np.inf)
+        self.u_seen_max = np.full(policy.problem.n_u, -np.inf)
+
+    def controls(self, x0: np.ndarray, ref: np.ndarray) -> np.ndarray:
+        u = self.policy.controls(x0, ref)
+        self.record(u)
+        return u
+
+    def record(self, u: np.ndarray) -> None:
+        pb = self.problem
+        flat = np.asarray(u, dtype=float).reshape(-1, pb.n_u)
+        excess = np.maximum(flat - pb.u_max, pb.u_min - flat)
+        excess = np.where(np.isfinite(flat), excess, np.inf)
+        self.controls_checked += flat.size
+        self.violations += int(np.sum(excess > self.tol))
+        if flat.size:
+            self.worst_excess = max(self.worst_excess, float(np.max(excess)))
+            finite = np.isfinite(flat)
+            self.u_seen_min = np.minimum(self.u_seen_min, np.where(finite, flat, np.inf).min(axis=0))
+            self.u_seen_max = np.maximum(self.u_seen_max, np.where(finite, flat, -np.inf).max(axis=0))
+
+
+def check_bounds(monitor: BoundsMonitor) -> dict[str, Any]:
+    """The section for everything ``monitor`` saw during the run."""
+    pb = monitor.problem
+    passed = monitor.controls_checked > 0 and monitor.violations == 0
+    row = {
+        "controls_checked": monitor.controls_checked,
+        "violations": monitor.violations,
+        "worst_excess": max(monitor.worst_excess, 0.0),
+        "u_min": pb.u_min.tolist(),
+        "u_max": pb.u_max.tolist(),
+        "u_seen_min": monitor.u_seen_min.tolist(),
+        "u_seen_max": monitor.u_seen_max.tolist(),
+        "passed": passed,
+    }
+    return {
+        "passed": passed,
+        "description": (
+            "Every control returned by the policy during this run (all checks) must satisfy "
+            f"u_min - {monitor.tol:g} <= u <= u_max + {monitor.tol:g}; NaN/inf count as violations."
+        ),
+        "tol": monitor.tol,
+        **{k: v for k, v in row.items() if k != "passed"},
+        "summary": [row],
+        "figures": [],
+    }
