@@ -1,0 +1,104 @@
+"""Process pool, Dask and SIGKILL: every path ends with the rows of one uninterrupted local build."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from harness.checks.data_bellman import verify_dataset_bellman_cli
+from harness.dataset import build_dataset, check_dataset
+from tests.test_dataset import rows
+
+SPEC = {"problem": "vehicle", "samples": 8, "horizons": range(1, 6), "part_size": 3, "progress": False}
+
+
+@pytest.fixture(scope="module")
+def inline(tmp_path_factory):
+    path = tmp_path_factory.mktemp("inline") / "data"
+    build_dataset(path, **SPEC, workers=1)
+    return path
+
+
+@pytest.mark.slow
+def test_process_pool_gives_the_same_rows(tmp_path, inline):
+    build_dataset(tmp_path / "pool", **SPEC, workers=2)
+    assert rows(tmp_path / "pool") == rows(inline)
+
+
+@pytest.mark.slow
+def test_dask_cluster_gives_the_same_rows(tmp_path, inline):
+    from distributed import LocalCluster
+
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        build_dataset(tmp_path / "dask", **SPEC, scheduler=cluster.scheduler_address)
+        # the data check runs on the same cluster through the same executor
+        assert (
+            verify_dataset_bellman_cli(str(tmp_path / "dask"), 3, 1e-6, None, cluster.scheduler_address, True)
+            == 0
+        )
+    assert rows(tmp_path / "dask") == rows(inline)
+
+
+@pytest.mark.slow
+def test_sigkill_mid_build_then_resume_gives_identical_rows(tmp_path):
+    out = tmp_path / "killed"
+    args = [
+        "build-dataset",
+        "--problem",
+        "vehicle",
+        "--samples",
+        "24",
+        "--horizons",
+        "1-10",
+        "--part-size",
+        "3",
+        "--workers",
+        "1",
+        "--out",
+        str(out),
+    ]
+    harness = [str(Path(sys.executable).parent / "harness")]
+    proc = subprocess.Popen([*harness, "-q", *args], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not list((out / "parts").glob("part-*.parquet")):
+        time.sleep(0.005)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    manifest = json.loads((out / "dataset.json").read_text())
+    assert not manifest["complete"], "the build finished before it could be killed; make it bigger"
+    done = subprocess.run([*harness, "-q", *args], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    reference = tmp_path / "reference"
+    build_dataset(
+        reference,
+        problem="vehicle",
+        samples=24,
+        horizons=range(1, 11),
+        part_size=3,
+        workers=1,
+        progress=False,
+    )
+    assert rows(out) == rows(reference)
+    assert check_dataset(out) == []
+
+
+@pytest.mark.slow
+def test_bellman_check_of_vehicle_default_passes_at_1e6(tmp_path, capsys):
+    path = tmp_path / "vehicle"
+    build_dataset(
+        path,
+        problem="vehicle",
+        sampler="datasets/vehicle.toml",
+        samples=4,
+        horizons=range(1, 16),
+        workers=1,
+        progress=False,
+    )
+    assert verify_dataset_bellman_cli(str(path), None, 1e-6, 2, None, True) == 0
+    out = capsys.readouterr().out
+    assert out.strip().endswith("PASS") and " 15       56 " in out  # 4 samples x 14 tails at N = 15
