@@ -1,0 +1,156 @@
+"""RMPC policy backends: one control for one state per cycle count c, and batched throughput.
+
+Every backend is called the way a Python caller would: numpy (or the backend's own
+tensor type, prepared outside the timed call) in, the controls out. ``torch``,
+``torchscript``, ``onnx``, ``casadi`` and ``casadi-c`` compute every column
+``pi^1..pi^c`` (that is what their exported forms return); ``native`` computes only
+``pi^c``, which is all a controller applies. Batch-1 latency is single-threaded
+(``torch.set_num_threads(1)``, ONNX Runtime with one intra-op thread); so is the
+batched throughput, so the numbers compare backends, not thread pools.
+
+The policy is the shipped pretrained one when ``policies/pretrained/`` holds a
+checkpoint, otherwise a randomly initialised network of the ``small`` architecture
+(timings depend on the shape, not on the weights).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from policies.export import EXPORTERS, to_casadi_function
+from policies.native import CompiledCasadi, NativeRMPC
+from policies.rmpc import PRESETS, RMPCPolicy, build_net, load_rmpc
+from tests.benchmarks.conftest import HORIZONS
+
+PRETRAINED = Path(__file__).resolve().parents[2] / "policies" / "pretrained"
+BACKENDS = ("torch", "torchscript", "onnx", "casadi", "casadi-c", "native")
+BATCH = 1024
+
+
+@pytest.fixture(scope="module")
+def single_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def bench_policy(bench_problem) -> RMPCPolicy:
+    shipped = sorted(PRETRAINED.glob("*.pt"))
+    if shipped:
+        return load_rmpc(shipped[0], bench_problem)
+    torch.manual_seed(0)
+    return RMPCPolicy(
+        build_net(bench_problem, PRESETS["small"]), bench_problem, max(HORIZONS), "rmpc:random-small"
+    )
+
+
+@pytest.fixture(scope="module")
+def native_policy(bench_policy) -> NativeRMPC:
+    return NativeRMPC(bench_policy)
+
+
+@pytest.fixture(scope="module")
+def backends(bench_policy, native_policy, tmp_path_factory, single_thread):
+    """``make(name, cycles) -> call(x0 (B, n_x), ref (B, c, n_r))``, each built once and cached."""
+    import onnxruntime
+
+    out_dir = tmp_path_factory.mktemp("exports")
+    policy = bench_policy
+    built: dict = {}
+
+    def torchscript():
+        path = EXPORTERS["torchscript"](policy, out_dir / "policy.ts", policy.max_cycles)[0]
+        module = torch.jit.load(str(path))
+
+        def call(x0, ref):
+            with torch.no_grad():
+                return module(x0, ref).numpy()
+
+        return lambda c: call
+
+    def onnx():
+        path = EXPORTERS["onnx"](policy, out_dir / "policy.onnx", policy.max_cycles)[0]
+        options = onnxruntime.SessionOptions()
+        options.intra_op_num_threads = options.inter_op_num_threads = 1
+        session = onnxruntime.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        return lambda c: lambda x0, ref: session.run(None, {"x0": x0, "ref": ref})[0]
+
+    def casadi():
+        return lambda c: (lambda fn: lambda x0, ref: fn(x0[0], ref[0]).full())(to_casadi_function(policy, c))
+
+    def casadi_c():
+        return lambda c: (lambda fn: lambda x0, ref: fn(x0[0], ref[0])[0])(
+            CompiledCasadi(to_casadi_function(policy, c, f"rmpc_c{c}"))
+        )
+
+    def native():
+        return lambda c: lambda x0, ref: native_policy.control(x0[0], ref[0])
+
+    factories = {
+        "torch": lambda: lambda c: policy.controls,
+        "torchscript": torchscript,
+        "onnx": onnx,
+        "casadi": casadi,
+        "casadi-c": casadi_c,
+        "native": native,
+    }
+
+    def make(name: str, cycles: int):
+        if name not in built:
+            built[name] = (factories[name](), {})
+        factory, per_c = built[name]
+        if cycles not in per_c:
+            per_c[cycles] = factory(cycles)
+        return per_c[cycles]
+
+    return make
+
+
+def inputs_for(name: str, x0: np.ndarray, ref: np.ndarray):
+    """The backend's input type, converted outside the timed call."""
+    if name == "torchscript":
+        return torch.as_tensor(x0, dtype=torch.float32), torch.as_tensor(ref, dtype=torch.float32)
+    if name == "onnx":
+        return x0.astype(np.float32), ref.astype(np.float32)
+    return x0, ref
+
+
+@pytest.mark.parametrize("cycles", HORIZONS, ids=lambda c: f"c{c}")
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_one_control(benchmark, backends, bench_policy, bench_points, backend, cycles):
+    x0, ref = bench_points
+    x0, ref = x0[:1], ref[:1, :cycles]
+    call = backends(backend, cycles)
+    args = inputs_for(backend, x0, ref)
+    expected = bench_policy.controls(x0, ref)[0, -1]
+    got = np.ravel(call(*args))[-bench_policy.problem.n_u :]
+    np.testing.assert_allclose(got, expected, atol=1e-5)  # a fast wrong answer is not a timing
+    benchmark.group = f"N={cycles}"
+    benchmark.extra_info.update(kind="policy", backend=backend, N=cycles, batch=1, policy=bench_policy.name)
+    benchmark(call, *args)
+
+
+THROUGHPUT_BACKENDS = ("torch", "torchscript", "onnx", "native")
+
+
+@pytest.mark.parametrize("backend", THROUGHPUT_BACKENDS)
+def test_batched_throughput(benchmark, backends, native_policy, bench_policy, bench_problem, backend):
+    """Every column for a batch of ``BATCH`` states; controls/s = BATCH / time per call."""
+    cycles = bench_policy.max_cycles
+    rng = np.random.default_rng(1)
+    x0 = rng.uniform(bench_problem.x0_low, bench_problem.x0_high, size=(BATCH, bench_problem.n_x))
+    ref = rng.uniform(-1, 1, size=(BATCH, cycles, bench_problem.n_r))
+    call = native_policy.controls if backend == "native" else backends(backend, cycles)
+    args = inputs_for(backend, x0, ref)
+    np.testing.assert_allclose(np.asarray(call(*args)), bench_policy.controls(x0, ref), atol=1e-5)
+    benchmark.group = "throughput"
+    benchmark.extra_info.update(
+        kind="throughput", backend=backend, N=cycles, batch=BATCH, policy=bench_policy.name
+    )
+    benchmark(call, *args)
