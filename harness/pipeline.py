@@ -1,0 +1,109 @@
+"""Resumable multi-stage runs: each stage is one ``harness`` command, recorded in ``run.json``.
+
+Running stages as commands (not function calls) means ``run.json`` holds the exact
+commands a user can rerun by hand, a stage that crashes cannot corrupt the others,
+and a finished stage whose outputs still exist is skipped when the run is restarted.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import shlex
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+
+class StageFailed(RuntimeError):
+    """A stage's command exited with an unexpected code."""
+
+
+@dataclass
+class Stage:
+    name: str
+    args: list[str]
+    #: files whose presence means the stage is done (checked on resume)
+    outputs: list[Path]
+    #: exit codes that still count as done (verify exits 1 when a check fails: a result, not a crash)
+    ok_codes: tuple[int, ...] = (0,)
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def command(self) -> list[str]:
+        return [sys.executable, "-m", "harness", *self.args]
+
+
+def versions() -> dict[str, str]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {"python": platform.python_version()}
+    for pkg in ("rmpc-harness", "numpy", "scipy", "casadi", "torch", "pyarrow", "onnxruntime"):
+        try:
+            out[pkg] = version(pkg)
+        except PackageNotFoundError:
+            out[pkg] = "not installed"
+    return out
+
+
+class Run:
+    """A directory with ``run.json``; stages run in order, finished ones are reused."""
+
+    def __init__(self, out: Path, meta: dict[str, Any]) -> None:
+        self.out = out
+        self.path = out / "run.json"
+        out.mkdir(parents=True, exist_ok=True)
+        previous = json.loads(self.path.read_text()) if self.path.exists() else {}
+        self.record: dict[str, Any] = {
+            **meta,
+            "versions": versions(),
+            "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count()},
+            "stages": previous.get("stages", {}),
+        }
+        if previous and previous.get("profile") != meta.get("profile"):
+            self.record["stages"] = {}  # another profile's results are not reusable
+        self._save()
+
+    def _save(self) -> None:
+        tmp = self.path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(self.record, indent=2))
+        os.replace(tmp, self.path)
+
+    def done(self, stage: Stage) -> bool:
+        rec = self.record["stages"].get(stage.name)
+        return bool(
+            rec
+            and rec.get("finished")
+            and rec.get("command") == shlex.join(stage.args)
+            and all(p.exists() for p in stage.outputs)
+        )
+
+    def run(self, stage: Stage, echo=print) -> dict[str, Any]:
+        if self.done(stage):
+            echo(f"[{stage.name}] reused (finished {self.record['stages'][stage.name]['finished']})")
+            return self.record["stages"][stage.name]
+        echo(f"[{stage.name}] harness {shlex.join(stage.args)}")
+        start = time.monotonic()
+        started = datetime.now(timezone.utc).isoformat(timespec="seconds")
+        self.record["stages"][stage.name] = {
+            "command": shlex.join(stage.args),
+            "started": started,
+            **stage.extra,
+        }
+        self._save()
+        code = subprocess.call(stage.command)
+        rec = self.record["stages"][stage.name]
+        rec.update(seconds=round(time.monotonic() - start, 1), returncode=code)
+        if code not in stage.ok_codes:
+            self._save()
+            raise StageFailed(
+                f"stage {stage.name} failed with exit code {code}: harness {shlex.join(stage.args)}"
+            )
+        rec["finished"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
+        self._save()
+        return rec
