@@ -1,0 +1,97 @@
+"""``harness bench``: the pytest-benchmark timing suite, its JSON, and ``reports/timing.md``."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import click
+
+from harness.bench_report import BenchReportError, write_report
+from harness.cliutil import BadInput
+
+ROOT = Path(__file__).resolve().parents[2]
+SUITE = ROOT / "tests" / "benchmarks"
+
+
+def pytest_command(json_path: Path, quick: bool, select: str | None, quiet: bool) -> list[str]:
+    """The pytest call: benchmarks enabled (the project default disables them), JSON saved."""
+    cmd = [sys.executable, "-m", "pytest", str(SUITE), "--benchmark-enable", f"--benchmark-json={json_path}"]
+    cmd += ["-p", "no:cacheprovider", "--benchmark-columns=median,iqr,rounds", "--benchmark-sort=name"]
+    if quick:
+        cmd += ["--benchmark-max-time=0.1", "--benchmark-min-rounds=3"]
+    if select:
+        cmd += ["-k", select]
+    cmd += ["-q", "-p", "no:warnings"] if quiet else ["-v"]
+    return cmd
+
+
+@click.command()
+@click.option("--report", is_flag=True, help="Also write timing.md and timing.png from the JSON.")
+@click.option("--quick", is_flag=True, help="Few rounds per benchmark (~0.1 s each): a fast, noisier run.")
+@click.option("--name", help="JSON name under OUT/benchmarks/ (default: the date and time).")
+@click.option("-k", "select", metavar="EXPR", help="Only benchmarks matching this pytest -k expression.")
+@click.option(
+    "--from-json",
+    "from_json",
+    type=click.Path(path_type=Path),
+    help="Skip the run: write the report from this benchmark JSON.",
+)
+@click.option(
+    "--out",
+    "out_dir",
+    type=click.Path(path_type=Path),
+    default=Path("reports"),
+    show_default=True,
+    help="Where benchmarks/NAME.json, timing.md and timing.png go.",
+)
+@click.pass_context
+def bench(ctx, report, quick, name, select, from_json, out_dir) -> None:
+    """Time exact solvers and RMPC policy backends with pytest-benchmark.
+
+    Runs tests/benchmarks (every solver, cold and warm, at N = 1, 3, 5, 7, 10, 15; every
+    policy backend at the same cycle counts; batched throughput) and saves the JSON with
+    machine info (CPU, load, versions) under OUT/benchmarks/. --report turns it into
+    OUT/timing.md (a table per N with median, IQR and speed-ups against ipopt and the
+    fastest exact solver) and OUT/timing.png (time against N, log scale).
+
+    Timings are only as good as the machine is quiet: check `uptime` first.
+    Exit codes: 0 done, 1 a benchmark failed (the JSON and report are still written), 2 bad input.
+    """
+    quiet = bool((ctx.obj or {}).get("quiet"))
+    failed = False
+    if from_json is None:
+        if not SUITE.is_dir():
+            raise BadInput(f"benchmark suite not found at {SUITE} (run from a source checkout)")
+        if name is not None and (not name or "/" in name):
+            raise BadInput(f"--name must be a plain file name, got {name!r}")
+        json_path = out_dir / "benchmarks" / f"{name or time.strftime('%Y%m%d-%H%M%S')}.json"
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        done = subprocess.run(pytest_command(json_path.resolve(), quick, select, quiet), cwd=ROOT)
+        if done.returncode == 5:
+            raise BadInput(f"no benchmark matches -k {select!r}" if select else "no benchmarks collected")
+        failed = done.returncode != 0
+        if failed:
+            click.echo(f"Error: benchmark run failed (pytest exit {done.returncode})", err=True)
+        if not json_path.exists():
+            sys.exit(1 if failed else 2)
+        click.echo(f"wrote {json_path}")
+    else:
+        json_path = from_json
+    if report or from_json is not None:
+        try:
+            md, png, verdict = write_report(json_path, out_dir)
+        except BenchReportError as err:
+            raise BadInput(str(err)) from None
+        click.echo(f"wrote {md} and {png}")
+        if verdict:
+            for solver in ("ipopt", "fatrop"):
+                if solver in verdict:
+                    v = verdict[solver]
+                    click.echo(
+                        f"native c=15 vs {solver} N=15: {v['ratio']:.1f}x (target {v['target']:g}x: "
+                        f"{'met' if v['met'] else 'NOT met'})"
+                    )
+    sys.exit(1 if failed else 0)
