@@ -10,6 +10,7 @@ import click
 #: subcommand name -> "module:attribute"; imported only when used, so ``--help`` stays fast.
 COMMANDS = {
     "solve": "harness.commands.solve:solve",
+    "reproduce": "harness.commands.reproduce:reproduce",
     "bench": "harness.commands.bench:bench",
     "verify": "harness.commands.verify:verify",
     "build-dataset": "harness.commands.dataset:build_dataset_cmd",

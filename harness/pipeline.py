@@ -67,9 +67,9 @@ class Run:
         }
         if previous and previous.get("profile") != meta.get("profile"):
             self.record["stages"] = {}  # another profile's results are not reusable
-        self._save()
+        self.save()
 
-    def _save(self) -> None:
+    def save(self) -> None:
         tmp = self.path.with_suffix(".json.tmp")
         tmp.write_text(json.dumps(self.record, indent=2))
         os.replace(tmp, self.path)
@@ -95,15 +95,15 @@ class Run:
             "started": started,
             **stage.extra,
         }
-        self._save()
+        self.save()
         code = subprocess.call(stage.command)
         rec = self.record["stages"][stage.name]
         rec.update(seconds=round(time.monotonic() - start, 1), returncode=code)
         if code not in stage.ok_codes:
-            self._save()
+            self.save()
             raise StageFailed(
                 f"stage {stage.name} failed with exit code {code}: harness {shlex.join(stage.args)}"
             )
         rec["finished"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
-        self._save()
+        self.save()
         return rec

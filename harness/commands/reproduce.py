@@ -1,0 +1,46 @@
+"""``harness reproduce``: dataset, training (both objectives), verification, timing, one report."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import click
+
+from harness.pipeline import Run, StageFailed
+from harness.reproduce import PROFILES, stages, write_report
+
+
+@click.command()
+@click.option(
+    "--profile",
+    type=click.Choice(sorted(PROFILES)),
+    default="quick",
+    show_default=True,
+    help="quick: small sizes, every figure and table in minutes; paper: the paper's sizes (hours).",
+)
+@click.option("--out", type=click.Path(path_type=Path), default=Path("reports/reproduce"), show_default=True)
+@click.option("--workers", type=click.IntRange(1), help="Processes for solves (default: all cores).")
+@click.pass_context
+def reproduce(ctx: click.Context, profile: str, out: Path, workers: int | None) -> None:
+    """Reproduce the paper end to end and write OUT/report.md, opening with the claims table.
+
+    Each stage is a plain `harness` command recorded in OUT/run.json (command, seconds, exit
+    code, versions). Rerunning the same command reuses every finished stage, so an
+    interrupted `paper` run continues where it stopped.
+    """
+    p = PROFILES[profile]
+    click.echo(f"harness reproduce --profile {p.name}: expect {p.expected}; results in {out}/report.md")
+    run = Run(out, {"profile": p.name, "workers": workers})
+    start = time.monotonic()
+    try:
+        for stage in stages(p, out, workers):
+            run.run(stage, echo=click.echo)
+    except StageFailed as err:
+        raise click.ClickException(
+            f"{err} (finished stages are kept in {run.path}; rerun to continue)"
+        ) from None
+    report = write_report(p, out, run)
+    run.record["total_seconds"] = round(time.monotonic() - start, 1)
+    run.save()
+    click.echo(f"report: {report} ({run.record['total_seconds']:.0f} s)")

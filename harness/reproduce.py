@@ -1,0 +1,390 @@
+"""``harness reproduce``: the paper's experiment end to end, and the claims table.
+
+The stages are ordinary ``harness`` commands (see :mod:`harness.pipeline`): build the
+dataset, train RMPC with the paper's objective and the balanced one, verify a policy,
+benchmark, then this module reads their outputs and writes one ``report.md`` that
+opens with the paper's claims, the numbers this run measured, and held / not held.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from harness.pipeline import Run, Stage
+from harness.report import format_table, mean_ci, plot_series
+
+PRETRAINED = Path(__file__).resolve().parent.parent / "policies" / "pretrained" / "vehicle-rmpc.pt"
+
+
+@dataclass(frozen=True)
+class Profile:
+    name: str
+    samples: int
+    solvers: tuple[str, ...]
+    runs: int
+    iterations: int
+    time_limit: str | None  # per training run
+    arch: str
+    eval_every: int
+    initial_states: int
+    steps: int
+    bench: tuple[str, ...]
+    #: verify the shipped pretrained policy (quick: training is too short to be judged)
+    verify_pretrained: bool
+    expected: str
+
+
+PROFILES = {
+    "quick": Profile(
+        name="quick",
+        samples=150,
+        solvers=("ipopt",),
+        runs=2,
+        iterations=10_000,
+        time_limit="35s",
+        arch="small",
+        eval_every=50,
+        initial_states=8,
+        steps=200,
+        bench=("--quick",),
+        verify_pretrained=True,
+        expected="about 8 minutes on 2 cores",
+    ),
+    "paper": Profile(
+        name="paper",
+        samples=1000,
+        solvers=("ipopt", "bonmin"),
+        runs=10,
+        iterations=10_000,
+        time_limit=None,
+        arch="paper",
+        eval_every=250,
+        initial_states=50,
+        steps=200,
+        bench=(),
+        verify_pretrained=False,
+        expected="about 20 minutes of solves, 2 x 10 training runs of 1e4 iterations (roughly 25-35 min "
+        "each on 2 cores, so 8-12 hours), 10-20 minutes of closed loops and 10 minutes of benchmarks",
+    ),
+}
+
+
+def stages(p: Profile, out: Path, workers: int | None) -> list[Stage]:
+    """The commands of a profile, in order."""
+    data = out / "dataset"
+    wk = ["--workers", str(workers)] if workers else []
+    build = ["build-dataset", "--problem", "vehicle", "--samples", str(p.samples), "--horizons", "1-15"]
+    for s in p.solvers:
+        build += ["--solver", s]
+    build += ["--seed", "1000", "--out", str(data), *wk]
+    result = [Stage("dataset", build, [data / "dataset.json"], ok_codes=(0, 1))]
+    for objective in ("paper", "balanced"):
+        ckpt = out / "train" / f"rmpc-{objective}.pt"
+        args = ["train", "--objective", objective, "--arch", p.arch, "--runs", str(p.runs)]
+        args += [
+            "--iterations",
+            str(p.iterations),
+            "--eval-dataset",
+            str(data),
+            "--eval-every",
+            str(p.eval_every),
+        ]
+        args += ["--seed", "0", "--out", str(ckpt), "--log", str(ckpt.with_suffix(".jsonl"))]
+        if objective == "balanced":
+            args += ["--lr", "1e-3"]
+        if p.time_limit:
+            args += ["--time-limit", p.time_limit]
+        result.append(Stage(f"train-{objective}", args, [ckpt.with_suffix(".jsonl")]))
+    policy = PRETRAINED if p.verify_pretrained else _run_path(out / "train" / "rmpc-paper.pt", p.runs, 0)
+    verify = ["verify", "--policy", f"rmpc:{policy}", "--dataset", str(data), "--checks", "all,anytime"]
+    verify += ["--initial-states", str(p.initial_states), "--steps", str(p.steps), "--budget-ms", "0.3"]
+    verify += ["--plant", "vehicle:mass=1650,mu=0.8", "--plant", "rk4:substeps=10"]
+    verify += ["--budget-profile", "constant", "--budget-profile", "random:low=0.05,high=0.5,seed=0"]
+    verify += ["--out", str(out / "verify"), *wk]
+    result.append(Stage("verify", verify, [out / "verify" / "report.json"], ok_codes=(0, 1)))
+    bench = ["bench", "--report", "--name", "reproduce", "--out", str(out / "bench"), *p.bench]
+    result.append(Stage("bench", bench, [out / "bench" / "timing.md"]))
+    return result
+
+
+def _run_path(base: Path, runs: int, r: int) -> Path:
+    """Checkpoint of run ``r`` as `harness train --runs` names it."""
+    return base if runs == 1 else base.with_name(f"{base.stem}-run{r}{base.suffix}")
+
+
+# -- reading the stages' outputs -----------------------------------------------------------
+def read_training_log(path: Path) -> list[dict[str, Any]]:
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def training_curves(records: list[dict[str, Any]]) -> dict[str, Any]:
+    """e_N over iterations per run -> per N: iterations, mean and 95% band over runs."""
+    by_run: dict[int, list[dict[str, Any]]] = {}
+    for rec in records:
+        if "e_N" in rec:
+            by_run.setdefault(int(rec.get("run", 0)), []).append(rec)
+    if not by_run:
+        return {}
+    length = min(len(v) for v in by_run.values())
+    runs = [v[:length] for v in by_run.values()]
+    iterations = [rec["iteration"] for rec in runs[0]]
+    wall = [float(np.mean([run[k]["wall_s"] for run in runs])) for k in range(length)]
+    horizons = sorted(int(n) for n in runs[0][0]["e_N"])
+    curves = {}
+    for n in horizons:
+        stats = [mean_ci(np.array([run[k]["e_N"][str(n)] for run in runs])) for k in range(length)]
+        curves[n] = {"mean": [s[0] for s in stats], "lo": [s[1] for s in stats], "hi": [s[2] for s in stats]}
+    return {"iterations": iterations, "wall_s": wall, "runs": len(runs), "curves": curves}
+
+
+def plot_training(curves: dict[str, Any], path: Path, title: str) -> str | None:
+    if not curves:
+        return None
+    series = [
+        {"label": f"N={n}", "y": c["mean"], "lo": c["lo"], "hi": c["hi"]}
+        for n, c in curves["curves"].items()
+        if n in (1, 3, 5, 7, 9, 11, 13, 15)
+    ]
+    return plot_series(
+        path, curves["iterations"], series, "iteration", "policy error e_N", title, threshold=0.02, logy=True
+    )
+
+
+def plot_objectives(paper: dict[str, Any], balanced: dict[str, Any], path: Path) -> str | None:
+    """Worst e_N over N >= 5 and e_3 against wall time: the paper objective vs the balanced one."""
+    if not paper or not balanced:
+        return None
+    series = []
+    for name, cur in (("paper", paper), ("balanced", balanced)):
+        worst = np.max([cur["curves"][n]["mean"] for n in cur["curves"] if n >= 5], axis=0)
+        series.append({"label": f"{name}: max e_N, N>=5", "x": cur["wall_s"], "y": worst})
+        if 3 in cur["curves"]:
+            series.append({"label": f"{name}: e_3", "x": cur["wall_s"], "y": cur["curves"][3]["mean"]})
+    from harness.report import _pyplot
+
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    for s in series:
+        ax.plot(s["x"], s["y"], marker="o", ms=2, label=s["label"])
+    ax.axhline(0.02, color="k", ls="--", lw=1, label="2%")
+    ax.set_yscale("log")
+    ax.set(xlabel="training wall time [s]", ylabel="policy error", title="Paper objective vs balanced")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path.name
+
+
+# -- the claims ----------------------------------------------------------------------------
+def _verdict(ok: bool | None) -> str:
+    return "not measured" if ok is None else ("held" if ok else "not held")
+
+
+def claims(
+    paper_curves: dict[str, Any], verify: dict[str, Any], timing: dict[str, float] | None
+) -> list[dict[str, Any]]:
+    """One row per claim of the paper: what it says, what this run measured, held or not."""
+    rows = []
+    if paper_curves:
+        last = {n: c["mean"][-1] for n, c in paper_curves["curves"].items()}
+        worst_n = max((n for n in last if n >= 5), key=lambda n: last[n])
+        its = paper_curves["iterations"][-1]
+        reached = its >= 10_000
+        rows.append(
+            {
+                "claim": "e_N < 2% for all N >= 5 after 1e4 iterations (paper objective)",
+                "measured": f"max e_N (N>=5) = {last[worst_n]:.2%} at N={worst_n} after {its} iterations "
+                f"(mean of {paper_curves['runs']} runs)",
+                "verdict": _verdict(last[worst_n] < 0.02)
+                if reached
+                else f"not reached ({its} < 1e4 iterations)",
+            }
+        )
+    pe = verify.get("checks", {}).get("policy_error")
+    if pe:
+        per_n = {h["N"]: h["e"] for h in pe["horizons"]}
+        worst_n = max((n for n in per_n if n >= 5), key=lambda n: per_n[n])
+        rows.append(
+            {
+                "claim": "e_N < 2% for all N >= 5 (verified policy)",
+                "measured": f"max e_N (N>=5) = {per_n[worst_n]:.2%} at N={worst_n}; e_1..e_4 = "
+                + ", ".join(f"{per_n[n]:.2%}" for n in sorted(per_n) if n < 5),
+                "verdict": _verdict(per_n[worst_n] < 0.02),
+            }
+        )
+    cl = verify.get("checks", {}).get("closed_loop")
+    if cl:
+        cyc = cl["cycles"]
+        ratios = {c["c"]: c["L_policy_mean"] / c["L_mpc_mean"] - 1 for c in cyc}
+        worst_c = max(ratios, key=lambda c: abs(ratios[c]))
+        rows.append(
+            {
+                "claim": "the learned policy performs as well as ipopt for every horizon (closed-loop L)",
+                "measured": f"worst L_policy/L_ipopt - 1 = {ratios[worst_c]:+.2%} at c={worst_c} "
+                f"(over c = {min(ratios)}..{max(ratios)})",
+                "verdict": _verdict(all(abs(r) <= 0.05 for r in ratios.values())),
+            }
+        )
+        from scipy.stats import spearmanr
+
+        cs = [c["c"] for c in cyc]
+        ls = [c["L_policy_mean"] for c in cyc]
+        rho = float(spearmanr(cs, ls).statistic) if len(cs) > 2 else math.nan
+        rows.append(
+            {
+                "claim": "more recurrent cycles reduce the closed-loop cost L",
+                "measured": f"L(c={cs[0]}) = {ls[0]:.4g}, L(c={cs[-1]}) = {ls[-1]:.4g}; Spearman rho(c, L) = "
+                f"{rho:.2f}; L rises at {int(np.sum(np.diff(ls) > 0))} of {len(ls) - 1} steps",
+                "verdict": _verdict(ls[-1] < ls[0] and rho < 0),
+            }
+        )
+    if timing:
+        rows.append(
+            {
+                "claim": "RMPC over 5x faster than ipopt at N = c = 15",
+                "measured": "; ".join(f"{k}: {v:.1f}x" for k, v in timing.items()),
+                "verdict": _verdict(max(timing.values()) > 5),
+            }
+        )
+    return rows
+
+
+def speedups(bench_json: Path) -> dict[str, float] | None:
+    """ipopt's best median at N = 15 over each policy backend's median at c = 15."""
+    from harness.bench_report import BenchReportError, load_run, per_horizon, reference_times
+
+    try:
+        _, timings = load_run(bench_json)
+    except BenchReportError:
+        return None
+    rows = per_horizon(timings).get(15, [])
+    ipopt = reference_times(rows)["ipopt"]
+    if ipopt is None:
+        return None
+    return {f"rmpc {t.backend}": ipopt / t.median for t in rows if t.kind == "policy"}
+
+
+WHY = """\
+Why short horizons differ. `y_1 = y_0 + dt (v_x sin phi_0 + v_y,0)` does not depend on `u_0`: the
+steering reaches the lateral position only through `v_y` and `omega`, one and two steps later. For
+N = 1 the optimal control only trades `10 u_0^2` against `omega_1^2`, so 1- to 3-step MPC (exact or
+learned) barely steers and cannot track the reference at all: the closed-loop cost at small c is
+large for ipopt and RMPC alike, and the relative error e_N at small N is measured on controls that are
+close to zero. The paper's claims start at N >= 5 for this reason."""
+
+
+def write_report(p: Profile, out: Path, run: Run) -> Path:
+    """Gather the stages' outputs into ``out/report.md`` (claims first) and ``out/figures``."""
+    figures = out / "figures"
+    figures.mkdir(parents=True, exist_ok=True)
+    paper = training_curves(read_training_log(out / "train" / "rmpc-paper.jsonl"))
+    balanced = training_curves(read_training_log(out / "train" / "rmpc-balanced.jsonl"))
+    verify_path = out / "verify" / "report.json"
+    verify = json.loads(verify_path.read_text()) if verify_path.exists() else {}
+    bench_jsons = sorted((out / "bench" / "benchmarks").glob("*.json"))
+    timing = speedups(bench_jsons[-1]) if bench_jsons else None
+    policy = verify.get("header", {}).get("policy", "?")
+    rows = claims(paper, verify, timing)
+
+    made: list[tuple[str, str]] = []
+    for title, make in _figure_plan(paper, balanced, figures):
+        fig = make()
+        if fig:
+            made.append((title, f"figures/{fig}"))
+    for src, title in _copied_figures(out, verify):
+        shutil.copy2(src, figures / src.name)
+        made.append((title, f"figures/{src.name}"))
+
+    stages_rec = run.record["stages"]
+    lines = [
+        f"# Reproducing *Recurrent Model Predictive Control* ({p.name} profile)",
+        "",
+        "## The paper's claims against this run",
+        "",
+        format_table(rows, markdown=True),
+        "",
+        f"Verified policy: `{policy}`"
+        + (
+            " (the shipped pretrained policy: the quick profile's training is too short to judge)"
+            if p.verify_pretrained
+            else ""
+        ),
+        "",
+        WHY,
+        "",
+        "## Stages",
+        "",
+        format_table(
+            [
+                {
+                    "stage": k,
+                    "seconds": v.get("seconds"),
+                    "exit": v.get("returncode"),
+                    "command": f"`harness {v['command']}`",
+                }
+                for k, v in stages_rec.items()
+            ],
+            markdown=True,
+        ),
+        "",
+        f"Versions: {', '.join(f'{k} {v}' for k, v in run.record['versions'].items())}; "
+        f"CPU: {run.record['machine']['cpu']} x {run.record['machine']['cores']}.",
+        "Detailed reports: [verification](verify/report.md), [timing](bench/timing.md).",
+        "",
+        "## Figures",
+        "",
+    ]
+    for title, rel in made:
+        lines += [f"### {title}", "", f"![{title}]({rel})", ""]
+    report = out / "report.md"
+    report.write_text("\n".join(lines))
+    (out / "claims.json").write_text(json.dumps(rows, indent=2))
+    return report
+
+
+def _figure_plan(
+    paper: dict[str, Any], balanced: dict[str, Any], figures: Path
+) -> list[tuple[str, Callable[[], str | None]]]:
+    return [
+        (
+            "Policy error during training, paper objective (mean and 95% band over runs)",
+            lambda: plot_training(
+                paper, figures / "training-paper.png", "e_N during training (paper objective)"
+            ),
+        ),
+        (
+            "Policy error during training, balanced objective",
+            lambda: plot_training(
+                balanced, figures / "training-balanced.png", "e_N during training (balanced)"
+            ),
+        ),
+        (
+            "Paper objective vs balanced objective",
+            lambda: plot_objectives(paper, balanced, figures / "objectives.png"),
+        ),
+    ]
+
+
+def _copied_figures(out: Path, verify: dict[str, Any]) -> list[tuple[Path, str]]:
+    """The verify and bench stages' figures, titled by the check that made them."""
+    found = []
+    for name, section in verify.get("checks", {}).items():
+        for fig in section.get("figures", []):
+            src = out / "verify" / fig
+            if src.exists():
+                found.append((src, f"{name}: {Path(fig).stem}"))
+    for png in sorted((out / "bench").glob("*.png")):
+        found.append((png, "Computation time against N"))
+    return found
