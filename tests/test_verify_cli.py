@@ -148,6 +148,12 @@ def test_bad_policies_exit_2(lq_data, tmp_path, policy, message):
     assert message in result.output
 
 
+def test_cycles_only_matter_for_closed_loop_checks(lq_data, tmp_path):
+    args = ("--policy", "tests.test_verify_cli:short_zero", "--dataset", lq_data, "--out", tmp_path)
+    assert verify(*args, "--checks", "policy_error", "--horizons", "1-3", "--error-from", "1").exit_code == 1
+    assert "at most 3 cycles" in verify(*args, "--checks", "closed_loop", "--horizons", "1-3").output
+
+
 def test_bad_lines_and_missing_inputs_exit_2(lq_data, tmp_path):
     states = tmp_path / "x0.jsonl"
     states.write_text('{"x0": [0.5, 0, 0, 0]}\n{"x0": [1, 2]}\n')

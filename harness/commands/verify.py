@@ -29,6 +29,8 @@ ALL_CHECKS = ("policy_error", "bellman", "closed_loop", "plant", "bounds")
 KNOWN_CHECKS = (*ALL_CHECKS, "anytime")
 #: checks that compare against the dataset's exact solutions
 DATASET_CHECKS = {"policy_error", "bellman"}
+#: checks that run the policy in closed loop at ``--cycles``
+LOOP_CHECKS = {"closed_loop", "plant", "anytime"}
 DEFAULTS: dict[str, Any] = {
     "solver": None,
     "problem": "vehicle",
@@ -175,7 +177,7 @@ def plan_verify(
                 raise VerifyError(f"dataset has no horizon(s) {missing}; it holds {data.horizons}")
         n_max = max(data.horizons) if data is not None else 15
         cycles = _int_list(opts["cycles"], "--cycles") or list(range(1, n_max + 1))
-        asked = max([*horizons, *cycles])
+        asked = max([*horizons, *cycles] if set(checks) & LOOP_CHECKS else horizons or cycles)
         if asked > policy.max_cycles:
             raise VerifyError(
                 f"policy {policy.name} answers for at most {policy.max_cycles} cycles, asked {asked}"
