@@ -55,7 +55,7 @@ from harness.cliutil import BadInput, read_jsonl
 from harness.parallel import cached_solver, executor, run_tasks
 from harness.problems import Problem, ProblemError, get_problem
 from harness.sampling import make_sampler
-from solvers import Solution, SolverError, get_solver
+from solvers import Solution, SolverError
 
 log = logging.getLogger(__name__)
 
@@ -370,7 +370,7 @@ def build_dataset(
     if not solvers or len(set(solvers)) != len(solvers):
         raise DatasetError(f"give each solver once, got {list(solvers)}")
     options = {str(k): v for k, v in (solver_options or {}).items()}
-    built = {name: get_solver(name, pb, options) for name in solvers}  # bad names/options fail now
+    built = {name: cached_solver(pb.spec, name, options) for name in solvers}  # bad ones fail now
     if points is not None:
         if samples is not None:
             raise DatasetError("give either samples or points, not both")

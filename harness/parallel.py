@@ -20,6 +20,10 @@ from harness.problems import get_problem
 from solvers import Solver, get_solver
 
 
+class SchedulerError(ConnectionError):
+    """A Dask scheduler address that cannot be used (bad scheme, nobody listening)."""
+
+
 class InlineExecutor(Executor):
     """Runs each task at submit time in this process (``workers=1``: no start-up, easy debugging)."""
 
@@ -42,7 +46,11 @@ def executor(workers: int | None = None, scheduler: str | None = None) -> Iterat
     if scheduler:
         from distributed import Client
 
-        with Client(scheduler) as client:
+        try:
+            client = Client(scheduler)
+        except (OSError, ValueError) as err:
+            raise SchedulerError(f"cannot use the Dask scheduler {scheduler!r}: {err}") from None
+        with client:
             yield client.get_executor()
         return
     workers = workers or os.cpu_count() or 1

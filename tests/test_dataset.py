@@ -314,6 +314,7 @@ def test_unreadable_points_exit_2(tmp_path, content, message):
         (["--points", "p.jsonl"], "give either samples or points"),
         (["--solver", "ipopt", "--solver", "ipopt"], "give each solver once"),
         (["--samples", "0"], "0 is not in the range x>=1"),
+        (["--scheduler", "nonsense://x"], "cannot use the Dask scheduler 'nonsense://x'"),
     ],
 )
 def test_bad_specs_exit_2(tmp_path, args, message):

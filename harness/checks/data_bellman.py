@@ -17,7 +17,7 @@ from tqdm import tqdm
 
 from harness.cliutil import BadInput
 from harness.dataset import DatasetArrays, DatasetError, load_dataset, read_manifest
-from harness.parallel import cached_solver, executor, run_tasks
+from harness.parallel import SchedulerError, cached_solver, executor, run_tasks
 from harness.problems import get_problem
 from solvers import SolverError
 
@@ -189,7 +189,7 @@ def verify_dataset_bellman_cli(
             )
             for name in solvers
         ]
-    except DatasetError as err:
+    except (DatasetError, SchedulerError) as err:
         raise BadInput(str(err)) from None
     for result in results:
         print_bellman_table(result)

@@ -10,6 +10,7 @@ import click
 
 from harness.cliutil import BadInput, parse_int_list, parse_key_values
 from harness.dataset import DatasetError, build_dataset, check_dataset, describe, format_summary
+from harness.parallel import SchedulerError
 from harness.problems import ProblemError
 from solvers import SolverError
 
@@ -105,7 +106,7 @@ def build_dataset_cmd(
             scheduler=scheduler,
             progress=not (ctx.obj or {}).get("quiet", False),
         )
-    except (DatasetError, ProblemError, SolverError) as err:
+    except (DatasetError, ProblemError, SolverError, SchedulerError) as err:
         raise BadInput(str(err)) from None
     click.echo(json.dumps(summary) if as_json else format_summary(summary))
     sys.exit(1 if any(summary["failures"].values()) else 0)
