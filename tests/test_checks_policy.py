@@ -163,12 +163,22 @@ def test_bounds_monitor_counts_every_violation(lq, data):
     ok = BoundsMonitor(load_policy("closed-form", lq))
     ok.controls(data.x0, data.ref)
     assert check_bounds(ok)["passed"] and ok.controls_checked == 12 * 8
-    for value, worst in ((10.5, 0.5), (-11.0, 1.0), (np.inf, np.inf), (np.nan, np.inf)):
+    for value, worst in ((10.5, 0.5), (-11.0, 1.0), (np.inf, np.inf), (-np.inf, np.inf)):
         bad = BoundsMonitor(Broken(lq, value))
         bad.controls(data.x0, data.ref[:, :2])
         section = check_bounds(bad)
         assert not section["passed"] and section["violations"] == 24
         assert section["worst_excess"] == pytest.approx(worst)
+
+
+def test_bounds_count_nan_as_missing_not_as_a_value(lq, data):
+    monitor = BoundsMonitor(Broken(lq, np.nan))
+    monitor.controls(data.x0, data.ref[:, :2])
+    assert monitor.missing == 24 and monitor.violations == 0 and monitor.controls_checked == 0
+    assert not check_bounds(monitor)["passed"]  # nothing was checked: no evidence
+    monitor.policy = load_policy("closed-form", lq)
+    monitor.controls(data.x0, data.ref[:, :2])
+    assert check_bounds(monitor)["passed"] and check_bounds(monitor)["missing"] == 24
 
 
 def test_bounds_tolerance_and_nothing_seen(lq, data):

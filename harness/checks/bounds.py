@@ -16,7 +16,8 @@ from policies.base import Policy
 class BoundsMonitor:
     """A :class:`~policies.base.Policy` that forwards to ``policy`` and records bound violations.
 
-    A non-finite control counts as a violation (it is not inside any bound).
+    ``inf`` is a violation; NaN is a missing answer (a fixed-horizon backend leaves the columns it
+    has no network for NaN), counted as ``missing``: the check that needed the column fails there.
     """
 
     def __init__(self, policy: Policy, tol: float = 1e-9) -> None:
@@ -27,6 +28,7 @@ class BoundsMonitor:
         self.tol = tol
         self.controls_checked = 0
         self.violations = 0
+        self.missing = 0
         self.worst_excess = 0.0
         self.u_seen_min = np.full(policy.problem.n_u, np.inf)
         self.u_seen_max = np.full(policy.problem.n_u, -np.inf)
@@ -39,9 +41,10 @@ class BoundsMonitor:
     def record(self, u: np.ndarray) -> None:
         pb = self.problem
         flat = np.asarray(u, dtype=float).reshape(-1, pb.n_u)
-        excess = np.maximum(flat - pb.u_max, pb.u_min - flat)
-        excess = np.where(np.isfinite(flat), excess, np.inf)
-        self.controls_checked += flat.size
+        nan = np.isnan(flat)
+        excess = np.where(nan, -np.inf, np.maximum(flat - pb.u_max, pb.u_min - flat))
+        self.controls_checked += int(np.sum(~nan))
+        self.missing += int(np.sum(nan))
         self.violations += int(np.sum(excess > self.tol))
         if flat.size:
             self.worst_excess = max(self.worst_excess, float(np.max(excess)))
@@ -57,6 +60,7 @@ def check_bounds(monitor: BoundsMonitor) -> dict[str, Any]:
     row = {
         "controls_checked": monitor.controls_checked,
         "violations": monitor.violations,
+        "missing": monitor.missing,
         "worst_excess": max(monitor.worst_excess, 0.0),
         "u_min": pb.u_min.tolist(),
         "u_max": pb.u_max.tolist(),
@@ -68,7 +72,8 @@ def check_bounds(monitor: BoundsMonitor) -> dict[str, Any]:
         "passed": passed,
         "description": (
             "Every control returned by the policy during this run (all checks) must satisfy "
-            f"u_min - {monitor.tol:g} <= u <= u_max + {monitor.tol:g}; NaN/inf count as violations."
+            f"u_min - {monitor.tol:g} <= u <= u_max + {monitor.tol:g}; inf is a violation, NaN a missing "
+            "answer (counted; the check that needed it fails)."
         ),
         "tol": monitor.tol,
         **{k: v for k, v in row.items() if k != "passed"},
