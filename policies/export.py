@@ -156,7 +156,7 @@ def _example_inputs(policy: RMPCPolicy, cycles: int) -> tuple[Any, Any]:
     import torch
 
     pb = policy.problem
-    return torch.zeros(2, pb.n_x), torch.zeros(2, cycles, pb.n_r)
+    return torch.zeros(1, pb.n_x), torch.zeros(1, cycles, pb.n_r)
 
 
 def _export_onnx(policy: RMPCPolicy, out: Path, cycles: int) -> list[Path]:

@@ -154,7 +154,7 @@ class TorchPolicy:
     def controls(self, x0: np.ndarray, ref: np.ndarray) -> np.ndarray:
         x0, ref = check_inputs(self, x0, ref)
         with torch.no_grad():
-            u = self.net(torch.as_tensor(x0, dtype=torch.float32), torch.as_tensor(ref, dtype=torch.float32))
+            u = self.net(torch.tensor(x0, dtype=torch.float32), torch.tensor(ref, dtype=torch.float32))
         return u.double().numpy()
 
 

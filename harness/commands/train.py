@@ -162,11 +162,13 @@ def train(ctx: click.Context, **opts: Any) -> None:
             trainer = Trainer.resume(opts["resume"])
             check_resume_options(ctx, trainer, opts)
             trainers = [trainer]
-            outs = [opts["out"] or opts["resume"]]
+            base = opts["out"] or opts["resume"]
+            outs = [base]
         else:
             trainers = [Trainer(settings_from_options(opts, opts["seed"] + r)) for r in range(opts["runs"])]
             kind, name = opts["policy_kind"], trainers[0].problem.name
-            outs = run_paths(opts["out"] or Path("checkpoints") / f"{kind}-{name}.pt", opts["runs"])
+            base = opts["out"] or Path("checkpoints") / f"{kind}-{name}.pt"
+            outs = run_paths(base, opts["runs"])
         evaluator = None
         if opts["eval_dataset"] is not None:
             evaluator = Evaluator.from_dataset(opts["eval_dataset"], trainers[0].problem)
@@ -175,7 +177,7 @@ def train(ctx: click.Context, **opts: Any) -> None:
     except ValueError as err:  # a dataset that cannot be read
         raise BadInput(str(err).splitlines()[0]) from None
 
-    log_path = opts["log_path"] or outs[0].with_suffix(".jsonl")
+    log_path = opts["log_path"] or base.with_suffix(".jsonl")
     log_path.parent.mkdir(parents=True, exist_ok=True)
     with open(log_path, "a" if opts["resume"] else "w") as log_file:
         for r, (trainer, out) in enumerate(zip(trainers, outs, strict=True)):

@@ -1,0 +1,181 @@
+"""Algorithm 1 and its variants: J decreases, the balanced restart is the paper's objective
+from a fresh state, resume is exact, and ``harness train`` keeps its promises."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from harness.cli import main
+from policies import load_policy
+from policies.base import PolicyError
+from policies.checkpoint import CheckpointError, save_checkpoint
+from policies.rmpc import Arch
+from policies.training import Evaluator, Trainer, TrainSettings, rmpc_objective
+
+TINY = Arch(hidden=8, head=(8,), activation="relu")
+LQ = {"name": "lq", "params": {}}
+
+
+def settings(**kw):
+    base = dict(problem=LQ, arch=TINY, horizons=(5,), lr=1e-2, batch=32, seed=1)
+    return TrainSettings(**{**base, **kw})
+
+
+def held_out_cost(trainer, seed=99):
+    x0, ref = trainer.sampler.draw(np.random.default_rng(seed), 256)
+    with torch.no_grad():
+        return float(trainer.loss(torch.tensor(x0).float(), torch.tensor(ref).float(), None))
+
+
+@pytest.mark.parametrize("kw", [{}, {"objective": "balanced"}, {"kind": "mlp", "horizons": (3, 5)}])
+def test_training_decreases_the_objective_on_a_tiny_budget(kw):
+    trainer = Trainer(settings(**kw))
+    before = held_out_cost(trainer)
+    trainer.run(60, quiet=True)
+    after = held_out_cost(trainer)
+    assert after < 0.8 * before, (before, after)
+
+
+def test_balanced_restart_at_step_s_is_the_paper_objective_of_the_remaining_horizon():
+    trainer = Trainer(settings())
+    x0, ref = (torch.tensor(a).float() for a in trainer.sampler.draw(np.random.default_rng(0), 16))
+    net, pb = trainer.net, trainer.problem
+    with torch.no_grad():
+        assert torch.equal(
+            rmpc_objective(net, pb, x0, ref, torch.ones(16, dtype=torch.long)),
+            rmpc_objective(net, pb, x0, ref, None),
+        )
+        restarted = rmpc_objective(net, pb, x0, ref, torch.full((16,), 3))
+        assert torch.allclose(restarted, rmpc_objective(net, pb, x0, ref[:, 2:], None))
+
+
+def test_resume_reproduces_an_uninterrupted_run_exactly(tmp_path):
+    straight = Trainer(settings(objective="balanced"))
+    straight.run(8, quiet=True)
+    first = Trainer(settings(objective="balanced"))
+    first.run(3, quiet=True, checkpoint_path=tmp_path / "half.pt")
+    resumed = Trainer.resume(tmp_path / "half.pt")
+    assert resumed.iteration == 3
+    resumed.run(8, quiet=True)
+    for (name, a), b in zip(
+        straight.net.state_dict().items(), resumed.net.state_dict().values(), strict=True
+    ):
+        assert torch.equal(a, b), name
+    assert resumed.rng.bit_generator.state == straight.rng.bit_generator.state
+
+
+def test_a_deployable_checkpoint_without_optimizer_state_cannot_be_resumed(tmp_path):
+    trainer = Trainer(settings())
+    ckpt = trainer.checkpoint()
+    ckpt.resume = {}
+    save_checkpoint(tmp_path / "p.pt", ckpt)
+    with pytest.raises(CheckpointError, match="resume"):
+        Trainer.resume(tmp_path / "p.pt")
+    assert load_policy(f"rmpc:{tmp_path / 'p.pt'}").max_cycles == 5
+
+
+def test_evaluator_gives_zero_for_the_exact_policy_and_more_for_a_fresh_network(lq):
+    trainer = Trainer(settings())
+    x0, ref = trainer.sampler.draw(np.random.default_rng(5), 40)
+    ev = Evaluator(x0, ref, {n: lq.optimal_controls(x0, ref, n)[:, 0] for n in (1, 3, 5)})
+    assert all(e < 1e-12 for e in ev(load_policy("closed-form", lq)).values())
+    errors = ev(trainer.policy())
+    assert set(errors) == {1, 3, 5} and min(errors.values()) > 1e-3
+
+
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        ({"objective": "fancy"}, "objective"),
+        ({"kind": "mlp", "objective": "balanced"}, "balanced"),
+        ({"horizons": (3, 5)}, "single"),
+        ({"lr": -1.0}, "lr"),
+    ],
+)
+def test_bad_settings_are_refused(kw, match):
+    with pytest.raises(PolicyError, match=match):
+        settings(**kw)
+
+
+# -- the command ------------------------------------------------------------------------------------
+
+CLI_TINY = ["--problem", "lq", "--arch", "gru=4,head=4x1", "--horizon", "3", "--batch", "16", "-q"]
+
+
+def train(*args):
+    return CliRunner().invoke(main, ["-q", "train", *CLI_TINY[:-1], *args])
+
+
+@pytest.fixture(scope="module")
+def lq_dataset(tmp_path_factory):
+    from harness.dataset import build_dataset
+
+    out = tmp_path_factory.mktemp("data") / "lq"
+    build_dataset(out, "lq", horizons=range(1, 4), samples=8, seed=3, workers=1, progress=False)
+    return out
+
+
+def test_cli_trains_logs_e_n_and_reports_it_per_s(tmp_path, lq_dataset):
+    out = tmp_path / "p.pt"
+    res = train(
+        "--iterations", "6", "--eval-every", "3", "--eval-dataset", str(lq_dataset), "--out", str(out)
+    )
+    assert res.exit_code == 0, res.output
+    assert "it/s" in res.output and "e_3=" in res.output
+    records = [json.loads(line) for line in out.with_suffix(".jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in records] == [3, 6]
+    assert all(set(r["e_N"]) == {"1", "2", "3"} and r["loss"] > 0 for r in records)
+    policy = load_policy(f"rmpc:{out}")
+    assert policy.max_cycles == 3 and policy.problem.name == "lq"
+
+
+def test_cli_resume_continues_and_refuses_other_settings(tmp_path):
+    out = tmp_path / "p.pt"
+    assert train("--iterations", "2", "--out", str(out)).exit_code == 0
+    res = CliRunner().invoke(main, ["-q", "train", "--resume", str(out), "--iterations", "4"])
+    assert res.exit_code == 0, res.output
+    assert "4 in total" in res.output
+    clash = CliRunner().invoke(main, ["train", "--resume", str(out), "--arch", "paper"])
+    assert clash.exit_code == 2 and "--arch" in clash.output
+
+
+def test_cli_runs_use_consecutive_seeds(tmp_path):
+    out = tmp_path / "p.pt"
+    res = train("--iterations", "1", "--runs", "2", "--seed", "5", "--out", str(out))
+    assert res.exit_code == 0, res.output
+    seeds = [json.loads(line)["seed"] for line in out.with_suffix(".jsonl").read_text().splitlines()]
+    assert seeds == [5, 6]
+    assert (tmp_path / "p-run0.pt").is_file() and (tmp_path / "p-run1.pt").is_file()
+
+
+def test_cli_time_limit_stops_and_keeps_the_checkpoint(tmp_path):
+    out = tmp_path / "p.pt"
+    res = train("--iterations", "100000", "--time-limit", "0.5s", "--out", str(out))
+    assert res.exit_code == 0 and "stopped: time-limit" in res.output
+    assert load_policy(f"rmpc:{out}").max_cycles == 3
+
+
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        (["--time-limit", "soon"], "--time-limit"),
+        (["--policy", "mlp", "--objective", "balanced"], "balanced"),
+        (["--arch", "gru=x"], "architecture"),
+        (["--resume", "missing.pt"], "does not exist"),
+        (["--eval-dataset", "no/such/dataset"], "no/such/dataset"),
+    ],
+)
+def test_cli_bad_input_exits_2_with_one_line(tmp_path, args, match):
+    res = train("--iterations", "1", "--out", str(tmp_path / "p.pt"), *args)
+    assert res.exit_code == 2, res.output
+    assert match in res.output and len(res.output.strip().splitlines()) == 1
+
+
+def test_cli_refuses_an_eval_dataset_of_another_problem(tmp_path, lq_dataset):
+    res = CliRunner().invoke(
+        main, ["train", "--problem", "lq:mass=1650", "--eval-dataset", str(lq_dataset), "--iterations", "1"]
+    )
+    assert res.exit_code == 2 and "mass" in res.output
