@@ -164,6 +164,15 @@ def test_bad_lines_and_missing_inputs_exit_2(lq_data, tmp_path):
     assert verify("--dataset", lq_data).exit_code == 2  # neither --policy nor --bellman
 
 
+def test_anytime_inputs_are_checked_before_any_work(tmp_path):
+    base = ("--policy", "zero", "--problem", "vehicle", "--checks", "anytime", "--out", tmp_path / "r")
+    assert "needs a recurrent" in verify(*base, "--budget-ms", "0.2").output
+    assert (
+        "unknown budget profile" in verify(*base, "--budget-ms", "0.2", "--budget-profile", "wobbly").output
+    )
+    assert verify(*base, "--budget-ms", "0.2").exit_code == 2 and not (tmp_path / "r").exists()
+
+
 def test_bad_input_keeps_an_earlier_report(lq_data, tmp_path):
     good = verify(
         "--policy", "closed-form", "--dataset", lq_data, "--checks", "policy_error", "--out", tmp_path

@@ -201,6 +201,12 @@ def plan_verify(
                 raise VerifyError("--checks anytime needs --budget-ms > 0")
             if importlib.util.find_spec("harness.checks.anytime") is None:
                 raise VerifyError("the anytime check is not available in this build")
+            from harness.checks.anytime import DEFAULT_PROFILES, budget_profile
+            from policies.anytime import recurrent_stepper
+
+            for spec in opts["budget_profiles"] or DEFAULT_PROFILES:
+                budget_profile(spec, opts["budget_ms"], opts["steps"])
+            recurrent_stepper(policy, "torch")  # refuses a policy that is not recurrent
     except (DatasetError, PolicyError, PlantError, SamplerError, ProblemError, SolverError) as err:
         raise VerifyError(str(err)) from None
     monitor = BoundsMonitor(policy, opts["bound_tol"])
@@ -239,7 +245,7 @@ def _run_check(name: str, plan: Plan, out: Path, pool: Executor) -> dict[str, An
         from harness.checks.anytime import check_anytime
 
         return check_anytime(
-            policy.policy, plan.problem, plan.x0, plan.reference, o["steps"], o["budget_ms"],
+            policy, plan.problem, plan.x0, plan.reference, o["steps"], o["budget_ms"],
             o["budget_profiles"], out, o["progress"],
         )  # fmt: skip
     if "policy_error" not in plan.checks:  # bounds alone: look at the dataset's (or sampled) inputs
