@@ -284,7 +284,7 @@ def _open_dataset(out: Path, spec: dict[str, Any], n_parts: int, points_path: st
         if manifest.get("versions") != versions():
             log.warning("resuming %s with other package versions than it was started with", out)
         return manifest
-    if out.exists() and any(out.iterdir()):
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise DatasetError(f"{out} exists, is not empty and holds no {MANIFEST}; choose another --out")
     (out / PARTS).mkdir(parents=True, exist_ok=True)
     manifest = {
