@@ -351,3 +351,23 @@ def test_bellman_check_flags_a_non_optimal_row(lq_data):
     n4 = next(h for h in result["horizons"] if h["N"] == 4)
     assert n4["max_u_dev"] >= 1e-6 - 1e-12 and n4["flagged"] >= 1
     assert check_dataset_bellman(data, 5, 1e-9, workers=1, progress=False)["passed"]  # sample 7 not checked
+
+
+def test_rows_do_not_depend_on_the_part_size(tmp_path, lq_data):
+    build_dataset(tmp_path / "one-part", **{**SMALL, "part_size": 100})
+    assert rows(tmp_path / "one-part") == rows(lq_data)
+
+
+def test_several_solvers_one_row_each(tmp_path, lq, capsys):
+    path = tmp_path / "two"
+    summary = build_dataset(path, **{**SMALL, "samples": 3, "solvers": ["ipopt", "bonmin"]})
+    assert summary["rows"] == 3 * 5 * 2 and summary["solvers"] == ["ipopt", "bonmin"]
+    for name in ("ipopt", "bonmin"):
+        data = load_dataset(path, name)
+        assert data.solver == name
+        np.testing.assert_allclose(data.u[5], lq.optimal_controls(data.x0, data.ref, 5), atol=1e-6)
+    with pytest.raises(DatasetError, match="no rows of solver 'fatrop'; it holds ipopt, bonmin"):
+        load_dataset(path, "fatrop")
+    assert verify_dataset_bellman_cli(str(path), 2, 1e-6, 1, None, True) == 0
+    out = capsys.readouterr().out
+    assert "(ipopt, 2 samples" in out and "(bonmin, 2 samples" in out
