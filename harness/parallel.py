@@ -31,7 +31,7 @@ class InlineExecutor(Executor):
         future: Future = Future()
         try:
             future.set_result(fn(*args, **kwargs))
-        except BaseException as err:  # handed to the caller through the future, as a pool would
+        except Exception as err:  # handed to the caller through the future, as a pool would
             future.set_exception(err)
         return future
 
@@ -42,6 +42,8 @@ def executor(workers: int | None = None, scheduler: str | None = None) -> Iterat
 
     ``scheduler`` is an address such as ``tcp://host:8786`` (or a ``LocalCluster``'s); the
     cluster's own workers are used and ``workers`` is ignored. ``workers=1`` runs in-process.
+    Local pools start their workers with "spawn", so a script that uses them needs the usual
+    ``if __name__ == "__main__":`` guard.
     """
     if scheduler:
         from distributed import Client
