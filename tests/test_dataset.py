@@ -371,3 +371,12 @@ def test_several_solvers_one_row_each(tmp_path, lq, capsys):
     assert verify_dataset_bellman_cli(str(path), 2, 1e-6, 1, None, True) == 0
     out = capsys.readouterr().out
     assert "(ipopt, 2 samples" in out and "(bonmin, 2 samples" in out
+
+
+def test_progress_bar_unless_quiet(tmp_path):
+    args = ["build-dataset", "--problem", "lq", "--samples", "2", "--horizons", "1-2", "--workers", "1"]
+    loud = CliRunner().invoke(main, [*args, "--out", str(tmp_path / "a")])
+    assert loud.exit_code == 0 and "row/s" in loud.stderr and "100%" in loud.stderr
+    quiet = CliRunner().invoke(main, ["-q", *args, "--out", str(tmp_path / "b")])
+    assert quiet.exit_code == 0 and quiet.stderr == ""
+    assert "median solve time [ms] per horizon" in quiet.stdout
