@@ -54,6 +54,11 @@ def check_tails(task: dict[str, Any]) -> list[dict[str, Any]]:
     return out
 
 
+def _devs(record: dict[str, Any]) -> dict[str, float | None]:
+    """The deviations, None where the tail solve raised (JSON has no NaN)."""
+    return {k: record[k] if math.isfinite(record[k]) else None for k in ("u_dev", "v_dev")}
+
+
 def _largest(values: list[float]) -> float | None:
     return max(values) if values else None
 
@@ -126,7 +131,7 @@ def check_dataset_bellman(
     for n in data.horizons:
         mine = [r for r in records if r["horizon"] == n]
         bad = [r for r in mine if not r["success"] or not (r["u_dev"] <= tol and r["v_dev"] <= tol)]
-        flagged += [{k: r[k] for k in ("sample_id", "horizon", "i", "u_dev", "v_dev", "status")} for r in bad]
+        flagged += [{**{k: r[k] for k in ("sample_id", "horizon", "i", "status")}, **_devs(r)} for r in bad]
         failed_rows = sum(1 for f in flagged if f["horizon"] == n and f["i"] == 0)
         horizons.append(
             {
