@@ -41,18 +41,24 @@ class CostEstimate:
 
     The rule TCP uses for its retransmission timeout (Jacobson/Karels): it follows a
     drifting cost within a few samples and stays above the usual jitter, so an
-    estimate is rarely too low, and never for long.
+    estimate is rarely too low, and never for long. Samples are capped at
+    ``spike_cap`` times the current estimate first: on a shared machine a cycle that
+    was preempted takes a scheduler time slice (milliseconds), which says nothing
+    about the next cycle and would otherwise starve the following steps. A lasting
+    slow-down is still followed (the estimate can grow by ``spike_cap`` per sample).
     """
 
-    def __init__(self, initial_s: float | None = None, gain: float = 0.125) -> None:
+    def __init__(self, initial_s: float | None = None, gain: float = 0.125, spike_cap: float = 2.0) -> None:
         self.mean = initial_s
         self.deviation = 0.0 if initial_s is None else initial_s / 2
         self.gain = gain
+        self.spike_cap = spike_cap
 
     def update(self, seconds: float) -> None:
         if self.mean is None:
             self.mean, self.deviation = seconds, seconds / 2
             return
+        seconds = min(seconds, self.spike_cap * self.value)
         self.deviation += self.gain * (abs(seconds - self.mean) - self.deviation)
         self.mean += self.gain * (seconds - self.mean)
 
@@ -70,6 +76,8 @@ class StepRecord:
     elapsed_s: float
     budget_s: float
     longest_cycle_s: float
+    #: ran only the ``min_cycles`` it must although they were not expected to fit
+    forced: bool = False
 
     @property
     def missed(self) -> bool:
@@ -85,7 +93,8 @@ class AnytimeController:
     """Runs a :class:`RecurrentStepper` for as many cycles as fit a budget and applies ``pi^k``.
 
     ``clock`` is a monotonic clock in seconds (injectable for deterministic tests). At
-    least ``min_cycles`` cycles always run: a control is always returned, possibly late.
+    least ``min_cycles`` cycles always run: a control is always returned, possibly late
+    (the step is then marked ``forced``, and the one-cycle guarantee does not apply to it).
     """
 
     def __init__(
@@ -120,21 +129,23 @@ class AnytimeController:
         clock, step = self.clock, self.stepper
         t0 = clock()
         step.start(x0)
-        k, longest = 0, 0.0
-        while k < limit:
-            now = clock()
-            if k >= self.min_cycles and now - t0 + self.cycle_cost.value + self.output_cost.value > budget_s:
-                break
+        k, longest, forced = 0, 0.0, False
+        now = clock()
+        while k < limit:  # every clock interval is charged to a cycle, or to the output
+            if now - t0 + self.cycle_cost.value + self.output_cost.value > budget_s:
+                if k >= self.min_cycles:
+                    break
+                forced = True
             step.cycle(ref[k])
-            took = clock() - now
-            self.cycle_cost.update(took)
-            longest = max(longest, took)
             k += 1
-        before_output = clock()
+            after = clock()
+            self.cycle_cost.update(after - now)
+            longest = max(longest, after - now)
+            now = after
         u = step.output()
         end = clock()
-        self.output_cost.update(end - before_output)
-        return u, StepRecord(k, end - t0, budget_s, longest)
+        self.output_cost.update(end - now)
+        return u, StepRecord(k, end - t0, budget_s, longest, forced)
 
 
 def recurrent_stepper(policy: Policy, backend: str = "auto") -> RecurrentStepper:

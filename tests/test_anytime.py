@@ -122,3 +122,23 @@ def test_cost_estimate_follows_a_drift():
     for _ in range(50):
         est.update(20.0)
     assert 20.0 <= est.value < 20.5
+
+
+def test_a_budget_below_one_cycle_forces_one_and_says_so():
+    ctrl, _ = controller(iter([10e-6] * 1000))
+    ctrl.warm_up(X0, REF)
+    _, rec = ctrl.control(X0, REF, 5e-6)
+    assert rec.cycles == 1 and rec.forced and rec.missed
+    _, rec = ctrl.control(X0, REF, 50e-6)
+    assert not rec.forced and not rec.missed
+
+
+def test_one_preempted_cycle_does_not_starve_the_next_steps():
+    est = CostEstimate()
+    for _ in range(50):
+        est.update(10e-6)
+    est.update(4e-3)  # a scheduler time slice
+    assert est.value < 60e-6
+    for _ in range(20):
+        est.update(10e-6)
+    assert est.value < 20e-6

@@ -1,0 +1,363 @@
+"""The anytime check: closed loops under a compute budget per control step.
+
+For each budget profile (``constant``, ``random[:low=..,high=..,seed=..]`` with budgets in
+ms, or ``trace:FILE`` with one budget in ms per line, repeated if shorter than the run)
+three controllers drive the nominal model with the same reference:
+
+- **anytime**: the RMPC policy under :class:`~policies.anytime.AnytimeController`,
+  ``k`` cycles per step, as many as fit;
+- **fixed**: the same policy at the fixed cycle count ``c`` whose worst-case time
+  (the 99th percentile of 200 timed evaluations before the runs) fits the smallest
+  budget of the profile;
+- **exact MPC**: ipopt at N = the policy's ``N_max``, warm-started with the shifted
+  previous solution, with ``max_cpu_time`` set to the step's budget. Budgets are rounded
+  down to one of :data:`MPC_LEVELS` geometric levels (a solver is built per level), so
+  ipopt never gets more time than the others. When it runs out of time the truncated
+  iterate's first control (clipped to the bounds) is applied; how far that is from the
+  converged control is measured with an untimed solve.
+
+Passed when, in every profile, no anytime step overran its budget by more than its
+longest cycle (the controller's guarantee; steps whose budget cannot hold even one
+cycle are *forced* to run one and counted apart, and so are steps the OS preempted
+outside a cycle: wall time more than 50 us beyond the thread's CPU time, counted as
+``over_one_cycle_preempted``) and the anytime controller ran at least as many cycles on
+average as the fixed-horizon policy.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import gc
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from harness.ops import numpy_ops
+from harness.problems import Problem, parse_overrides
+from policies.anytime import AnytimeController, RecurrentStepper, recurrent_stepper
+from policies.base import Policy, PolicyError
+from solvers import get_solver
+
+DEFAULT_PROFILES = ("constant", "random")
+#: budget levels for exact MPC (ipopt's max_cpu_time is fixed when its NLP is built)
+MPC_LEVELS = 8
+#: repetitions per cycle count when measuring the fixed policy's worst case, and its quantile
+CALIBRATION_RUNS = 200
+WORST_CASE_QUANTILE = 0.99
+#: a step whose wall time exceeds its thread CPU time by more than this was preempted
+PREEMPTION_S = 50e-6
+
+
+class AnytimeError(PolicyError):
+    """A budget profile that cannot be used."""
+
+
+@contextlib.contextmanager
+def collector_paused() -> Iterator[None]:
+    """No garbage collection during timed loops: a collection pauses a step for milliseconds.
+
+    Real-time control loops do the same; the collector runs again (and catches up) afterwards.
+    """
+    was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was_enabled:
+            gc.enable()
+
+
+@contextlib.contextmanager
+def single_threaded_torch() -> Iterator[None]:
+    """Batch-1 latency is single-threaded: a thread pool only adds hand-offs (and contention)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def budget_profile(spec: str, budget_ms: float, steps: int) -> np.ndarray:
+    """Budgets in seconds per step from a profile spec; ``budget_ms`` is the nominal budget."""
+    kind, _, rest = spec.partition(":")
+    if kind == "constant" and not rest:
+        budgets_ms = np.full(steps, budget_ms)
+    elif kind == "random":
+        try:
+            opts = {k: float(v) for k, v in parse_overrides(rest).items()}
+        except ValueError as err:
+            raise AnytimeError(f"budget profile {spec!r}: {err}") from None
+        unknown = set(opts) - {"low", "high", "seed"}
+        low, high = opts.get("low", budget_ms / 40), opts.get("high", budget_ms)
+        if unknown or not 0 < low <= high:
+            raise AnytimeError(
+                f"budget profile {spec!r}: use random:low=MS,high=MS,seed=N with 0 < low <= high"
+            )
+        budgets_ms = np.random.default_rng(int(opts.get("seed", 0))).uniform(low, high, steps)
+    elif kind == "trace" and rest:
+        try:
+            values = [float(v) for v in Path(rest).read_text().split()]
+        except OSError as err:
+            raise AnytimeError(f"cannot read budget trace {rest}: {err.strerror}") from None
+        except ValueError:
+            raise AnytimeError(f"budget trace {rest} must hold one number (ms) per line") from None
+        if not values or min(values) <= 0 or not np.all(np.isfinite(values)):
+            raise AnytimeError(f"budget trace {rest} needs positive finite budgets (ms)")
+        budgets_ms = np.resize(values, steps)
+    else:
+        raise AnytimeError(
+            f"unknown budget profile {spec!r}; use constant, random[:low=..,high=..,seed=..], trace:FILE"
+        )
+    return budgets_ms * 1e-3
+
+
+def worst_case_times(stepper: RecurrentStepper, x0: np.ndarray, ref: np.ndarray, runs: int) -> np.ndarray:
+    """Worst case of a full evaluation (start, c cycles, output) for c = 1..len(ref), seconds.
+
+    The :data:`WORST_CASE_QUANTILE` of ``runs`` timings: the maximum on a shared machine is
+    the scheduler's time slice (milliseconds), which says nothing about the policy.
+    """
+    times = np.zeros((len(ref), runs))
+    for c in range(1, len(ref) + 1):
+        for j in range(runs):
+            t0 = time.perf_counter()
+            stepper.start(x0)
+            for i in range(c):
+                stepper.cycle(ref[i])
+            stepper.output()
+            times[c - 1, j] = time.perf_counter() - t0
+    return np.quantile(times, WORST_CASE_QUANTILE, axis=1)
+
+
+def _refs(reference: Callable[[np.ndarray], np.ndarray], k: int, c: int, dt: float, n_r: int) -> np.ndarray:
+    """``r_{k+1..k+c}`` for step k (r_i is the reference for x_i, at t_i = i dt)."""
+    return np.asarray(reference(np.arange(k + 1, k + c + 1) * dt), dtype=float).reshape(c, n_r)
+
+
+@dataclasses.dataclass
+class Run:
+    """One controller's closed loop: controls, time per step, cycles per step, misses, L."""
+
+    u: np.ndarray
+    elapsed_s: np.ndarray
+    cycles: np.ndarray
+    missed: np.ndarray
+    cost: float
+
+
+def _closed_loop(problem: Problem, x0, reference, steps, horizon, control) -> Run:
+    """Drive the nominal model; ``control(k, x, ref) -> (u, elapsed_s, cycles)``."""
+    x, us, elapsed, cycles = np.asarray(x0, dtype=float), [], [], []
+    for k in range(steps):
+        u, took, c = control(k, x, _refs(reference, k, horizon, problem.dt, problem.n_r))
+        x = problem.step(x, u, numpy_ops)
+        us.append(u)
+        elapsed.append(took)
+        cycles.append(c)
+    u = np.array(us)
+    r = _refs(reference, 0, steps, problem.dt, problem.n_r)
+    return Run(u, np.array(elapsed), np.array(cycles), np.zeros(steps, bool), float(problem.cost(x0, u, r)))
+
+
+def _mpc_levels(budgets_s: np.ndarray) -> np.ndarray:
+    lo, hi = budgets_s.min(), budgets_s.max()
+    return np.geomspace(lo, hi, MPC_LEVELS) if hi > lo else np.array([lo])
+
+
+def run_profile(
+    stepper: RecurrentStepper,
+    problem: Problem,
+    x0: np.ndarray,
+    reference: Callable[[np.ndarray], np.ndarray],
+    budgets_s: np.ndarray,
+    worst_s: np.ndarray,
+) -> dict[str, Any]:
+    """The three controllers under one budget profile from one initial state."""
+    steps, n_max = len(budgets_s), stepper.max_cycles
+    ctrl = AnytimeController(stepper)
+    ctrl.warm_up(x0, _refs(reference, 0, n_max, problem.dt, problem.n_r))
+    records, cpu = [], []
+
+    def anytime(k, x, ref):
+        cpu0 = time.thread_time()
+        u, rec = ctrl.control(x, ref, budgets_s[k])
+        cpu.append(time.thread_time() - cpu0)
+        records.append(rec)
+        return u, rec.elapsed_s, rec.cycles
+
+    any_run = _closed_loop(problem, x0, reference, steps, n_max, anytime)
+    any_run.missed = np.array([r.missed for r in records])
+    overrun = np.array([r.overrun_s for r in records])
+    longest = np.array([r.longest_cycle_s for r in records])
+    forced = np.array([r.forced for r in records])
+    # wall time well beyond this thread's CPU time: the OS ran something else meanwhile
+    preempted = any_run.elapsed_s - np.array(cpu) > PREEMPTION_S
+    broken = (overrun > longest) & ~forced
+
+    fits = np.nonzero(worst_s <= budgets_s.min())[0]
+    c_fixed = int(fits[-1] + 1) if fits.size else 1
+
+    def fixed(k, x, ref):
+        t0 = time.perf_counter()
+        stepper.start(x)
+        for i in range(c_fixed):
+            stepper.cycle(ref[i])
+        u = stepper.output()
+        return u, time.perf_counter() - t0, c_fixed
+
+    fixed_run = _closed_loop(problem, x0, reference, steps, n_max, fixed)
+    fixed_run.missed = fixed_run.elapsed_s > budgets_s
+
+    levels = _mpc_levels(budgets_s)
+    solvers = {i: get_solver("ipopt", problem, {"max_cpu_time": float(t)}) for i, t in enumerate(levels)}
+    exact = get_solver("ipopt", problem)
+    state: dict[str, Any] = {"warm": None, "timeouts": 0, "gap": []}
+
+    def mpc(k, x, ref):
+        level = max(0, int(np.searchsorted(levels, budgets_s[k], side="right")) - 1)
+        sol = solvers[level].solve(x, ref, n_max, warm=state["warm"])
+        if not sol.success:
+            state["timeouts"] += "CpuTime" in sol.status
+            converged = exact.solve(x, ref, n_max, warm=state["warm"])
+            state["gap"].append(float(np.max(np.abs(sol.u[0] - converged.u[0]))))
+        state["warm"] = dataclasses.replace(sol, u=np.concatenate([sol.u[1:], sol.u[-1:]]))
+        return sol.u[0], sol.solve_time_s, n_max
+
+    mpc_run = _closed_loop(problem, x0, reference, steps, n_max, mpc)
+    mpc_run.missed = mpc_run.elapsed_s > budgets_s
+    return {
+        "steps": steps,
+        "budget_ms": (budgets_s * 1e3).tolist(),
+        "anytime": {
+            "k": any_run.cycles.tolist(),
+            "k_mean": float(any_run.cycles.mean()),
+            "k_min": int(any_run.cycles.min()),
+            "L": any_run.cost,
+            "deadline_misses": int(any_run.missed.sum()),
+            "elapsed_us": (any_run.elapsed_s * 1e6).round(2).tolist(),
+            "max_overrun_us": float(overrun.max() * 1e6),
+            "over_one_cycle": int(np.sum(broken & ~preempted)),
+            "over_one_cycle_preempted": int(np.sum(broken & preempted)),
+            "forced": int(forced.sum()),
+            "preempted": int(preempted.sum()),
+        },
+        "fixed": {
+            "c": c_fixed,
+            "worst_case_us": float(worst_s[c_fixed - 1] * 1e6),
+            "fits_smallest_budget": bool(fits.size),
+            "L": fixed_run.cost,
+            "deadline_misses": int(fixed_run.missed.sum()),
+        },
+        "mpc": {
+            "solver": "ipopt",
+            "N": n_max,
+            "max_cpu_time_levels_ms": (levels * 1e3).tolist(),
+            "L": mpc_run.cost,
+            "timeouts": int(state["timeouts"]),
+            "not_converged": len(state["gap"]),
+            "deadline_misses": int(mpc_run.missed.sum()),
+            "applied_when_not_converged": "the truncated iterate's first control, clipped to the bounds",
+            "applied_gap_to_converged_max": max(state["gap"], default=0.0),
+            "applied_gap_to_converged_mean": float(np.mean(state["gap"])) if state["gap"] else 0.0,
+            "median_solve_us": float(np.median(mpc_run.elapsed_s) * 1e6),
+        },
+    }
+
+
+def plot_cycles(path: Path, results: dict[str, dict[str, Any]]) -> str:
+    """k per step for every profile (the paper's figure of maximum recurrent cycles), with the budget."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(len(results), 1, figsize=(8, 2.6 * len(results)), sharex=True, squeeze=False)
+    for ax, (name, res) in zip(axes[:, 0], results.items(), strict=True):
+        ax.step(range(res["steps"]), res["anytime"]["k"], where="post", label="anytime k")
+        ax.axhline(res["fixed"]["c"], color="C1", ls="--", label=f"fixed c = {res['fixed']['c']}")
+        ax.set_ylabel("cycles")
+        ax.set_ylim(0, max(res["anytime"]["k"]) + 1)
+        twin = ax.twinx()
+        twin.plot(res["budget_ms"], color="C2", alpha=0.4, lw=0.8)
+        twin.set_ylabel("budget [ms]", color="C2")
+        ax.set_title(f"profile {name}", fontsize=9)
+        ax.legend(fontsize=7, loc="lower right")
+    axes[-1, 0].set_xlabel("control step")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path.name
+
+
+def check_anytime(
+    policy: Policy,
+    problem: Problem,
+    x0: np.ndarray,
+    reference: Callable[[np.ndarray], np.ndarray],
+    steps: int,
+    budget_ms: float,
+    profiles: list[str] | None,
+    out_dir: Path,
+    progress: bool,
+    max_initial_states: int = 1,
+    backend: str = "auto",
+) -> dict:
+    """The anytime report section (see the module doc), from the first ``max_initial_states`` of ``x0``."""
+    if not budget_ms > 0:
+        raise AnytimeError(f"--budget-ms must be > 0, got {budget_ms}")
+    specs = list(profiles or DEFAULT_PROFILES)
+    budgets = {spec: budget_profile(spec, budget_ms, steps) for spec in specs}  # refuse bad specs first
+    stepper = recurrent_stepper(policy, backend)
+    starts = np.atleast_2d(np.asarray(x0, dtype=float))[:max_initial_states]
+    ref0 = _refs(reference, 0, stepper.max_cycles, problem.dt, problem.n_r)
+    with collector_paused(), single_threaded_torch():
+        worst = worst_case_times(stepper, starts[0], ref0, CALIBRATION_RUNS)
+    results: dict[str, dict[str, Any]] = {}
+    rows = []
+    for spec in tqdm(specs, desc="anytime profiles", disable=not progress):
+        with collector_paused(), single_threaded_torch():
+            runs = [run_profile(stepper, problem, s, reference, budgets[spec], worst) for s in starts]
+        res = runs[0]
+        if len(runs) > 1:
+            res["initial_states"] = runs
+        results[spec] = res
+        a, f, m = res["anytime"], res["fixed"], res["mpc"]
+        over = sum(r["anytime"]["over_one_cycle"] for r in runs)
+        enough = all(r["anytime"]["k_mean"] >= r["fixed"]["c"] for r in runs)
+        rows.append(
+            {
+                "profile": spec,
+                "k mean": round(a["k_mean"], 2),
+                "k min": a["k_min"],
+                "fixed c": f["c"],
+                "L anytime": round(a["L"], 4),
+                "L fixed": round(f["L"], 4),
+                "L ipopt": round(m["L"], 4),
+                "misses anytime/fixed/ipopt": "/".join(str(d["deadline_misses"]) for d in (a, f, m)),
+                "ipopt timeouts": m["timeouts"],
+                "forced": sum(r["anytime"]["forced"] for r in runs),
+                "preempted": sum(r["anytime"]["preempted"] for r in runs),
+                "overrun <= 1 cycle": over == 0,
+                "k >= fixed c": enough,
+            }
+        )
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    figure = plot_cycles(out_dir / "anytime_cycles.png", results)
+    return {
+        "passed": all(r["overrun <= 1 cycle"] and r["k >= fixed c"] for r in rows),
+        "summary": rows,
+        "figures": [figure],
+        "backend": type(stepper).__name__,
+        "budget_ms": budget_ms,
+        "worst_case_us_per_cycles": (worst * 1e6).round(2).tolist(),
+        "profiles": results,
+    }
