@@ -384,6 +384,8 @@ def build_dataset(
         ids = np.arange(samples, dtype=np.int64)
         where = Points(ids, *smp.sample(seed, ids))
         source = {"sampler": smp.spec, "seed": int(seed), "samples": samples}
+        if smp.reference.get("family") == "file":  # the references are that file's content
+            source["reference_file_sha256"] = _sha256(Path(smp.reference["path"]))
     spec = json.loads(
         json.dumps(
             {

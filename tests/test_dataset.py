@@ -380,3 +380,13 @@ def test_progress_bar_unless_quiet(tmp_path):
     quiet = CliRunner().invoke(main, ["-q", *args, "--out", str(tmp_path / "b")])
     assert quiet.exit_code == 0 and quiet.stderr == ""
     assert "median solve time [ms] per horizon" in quiet.stdout
+
+
+def test_changed_reference_file_is_a_different_spec(tmp_path):
+    refs = tmp_path / "refs.jsonl"
+    refs.write_text(json.dumps([0.1 * i for i in range(8)]) + "\n")
+    spec = {**SMALL, "samples": 2, "sampler": {"reference": {"family": "file", "path": str(refs)}}}
+    build_dataset(tmp_path / "d", **spec)
+    refs.write_text(json.dumps([0.2 * i for i in range(8)]) + "\n")
+    with pytest.raises(DatasetError, match="reference_file_sha256"):
+        build_dataset(tmp_path / "d", **spec)
