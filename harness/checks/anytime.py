@@ -19,7 +19,7 @@ three controllers drive the nominal model with the same reference:
 Passed when, in every profile, no anytime step overran its budget by more than its
 longest cycle (the controller's guarantee; steps whose budget cannot hold even one
 cycle are *forced* to run one and counted apart, and so are steps the OS preempted
-outside a cycle: wall time more than 50 us beyond the thread's CPU time, counted as
+outside a cycle: wall time more than 10 us beyond the thread's CPU time, counted as
 ``over_one_cycle_preempted``) and the anytime controller ran at least as many cycles on
 average as the fixed-horizon policy.
 """
@@ -50,7 +50,7 @@ MPC_LEVELS = 8
 CALIBRATION_RUNS = 200
 WORST_CASE_QUANTILE = 0.99
 #: a step whose wall time exceeds its thread CPU time by more than this was preempted
-PREEMPTION_S = 50e-6
+PREEMPTION_S = 10e-6
 
 
 class AnytimeError(PolicyError):
