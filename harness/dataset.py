@@ -31,6 +31,7 @@ with the same command and ends with exactly the rows of an uninterrupted build.
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import importlib.metadata
 import json
@@ -39,7 +40,8 @@ import math
 import os
 import platform
 from collections import Counter
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -300,6 +302,20 @@ def _open_dataset(out: Path, spec: dict[str, Any], n_parts: int, points_path: st
     return manifest
 
 
+@contextmanager
+def _exclusive(out: Path) -> Iterator[None]:
+    """One build per directory at a time: a lock the kernel drops when the process dies."""
+    fd = os.open(out / PARTS, os.O_RDONLY)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise DatasetError(f"another build is writing to {out}; wait for it or stop it") from None
+        yield
+    finally:
+        os.close(fd)
+
+
 def _part_summary(table: pa.Table, lo_hi: tuple[int, int], digest: str) -> dict[str, Any]:
     return {
         "sha256": digest,
@@ -410,35 +426,36 @@ def build_dataset(
         for k, (lo, hi) in bounds.items()
     }
     manifest = _open_dataset(out, spec, len(bounds), None if points is None else str(points))
-    _reconcile(out, manifest, expected)
-    todo = {
-        k: {
-            "problem": pb.spec,
-            "solvers": [(n, options) for n in solvers],
-            "horizons": horizons,
-            **where.part(lo, hi),
+    with _exclusive(out):
+        _reconcile(out, manifest, expected)
+        todo = {
+            k: {
+                "problem": pb.spec,
+                "solvers": [(n, options) for n in solvers],
+                "horizons": horizons,
+                **where.part(lo, hi),
+            }
+            for k, (lo, hi) in bounds.items()
+            if part_name(k) not in manifest["parts"]
         }
-        for k, (lo, hi) in bounds.items()
-        if part_name(k) not in manifest["parts"]
-    }
-    part_schema = schema(with_point_id=points is not None)
-    total = sum(expected[k][2] for k in todo)
-    with (
-        executor(workers, scheduler) as ex,
-        tqdm(total=total, unit="row", desc="build-dataset", disable=not progress or not todo) as bar,
-    ):
-        for k, rows in run_tasks(ex, solve_part, todo):
-            table = pa.Table.from_pylist(rows, schema=part_schema)
-            sink = pa.BufferOutputStream()
-            pq.write_table(table, sink)
-            data = sink.getvalue().to_pybytes()
-            _write_atomic(out / part_name(k), data)
-            manifest["parts"][part_name(k)] = _part_summary(
-                table, expected[k][:2], hashlib.sha256(data).hexdigest()
-            )
-            manifest["parts"] = dict(sorted(manifest["parts"].items()))
-            _write_manifest(out, manifest)
-            bar.update(len(rows))
+        part_schema = schema(with_point_id=points is not None)
+        total = sum(expected[k][2] for k in todo)
+        with (
+            executor(workers, scheduler) as ex,
+            tqdm(total=total, unit="row", desc="build-dataset", disable=not progress or not todo) as bar,
+        ):
+            for k, rows in run_tasks(ex, solve_part, todo):
+                table = pa.Table.from_pylist(rows, schema=part_schema)
+                sink = pa.BufferOutputStream()
+                pq.write_table(table, sink)
+                data = sink.getvalue().to_pybytes()
+                _write_atomic(out / part_name(k), data)
+                manifest["parts"][part_name(k)] = _part_summary(
+                    table, expected[k][:2], hashlib.sha256(data).hexdigest()
+                )
+                manifest["parts"] = dict(sorted(manifest["parts"].items()))
+                _write_manifest(out, manifest)
+                bar.update(len(rows))
     return describe(out)
 
 

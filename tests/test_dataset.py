@@ -390,3 +390,17 @@ def test_changed_reference_file_is_a_different_spec(tmp_path):
     refs.write_text(json.dumps([0.2 * i for i in range(8)]) + "\n")
     with pytest.raises(DatasetError, match="reference_file_sha256"):
         build_dataset(tmp_path / "d", **spec)
+
+
+def test_two_builds_on_one_directory_are_refused(tmp_path, monkeypatch):
+    path = tmp_path / "d"
+
+    def second_build_meanwhile(task):
+        with pytest.raises(DatasetError, match="another build is writing to"):
+            build_dataset(path, **SMALL)
+        return SOLVE_PART(task)
+
+    monkeypatch.setattr(ds, "solve_part", second_build_meanwhile)
+    build_dataset(path, **SMALL)
+    monkeypatch.undo()
+    assert check_dataset(path) == []
