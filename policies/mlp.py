@@ -65,6 +65,8 @@ class MLPPolicy(TorchPolicy):
         self.net = net.eval()
         self.problem = problem
         self.max_cycles = max(net.horizons)
+        #: the horizons it answers for (other columns are NaN)
+        self.horizons = list(net.horizons)
         self.name = name
 
 

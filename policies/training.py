@@ -12,6 +12,7 @@ starts a fraction of each batch at a random step ``s`` from its fresh ``x0`` (st
 ``s`` are skipped), so every horizon is trained on fresh states too.
 
 The ``mlp`` baseline trains network N on the N-step cost of its open-loop sequence.
+``imitation`` (either kind) instead fits the first optimal controls stored in a dataset.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ import torch
 from torch import Tensor
 from tqdm import tqdm
 
-from harness.metrics import policy_error
+from harness.metrics import control_range, policy_error
 from harness.ops import torch_ops
 from harness.problems import Problem, get_problem
 from harness.sampling import Sampler, make_sampler
@@ -38,7 +39,7 @@ from policies.checkpoint import Checkpoint, CheckpointError, load_checkpoint, sa
 from policies.mlp import MLPBank, MLPPolicy
 from policies.rmpc import Arch, RMPCPolicy, build_net, default_box, restore
 
-OBJECTIVES = ("paper", "balanced")
+OBJECTIVES = ("paper", "balanced", "imitation")
 KINDS = ("rmpc", "mlp")
 
 
@@ -57,14 +58,20 @@ class TrainSettings:
     lr: float = 2e-4
     batch: int = 256
     seed: int = 0
+    #: the dataset the ``imitation`` objective fits
+    dataset: str | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
             raise PolicyError(f"unknown policy kind {self.kind!r}; train one of {', '.join(KINDS)}")
         if self.objective not in OBJECTIVES:
             raise PolicyError(f"unknown objective {self.objective!r}; use {' or '.join(OBJECTIVES)}")
-        if self.kind == "mlp" and self.objective != "paper":
+        if self.kind == "mlp" and self.objective == "balanced":
             raise PolicyError("the mlp baseline trains on its N-step cost; --objective balanced is for rmpc")
+        if (self.objective == "imitation") != (self.dataset is not None):
+            raise PolicyError(
+                "--objective imitation needs a dataset (--imitation-dataset), and only it uses one"
+            )
         if self.kind == "rmpc" and len(self.horizons) != 1:
             raise PolicyError("rmpc trains one N_max (a single --horizon)")
         if not self.horizons or min(self.horizons) < 1:
@@ -86,11 +93,24 @@ class TrainSettings:
             "lr": self.lr,
             "batch": self.batch,
             "seed": self.seed,
+            "dataset": self.dataset,
         }
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainSettings:
         return cls(**{**d, "arch": Arch.from_dict(d["arch"]), "horizons": tuple(d["horizons"])})
+
+
+def imitation_objective(
+    net: Any, x0: Tensor, ref: Tensor, targets: dict[int, Tensor], span: Tensor
+) -> Tensor:
+    """Mean over horizons of the squared error to ``u0*^N``, in units of the control range."""
+    u = net(x0, ref)
+    total = torch.zeros(())
+    for n, target in targets.items():
+        ok = torch.isfinite(target).all(dim=-1)
+        total = total + (((u[ok, n - 1] - target[ok]) / span) ** 2).mean()
+    return total / len(targets)
 
 
 def rmpc_objective(net: Any, problem: Problem, x0: Tensor, ref: Tensor, starts: Tensor | None) -> Tensor:
@@ -137,7 +157,8 @@ class Evaluator:
 
     def __call__(self, policy: Policy) -> dict[int, float]:
         cycles = min(policy.max_cycles, self.ref.shape[1], max(self.u0))
-        wanted = {n: u for n, u in self.u0.items() if n <= cycles}
+        answered = set(getattr(policy, "horizons", range(1, cycles + 1)))  # mlp: only its own N
+        wanted = {n: u for n, u in self.u0.items() if n <= cycles and n in answered}
         u = policy.controls(self.x0, self.ref[:, :cycles])
         return policy_error(wanted, u)
 
@@ -177,6 +198,21 @@ class Trainer:
         self.rng = np.random.default_rng(settings.seed)
         self.iteration = 0
         self.wall_s = 0.0
+        self.data = self._imitation_data() if settings.objective == "imitation" else None
+
+    def _imitation_data(self) -> Evaluator:
+        """The dataset's points and targets, restricted to the horizons this policy learns."""
+        data = Evaluator.from_dataset(Path(self.settings.dataset), self.problem)
+        n_max = max(self.settings.horizons)
+        if data.ref.shape[1] < n_max:
+            raise PolicyError(f"dataset references cover {data.ref.shape[1]} steps, fewer than N = {n_max}")
+        wanted = self.settings.horizons if self.settings.kind == "mlp" else range(1, n_max + 1)
+        missing = sorted(set(wanted) - set(data.u0))
+        if self.settings.kind == "mlp" and missing:
+            raise PolicyError(f"dataset has no optimal controls for horizon(s) {missing}")
+        self.span = torch.tensor(control_range(data.u0), dtype=torch.float32)
+        u0 = {n: u for n, u in data.u0.items() if n in set(wanted)}
+        return Evaluator(data.x0, data.ref[:, :n_max], u0)
 
     def _build(self) -> torch.nn.Module:
         s = self.settings
@@ -186,7 +222,16 @@ class Trainer:
 
     # -- one step ------------------------------------------------------------------------
     def batch(self) -> tuple[Tensor, Tensor, Tensor | None]:
+        """``x0, ref`` and the per-row extra: restart steps (balanced) or dataset rows (imitation)."""
         s = self.settings
+        if self.data is not None:
+            rows = self.rng.integers(len(self.data.x0), size=s.batch)
+            x0, ref = self.data.x0[rows], self.data.ref[rows]
+            return (
+                torch.tensor(x0, dtype=torch.float32),
+                torch.tensor(ref, dtype=torch.float32),
+                torch.tensor(rows),
+            )
         x0, ref = self.sampler.draw(self.rng, s.batch)
         starts = None
         if s.objective == "balanced":
@@ -195,10 +240,15 @@ class Trainer:
             starts = torch.as_tensor(np.where(restart, self.rng.integers(1, n_max + 1, s.batch), 1))
         return torch.as_tensor(x0, dtype=torch.float32), torch.as_tensor(ref, dtype=torch.float32), starts
 
-    def loss(self, x0: Tensor, ref: Tensor, starts: Tensor | None) -> Tensor:
+    def loss(self, x0: Tensor, ref: Tensor, extra: Tensor | None) -> Tensor:
+        if self.data is not None:
+            targets = {
+                n: torch.tensor(u[extra.numpy()], dtype=torch.float32) for n, u in self.data.u0.items()
+            }
+            return imitation_objective(self.net, x0, ref, targets, self.span)
         if self.settings.kind == "mlp":
             return mlp_objective(self.net, self.problem, x0, ref)
-        return rmpc_objective(self.net, self.problem, x0, ref, starts)
+        return rmpc_objective(self.net, self.problem, x0, ref, extra)
 
     def step(self) -> float:
         """One Adam step; a non-finite loss raises before the weights are touched."""

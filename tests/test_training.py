@@ -179,3 +179,24 @@ def test_cli_refuses_an_eval_dataset_of_another_problem(tmp_path, lq_dataset):
         main, ["train", "--problem", "lq:mass=1650", "--eval-dataset", str(lq_dataset), "--iterations", "1"]
     )
     assert res.exit_code == 2 and "mass" in res.output
+
+
+@pytest.mark.parametrize("kind, horizons", [("rmpc", (3,)), ("mlp", (2, 3))])
+def test_imitation_fits_the_dataset_controls(lq_dataset, kind, horizons):
+    trainer = Trainer(settings(kind=kind, horizons=horizons, objective="imitation", dataset=str(lq_dataset)))
+    fit = Evaluator.from_dataset(lq_dataset, trainer.problem)
+    before = fit(trainer.policy())
+    trainer.run(60, quiet=True)
+    after = fit(trainer.policy())
+    for n in horizons:
+        assert after[n] < 0.5 * before[n], (n, before, after)
+
+
+def test_imitation_needs_a_dataset_with_the_horizons(tmp_path, lq_dataset):
+    res = train("--iterations", "1", "--objective", "imitation", "--out", str(tmp_path / "p.pt"))
+    assert res.exit_code == 2 and "needs a dataset" in res.output
+    res = train(
+        *["--iterations", "1", "--objective", "imitation", "--imitation-dataset", str(lq_dataset)],
+        *["--policy", "mlp", "--horizon", "2,5", "--out", str(tmp_path / "p.pt")],
+    )
+    assert res.exit_code == 2 and "fewer than N = 5" in res.output

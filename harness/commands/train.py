@@ -17,7 +17,20 @@ from policies.rmpc import parse_arch
 from policies.training import OBJECTIVES, Evaluator, RunResult, Trainer, TrainSettings
 
 #: options a resumed run takes from its checkpoint; giving a different value is an error
-FIXED_ON_RESUME = ("problem", "sampler", "policy_kind", "horizon", "arch", "objective", "lr", "batch", "seed")
+FIXED_ON_RESUME = (
+    "problem",
+    "sampler",
+    "policy_kind",
+    "horizon",
+    "arch",
+    "objective",
+    "imitation_dataset",
+    "lr",
+    "batch",
+    "seed",
+)
+#: option name -> TrainSettings field where they differ
+SETTING_OF = {"policy_kind": "kind", "horizon": "horizons", "imitation_dataset": "dataset"}
 
 
 def parse_duration(text: str | None) -> float | None:
@@ -53,6 +66,7 @@ def settings_from_options(opts: dict[str, Any], seed: int) -> TrainSettings:
         lr=opts["lr"],
         batch=opts["batch"],
         seed=seed,
+        dataset=str(opts["imitation_dataset"]) if opts["imitation_dataset"] else None,
     )
 
 
@@ -65,10 +79,9 @@ def check_resume_options(ctx: click.Context, trainer: Trainer, opts: dict[str, A
         return
     wanted = settings_from_options(opts, opts["seed"]).as_dict()
     stored = trainer.settings.as_dict()
-    names = {"policy_kind": "kind", "horizon": "horizons"}
-    clash = [k for k in given if wanted[names.get(k, k)] != stored[names.get(k, k)]]
+    clash = [k for k in given if wanted[SETTING_OF.get(k, k)] != stored[SETTING_OF.get(k, k)]]
     if clash:
-        flags = ", ".join("--" + ("policy" if k == "policy_kind" else k) for k in clash)
+        flags = ", ".join("--" + ("policy" if k == "policy_kind" else k.replace("_", "-")) for k in clash)
         raise BadInput(f"the checkpoint was trained with other {flags}; drop them to resume it exactly")
 
 
@@ -99,7 +112,13 @@ def check_resume_options(ctx: click.Context, trainer: Trainer, opts: dict[str, A
     type=click.Choice(OBJECTIVES),
     default="paper",
     show_default=True,
-    help="paper: Algorithm 1 as written; balanced: part of each batch restarts at a random step.",
+    help="paper: Algorithm 1 as written; balanced: part of each batch restarts at a random step; "
+    "imitation: fit the first optimal controls of --imitation-dataset.",
+)
+@click.option(
+    "--imitation-dataset",
+    type=click.Path(path_type=Path),
+    help="Dataset (harness build-dataset) whose u0*^N the imitation objective fits.",
 )
 @click.option(
     "--balanced-fraction",
