@@ -44,33 +44,47 @@ def test_dask_cluster_gives_the_same_rows(tmp_path, inline):
     assert rows(tmp_path / "dask") == rows(inline)
 
 
+def children(pid):
+    """Live child processes of ``pid`` (from /proc; zombies count as gone)."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid and fields[0] != "Z":
+            found.append(int(stat.parent.name))
+    return found
+
+
+def alive(pid):
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
 @pytest.mark.slow
-def test_sigkill_mid_build_then_resume_gives_identical_rows(tmp_path):
+@pytest.mark.parametrize("workers", [1, 2])
+def test_sigkill_mid_build_then_resume_gives_identical_rows(tmp_path, workers):
     out = tmp_path / "killed"
-    args = [
-        "build-dataset",
-        "--problem",
-        "vehicle",
-        "--samples",
-        "24",
-        "--horizons",
-        "1-10",
-        "--part-size",
-        "3",
-        "--workers",
-        "1",
-        "--out",
-        str(out),
-    ]
+    args = ["build-dataset", "--problem", "vehicle", "--samples", "24", "--horizons", "1-10"]
+    args += ["--part-size", "3", "--workers", str(workers), "--out", str(out)]
     harness = [str(Path(sys.executable).parent / "harness")]
     proc = subprocess.Popen([*harness, "-q", *args], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline and not list((out / "parts").glob("part-*.parquet")):
         time.sleep(0.005)
+    workers_pids = children(proc.pid)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     manifest = json.loads((out / "dataset.json").read_text())
     assert not manifest["complete"], "the build finished before it could be killed; make it bigger"
+    assert len(workers_pids) >= (workers if workers > 1 else 0)
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and any(alive(p) for p in workers_pids):
+        time.sleep(0.05)
+    assert not any(alive(p) for p in workers_pids), "workers outlived the killed build"
     done = subprocess.run([*harness, "-q", *args], capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     reference = tmp_path / "reference"
