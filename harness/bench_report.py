@@ -85,6 +85,13 @@ def load_run(path: Path) -> tuple[dict[str, Any], list[Timing]]:
         raise BenchReportError(f"{path} holds no timings (was it run with --benchmark-disable?)")
     meta = dict(data.get("machine_info") or {})
     meta["datetime"] = data.get("datetime", "")
+    meta["policies"] = sorted(
+        {
+            str(b["extra_info"]["policy"])
+            for b in data["benchmarks"]
+            if "policy" in (b.get("extra_info") or {})
+        }
+    )
     return meta, timings
 
 
@@ -142,6 +149,7 @@ def markdown(meta: dict[str, Any], timings: list[Timing], json_name: str, figure
         f"{meta.get('cpu_count', '?')} cores; load average at start: "
         + (", ".join(f"{v:.2f}" for v in load) if load else "?"),
         f"- Python {meta.get('python_version', '?')}; {versions}",
+        f"- Policy timed: {', '.join(meta.get('policies') or ['-'])}",
         "- Times are per call (one control for one state, or one N-step solve), median and "
         "interquartile range over the benchmark's rounds; speed-ups are ipopt's faster start / "
         "this, and the fastest exact solver at that N (any solver, any start) / this.",
@@ -209,21 +217,29 @@ def figure(timings: list[Timing], path: Path) -> Path:
     for rows in per_horizon(timings).values():
         for t in rows:
             series.setdefault(t.label, []).append(t)
-    fig, ax = plt.subplots(figsize=(8, 5.5))
-    for label, rows in sorted(series.items()):
+    fig, ax = plt.subplots(figsize=(9, 5.5))
+    # one colour per solver (cold solid, warm dashed) and per policy backend (dotted)
+    names = sorted({(rows[0].kind != "solver", rows[0].backend) for rows in series.values()})
+    colours = {name: plt.get_cmap("tab10")(i % 10) for i, (_, name) in enumerate(names)}
+    for label, rows in sorted(series.items(), key=lambda kv: (kv[1][0].kind != "solver", kv[0])):
         rows.sort(key=lambda t: t.n)
-        n = [t.n for t in rows]
+        first = rows[0]
         med = [t.median * 1e3 for t in rows]
         err = [[(t.median - t.q1) * 1e3 for t in rows], [(t.q3 - t.median) * 1e3 for t in rows]]
-        style = "-" if rows[0].kind == "solver" else ":"
-        style += "o" if rows[0].start != "warm" else "s"
-        ax.errorbar(n, med, yerr=err, fmt=style, capsize=2, label=label, alpha=0.9)
+        if first.kind == "solver":
+            line, marker = ("-", "o") if first.start != "warm" else ("--", "s")
+        else:
+            line, marker = ":", "^"
+        ax.errorbar(
+            [t.n for t in rows], med, yerr=err, ls=line, marker=marker, color=colours[first.backend],
+            capsize=2, label=label, alpha=0.9,
+        )  # fmt: skip
     ax.set_yscale("log")
     ax.set_xlabel("prediction horizon N (solvers) / recurrent cycles c (RMPC)")
     ax.set_ylabel("computation time per control [ms]")
     ax.set_title("Exact MPC solvers vs RMPC policy backends (median, IQR)")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7, ncol=2)
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
     fig.tight_layout()
     fig.savefig(path, dpi=130)
     plt.close(fig)
