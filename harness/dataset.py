@@ -57,7 +57,7 @@ from harness.cliutil import BadInput, read_jsonl
 from harness.parallel import cached_solver, executor, run_tasks
 from harness.problems import Problem, ProblemError, get_problem
 from harness.sampling import make_sampler
-from solvers import Solution, SolverError
+from solvers import Solution, Solver, SolverError
 
 log = logging.getLogger(__name__)
 
@@ -149,7 +149,10 @@ def _guess(u: np.ndarray) -> Solution:
     )
 
 
-def _attempt(solver: Any, x0: np.ndarray, ref: np.ndarray, n: int, warm: Solution | None, pb: Problem):
+def _attempt(
+    solver: Solver, x0: np.ndarray, ref: np.ndarray, n: int, warm: Solution | None, pb: Problem
+) -> Solution:
+    """One solve; an error inside the solver becomes a failed, all-NaN solution (kept, counted)."""
     try:
         return solver.solve(x0, ref, n, warm)
     except SolverError as err:
@@ -159,7 +162,7 @@ def _attempt(solver: Any, x0: np.ndarray, ref: np.ndarray, n: int, warm: Solutio
 
 
 def solve_with_retry(
-    solver: Any, pb: Problem, x0: np.ndarray, ref: np.ndarray, n: int, previous: Solution | None
+    solver: Solver, pb: Problem, x0: np.ndarray, ref: np.ndarray, n: int, previous: Solution | None
 ) -> tuple[Solution, bool, float]:
     """Cold start; on failure one retry from another guess (the last horizon's optimum, or mid-bound).
 
