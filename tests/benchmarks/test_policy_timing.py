@@ -82,12 +82,18 @@ def backends(bench_policy, native_policy, tmp_path_factory, single_thread):
         return lambda c: lambda x0, ref: session.run(None, {"x0": x0, "ref": ref})[0]
 
     def casadi():
-        return lambda c: (lambda fn: lambda x0, ref: fn(x0[0], ref[0]).full())(to_casadi_function(policy, c))
+        def per_cycles(c):
+            fn = to_casadi_function(policy, c)
+            return lambda x0, ref: fn(x0[0], ref[0]).full()
+
+        return per_cycles
 
     def casadi_c():
-        return lambda c: (lambda fn: lambda x0, ref: fn(x0[0], ref[0])[0])(
-            CompiledCasadi(to_casadi_function(policy, c, f"rmpc_c{c}"))
-        )
+        def per_cycles(c):
+            fn = CompiledCasadi(to_casadi_function(policy, c, f"rmpc_c{c}"))
+            return lambda x0, ref: fn(x0[0], ref[0])[0]
+
+        return per_cycles
 
     def native():
         return lambda c: lambda x0, ref: native_policy.control(x0[0], ref[0])
