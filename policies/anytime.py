@@ -53,19 +53,17 @@ class CostEstimate:
         self.deviation = 0.0 if initial_s is None else initial_s / 2
         self.gain = gain
         self.spike_cap = spike_cap
+        #: expected worst case; 0 before the first sample (the first cycle always runs)
+        self.value = 0.0 if initial_s is None else 3 * initial_s
 
     def update(self, seconds: float) -> None:
         if self.mean is None:
             self.mean, self.deviation = seconds, seconds / 2
-            return
-        seconds = min(seconds, self.spike_cap * self.value)
-        self.deviation += self.gain * (abs(seconds - self.mean) - self.deviation)
-        self.mean += self.gain * (seconds - self.mean)
-
-    @property
-    def value(self) -> float:
-        """Expected worst case; 0 before the first sample (the first cycle always runs)."""
-        return 0.0 if self.mean is None else self.mean + 4 * self.deviation
+        else:
+            seconds = min(seconds, self.spike_cap * self.value)
+            self.deviation += self.gain * (abs(seconds - self.mean) - self.deviation)
+            self.mean += self.gain * (seconds - self.mean)
+        self.value = self.mean + 4 * self.deviation
 
 
 @dataclass(frozen=True)
@@ -130,17 +128,20 @@ class AnytimeController:
         t0 = clock()
         step.start(x0)
         k, longest, forced = 0, 0.0, False
+        cycle_cost, reserve = self.cycle_cost, self.output_cost.value
         now = clock()
         while k < limit:  # every clock interval is charged to a cycle, or to the output
-            if now - t0 + self.cycle_cost.value + self.output_cost.value > budget_s:
+            if now - t0 + cycle_cost.value + reserve > budget_s:
                 if k >= self.min_cycles:
                     break
                 forced = True
             step.cycle(ref[k])
             k += 1
             after = clock()
-            self.cycle_cost.update(after - now)
-            longest = max(longest, after - now)
+            took = after - now
+            cycle_cost.update(took)
+            if took > longest:
+                longest = took
             now = after
         u = step.output()
         end = clock()

@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 import torch
 
+from policies.anytime import AnytimeController
 from policies.export import EXPORTERS, to_casadi_function
 from policies.native import CompiledCasadi, NativeRMPC
 from policies.rmpc import PRESETS, RMPCPolicy, build_net, load_rmpc
@@ -160,3 +161,24 @@ def test_batched_throughput(benchmark, backends, native_policy, bench_policy, be
         kind="throughput", backend=backend, N=cycles, batch=BATCH, policy=bench_policy.name
     )
     benchmark(call, *args)
+
+
+@pytest.mark.parametrize("loop", ["anytime", "stepper"])
+def test_anytime_overhead(benchmark, native_policy, bench_points, loop):
+    """Every cycle through the anytime controller (budget never binding) vs a bare stepper loop:
+    the difference is the controller's own per-cycle cost (clock reads, estimates)."""
+    x0, ref = bench_points[0][0], bench_points[1][0, : native_policy.max_cycles]
+    ctrl = AnytimeController(native_policy)
+    expected = native_policy.control(x0, ref)
+
+    def bare():
+        native_policy.start(x0)
+        for r in ref:
+            native_policy.cycle(r)
+        return native_policy.output()
+
+    call = (lambda: ctrl.control(x0, ref, np.inf)[0]) if loop == "anytime" else bare
+    np.testing.assert_allclose(call(), expected, atol=1e-12)
+    benchmark.group = "anytime"
+    benchmark.extra_info.update(kind="anytime", backend=f"native {loop}", N=len(ref), batch=1)
+    benchmark(call)
