@@ -93,3 +93,9 @@ def _write(path, obj):
 def test_selection_matching_nothing_is_exit_2(tmp_path):
     result = run("--quick", "--out", str(tmp_path), "-k", "no_such_benchmark")
     assert result.exit_code == 2 and "no benchmark matches" in result.output
+
+
+def test_bad_name_is_exit_2(tmp_path):
+    result = run("--name", "a/b", "--out", str(tmp_path))
+    assert result.exit_code == 2 and "plain file name" in result.output
+    assert not (tmp_path / "benchmarks").exists()
