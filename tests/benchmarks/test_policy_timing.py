@@ -8,9 +8,10 @@ tensor type, prepared outside the timed call) in, the controls out. ``torch``,
 (``torch.set_num_threads(1)``, ONNX Runtime with one intra-op thread); so is the
 batched throughput, so the numbers compare backends, not thread pools.
 
-The policy is the shipped pretrained one when ``policies/pretrained/`` holds a
-checkpoint, otherwise a randomly initialised network of the ``small`` architecture
-(timings depend on the shape, not on the weights).
+The policy is the shipped pretrained one (``policies/pretrained/vehicle-rmpc.pt``) when
+it exists, otherwise a randomly initialised network of the ``small`` architecture
+(timings depend on the shape, not on the weights). ``native paper`` is the native path
+for a randomly initialised network of the paper's size (GRU 128, head 4 x 128).
 """
 
 from __future__ import annotations
@@ -27,8 +28,8 @@ from policies.native import CompiledCasadi, NativeRMPC
 from policies.rmpc import PRESETS, RMPCPolicy, build_net, load_rmpc
 from tests.benchmarks.conftest import HORIZONS
 
-PRETRAINED = Path(__file__).resolve().parents[2] / "policies" / "pretrained"
-BACKENDS = ("torch", "torchscript", "onnx", "casadi", "casadi-c", "native")
+SHIPPED = Path(__file__).resolve().parents[2] / "policies" / "pretrained" / "vehicle-rmpc.pt"
+BACKENDS = ("torch", "torchscript", "onnx", "casadi", "casadi-c", "native", "native paper")
 BATCH = 1024
 
 
@@ -42,9 +43,8 @@ def single_thread():
 
 @pytest.fixture(scope="module")
 def bench_policy(bench_problem) -> RMPCPolicy:
-    shipped = sorted(PRETRAINED.glob("*.pt"))
-    if shipped:
-        return load_rmpc(shipped[0], bench_problem)
+    if SHIPPED.exists():
+        return load_rmpc(SHIPPED, bench_problem)
     torch.manual_seed(0)
     return RMPCPolicy(
         build_net(bench_problem, PRESETS["small"]), bench_problem, max(HORIZONS), "rmpc:random-small"
@@ -57,7 +57,14 @@ def native_policy(bench_policy) -> NativeRMPC:
 
 
 @pytest.fixture(scope="module")
-def backends(bench_policy, native_policy, tmp_path_factory, single_thread):
+def paper_sized_policy(bench_problem) -> RMPCPolicy:
+    torch.manual_seed(0)
+    net = build_net(bench_problem, PRESETS["paper"])
+    return RMPCPolicy(net, bench_problem, max(HORIZONS), "rmpc:random-paper")
+
+
+@pytest.fixture(scope="module")
+def backends(bench_policy, native_policy, paper_sized_policy, tmp_path_factory, single_thread):
     """``make(name, cycles) -> call(x0 (B, n_x), ref (B, c, n_r))``, each built once and cached."""
     import onnxruntime
 
@@ -99,6 +106,10 @@ def backends(bench_policy, native_policy, tmp_path_factory, single_thread):
     def native():
         return lambda c: lambda x0, ref: native_policy.control(x0[0], ref[0])
 
+    def native_paper():
+        fast = NativeRMPC(paper_sized_policy)
+        return lambda c: lambda x0, ref: fast.control(x0[0], ref[0])
+
     factories = {
         "torch": lambda: lambda c: policy.controls,
         "torchscript": torchscript,
@@ -106,6 +117,7 @@ def backends(bench_policy, native_policy, tmp_path_factory, single_thread):
         "casadi": casadi,
         "casadi-c": casadi_c,
         "native": native,
+        "native paper": native_paper,
     }
 
     def make(name: str, cycles: int):
@@ -130,16 +142,17 @@ def inputs_for(name: str, x0: np.ndarray, ref: np.ndarray):
 
 @pytest.mark.parametrize("cycles", HORIZONS, ids=lambda c: f"c{c}")
 @pytest.mark.parametrize("backend", BACKENDS)
-def test_one_control(benchmark, backends, bench_policy, bench_points, backend, cycles):
+def test_one_control(benchmark, backends, bench_policy, paper_sized_policy, bench_points, backend, cycles):
+    policy = paper_sized_policy if backend == "native paper" else bench_policy
     x0, ref = bench_points
     x0, ref = x0[:1], ref[:1, :cycles]
     call = backends(backend, cycles)
     args = inputs_for(backend, x0, ref)
-    expected = bench_policy.controls(x0, ref)[0, -1]
-    got = np.ravel(call(*args))[-bench_policy.problem.n_u :]
+    expected = policy.controls(x0, ref)[0, -1]
+    got = np.ravel(call(*args))[-policy.problem.n_u :]
     np.testing.assert_allclose(got, expected, atol=1e-5)  # a fast wrong answer is not a timing
     benchmark.group = f"N={cycles}"
-    benchmark.extra_info.update(kind="policy", backend=backend, N=cycles, batch=1, policy=bench_policy.name)
+    benchmark.extra_info.update(kind="policy", backend=backend, N=cycles, batch=1, policy=policy.name)
     benchmark(call, *args)
 
 
