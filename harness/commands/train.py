@@ -159,7 +159,13 @@ def check_resume_options(ctx: click.Context, trainer: Trainer, opts: dict[str, A
 @click.option(
     "--checkpoint-every", type=click.IntRange(1), default=500, show_default=True, help="Save period."
 )
-@click.option("--threads", type=click.IntRange(1), default=2, show_default=True, help="torch threads.")
+@click.option(
+    "--threads",
+    type=click.IntRange(1),
+    default=2,
+    show_default=True,
+    help="torch threads (2 = both cores; on a machine busy with other jobs, 1 is often faster).",
+)
 @click.pass_context
 def train(ctx: click.Context, **opts: Any) -> None:
     """Train a policy by minimising the MPC cost through the differentiable dynamics.
