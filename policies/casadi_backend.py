@@ -32,12 +32,15 @@ class CasadiPolicy:
                 f"{path}: function inputs do not match {path}.json (x0 {pb.n_x}, ref {expected[1]})"
             )
         self.name = f"casadi:{path}"
+        self._maps: dict[int, casadi.Function] = {}  # batch size -> mapped function (built once)
 
     def controls(self, x0: np.ndarray, ref: np.ndarray) -> np.ndarray:
         x0, ref = check_inputs(self, x0, ref)
         batch, cycles = ref.shape[:2]
         full = pad_cycles(ref, self.max_cycles).reshape(batch, -1)
-        u = np.array(self.function.map(batch)(x0.T, full.T)).T
+        if batch not in self._maps:
+            self._maps[batch] = self.function.map(batch)
+        u = np.array(self._maps[batch](x0.T, full.T)).T
         return u.reshape(batch, self.max_cycles, self.problem.n_u)[:, :cycles]
 
 
