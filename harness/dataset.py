@@ -41,7 +41,8 @@ import os
 import platform
 from collections import Counter
 from collections.abc import Iterable, Iterator, Sequence
-from contextlib import contextmanager
+from concurrent.futures import Executor
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -372,11 +373,14 @@ def build_dataset(
     workers: int | None = None,
     scheduler: str | None = None,
     progress: bool = True,
+    pool: Executor | None = None,
 ) -> dict[str, Any]:
     """Build (or resume) a dataset at ``out``; returns :func:`describe` of the result.
 
     Either ``samples`` points from the sampler (default 1000; ``sampler`` is a spec, TOML
     path, or ``None`` for the problem's default) or the ``points`` JSON Lines file.
+    ``pool`` runs the parts on an executor that is already up (from :func:`executor`,
+    so several builds share the workers and their built solvers) instead of a new one.
     Raises :class:`DatasetError`, ``ProblemError`` or ``SolverError`` on bad input before
     any solve starts.
     """
@@ -444,7 +448,7 @@ def build_dataset(
         part_schema = schema(with_point_id=points is not None)
         total = sum(expected[k][2] for k in todo)
         with (
-            executor(workers, scheduler) as ex,
+            nullcontext(pool) if pool is not None else executor(workers, scheduler) as ex,
             tqdm(total=total, unit="row", desc="build-dataset", disable=not progress or not todo) as bar,
         ):
             for k, rows in run_tasks(ex, solve_part, todo):

@@ -1,13 +1,13 @@
 """Dataset throughput: rows per second for 1 and 2 workers, and how much of it is solving.
 
-Each round is a complete small build (8 vehicle samples x horizons 1-15, parts of 2
-samples) into a fresh directory, so process start-up and the first NLP builds of every
-worker are included: a lower bound on the steady-state rate of a large build.
+The timed build (8 vehicle samples x horizons 1-15, parts of 2 samples) runs on a pool
+that is already up and has built its solvers (a warm-up build first), which is the steady
+state of a long build; ``cold_wall_s`` is the warm-up build, start-up included.
 
-``solver_share`` is the time inside the NLP solves (``solve_time_s``, both attempts)
-over ``wall x workers``; with one worker ``solve_call_share`` is the same for the whole
-``Solver.solve`` call (including the problem's numpy rollouts around the NLP), i.e.
-the part of the wall time that is not the dataset builder's own work.
+``solver_share`` is the time inside the NLP solves (``solve_time_s``, both attempts) over
+``wall x workers``; with one worker ``solve_call_share`` is the same for the whole
+``Solver.solve`` call (including the problem's numpy rollouts around the NLP), i.e. the
+part of the wall time that is not the dataset builder's own work.
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ import time
 import pytest
 
 from harness.dataset import build_dataset
+from harness.parallel import executor
 from solvers.casadi_nlp import CasadiSolver
 
 SAMPLES, HORIZONS, PART = 8, range(1, 16), 2
@@ -38,25 +39,20 @@ def test_dataset_throughput(benchmark, tmp_path, monkeypatch, workers):
                 timed["calls"] += time.perf_counter() - start
 
         monkeypatch.setattr(CasadiSolver, "solve", timed_solve)
+    spec = {"problem": "vehicle", "horizons": HORIZONS, "part_size": PART, "progress": False}
     results = []
-
-    def build():
-        out = tmp_path / f"run{next(_runs)}"
-        timed["calls"] = 0.0
+    with executor(workers) as pool:
         start = time.perf_counter()
-        summary = build_dataset(
-            out,
-            problem="vehicle",
-            samples=SAMPLES,
-            horizons=HORIZONS,
-            part_size=PART,
-            workers=workers,
-            progress=False,
-        )
-        wall = time.perf_counter() - start
-        results.append((summary, wall, timed["calls"]))
+        build_dataset(tmp_path / "warm-up", samples=workers * PART, pool=pool, **spec)
+        cold = time.perf_counter() - start
 
-    benchmark.pedantic(build, rounds=1, iterations=1)
+        def build():
+            timed["calls"] = 0.0
+            start = time.perf_counter()
+            summary = build_dataset(tmp_path / f"run{next(_runs)}", samples=SAMPLES, pool=pool, **spec)
+            results.append((summary, time.perf_counter() - start, timed["calls"]))
+
+        benchmark.pedantic(build, rounds=1, iterations=1)
     summary, wall, calls = results[-1]
     assert summary["rows"] == SAMPLES * len(HORIZONS) and summary["complete"]
     benchmark.extra_info.update(
@@ -67,6 +63,7 @@ def test_dataset_throughput(benchmark, tmp_path, monkeypatch, workers):
             "rows_per_s": summary["rows"] / wall,
             "solver_share": summary["solve_time_s"] / (wall * workers),
             **({"solve_call_share": calls / wall} if workers == 1 else {}),
-            "note": "shared machine; one round; includes worker start-up",
+            "cold_wall_s": cold,
+            "note": "shared machine; one round on a warm pool",
         }
     )
