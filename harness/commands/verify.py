@@ -55,6 +55,7 @@ DEFAULTS: dict[str, Any] = {
     "bound_tol": 1e-9,
     "budget_ms": None,
     "budget_profiles": None,
+    "threads": 1,
     "progress": True,
     "echo": False,
 }
@@ -182,8 +183,8 @@ def plan_verify(
             raise VerifyError(
                 f"policy {policy.name} answers for at most {policy.max_cycles} cycles, asked {asked}"
             )
-        if opts["steps"] < 1 or opts["initial_states"] < 1:
-            raise VerifyError("--steps and --initial-states must be >= 1")
+        if min(opts["steps"], opts["initial_states"], opts["threads"]) < 1:
+            raise VerifyError("--steps, --initial-states and --threads must be >= 1")
         if opts["initial_states_file"]:
             x0 = read_initial_states(Path(opts["initial_states_file"]), problem)
         else:
@@ -271,6 +272,10 @@ def run_verify(
     check runs; the report is rewritten after every check, so a later failure loses nothing.
     """
     plan = plan_verify(policy_spec, dataset, checks, **options)
+    if (
+        "torch" in sys.modules
+    ):  # a torch policy: its small batches thrash with more threads next to MPC workers
+        sys.modules["torch"].set_num_threads(plan.opts["threads"])
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     o = plan.opts
@@ -380,6 +385,13 @@ def run_verify(
 @click.option("--mpc-option", "mpc_options", multiple=True, metavar="KEY=VALUE", help="MPC solver option.")
 @click.option("--workers", type=int, help="Processes for closed-loop MPC (default: all cores).")
 @click.option("--scheduler", help="dask.distributed scheduler address for closed-loop MPC.")
+@click.option(
+    "--threads",
+    type=click.IntRange(min=1),
+    default=1,
+    show_default=True,
+    help="torch threads for policy inference (more threads thrash next to busy MPC workers).",
+)
 @click.option("--max-error", type=float, default=0.02, show_default=True, help="Largest allowed e_N.")
 @click.option("--error-from", type=int, default=5, show_default=True, help="e_N is gated for N >= this.")
 @click.option("--max-cost-gap", type=float, default=0.05, show_default=True, help="Largest mean V/V* - 1.")
