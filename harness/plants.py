@@ -19,10 +19,12 @@ Costs are always evaluated with the model's utility (the plant only moves the st
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
+import casadi
 import numpy as np
 
-from harness.ops import numpy_ops
+from harness.ops import casadi_ops, numpy_ops
 from harness.problems import Problem, ProblemError, parse_overrides
 
 
@@ -41,15 +43,25 @@ class Plant:
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         if not self.substeps:
             return self.dynamics.step(x, u, numpy_ops)
-        h = self.dynamics.dt / self.substeps
-        f = self.dynamics.derivative
+        x = np.asarray(x, dtype=float)
+        flat_x = x.reshape(-1, self.dynamics.n_x)
+        flat_u = np.broadcast_to(u, (*x.shape[:-1], self.dynamics.n_u)).reshape(-1, self.dynamics.n_u)
+        out = self._rk4.map(flat_x.shape[0])(flat_x.T, flat_u.T)
+        return np.asarray(out).T.reshape(x.shape)
+
+    @cached_property
+    def _rk4(self) -> casadi.Function:
+        """One sampling period of classical RK4 as CasADi SX (numpy would cost ~40 Python calls a step)."""
+        pb = self.dynamics
+        x0, u = casadi.SX.sym("x", pb.n_x), casadi.SX.sym("u", pb.n_u)
+        h, x = pb.dt / self.substeps, x0
         for _ in range(self.substeps):
-            k1 = f(x, u, numpy_ops)
-            k2 = f(x + 0.5 * h * k1, u, numpy_ops)
-            k3 = f(x + 0.5 * h * k2, u, numpy_ops)
-            k4 = f(x + h * k3, u, numpy_ops)
+            k1 = pb.derivative(x, u, casadi_ops)
+            k2 = pb.derivative(x + 0.5 * h * k1, u, casadi_ops)
+            k3 = pb.derivative(x + 0.5 * h * k2, u, casadi_ops)
+            k4 = pb.derivative(x + h * k3, u, casadi_ops)
             x = x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-        return x
+        return casadi.Function("rk4", [x0, u], [x])
 
 
 def _with_params(model: Problem, overrides: dict[str, str], spec: str) -> Problem:

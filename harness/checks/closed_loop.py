@@ -11,9 +11,11 @@ task per (initial state, c) on an executor from :func:`harness.parallel.executor
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
 from collections.abc import Callable
 from concurrent.futures import Executor, as_completed
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -65,8 +67,7 @@ def simulate_mpc(
 
     A failed solve's last iterate is applied (as a real controller would) and counted.
     """
-    problem = get_problem(problem_spec)
-    plant = parse_plant(plant_spec, problem)
+    plant = _cached_plant(json.dumps(problem_spec, sort_keys=True), plant_spec)
     slv = cached_solver(problem_spec, solver, options)
     xs, us, failures, warm = [np.asarray(x0, dtype=float)], [], 0, None
     for k in range(steps):
@@ -76,6 +77,12 @@ def simulate_mpc(
         xs.append(plant.step(xs[-1], sol.u[0]))
         warm = dataclasses.replace(sol, u=sol.u[1:]) if cycles > 1 else sol
     return np.stack(xs), np.stack(us), failures
+
+
+@lru_cache(maxsize=16)
+def _cached_plant(problem_spec: str, plant_spec: str) -> Plant:
+    """One plant per process and spec: an RK4 plant compiles its CasADi step once, not per task."""
+    return parse_plant(plant_spec, get_problem(json.loads(problem_spec)))
 
 
 def closed_loop_cost(problem: Problem, x: np.ndarray, u: np.ndarray, r: np.ndarray) -> np.ndarray:
