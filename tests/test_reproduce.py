@@ -1,0 +1,100 @@
+"""`harness reproduce` end to end at toy sizes: every stage, every figure, the claims table first."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from harness.reproduce import PROFILES, claims, training_curves
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("reproduce")
+    cmd = [sys.executable, "-m", "harness", "-q", "reproduce", "--profile", "tiny", "--out", str(out)]
+    first = subprocess.run(cmd, capture_output=True, text=True)
+    assert first.returncode == 0, first.stderr[-2000:]
+    return out, cmd, first
+
+
+def test_report_opens_with_the_claims_table(tiny_run):
+    out, _, _ = tiny_run
+    lines = (out / "report.md").read_text().splitlines()
+    assert lines[0].startswith("# Reproducing") and lines[2] == "## The paper's claims against this run"
+    assert lines[4] == "| claim | measured | verdict |"
+    rows = json.loads((out / "claims.json").read_text())
+    claims_made = " ".join(r["claim"] for r in rows)
+    for words in ("after 1e4 iterations", "as well as ipopt", "more recurrent cycles", "5x faster"):
+        assert words in claims_made
+    # 20 iterations are not the paper's 1e4: the table must say so rather than claim a verdict
+    assert rows[0]["verdict"].startswith("not reached")
+
+
+def test_every_figure_is_made(tiny_run):
+    out, _, _ = tiny_run
+    figures = {p.name for p in (out / "figures").glob("*.png")}
+    expected = {
+        "training-paper.png",  # e_N during training, band over runs
+        "training-balanced.png",
+        "objectives.png",  # paper objective vs balanced
+        "timing.png",  # computation time vs N
+        "policy_error.png",
+        "bellman_cost_gap.png",
+        "closed_loop_cost.png",  # L vs cycles, policy vs ipopt with CI
+        "closed_loop_tracking.png",  # tracking and control output per c
+        "anytime_cycles.png",  # maximum recurrent cycles per step under budgets
+    }
+    assert expected <= figures, expected - figures
+    report = (out / "report.md").read_text()
+    assert all(f"figures/{name}" in report for name in expected)
+
+
+def test_run_json_records_commands_and_rerun_reuses_stages(tiny_run):
+    out, cmd, _ = tiny_run
+    run = json.loads((out / "run.json").read_text())
+    assert set(run["stages"]) == {"dataset", "train-paper", "train-balanced", "verify", "bench"}
+    assert all(s["finished"] and s["command"] and s["seconds"] >= 0 for s in run["stages"].values())
+    assert run["profile"] == "tiny" and "torch" in run["versions"]
+    again = subprocess.run(
+        cmd[:3] + ["reproduce", "--profile", "tiny", "--out", str(out)], capture_output=True, text=True
+    )
+    assert again.returncode == 0
+    assert again.stdout.count("reused") == 5
+
+
+def test_training_curves_band_over_runs():
+    log = [
+        {"run": r, "iteration": it, "wall_s": it / 10, "e_N": {"5": e, "15": 2 * e}}
+        for r, shift in ((0, 0.0), (1, 0.02))
+        for it, e in ((10, 0.3 + shift), (20, 0.1 + shift))
+    ]
+    cur = training_curves(log)
+    assert cur["runs"] == 2 and cur["iterations"] == [10, 20]
+    five = cur["curves"][5]
+    assert five["mean"] == pytest.approx([0.31, 0.11])
+    assert five["lo"][0] < 0.31 < five["hi"][0]
+
+
+def test_claims_verdicts_follow_the_numbers():
+    verify = {
+        "checks": {
+            "policy_error": {"horizons": [{"N": n, "e": 0.03 if n == 7 else 0.001} for n in range(1, 16)]},
+            "closed_loop": {
+                "cycles": [{"c": c, "L_policy_mean": 10.0 / c, "L_mpc_mean": 10.0 / c} for c in range(1, 16)]
+            },
+        }
+    }
+    rows = {r["claim"]: r for r in claims({}, verify, {"rmpc native": 4.0})}
+    assert rows["e_N < 2% for all N >= 5 (verified policy)"]["verdict"] == "not held"
+    assert "3.00% at N=7" in rows["e_N < 2% for all N >= 5 (verified policy)"]["measured"]
+    assert rows["more recurrent cycles reduce the closed-loop cost L"]["verdict"] == "held"
+    assert rows["RMPC over 5x faster than ipopt at N = c = 15"]["verdict"] == "not held"
+
+
+def test_profiles_have_the_papers_sizes():
+    paper = PROFILES["paper"]
+    assert (paper.runs, paper.iterations, paper.initial_states, paper.steps) == (10, 10_000, 50, 200)
+    assert paper.arch == "paper" and paper.time_limit is None
