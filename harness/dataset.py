@@ -59,6 +59,7 @@ from harness.parallel import cached_solver, executor, run_tasks
 from harness.problems import Problem, ProblemError, get_problem
 from harness.sampling import make_sampler
 from solvers import Solution, Solver, SolverError
+from solvers.casadi_nlp import parse_option_value
 
 log = logging.getLogger(__name__)
 
@@ -392,7 +393,10 @@ def build_dataset(
         raise DatasetError(f"part size must be >= 1, got {part_size}")
     if not solvers or len(set(solvers)) != len(solvers):
         raise DatasetError(f"give each solver once, got {list(solvers)}")
-    options = {str(k): v for k, v in (solver_options or {}).items()}
+    # values parsed as the solvers parse them ("1e-9" -> 1e-9): the API and the CLI write one spec
+    options = {
+        str(k): parse_option_value(v) if isinstance(v, str) else v for k, v in (solver_options or {}).items()
+    }
     built = {name: cached_solver(pb.spec, name, options) for name in solvers}  # bad ones fail now
     if points is not None:
         if samples is not None:

@@ -404,3 +404,33 @@ def test_two_builds_on_one_directory_are_refused(tmp_path, monkeypatch):
     build_dataset(path, **SMALL)
     monkeypatch.undo()
     assert check_dataset(path) == []
+
+
+def test_solver_options_from_python_and_cli_are_one_spec(tmp_path):
+    path = tmp_path / "d"
+    build_dataset(path, **{**SMALL, "samples": 2, "solver_options": {"tol": 1e-9}})
+    res = CliRunner().invoke(
+        main,
+        [
+            "-q",
+            "build-dataset",
+            "--problem",
+            "lq",
+            "--samples",
+            "2",
+            "--horizons",
+            "1-5",
+            "--part-size",
+            "3",
+            "--workers",
+            "1",
+            "--solver-option",
+            "tol=1e-9",
+            "--out",
+            str(path),
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    assert (
+        json.loads((path / "dataset.json").read_text())["spec"]["solvers"][0]["resolved"]["ipopt.tol"] == 1e-9
+    )
