@@ -142,13 +142,16 @@ def test_cli_resume_continues_and_refuses_other_settings(tmp_path):
     assert clash.exit_code == 2 and "--arch" in clash.output
 
 
-def test_cli_runs_use_consecutive_seeds(tmp_path):
+@pytest.mark.parametrize("workers", ["1", "2"])
+def test_cli_runs_use_consecutive_seeds_in_one_or_several_processes(tmp_path, workers):
     out = tmp_path / "p.pt"
-    res = train("--iterations", "1", "--runs", "2", "--seed", "5", "--out", str(out))
+    res = train("--iterations", "2", "--runs", "2", "--seed", "5", "--out", str(out), "--workers", workers)
     assert res.exit_code == 0, res.output
-    seeds = [json.loads(line)["seed"] for line in out.with_suffix(".jsonl").read_text().splitlines()]
-    assert seeds == [5, 6]
-    assert (tmp_path / "p-run0.pt").is_file() and (tmp_path / "p-run1.pt").is_file()
+    records = [json.loads(line) for line in out.with_suffix(".jsonl").read_text().splitlines()]
+    assert sorted((r["run"], r["seed"]) for r in records) == [(0, 5), (1, 6)]
+    assert "run 0 (seed 5)" in res.output and "run 1 (seed 6)" in res.output
+    runs = [load_policy(f"rmpc:{tmp_path / f'p-run{r}.pt'}") for r in (0, 1)]
+    assert not torch.equal(runs[0].net.gru.weight_hh_l0, runs[1].net.gru.weight_hh_l0)
 
 
 def test_cli_time_limit_stops_and_keeps_the_checkpoint(tmp_path):

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -166,6 +168,13 @@ def check_resume_options(ctx: click.Context, trainer: Trainer, opts: dict[str, A
     show_default=True,
     help="torch threads (2 = both cores; on a machine busy with other jobs, 1 is often faster).",
 )
+@click.option(
+    "--workers",
+    type=click.IntRange(1),
+    default=1,
+    show_default=True,
+    help="Train --runs in this many processes at once (each with --threads threads).",
+)
 @click.pass_context
 def train(ctx: click.Context, **opts: Any) -> None:
     """Train a policy by minimising the MPC cost through the differentiable dynamics.
@@ -204,37 +213,87 @@ def train(ctx: click.Context, **opts: Any) -> None:
 
     log_path = opts["log_path"] or base.with_suffix(".jsonl")
     log_path.parent.mkdir(parents=True, exist_ok=True)
-    with open(log_path, "a" if opts["resume"] else "w") as log_file:
-        for r, (trainer, out) in enumerate(zip(trainers, outs, strict=True)):
-            meta = {"run": r, "seed": trainer.settings.seed, "objective": trainer.settings.objective}
-
-            def log(rec: dict[str, Any], meta: dict[str, Any] = meta) -> None:
-                log_file.write(json.dumps({**meta, **rec}) + "\n")
-                log_file.flush()
-
-            try:
-                result = trainer.run(
-                    opts["iterations"],
-                    time_limit=time_limit,
-                    evaluator=evaluator,
-                    eval_every=opts["eval_every"],
-                    log=log,
-                    checkpoint_path=out,
-                    checkpoint_every=opts["checkpoint_every"],
-                    quiet=quiet,
-                    label=f"run {r}" if len(trainers) > 1 else "train",
-                )
-            except PolicyError as err:
-                raise BadInput(f"{err}; the last good weights are in {out}") from None
-            closing_note(r, trainer, result, out)
+    if not opts["resume"]:
+        log_path.write_text("")
+    jobs = [
+        (t.settings, out, r, len(trainers)) for r, (t, out) in enumerate(zip(trainers, outs, strict=True))
+    ]
+    common = (opts, log_path, quiet, time_limit)
+    if opts["workers"] > 1 and len(jobs) > 1:
+        with ProcessPoolExecutor(opts["workers"], mp_context=multiprocessing.get_context("spawn")) as pool:
+            notes = list(pool.map(train_in_process, *zip(*[(*job, *common) for job in jobs], strict=True)))
+    else:
+        notes = [run_one(t, *job[1:], evaluator, *common) for t, job in zip(trainers, jobs, strict=True)]
+    failed = [n.removeprefix("Error: ") for n in notes if n.startswith("Error: ")]
+    for note in notes:
+        if not note.startswith("Error: "):
+            click.echo(note)
+    if failed:
+        raise BadInput("; ".join(failed))
     click.echo(f"log: {log_path}")
 
 
-def closing_note(run: int, trainer: Trainer, result: RunResult, out: Path) -> None:
-    click.echo(
+def run_one(
+    trainer: Trainer,
+    out: Path,
+    run: int,
+    n_runs: int,
+    evaluator: Evaluator | None,
+    opts: dict[str, Any],
+    log_path: Path,
+    quiet: bool,
+    time_limit: float | None,
+) -> str:
+    """Train one run, appending its records to the shared log; returns its closing note."""
+    meta = {"run": run, "seed": trainer.settings.seed, "objective": trainer.settings.objective}
+    with open(log_path, "a") as log_file:
+
+        def log(rec: dict[str, Any]) -> None:
+            log_file.write(json.dumps({**meta, **rec}) + "\n")  # one short line: atomic append
+            log_file.flush()
+
+        try:
+            result = trainer.run(
+                opts["iterations"],
+                time_limit=time_limit,
+                evaluator=evaluator,
+                eval_every=opts["eval_every"],
+                log=log,
+                checkpoint_path=out,
+                checkpoint_every=opts["checkpoint_every"],
+                quiet=quiet,
+                label=f"run {run}" if n_runs > 1 else "train",
+            )
+        except PolicyError as err:
+            return f"Error: run {run}: {err}; the last good weights are in {out}"
+    return closing_note(run, trainer, result, out)
+
+
+def train_in_process(
+    settings: TrainSettings,
+    out: Path,
+    run: int,
+    n_runs: int,
+    opts: dict[str, Any],
+    log_path: Path,
+    quiet: bool,
+    time_limit: float | None,
+) -> str:
+    """``run_one`` in a worker process (``--workers``): rebuilds the seeded trainer there."""
+    torch.set_num_threads(opts["threads"])
+    trainer = Trainer(settings)
+    evaluator = (
+        Evaluator.from_dataset(opts["eval_dataset"], trainer.problem) if opts["eval_dataset"] else None
+    )
+    return run_one(trainer, out, run, n_runs, evaluator, opts, log_path, quiet, time_limit)
+
+
+def closing_note(run: int, trainer: Trainer, result: RunResult, out: Path) -> str:
+    note = (
         f"run {run} (seed {trainer.settings.seed}): {result.iterations} iterations this session, "
         f"{trainer.iteration} in total, {result.it_per_s:.2f} it/s ({torch.get_num_threads()} threads), "
         f"stopped: {result.stopped}; checkpoint {out}"
     )
     if result.last_eval:
-        click.echo("  " + "  ".join(f"e_{n}={e:.2%}" for n, e in sorted(result.last_eval.items())))
+        note += "\n  " + "  ".join(f"e_{n}={e:.2%}" for n, e in sorted(result.last_eval.items()))
+    return note
