@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import re
+import warnings
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -162,16 +163,24 @@ def _example_inputs(policy: RMPCPolicy, cycles: int) -> tuple[Any, Any]:
 def _export_onnx(policy: RMPCPolicy, out: Path, cycles: int) -> list[Path]:
     import torch
 
-    torch.onnx.export(
-        policy.net,
-        _example_inputs(policy, cycles),
-        str(out),
-        input_names=["x0", "ref"],
-        output_names=["u"],
-        dynamic_axes={"x0": {0: "batch"}, "ref": {0: "batch", 1: "cycles"}, "u": {0: "batch", 1: "cycles"}},
-        dynamo=False,
-        opset_version=17,
-    )
+    with warnings.catch_warnings():
+        # The exporter warns that a GRU without an explicit h0 input may misbehave at other batch
+        # sizes; h_0 = 0 is built from the input's shape, and the tests run batch 1 and 32.
+        warnings.filterwarnings("ignore", message="Exporting a model to ONNX with a batch_size other than 1")
+        torch.onnx.export(
+            policy.net,
+            _example_inputs(policy, cycles),
+            str(out),
+            input_names=["x0", "ref"],
+            output_names=["u"],
+            dynamic_axes={
+                "x0": {0: "batch"},
+                "ref": {0: "batch", 1: "cycles"},
+                "u": {0: "batch", 1: "cycles"},
+            },
+            dynamo=False,
+            opset_version=17,
+        )
     return [out]
 
 
