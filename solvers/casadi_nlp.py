@@ -15,6 +15,7 @@ from typing import Any
 import casadi
 import numpy as np
 
+from harness.ops import numpy_ops
 from harness.problems import Problem
 from solvers.base import Solution, SolverError
 from solvers.silence import captured_stdout
@@ -161,10 +162,11 @@ class CasadiSolver:
         u_raw = w[:, : pb.n_u]
         u = np.clip(u_raw, pb.u_min, pb.u_max)
         violation = float(np.max(np.abs(u_raw - u)))
+        x = pb.rollout(x0, u)
         return Solution(
             u=u,
-            x=pb.rollout(x0, u),
-            cost=float(pb.cost(x0, u, ref[:horizon])),
+            x=x,
+            cost=float(pb.utility(x[1:], ref[:horizon], u, numpy_ops).sum()),
             status=str(stats.get("return_status", "unknown")),
             success=bool(stats.get("success", False)),
             iterations=int(stats.get("iter_count", -1) if iterations is None else iterations),
