@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -86,8 +87,9 @@ PROFILES = {
         steps=200,
         bench=(),
         verify_pretrained=False,
-        expected="about 20 minutes of solves, 2 x 10 training runs of 1e4 iterations (roughly 25-35 min "
-        "each on 2 cores, so 8-12 hours), 10-20 minutes of closed loops and 10 minutes of benchmarks",
+        expected="about 3 minutes of solves, 2 x 10 training runs of 1e4 iterations of the paper's network "
+        "(about 1.5-3 it/s each, two at a time on 2 cores: 10-20 hours), 15-30 minutes of closed loops "
+        "and 10 minutes of benchmarks",
     ),
 }
 
@@ -103,7 +105,9 @@ def stages(p: Profile, out: Path, workers: int | None) -> list[Stage]:
     result = [Stage("dataset", build, [data / "dataset.json"], ok_codes=(0, 1))]
     for objective in ("paper", "balanced"):
         ckpt = out / "train" / f"rmpc-{objective}.pt"
+        # one thread per run and the runs side by side: both cores, without thread contention
         args = ["train", "--objective", objective, "--arch", p.arch, "--runs", str(p.runs)]
+        args += ["--threads", "1", "--workers", str(min(p.runs, os.cpu_count() or 1))]
         args += [
             "--iterations",
             str(p.iterations),
