@@ -188,6 +188,8 @@ def check_closed_loop(
                 "L_mpc_mean": m_mean,
                 "L_mpc_ci": [m_lo, m_hi],
                 "ratio": ratio,
+                "L_policy_median": float(np.median(lp)),
+                "L_mpc_median": float(np.median(lm)),
                 "L_policy_max_rel_diff": float(np.max(np.abs(lp - lm) / np.maximum(lm, 1e-300))),
                 "mpc_failed_solves": int(failures[i].sum()),
                 "threshold": max_cost_ratio if gated else None,
@@ -231,7 +233,7 @@ def check_closed_loop(
             ],
             "cycles c (MPC horizon N = c)",
             f"L over {steps} steps",
-            f"Closed-loop cost, plant {plant_spec}, mean and 95% CI over {x0.shape[0]} states",
+            f"Closed-loop cost, plant {plant_spec}\nmean and 95% CI over {x0.shape[0]} states",
         ),
         plot_tracking(out_dir / f"{name}_tracking.png", t, r[: steps + 1, 0], tracking),
     ]
@@ -240,7 +242,8 @@ def check_closed_loop(
         "description": (
             f"{x0.shape[0]} initial states, {steps} steps, plant {plant_spec!r}, MPC {mpc_solver} on the "
             f"nominal model (warm-started). Passes when |mean L_policy / mean L_mpc - 1| <= "
-            f"{max_cost_ratio:g} for c >= {from_cycles}. Wall time: policy {policy_s:.1f} s, "
+            f"{max_cost_ratio:g} for c >= {from_cycles} (median_ratio is reported, not gated: one lost "
+            f"initial state dominates a mean). Wall time: policy {policy_s:.1f} s, "
             f"MPC {mpc_s:.1f} s. Tracking figure: first initial state."
         ),
         "plant": plant_spec,
@@ -260,6 +263,7 @@ def check_closed_loop(
                 "L_mpc": row["L_mpc_mean"],
                 "L_mpc_95ci": f"[{row['L_mpc_ci'][0]:.4g}, {row['L_mpc_ci'][1]:.4g}]",
                 "ratio": row["ratio"],
+                "median_ratio": row["L_policy_median"] / row["L_mpc_median"],
                 "mpc_failed": row["mpc_failed_solves"],
                 "passed": row["passed"],
             }
