@@ -31,10 +31,14 @@ from policies.base import PolicyError, check_inputs
 
 #: compiler flags; -ffast-math lets gcc call glibc's vector expf (libmvec); the kernel's
 #: NaN/inf check reads exponent bits, which fast-math cannot optimise away; 512-bit vectors
-#: measured ~1.5x faster than gcc's default 256 on this machine's AVX-512 CPU
-CFLAGS = ("-O3", "-march=native", "-ffast-math", "-shared", "-fPIC") + (
+#: measured ~1.5x faster than gcc's default 256 on this machine's AVX-512 CPU.
+#: Only the compile step gets -ffast-math: linking with it (gcc < 13 does so even for -shared)
+#: pulls in crtfastmath.o, which switches the whole process to flush-to-zero on load and
+#: silently changes numpy's and CasADi's arithmetic.
+CFLAGS = ("-O3", "-march=native", "-ffast-math", "-fPIC", "-c") + (
     ("-mprefer-vector-width=512",) if platform.machine() in ("x86_64", "AMD64") else ()
 )
+LDFLAGS = ("-shared", "-fPIC")
 #: activations of the head the kernel knows, as C expressions of ``v``
 ACTIVATIONS_C = {"relu": "(v > 0.f ? v : 0.f)", "tanh": "tanh_f(v)", "elu": "(v > 0.f ? v : expf(v) - 1.f)"}
 AGREEMENT_TOL = 1e-5
@@ -215,17 +219,18 @@ def build_library(source: str, compiler: str | None = None) -> Path:
     cc = compiler or os.environ.get("CC", "cc")
     if shutil.which(cc) is None:
         raise NativeError(f"no C compiler {cc!r} found (set CC)")
-    key = hashlib.sha256("\n".join([source, cc, *CFLAGS, _cpu_model()]).encode()).hexdigest()[:20]
+    key = hashlib.sha256("\n".join([source, cc, *CFLAGS, *LDFLAGS, _cpu_model()]).encode()).hexdigest()[:20]
     target = cache_dir() / f"rmpc_{key}.so"
     if target.exists():
         return target
     target.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
-        src, lib = Path(tmp) / "rmpc.c", Path(tmp) / "rmpc.so"
+        src, obj, lib = Path(tmp) / "rmpc.c", Path(tmp) / "rmpc.o", Path(tmp) / "rmpc.so"
         src.write_text(source)
-        done = subprocess.run([cc, *CFLAGS, str(src), "-o", str(lib), "-lm"], capture_output=True, text=True)
-        if done.returncode != 0:
-            raise NativeError(f"{cc} failed: {done.stderr.strip().splitlines()[-1:]}")
+        for cmd in ([cc, *CFLAGS, str(src), "-o", str(obj)], [cc, *LDFLAGS, str(obj), "-o", str(lib), "-lm"]):
+            done = subprocess.run(cmd, capture_output=True, text=True)
+            if done.returncode != 0:
+                raise NativeError(f"{cc} failed: {done.stderr.strip().splitlines()[-1:]}")
         os.replace(lib, target)  # atomic: concurrent builds of the same kernel are harmless
     return target
 

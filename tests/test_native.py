@@ -110,3 +110,10 @@ def test_stepper_needs_a_recurrent_policy(vehicle):
 
     with pytest.raises(PolicyError, match="recurrent"):
         recurrent_stepper(ZeroPolicy(vehicle))
+
+
+def test_loading_the_kernel_keeps_ieee_subnormals(vehicle):
+    """A -ffast-math link would turn on flush-to-zero for the whole process (numpy, CasADi too)."""
+    smallest_normal = np.float64(np.finfo(np.float64).tiny)
+    NativeRMPC(tiny_policy(vehicle, seed=3)).controls(*points(vehicle, 2))
+    assert smallest_normal / 2 > 0
