@@ -36,6 +36,8 @@ def test_run_writes_json_report_and_figure(tiny_run):
         "points": 5,
         "not_success_flagged": 0,
     }
+    # raw per-call timings are dropped (tens of MB for fast calls); the statistics stay
+    assert "data" not in bench["stats"] and bench["stats"]["rounds"] >= 1
     md = (out / "timing.md").read_text()
     median_us = f"{bench['stats']['median'] * 1e6:,.1f}"
     assert f"| ipopt (cold) | solver | {median_us} |" in md

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import os
 import subprocess
 import sys
 import time
@@ -26,6 +28,17 @@ def pytest_command(json_path: Path, quick: bool, select: str | None, quiet: bool
         cmd += ["-k", select]
     cmd += ["-q", "-p", "no:warnings"] if quiet else ["-v"]
     return cmd
+
+
+def drop_raw_timings(json_path: Path) -> None:
+    """pytest-benchmark's JSON keeps every single timing (tens of MB for microsecond calls);
+    the statistics it also stores are what the report and a reader need."""
+    data = json.loads(json_path.read_text())
+    for bench_record in data.get("benchmarks", []):
+        bench_record.get("stats", {}).pop("data", None)
+    tmp = json_path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(data, indent=1))
+    os.replace(tmp, json_path)
 
 
 @click.command()
@@ -77,6 +90,7 @@ def bench(ctx, report, quick, name, select, from_json, out_dir) -> None:
             click.echo(f"Error: benchmark run failed (pytest exit {done.returncode})", err=True)
         if not json_path.exists():
             sys.exit(1 if failed else 2)
+        drop_raw_timings(json_path)
         click.echo(f"wrote {json_path}")
     else:
         json_path = from_json
