@@ -88,7 +88,9 @@ class Problem(ABC):
     # -- derived ----------------------------------------------------------------------
     def with_params(self, **overrides: Any) -> Problem:
         """The same problem with some parameters changed (e.g. a mismatched plant)."""
-        return type(self)(self.params.replace(**overrides))
+        changed = type(self)(self.params.replace(**overrides))
+        changed.name = self.name  # an imported problem is named by its import path
+        return changed
 
     @property
     def spec(self) -> dict[str, Any]:
