@@ -72,11 +72,22 @@ def test_bad_plant_specs_are_refused(vehicle, spec, message):
         parse_plant(spec, vehicle)
 
 
-def test_rk4_needs_a_continuous_time_model(lq):
+def test_rk4_needs_a_continuous_time_model():
+    from examples.double_integrator import DoubleIntegrator  # defines only the discrete step
+
     with pytest.raises(PlantError, match="no continuous-time model"):
-        parse_plant("rk4", lq)
+        parse_plant("rk4", DoubleIntegrator())
+
+
+def test_lq_rk4_plant_integrates_the_linear_model(lq):
+    """RK4 of dx/dt = A_c x + B_c u with many substeps is the matrix exponential."""
+    plant = parse_plant("rk4:substeps=50", lq)
+    a_c, b_c = lq.continuous_matrices
+    m = scipy.linalg.expm(np.block([[a_c, b_c], [np.zeros((1, 5))]]) * lq.dt)
+    x, u = np.array([0.5, 0.05, -0.2, 0.1]), np.array([0.1])
+    np.testing.assert_allclose(plant.step(x, u), m[:4, :4] @ x + m[:4, 4:] @ u, atol=1e-9)
 
 
 def test_default_plants(vehicle, lq):
     assert default_plants(vehicle) == ["vehicle:mass=1650,mu=0.8", "rk4:substeps=10"]
-    assert default_plants(lq) == ["lq:mass=1650,mu=0.8"]
+    assert default_plants(lq) == ["lq:mass=1650,mu=0.8", "rk4:substeps=10"]

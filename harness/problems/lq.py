@@ -15,32 +15,20 @@ from typing import Any
 import numpy as np
 
 from harness.ops import Ops
-from harness.problems.base import Problem
-from harness.problems.vehicle import VehicleParams, tracking_utility
+from harness.problems.vehicle import Vehicle, VehicleParams
 
 
-class LinearVehicle(Problem):
+class LinearVehicle(Vehicle):
+    """The vehicle with small angles and linear tires; everything but the dynamics is inherited."""
+
     name = "lq"
-    n_x = 4
-    n_u = 1
-    state_names = ("y", "phi", "v_y", "omega")
-    x0_low = np.array([-1.5, -0.15, -0.5, -0.3])
-    x0_high = np.array([1.5, 0.15, 0.5, 0.3])
 
     def __init__(self, params: VehicleParams | None = None) -> None:
         super().__init__(params or VehicleParams(u_max=10.0))
 
-    @property
-    def dt(self) -> float:
-        return self.params.dt
-
-    @property
-    def u_max(self) -> np.ndarray:
-        return np.array([self.params.u_max])
-
     @cached_property
-    def matrices(self) -> tuple[np.ndarray, np.ndarray]:
-        """Discrete ``(A, B)`` of the Euler-discretised linear bicycle model."""
+    def continuous_matrices(self) -> tuple[np.ndarray, np.ndarray]:
+        """``dx/dt = A_c x + B_c u``: the linear bicycle model."""
         p = self.params
         cf, cr, vx = p.Cf, p.Cr, p.vx
         a_c = np.array(
@@ -48,18 +36,26 @@ class LinearVehicle(Problem):
                 [0.0, vx, 1.0, 0.0],
                 [0.0, 0.0, 0.0, 1.0],
                 [0.0, 0.0, -(cf + cr) / (p.mass * vx), (-cf * p.a + cr * p.b) / (p.mass * vx) - vx],
-                [0.0, 0.0, (-cf * p.a + cr * p.b) / (p.Iz * vx), -(cf * p.a**2 + cr * p.b**2) / (p.Iz * vx)],
+                [
+                    0.0,
+                    0.0,
+                    (-cf * p.a + cr * p.b) / (p.Iz * vx),
+                    -(cf * p.a**2 + cr * p.b**2) / (p.Iz * vx),
+                ],
             ]
         )
         b_c = np.array([[0.0], [0.0], [cf / p.mass], [cf * p.a / p.Iz]])
-        return np.eye(4) + p.dt * a_c, p.dt * b_c
+        return a_c, b_c
 
-    def step(self, x: Any, u: Any, ops: Ops) -> Any:
-        a, b = self.matrices
-        return ops.matvec(a, x) + ops.matvec(b, u)
+    @cached_property
+    def matrices(self) -> tuple[np.ndarray, np.ndarray]:
+        """Discrete ``(A, B)`` of the inherited explicit Euler step."""
+        a_c, b_c = self.continuous_matrices
+        return np.eye(4) + self.dt * a_c, self.dt * b_c
 
-    def utility(self, x_next: Any, r: Any, u: Any, ops: Ops) -> Any:
-        return tracking_utility(self.params, x_next, r, u, ops)
+    def derivative(self, x: Any, u: Any, ops: Ops) -> Any:
+        a_c, b_c = self.continuous_matrices
+        return ops.matvec(a_c, x) + ops.matvec(b_c, u)
 
     def optimal_controls(self, x0: np.ndarray, ref: np.ndarray, horizon: int) -> np.ndarray:
         """Exact N-step optimum ``u*_{0..N-1}``, batched: ``x0 (B, 4)``, ``ref (B, >=N, 1)``.
