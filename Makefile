@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: $(STAMP)
-	$(BIN)/harness reproduce --profile quick --out reports/reproduce
+	$(BIN)/harness reproduce --profile quick --out reports/reproduce --readme README.md
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -19,6 +19,8 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
+from harness.report import cpu_name
+
 
 class StageFailed(RuntimeError):
     """A stage's command exited with an unexpected code."""
@@ -62,7 +64,7 @@ class Run:
         self.record: dict[str, Any] = {
             **meta,
             "versions": versions(),
-            "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count()},
+            "machine": {"cpu": cpu_name(), "cores": os.cpu_count()},
             "stages": previous.get("stages", {}),
         }
         if previous and previous.get("profile") != meta.get("profile"):

@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
+import re
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from harness.pipeline import Run, Stage
-from harness.report import format_table, mean_ci, plot_series
+from harness.report import _pyplot, format_table, mean_ci
 
 PRETRAINED = Path(__file__).resolve().parent.parent / "policies" / "pretrained" / "vehicle-rmpc.pt"
 
@@ -122,7 +122,9 @@ def stages(p: Profile, out: Path, workers: int | None) -> list[Stage]:
         if p.time_limit:
             args += ["--time-limit", p.time_limit]
         result.append(Stage(f"train-{objective}", args, [ckpt.with_suffix(".jsonl")]))
-    policy = PRETRAINED if p.verify_pretrained else _run_path(out / "train" / "rmpc-paper.pt", p.runs, 0)
+    policy = (
+        _short(PRETRAINED) if p.verify_pretrained else _run_path(out / "train" / "rmpc-paper.pt", p.runs, 0)
+    )
     verify = ["verify", "--policy", f"rmpc:{policy}", "--dataset", str(data), "--checks", "all,anytime"]
     verify += ["--initial-states", str(p.initial_states), "--steps", str(p.steps), "--budget-ms", "0.3"]
     verify += ["--plant", "vehicle:mass=1650,mu=0.8", "--plant", "rk4:substeps=10"]
@@ -132,6 +134,14 @@ def stages(p: Profile, out: Path, workers: int | None) -> list[Stage]:
     bench = ["bench", "--report", "--name", "reproduce", "--out", str(out / "bench"), *p.bench]
     result.append(Stage("bench", bench, [out / "bench" / "timing.md"]))
     return result
+
+
+def _short(path: Path) -> Path:
+    """Relative to the working directory when below it: commands in run.json read better."""
+    try:
+        return path.relative_to(Path.cwd())
+    except ValueError:
+        return path
 
 
 def _run_path(base: Path, runs: int, r: int) -> Path:
@@ -167,16 +177,30 @@ def training_curves(records: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def plot_training(curves: dict[str, Any], path: Path, title: str) -> str | None:
+    """e_N against iterations, one line per N (a subset), the 95% band over runs shaded.
+
+    Log axis; a band's lower edge below 1e-4 (a t interval over few runs can go negative)
+    is drawn at 1e-4, so the band stays visible without pretending a negative error.
+    """
     if not curves:
         return None
-    series = [
-        {"label": f"N={n}", "y": c["mean"], "lo": c["lo"], "hi": c["hi"]}
-        for n, c in curves["curves"].items()
-        if n in (1, 3, 5, 7, 9, 11, 13, 15)
-    ]
-    return plot_series(
-        path, curves["iterations"], series, "iteration", "policy error e_N", title, threshold=0.02, logy=True
-    )
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    for n, c in curves["curves"].items():
+        if n not in (1, 3, 5, 7, 9, 11, 13, 15):
+            continue
+        (line,) = ax.plot(curves["iterations"], c["mean"], lw=1.3, label=f"N={n}")
+        lo = np.maximum(np.asarray(c["lo"], dtype=float), 1e-4)
+        ax.fill_between(curves["iterations"], lo, c["hi"], color=line.get_color(), alpha=0.15, lw=0)
+    ax.axhline(0.02, color="k", ls="--", lw=1, label="2%")
+    ax.set_yscale("log")
+    ax.set(xlabel="iteration", ylabel="policy error e_N", title=f"{title}, {curves['runs']} runs")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path.name
 
 
 def plot_objectives(paper: dict[str, Any], balanced: dict[str, Any], path: Path) -> str | None:
@@ -189,8 +213,6 @@ def plot_objectives(paper: dict[str, Any], balanced: dict[str, Any], path: Path)
         series.append({"label": f"{name}: max e_N, N>=5", "x": cur["wall_s"], "y": worst})
         if 3 in cur["curves"]:
             series.append({"label": f"{name}: e_3", "x": cur["wall_s"], "y": cur["curves"][3]["mean"]})
-    from harness.report import _pyplot
-
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6, 3.6))
     for s in series:
@@ -247,13 +269,15 @@ def claims(
     if cl:
         cyc = cl["cycles"]
         ratios = {c["c"]: c["L_policy_mean"] / c["L_mpc_mean"] - 1 for c in cyc}
-        worst_c = max(ratios, key=lambda c: abs(ratios[c]))
+        worse_c = max(ratios, key=lambda c: ratios[c])
+        apart_c = max(ratios, key=lambda c: abs(ratios[c]))
         rows.append(
             {
                 "claim": "the learned policy performs as well as ipopt for every horizon (closed-loop L)",
-                "measured": f"worst L_policy/L_ipopt - 1 = {ratios[worst_c]:+.2%} at c={worst_c} "
-                f"(over c = {min(ratios)}..{max(ratios)})",
-                "verdict": _verdict(all(abs(r) <= 0.05 for r in ratios.values())),
+                "measured": f"worst excess L_policy/L_ipopt - 1 = {ratios[worse_c]:+.2%} at c={worse_c}; "
+                f"largest difference either way {ratios[apart_c]:+.2%} at c={apart_c} "
+                f"(c = {min(ratios)}..{max(ratios)})",
+                "verdict": _verdict(all(r <= 0.05 for r in ratios.values())),
             }
         )
         from scipy.stats import spearmanr
@@ -322,9 +346,7 @@ def write_report(p: Profile, out: Path, run: Run) -> Path:
         fig = make()
         if fig:
             made.append((title, f"figures/{fig}"))
-    for src, title in _copied_figures(out, verify):
-        shutil.copy2(src, figures / src.name)
-        made.append((title, f"figures/{src.name}"))
+    made += [(title, src.relative_to(out).as_posix()) for src, title in _stage_figures(out, verify)]
 
     stages_rec = run.record["stages"]
     lines = [
@@ -396,8 +418,8 @@ def _figure_plan(
     ]
 
 
-def _copied_figures(out: Path, verify: dict[str, Any]) -> list[tuple[Path, str]]:
-    """The verify and bench stages' figures, titled by the check that made them."""
+def _stage_figures(out: Path, verify: dict[str, Any]) -> list[tuple[Path, str]]:
+    """The verify and bench stages' figures (linked where they are), titled by their check."""
     found = []
     for name, section in verify.get("checks", {}).items():
         for fig in section.get("figures", []):
@@ -407,3 +429,31 @@ def _copied_figures(out: Path, verify: dict[str, Any]) -> list[tuple[Path, str]]
     for png in sorted((out / "bench").glob("*.png")):
         found.append((png, "Computation time against N"))
     return found
+
+
+RESULTS_START, RESULTS_END = "<!-- results:start -->", "<!-- results:end -->"
+
+
+def readme_results(report: Path, readme: Path) -> None:
+    """Put the claims table and the figures of ``report`` between the README's results markers."""
+    text = readme.read_text()
+    head, sep, rest = text.partition(RESULTS_START)
+    _, sep2, tail = rest.partition(RESULTS_END)
+    if not sep or not sep2:
+        raise ValueError(f"{readme} needs the markers {RESULTS_START} and {RESULTS_END}")
+    base = Path(os.path.relpath(report.parent, readme.parent))
+    lines = report.read_text().splitlines()
+    table = lines[lines.index("| claim | measured | verdict |") :]
+    table = table[: table.index("")]
+    link = re.compile(r"\]\(([^)]+)\)")
+    figures = [link.sub(rf"]({base.as_posix()}/\1)", line) for line in lines if line.startswith("![")]
+    block = [
+        "## Results (the quick profile: `make run` regenerates this section and its figures)",
+        "",
+        *table,
+        "",
+        f"Full report: [{base.as_posix()}/report.md]({base.as_posix()}/report.md).",
+        "",
+        *figures,
+    ]
+    readme.write_text(f"{head}{RESULTS_START}\n" + "\n".join(block) + f"\n{RESULTS_END}{tail}")

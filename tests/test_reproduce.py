@@ -1,8 +1,10 @@
 """`harness reproduce` end to end at toy sizes: every stage, every figure, the claims table first."""
 
 import json
+import re
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -35,7 +37,7 @@ def test_report_opens_with_the_claims_table(tiny_run):
 
 def test_every_figure_is_made(tiny_run):
     out, _, _ = tiny_run
-    figures = {p.name for p in (out / "figures").glob("*.png")}
+    figures = {p.name for p in out.glob("**/*.png")}
     expected = {
         "training-paper.png",  # e_N during training, band over runs
         "training-balanced.png",
@@ -49,7 +51,9 @@ def test_every_figure_is_made(tiny_run):
     }
     assert expected <= figures, expected - figures
     report = (out / "report.md").read_text()
-    assert all(f"figures/{name}" in report for name in expected)
+    links = re.findall(r"!\[[^]]*\]\(([^)]+)\)", report)
+    assert expected <= {Path(link).name for link in links}
+    assert all((out / link).exists() for link in links)
 
 
 def test_run_json_records_commands_and_rerun_reuses_stages(tiny_run):
@@ -92,9 +96,32 @@ def test_claims_verdicts_follow_the_numbers():
     assert "3.00% at N=7" in rows["e_N < 2% for all N >= 5 (verified policy)"]["measured"]
     assert rows["more recurrent cycles reduce the closed-loop cost L"]["verdict"] == "held"
     assert rows["RMPC over 5x faster than ipopt at N = c = 15"]["verdict"] == "not held"
+    as_good = "the learned policy performs as well as ipopt for every horizon (closed-loop L)"
+    assert rows[as_good]["verdict"] == "held"
+    # better than ipopt at one c still holds "as good as"; 6% worse at one c does not
+    cycles = verify["checks"]["closed_loop"]["cycles"]
+    cycles[0]["L_policy_mean"] = 0.2 * cycles[0]["L_mpc_mean"]
+    assert {r["claim"]: r for r in claims({}, verify, None)}[as_good]["verdict"] == "held"
+    cycles[9]["L_policy_mean"] = 1.06 * cycles[9]["L_mpc_mean"]
+    worse = {r["claim"]: r for r in claims({}, verify, None)}[as_good]
+    assert worse["verdict"] == "not held" and "+6.00% at c=10" in worse["measured"]
 
 
 def test_profiles_have_the_papers_sizes():
     paper = PROFILES["paper"]
     assert (paper.runs, paper.iterations, paper.initial_states, paper.steps) == (10, 10_000, 50, 200)
     assert paper.arch == "paper" and paper.time_limit is None
+
+
+def test_readme_results_section_is_rewritten_between_markers(tiny_run, tmp_path):
+    from harness.reproduce import readme_results
+
+    out, _, _ = tiny_run
+    readme = tmp_path / "README.md"
+    readme.write_text("# x\n\n<!-- results:start -->\nstale\n<!-- results:end -->\n\n## Next\n")
+    readme_results(out / "report.md", readme)
+    text = readme.read_text()
+    assert "stale" not in text and text.endswith("## Next\n")
+    assert "| claim | measured | verdict |" in text and "verify/closed_loop_cost.png" in text
+    readme_results(out / "report.md", readme)  # idempotent
+    assert readme.read_text() == text

@@ -8,7 +8,7 @@ from pathlib import Path
 import click
 
 from harness.pipeline import Run, StageFailed
-from harness.reproduce import PROFILES, stages, write_report
+from harness.reproduce import PROFILES, readme_results, stages, write_report
 
 
 @click.command()
@@ -21,8 +21,13 @@ from harness.reproduce import PROFILES, stages, write_report
 )
 @click.option("--out", type=click.Path(path_type=Path), default=Path("reports/reproduce"), show_default=True)
 @click.option("--workers", type=click.IntRange(1), help="Processes for solves (default: all cores).")
+@click.option(
+    "--readme",
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    help="Also rewrite this README's results section (claims table and figures).",
+)
 @click.pass_context
-def reproduce(ctx: click.Context, profile: str, out: Path, workers: int | None) -> None:
+def reproduce(ctx: click.Context, profile: str, out: Path, workers: int | None, readme: Path | None) -> None:
     """Reproduce the paper end to end and write OUT/report.md, opening with the claims table.
 
     Each stage is a plain `harness` command recorded in OUT/run.json (command, seconds, exit
@@ -41,6 +46,8 @@ def reproduce(ctx: click.Context, profile: str, out: Path, workers: int | None) 
             f"{err} (finished stages are kept in {run.path}; rerun to continue)"
         ) from None
     report = write_report(p, out, run)
+    if readme is not None:
+        readme_results(report, readme)
     run.record["total_seconds"] = round(time.monotonic() - start, 1)
     run.save()
     click.echo(f"report: {report} ({run.record['total_seconds']:.0f} s)")
