@@ -118,7 +118,7 @@ def test_initial_states_file_and_plant(lq_data, tmp_path):
         (["--cycles", "seven"], "--cycles must be an integer"),
         (["--horizons", "12"], "no horizon(s) [12]"),
         (["--plant", "bicycle"], "unknown plant"),
-        (["--plant", "rk4"], "no continuous-time model"),
+        (["--plant", "rk4:substeps=0"], "substeps must be >= 1"),
         (["--reference", "square:period=2"], "unknown reference"),
         (["--mpc-solver", "cplex"], "unknown solver"),
         (["--initial-states-file", "missing.jsonl"], "cannot read"),
