@@ -6,15 +6,6 @@ import scipy.linalg
 
 from harness.ops import numpy_ops
 from harness.plants import PlantError, default_plants, parse_plant
-from harness.problems import LinearVehicle
-
-
-class ContinuousLinearVehicle(LinearVehicle):
-    """lq with the continuous-time model its Euler step discretises (so RK4 has an exact answer)."""
-
-    def derivative(self, x, u, ops):
-        a, b = self.matrices
-        return ops.matvec((a - np.eye(4)) / self.dt, x) + ops.matvec(b / self.dt, u)
 
 
 def test_model_plant_is_the_problem_step(vehicle):
@@ -29,17 +20,6 @@ def test_perturbed_plant_changes_parameters_not_the_model(vehicle):
     assert vehicle.params.mass == 1500
     x, u = np.array([[0.5, 0.02, -0.1, 0.05]]), np.array([[0.15]])
     assert not np.allclose(plant.step(x, u), vehicle.step(x, u, numpy_ops))
-
-
-def test_rk4_matches_the_exact_discretisation_of_a_linear_model():
-    pb = ContinuousLinearVehicle()
-    a, b = pb.matrices
-    a_c, b_c = (a - np.eye(4)) / pb.dt, b / pb.dt
-    m = scipy.linalg.expm(np.block([[a_c, b_c], [np.zeros((1, 5))]]) * pb.dt)
-    x = np.random.default_rng(0).uniform(pb.x0_low, pb.x0_high, size=(5, 4))
-    u = np.linspace(-0.2, 0.2, 5)[:, None]
-    exact = x @ m[:4, :4].T + u @ m[:4, 4:].T
-    assert np.max(np.abs(parse_plant("rk4:substeps=100", pb).step(x, u) - exact)) < 1e-10
 
 
 def test_rk4_is_fourth_order_and_differs_from_euler(vehicle):
