@@ -48,3 +48,12 @@ def check_inputs(policy: Policy, x0: np.ndarray, ref: np.ndarray) -> tuple[np.nd
     if not (np.all(np.isfinite(x0)) and np.all(np.isfinite(ref))):
         raise PolicyError("x0 and ref must be finite (got NaN or inf)")
     return x0, ref
+
+
+def to_bounds(policy: Policy, u: np.ndarray) -> np.ndarray:
+    """float64 controls clipped to ``[u_min, u_max]``.
+
+    A float32 network's ``u_max * tanh(.)`` saturates at float32(u_max), which for 0.2 is
+    0.2000000030: above the bound by 3e-9. The clip removes exactly that rounding.
+    """
+    return np.clip(np.asarray(u, dtype=float), policy.problem.u_min, policy.problem.u_max)

@@ -79,7 +79,7 @@ def _net_shape(net) -> tuple[dict[str, int], list[tuple[int, int]], str]:
     return sizes, head, net.arch.activation
 
 
-def pack_parameters(net) -> np.ndarray:
+def pack_parameters(net, u_max: np.ndarray) -> np.ndarray:
     """The network's parameters in the kernel's layout; matrices transposed to ``(in, out)``."""
     sizes, head, _ = _net_shape(net)
     nx = sizes["NX"]
@@ -96,7 +96,10 @@ def pack_parameters(net) -> np.ndarray:
     parts += [g.weight_hh_l0.detach().double().numpy().T.ravel(), g.bias_hh_l0.detach().double().numpy()]
     for m in (m for m in net.head if hasattr(m, "weight")):
         parts += [m.weight.detach().double().numpy().T.ravel(), m.bias.detach().double().numpy()]
-    parts.append(net.u_max.detach().double().numpy())
+    # the float32 bound nearest to the problem's u_max from below: u_max_f * tanh(.) never exceeds it
+    u_max = np.asarray(u_max, dtype=float)
+    u_max_f = u_max.astype(np.float32)
+    parts.append(np.where(u_max_f > u_max, np.nextafter(u_max_f, np.float32(0)), u_max_f))
     packed = np.ascontiguousarray(np.concatenate(parts), dtype=np.float32)
     assert packed.size == _layout(sizes, head)["TOTAL"]
     return packed
@@ -269,7 +272,7 @@ class NativeRMPC:
         self.name = f"native:{policy.name}"
         self.problem = policy.problem
         self.max_cycles = policy.max_cycles
-        self.params = pack_parameters(net)
+        self.params = pack_parameters(net, policy.problem.u_max)
         if self.lib.rmpc_parameter_count() != self.params.size:
             raise NativeError("kernel and parameter layout disagree")
         self.work = np.zeros(self.lib.rmpc_workspace_size(), dtype=np.float32)

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from harness.problems import Problem
-from policies.base import PolicyError, check_inputs
+from policies.base import PolicyError, check_inputs, to_bounds
 from policies.export import read_meta
 
 
@@ -34,7 +34,7 @@ class OnnxPolicy:
     def controls(self, x0: np.ndarray, ref: np.ndarray) -> np.ndarray:
         x0, ref = check_inputs(self, x0, ref)
         (u,) = self.session.run(None, {"x0": x0.astype(np.float32), "ref": ref.astype(np.float32)})
-        return u.astype(float)
+        return to_bounds(self, u)
 
 
 def load_onnx(path: str | Path, problem: Problem | None = None) -> OnnxPolicy:

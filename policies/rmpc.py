@@ -19,7 +19,7 @@ import torch
 from torch import Tensor, nn
 
 from harness.problems import Problem, ProblemError, get_problem
-from policies.base import PolicyError, check_inputs
+from policies.base import PolicyError, check_inputs, to_bounds
 from policies.checkpoint import Checkpoint, CheckpointError, check_problem, load_checkpoint
 
 ACTIVATIONS = {"relu": nn.ReLU, "elu": nn.ELU, "tanh": nn.Tanh, "gelu": nn.GELU}
@@ -155,7 +155,7 @@ class TorchPolicy:
         x0, ref = check_inputs(self, x0, ref)
         with torch.no_grad():
             u = self.net(torch.tensor(x0, dtype=torch.float32), torch.tensor(ref, dtype=torch.float32))
-        return u.double().numpy()
+        return to_bounds(self, u.double().numpy())
 
 
 class RMPCPolicy(TorchPolicy):

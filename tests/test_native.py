@@ -91,7 +91,7 @@ def test_non_finite_inputs_are_refused(vehicle):
 
 def test_a_kernel_that_disagrees_is_refused(vehicle, monkeypatch):
     real = native.pack_parameters
-    monkeypatch.setattr(native, "pack_parameters", lambda net: real(net) * np.float32(1.01))
+    monkeypatch.setattr(native, "pack_parameters", lambda net, u_max: real(net, u_max) * np.float32(1.01))
     with pytest.raises(NativeError, match="disagrees"):
         NativeRMPC(tiny_policy(vehicle))
 

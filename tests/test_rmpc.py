@@ -81,3 +81,21 @@ def test_architectures_parse_and_bad_ones_are_refused():
     for bad in ("gru=abc", "depth=3", "act=softsign", "gru=0"):
         with pytest.raises(PolicyError, match="architecture"):
             parse_arch(bad)
+
+
+def test_saturated_float32_controls_stay_within_the_float64_bound(vehicle):
+    """float32(0.2) = 0.2000000030 > 0.2: every learned backend must still return <= u_max."""
+    from policies.native import NativeRMPC
+
+    torch.manual_seed(0)
+    net = build_net(vehicle, parse_arch("gru=8,head=8x2,act=relu"))
+    with torch.no_grad():
+        net.head[-1].bias.fill_(50.0)  # saturate tanh: the output is u_max in float32
+    policy = RMPCPolicy(net, vehicle, 5)
+    x0, ref = np.zeros((3, 4)), np.zeros((3, 5, 1))
+    with torch.no_grad():
+        raw = net(torch.zeros(3, 4), torch.zeros(3, 5, 1)).double().numpy()
+    assert raw.max() > 0.2  # the rounding this test is about
+    for backend in (policy, NativeRMPC(policy)):
+        u = backend.controls(x0, ref)
+        assert u.max() <= 0.2 and u.max() == pytest.approx(0.2, abs=3e-8)  # float32: 1.5e-8 per ulp
