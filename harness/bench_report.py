@@ -14,6 +14,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from harness.report import pyplot
+
 #: the issue's target for one control at c = 15 through a deployable backend
 TARGETS = {"ipopt": 40.0, "fatrop": 10.0}
 TARGET_N = 15
@@ -208,10 +210,7 @@ def markdown(meta: dict[str, Any], timings: list[Timing], json_name: str, figure
 
 def figure(timings: list[Timing], path: Path) -> Path:
     """Median time against N (IQR as error bars), log scale: every solver start and policy backend."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     series: dict[str, list[Timing]] = {}
     for rows in per_horizon(timings).values():

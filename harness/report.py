@@ -25,7 +25,7 @@ SCHEMA = "harness.verify/1"
 _VERSIONED = ("rmpc-harness", "numpy", "scipy", "casadi", "torch", "matplotlib")
 
 
-def _pyplot() -> Any:
+def pyplot() -> Any:
     """matplotlib on the file-only Agg backend, imported on first use (workers never pay for it)."""
     import matplotlib
 
@@ -114,7 +114,7 @@ def plot_series(
     logy: bool = False,
 ) -> str:
     """Lines with optional CI bands (``{"label", "y", "lo", "hi"}``); returns the file name."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 3.6))
     for s in series:
         (line,) = ax.plot(x, s["y"], marker="o", ms=3, label=s["label"])
@@ -143,7 +143,7 @@ def plot_tracking(path: Path, t: np.ndarray, ref: np.ndarray, runs: dict[int, di
 
     ``runs[c]`` holds ``y_policy``, ``y_mpc`` (T+1,) and ``u_policy``, ``u_mpc`` (T,).
     """
-    plt = _pyplot()
+    plt = pyplot()
     cs = sorted(runs)
     fig, axes = plt.subplots(2, len(cs), figsize=(3.2 * len(cs), 5), squeeze=False, sharex=True)
     for j, c in enumerate(cs):

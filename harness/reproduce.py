@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from harness.pipeline import Run, Stage
-from harness.report import _pyplot, format_table, mean_ci
+from harness.report import format_table, mean_ci, pyplot
 
 PRETRAINED = Path(__file__).resolve().parent.parent / "policies" / "pretrained" / "vehicle-rmpc.pt"
 
@@ -184,7 +184,7 @@ def plot_training(curves: dict[str, Any], path: Path, title: str) -> str | None:
     """
     if not curves:
         return None
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 3.6))
     for n, c in curves["curves"].items():
         if n not in (1, 3, 5, 7, 9, 11, 13, 15):
@@ -213,7 +213,7 @@ def plot_objectives(paper: dict[str, Any], balanced: dict[str, Any], path: Path)
         series.append({"label": f"{name}: max e_N, N>=5", "x": cur["wall_s"], "y": worst})
         if 3 in cur["curves"]:
             series.append({"label": f"{name}: e_3", "x": cur["wall_s"], "y": cur["curves"][3]["mean"]})
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 3.6))
     for s in series:
         ax.plot(s["x"], s["y"], marker="o", ms=2, label=s["label"])

@@ -42,6 +42,7 @@ from tqdm import tqdm
 
 from harness.ops import numpy_ops
 from harness.problems import Problem, parse_overrides
+from harness.report import pyplot
 from policies.anytime import AnytimeController, RecurrentStepper, recurrent_stepper
 from policies.base import Policy, PolicyError
 from solvers import get_solver
@@ -280,10 +281,7 @@ def run_profile(
 
 def plot_cycles(path: Path, results: dict[str, dict[str, Any]]) -> str:
     """k per step for every profile (the paper's figure of maximum recurrent cycles), with the budget."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, axes = plt.subplots(len(results), 1, figsize=(8, 2.6 * len(results)), sharex=True, squeeze=False)
     for ax, (name, res) in zip(axes[:, 0], results.items(), strict=True):
