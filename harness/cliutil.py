@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -14,6 +14,14 @@ class BadInput(click.ClickException):
     """Bad user input: a one-line ``Error: ...`` and exit code 2."""
 
     exit_code = 2
+
+
+def problem_option(help_text: str = "") -> Callable:
+    """``--problem`` as every subcommand takes it (one spec syntax, one default)."""
+    spec = "vehicle, lq, vehicle:mass=1650,mu=0.8 or package.module:Class[:key=value]"
+    return click.option(
+        "--problem", default="vehicle", show_default=True, help=f"{help_text}Problem spec: {spec}."
+    )
 
 
 def parse_int_list(text: str, what: str = "horizon") -> list[int]:

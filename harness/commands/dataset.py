@@ -8,7 +8,7 @@ from pathlib import Path
 
 import click
 
-from harness.cliutil import BadInput, parse_int_list, parse_key_values
+from harness.cliutil import BadInput, parse_int_list, parse_key_values, problem_option
 from harness.dataset import DatasetError, build_dataset, check_dataset, describe, format_summary
 from harness.parallel import SchedulerError
 from harness.problems import ProblemError
@@ -16,7 +16,7 @@ from solvers import SolverError
 
 
 @click.command("build-dataset")
-@click.option("--problem", default="vehicle", show_default=True, help="Problem spec, e.g. vehicle:mass=1650.")
+@problem_option()
 @click.option(
     "--solver",
     "solvers",

@@ -9,7 +9,14 @@ from typing import Any
 
 import click
 
-from harness.cliutil import BadInput, parse_floats, parse_int_list, parse_key_values, read_jsonl
+from harness.cliutil import (
+    BadInput,
+    parse_floats,
+    parse_int_list,
+    parse_key_values,
+    problem_option,
+    read_jsonl,
+)
 from harness.problems import Problem, ProblemError, get_problem
 from solvers import Solution, SolverError, get_solver
 
@@ -38,12 +45,7 @@ def print_table(records: list[dict[str, Any]]) -> None:
 
 
 @click.command()
-@click.option(
-    "--problem",
-    default="vehicle",
-    show_default=True,
-    help="Problem spec, e.g. vehicle or vehicle:mass=1650,mu=0.8.",
-)
+@problem_option()
 @click.option(
     "--solver",
     default="ipopt",

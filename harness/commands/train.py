@@ -11,7 +11,7 @@ from typing import Any
 import click
 import torch
 
-from harness.cliutil import BadInput, parse_int_list
+from harness.cliutil import BadInput, parse_int_list, problem_option
 from harness.problems import ProblemError, get_problem
 from harness.sampling import load_spec
 from policies.base import PolicyError
@@ -88,7 +88,7 @@ def check_resume_options(ctx: click.Context, trainer: Trainer, opts: dict[str, A
 
 
 @click.command()
-@click.option("--problem", default="vehicle", show_default=True, help="Problem spec, e.g. vehicle:mass=1650.")
+@problem_option()
 @click.option(
     "--sampler",
     type=click.Path(path_type=Path),

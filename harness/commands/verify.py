@@ -19,7 +19,7 @@ from typing import Any
 import click
 import numpy as np
 
-from harness.cliutil import BadInput, parse_int_list, parse_key_values, read_jsonl
+from harness.cliutil import BadInput, parse_int_list, parse_key_values, problem_option, read_jsonl
 from harness.parallel import InlineExecutor, executor
 from harness.problems import Problem, ProblemError, get_problem
 from harness.report import SCHEMA, format_table, header, write_report
@@ -336,7 +336,7 @@ def run_verify(
     "--dataset", type=click.Path(path_type=Path), help="Dataset of exact solutions (harness build-dataset)."
 )
 @click.option("--solver", help="Which solver's rows of the dataset to compare with (default: its first).")
-@click.option("--problem", default="vehicle", show_default=True, help="Problem when no --dataset is given.")
+@problem_option("Used when no --dataset is given. ")
 @click.option(
     "--checks",
     default="all",
