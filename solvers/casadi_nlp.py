@@ -89,6 +89,7 @@ class CasadiSolver:
         self.user_options = dict(options or {})
         self.options = plugin_options(plugin, self.user_options)
         self._nlps: dict[int, tuple[casadi.Function, np.ndarray, np.ndarray]] = {}
+        self._rollouts: dict[int, casadi.Function] = {}
         # Fail now, not mid-dataset, on a bad option (fatrop only checks them when called).
         self.solve(np.zeros(problem.n_x), np.zeros((1, problem.n_r)), 1)
 
@@ -124,9 +125,21 @@ class CasadiSolver:
         self._nlps[horizon] = (fn, np.array(lbw), np.array(ubw))
         return self._nlps[horizon]
 
+    def rollout(self, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """States ``x_0..x_N`` of ``u`` from ``x0``: the problem's step, evaluated by CasADi.
+
+        The same single-source ``step`` as ``Problem.rollout`` (they agree to 1e-12), but one
+        compiled call instead of N numpy steps: dataset builds spend their time in the solver.
+        """
+        horizon = u.shape[0]
+        if horizon not in self._rollouts:
+            self._rollouts[horizon] = self.problem.casadi_step.mapaccum("rollout", horizon)
+        x = np.asarray(self._rollouts[horizon](x0, u.T)).T
+        return np.vstack([x0[None, :], x])
+
     def initial_guess(self, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Stack controls and their model rollout into ``w`` (a feasible start)."""
-        x = self.problem.rollout(x0, u)
+        x = self.rollout(x0, u)
         return np.concatenate([np.concatenate([u[k], x[k + 1]]) for k in range(u.shape[0])])
 
     def solve(self, x0: np.ndarray, ref: np.ndarray, horizon: int, warm: Solution | None = None) -> Solution:
@@ -162,7 +175,7 @@ class CasadiSolver:
         u_raw = w[:, : pb.n_u]
         u = np.clip(u_raw, pb.u_min, pb.u_max)
         violation = float(np.max(np.abs(u_raw - u)))
-        x = pb.rollout(x0, u)
+        x = self.rollout(x0, u)
         return Solution(
             u=u,
             x=x,

@@ -98,3 +98,18 @@ def test_options_are_checked_and_applied(vehicle):
     with pytest.raises(SolverError, match="Fatrop option not supported: foo"):
         get_solver("fatrop", vehicle, {"foo": "1"})
     assert get_solver("ipopt", vehicle, {"tol": "1e-6"}).options["ipopt.tol"] == 1e-6
+
+
+@pytest.mark.parametrize("problem", ["vehicle", "lq"])
+def test_solver_rollout_is_the_problems(problem, request):
+    """Solutions store the model rollout; the solver's CasADi evaluation must equal numpy's."""
+    pb = request.getfixturevalue(problem)
+    solver = get_solver("ipopt", pb)
+    x0, ref = sample_points(pb, 3, seed=6)
+    rng = np.random.default_rng(6)
+    for i in range(3):
+        u = rng.uniform(-0.2, 0.2, size=(15, 1))
+        np.testing.assert_allclose(solver.rollout(x0[i], u), pb.rollout(x0[i], u), atol=1e-12, rtol=0)
+        sol = solver.solve(x0[i], ref[i], 15)
+        np.testing.assert_allclose(sol.x, pb.rollout(x0[i], sol.u), atol=1e-12, rtol=0)
+        assert sol.cost == pytest.approx(float(pb.cost(x0[i], sol.u, ref[i])), rel=1e-12)
