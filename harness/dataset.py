@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import fcntl
 import hashlib
-import importlib.metadata
 import json
 import logging
 import math
@@ -58,6 +57,7 @@ from harness.cliutil import BadInput, read_jsonl
 from harness.parallel import cached_solver, executor, run_tasks
 from harness.problems import Problem, ProblemError, get_problem
 from harness.sampling import make_sampler
+from harness.versions import package_versions
 from solvers import Solution, Solver, SolverError
 from solvers.casadi_nlp import parse_option_value
 
@@ -260,13 +260,7 @@ def _write_manifest(path: Path, manifest: dict[str, Any]) -> None:
 
 
 def versions() -> dict[str, str]:
-    out = {"python": platform.python_version()}
-    for name in _VERSIONED:
-        try:
-            out[name] = importlib.metadata.version(name)
-        except importlib.metadata.PackageNotFoundError:
-            out[name] = "not installed"
-    return out
+    return {"python": platform.python_version(), **package_versions(_VERSIONED)}
 
 
 def _spec_differences(old: dict[str, Any], new: dict[str, Any]) -> list[str]:

@@ -14,12 +14,13 @@ import shlex
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
 from harness.report import cpu_name
+from harness.versions import package_versions
 
 
 class StageFailed(RuntimeError):
@@ -34,23 +35,17 @@ class Stage:
     outputs: list[Path]
     #: exit codes that still count as done (verify exits 1 when a check fails: a result, not a crash)
     ok_codes: tuple[int, ...] = (0,)
-    extra: dict[str, Any] = field(default_factory=dict)
 
     @property
     def command(self) -> list[str]:
         return [sys.executable, "-m", "harness", *self.args]
 
 
-def versions() -> dict[str, str]:
-    from importlib.metadata import PackageNotFoundError, version
+_VERSIONED = ("rmpc-harness", "numpy", "scipy", "casadi", "torch", "pyarrow", "onnxruntime")
 
-    out = {"python": platform.python_version()}
-    for pkg in ("rmpc-harness", "numpy", "scipy", "casadi", "torch", "pyarrow", "onnxruntime"):
-        try:
-            out[pkg] = version(pkg)
-        except PackageNotFoundError:
-            out[pkg] = "not installed"
-    return out
+
+def versions() -> dict[str, str]:
+    return {"python": platform.python_version(), **package_versions(_VERSIONED)}
 
 
 class Run:
@@ -95,7 +90,6 @@ class Run:
         self.record["stages"][stage.name] = {
             "command": shlex.join(stage.args),
             "started": started,
-            **stage.extra,
         }
         self.save()
         code = subprocess.call(stage.command)

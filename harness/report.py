@@ -14,11 +14,12 @@ import json
 import math
 import platform
 from collections.abc import Sequence
-from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from harness.versions import package_versions
 
 #: report.json ``schema`` value; bump when a documented key changes meaning
 SCHEMA = "harness.verify/1"
@@ -62,15 +63,9 @@ def cpu_name() -> str:
 
 def header(**fields: Any) -> dict[str, Any]:
     """Report header: the caller's fields plus versions, date (UTC), CPU and Python."""
-    versions = {}
-    for package in _VERSIONED:
-        try:
-            versions[package] = version(package)
-        except PackageNotFoundError:
-            versions[package] = "not installed"
     return {
         **fields,
-        "versions": versions,
+        "versions": package_versions(_VERSIONED),
         "python": platform.python_version(),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "cpu": cpu_name(),
