@@ -14,15 +14,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from harness.errors import HarnessError
 from harness.report import pyplot
 
-#: the issue's target for one control at c = 15 through a deployable backend
+#: required speed-up of one control at c = 15 through the native backend, per exact solver at N = 15
 TARGETS = {"ipopt": 40.0, "fatrop": 10.0}
 TARGET_N = 15
 TARGET_BACKEND = "native"
 
 
-class BenchReportError(ValueError):
+class BenchReportError(HarnessError):
     """A benchmark JSON that is missing, unreadable, or holds no timings."""
 
 
@@ -118,7 +119,7 @@ def reference_times(rows: list[Timing]) -> dict[str, float | None]:
 
 
 def target_verdict(timings: list[Timing]) -> dict[str, Any] | None:
-    """The issue's item 3: native at c = 15 against ipopt and fatrop at N = 15 in the same run."""
+    """Native at c = 15 against ipopt and fatrop at N = 15 in the same run, and whether TARGETS are met."""
     rows = per_horizon(timings).get(TARGET_N, [])
     fast = [t for t in rows if t.kind == "policy" and t.backend == TARGET_BACKEND]
     refs = reference_times(rows)

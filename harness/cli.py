@@ -4,8 +4,12 @@ from __future__ import annotations
 
 import importlib
 import logging
+from typing import Any
 
 import click
+
+from harness.cliutil import BadInput
+from harness.errors import HarnessError
 
 #: subcommand name -> "module:attribute"; imported only when used, so ``--help`` stays fast.
 COMMANDS = {
@@ -29,6 +33,13 @@ class LazyGroup(click.Group):
             return None
         module, _, attr = COMMANDS[name].partition(":")
         return getattr(importlib.import_module(module), attr)
+
+    def invoke(self, ctx: click.Context) -> Any:
+        """Run the subcommand; a :class:`HarnessError` becomes one ``Error: ...`` line and exit 2."""
+        try:
+            return super().invoke(ctx)
+        except HarnessError as err:
+            raise BadInput(str(err).partition("\n")[0]) from None
 
 
 @click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"]})

@@ -18,11 +18,12 @@ from concurrent.futures import Executor, Future, ProcessPoolExecutor, as_complet
 from contextlib import contextmanager
 from typing import Any
 
+from harness.errors import HarnessError
 from harness.problems import get_problem
 from solvers import Solver, get_solver
 
 
-class SchedulerError(ConnectionError):
+class SchedulerError(HarnessError, ConnectionError):
     """A Dask scheduler address that cannot be used (bad scheme, nobody listening)."""
 
 

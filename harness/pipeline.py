@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import os
-import platform
 import shlex
 import subprocess
 import sys
@@ -19,8 +18,8 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
+from harness.io import versions, write_text_atomic
 from harness.report import cpu_name
-from harness.versions import package_versions
 
 
 class StageFailed(RuntimeError):
@@ -39,13 +38,6 @@ class Stage:
     @property
     def command(self) -> list[str]:
         return [sys.executable, "-m", "harness", *self.args]
-
-
-_VERSIONED = ("rmpc-harness", "numpy", "scipy", "casadi", "torch", "pyarrow", "onnxruntime")
-
-
-def versions() -> dict[str, str]:
-    return {"python": platform.python_version(), **package_versions(_VERSIONED)}
 
 
 class Run:
@@ -67,9 +59,7 @@ class Run:
         self.save()
 
     def save(self) -> None:
-        tmp = self.path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(self.record, indent=2))
-        os.replace(tmp, self.path)
+        write_text_atomic(self.path, json.dumps(self.record, indent=2))
 
     def done(self, stage: Stage) -> bool:
         rec = self.record["stages"].get(stage.name)

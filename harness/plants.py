@@ -24,11 +24,12 @@ from functools import cached_property
 import casadi
 import numpy as np
 
+from harness.errors import HarnessError
 from harness.ops import casadi_ops, numpy_ops
 from harness.problems import Problem, ProblemError, parse_overrides
 
 
-class PlantError(ValueError):
+class PlantError(HarnessError):
     """A plant spec that cannot be used with the model (the CLI exits 2)."""
 
 

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from harness.versions import package_versions
+from harness.io import package_versions
 
 #: report.json ``schema`` value; bump when a documented key changes meaning
 SCHEMA = "harness.verify/1"

@@ -12,10 +12,11 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from harness.errors import HarnessError
 from harness.problems import Problem
 
 
-class PolicyError(ValueError):
+class PolicyError(HarnessError):
     """A policy spec, file or input that cannot be used (the CLI exits 2)."""
 
 

@@ -10,14 +10,16 @@ checked on load, so a truncated or edited file is refused instead of giving wron
 from __future__ import annotations
 
 import hashlib
+import io
 import json
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from harness.io import versions as versions  # re-exported: the versions a checkpoint records
+from harness.io import write_atomic
 from policies.base import PolicyError
 
 FORMAT = "rmpc-harness-checkpoint/1"
@@ -56,9 +58,9 @@ def save_checkpoint(path: Path, ckpt: Checkpoint) -> Path:
         "weights": weights,
         "resume": ckpt.resume,
     }
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
+    buffer = io.BytesIO()
+    torch.save(payload, buffer)
+    write_atomic(path, buffer.getvalue())
     return path
 
 
@@ -90,13 +92,3 @@ def check_problem(config: dict[str, Any], problem: Any, path: Path) -> None:
         raise CheckpointError(
             f"{path} was trained for problem {json.dumps(config['problem'])}, not {json.dumps(problem.spec)}"
         )
-
-
-def versions() -> dict[str, str]:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        harness_version = version("rmpc-harness")
-    except PackageNotFoundError:
-        harness_version = "unknown"
-    return {"torch": torch.__version__, "rmpc-harness": harness_version}

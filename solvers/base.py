@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
 
+from harness.errors import HarnessError
 
-class SolverError(ValueError):
+
+class SolverError(HarnessError):
     """A solver name, option or input that cannot be used."""
 
 
@@ -30,7 +32,6 @@ class Solution:
     solve_time_s: float
     solver: str = ""
     bound_violation: float = 0.0
-    extra: dict[str, Any] = field(default_factory=dict)
 
     @property
     def horizon(self) -> int:

@@ -18,6 +18,7 @@ import numpy as np
 from harness.ops import numpy_ops
 from harness.problems import Problem
 from solvers.base import Solution, SolverError
+from solvers.options import parse_option_value
 from solvers.silence import captured_stdout
 
 _QUIET_QP = {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False}
@@ -52,19 +53,6 @@ PLUGIN_DEFAULTS: dict[str, dict[str, Any]] = {
 }
 #: nlpsol options common to every plugin (passed at the top level, never prefixed).
 _GENERIC_OPTIONS = {"print_time", "expand", "error_on_fail", "verbose", "bound_consistency"}
-
-
-def parse_option_value(text: str) -> Any:
-    """``"1e-10"`` -> 1e-10, ``"50"`` -> 50, ``"true"`` -> True, anything else stays text."""
-    low = text.strip().lower()
-    if low in ("true", "false"):
-        return low == "true"
-    for cast in (int, float):
-        try:
-            return cast(text)
-        except ValueError:
-            pass
-    return text
 
 
 def plugin_options(plugin: str, overrides: dict[str, Any]) -> dict[str, Any]:

@@ -1,6 +1,7 @@
 """Datasets: contents against the lq oracle, plain readers, resume after crashes, refusals, failures."""
 
 import json
+import os
 
 import numpy as np
 import pyarrow as pa
@@ -9,10 +10,11 @@ import pytest
 from click.testing import CliRunner
 
 import harness.dataset as ds
+import harness.dataset.build as ds_build
+import harness.dataset.store as ds_store
 from harness import load_dataset
-from harness.checks.data_bellman import check_dataset_bellman, verify_dataset_bellman_cli
+from harness.checks.data_bellman import check_dataset_bellman
 from harness.cli import main
-from harness.cliutil import BadInput
 from harness.dataset import DatasetError, build_dataset, check_dataset, describe
 
 SOLVE_PART = ds.solve_part
@@ -95,7 +97,7 @@ def test_readable_without_our_code(lq_data):
 
 def test_same_command_on_a_finished_dataset_does_nothing(lq_data, monkeypatch):
     before = rows(lq_data)
-    monkeypatch.setattr(ds, "solve_part", lambda task: pytest.fail("a finished part was solved again"))
+    monkeypatch.setattr(ds_build, "solve_part", lambda task: pytest.fail("a finished part was solved again"))
     build_dataset(lq_data, **SMALL)
     assert rows(lq_data) == before
 
@@ -145,9 +147,9 @@ def crash_on_call(monkeypatch, owner, attr, at):
 @pytest.mark.parametrize(
     "owner, attr, at, solved_again",
     [
-        (ds.os, "replace", 3, 4),  # part 0 written to its temporary name, not renamed
-        (ds, "_write_manifest", 4, 2),  # part 1 renamed into place, manifest not updated: adopted
-        (ds.pq, "write_table", 2, 3),  # while encoding part 1
+        (os, "replace", 3, 4),  # part 0 written to its temporary name, not renamed
+        (ds_store, "write_manifest", 4, 2),  # part 1 renamed into place, manifest not updated: adopted
+        (pq, "write_table", 2, 3),  # while encoding part 1
     ],
 )
 def test_resume_after_a_crash_at_any_step(tmp_path, lq_data, monkeypatch, owner, attr, at, solved_again):
@@ -158,7 +160,7 @@ def test_resume_after_a_crash_at_any_step(tmp_path, lq_data, monkeypatch, owner,
     monkeypatch.undo()
     assert json.loads((path / "dataset.json").read_text())["complete"] is False
     solved = []
-    monkeypatch.setattr(ds, "solve_part", lambda task: solved.append(1) or SOLVE_PART(task))
+    monkeypatch.setattr(ds_build, "solve_part", lambda task: solved.append(1) or SOLVE_PART(task))
     build_dataset(path, **SMALL)
     assert len(solved) == solved_again
     assert rows(path) == rows(lq_data)
@@ -187,7 +189,7 @@ def test_corrupt_part_is_detected_and_refused(tmp_path):
 
 
 def test_incomplete_dataset_is_refused_by_load(tmp_path, monkeypatch):
-    crash_on_call(monkeypatch, ds, "_write_manifest", 4)
+    crash_on_call(monkeypatch, ds_store, "write_manifest", 4)
     with pytest.raises(Crash):
         build_dataset(tmp_path / "d", **SMALL)
     with pytest.raises(DatasetError, match="incomplete: 1 of 4 parts"):
@@ -330,14 +332,14 @@ def test_not_a_dataset_exit_2(tmp_path):
     (tmp_path / "notes.txt").write_text("mine")
     with pytest.raises(DatasetError, match="is not empty and holds no dataset.json"):
         build_dataset(tmp_path, **SMALL)
-    with pytest.raises(BadInput, match="is not a dataset") as err:
-        verify_dataset_bellman_cli(str(tmp_path), None, 1e-6, 1, None, True)
-    assert err.value.exit_code == 2
+    res = CliRunner().invoke(main, ["verify", "--dataset", str(tmp_path), "--bellman", "--workers", "1"])
+    assert res.exit_code == 2 and "is not a dataset" in res.output
 
 
-def test_bellman_check_of_lq_data_passes_at_1e9(lq_data, capsys):
-    assert verify_dataset_bellman_cli(str(lq_data), None, 1e-9, 1, None, True) == 0
-    out = capsys.readouterr().out
+def test_bellman_check_of_lq_data_passes_at_1e9(lq_data):
+    res = CliRunner().invoke(main, ["-q", "verify", "--dataset", str(lq_data), "--bellman", "--tol", "1e-9"])
+    assert res.exit_code == 0, res.output
+    out = res.output
     assert out.strip().endswith("PASS") and "  5       40" in out  # N=5: 10 samples x 4 tails
 
 
@@ -358,7 +360,7 @@ def test_rows_do_not_depend_on_the_part_size(tmp_path, lq_data):
     assert rows(tmp_path / "one-part") == rows(lq_data)
 
 
-def test_several_solvers_one_row_each(tmp_path, lq, capsys):
+def test_several_solvers_one_row_each(tmp_path, lq):
     path = tmp_path / "two"
     summary = build_dataset(path, **{**SMALL, "samples": 3, "solvers": ["ipopt", "bonmin"]})
     assert summary["rows"] == 3 * 5 * 2 and summary["solvers"] == ["ipopt", "bonmin"]
@@ -368,8 +370,9 @@ def test_several_solvers_one_row_each(tmp_path, lq, capsys):
         np.testing.assert_allclose(data.u[5], lq.optimal_controls(data.x0, data.ref, 5), atol=1e-6)
     with pytest.raises(DatasetError, match="no rows of solver 'fatrop'; it holds ipopt, bonmin"):
         load_dataset(path, "fatrop")
-    assert verify_dataset_bellman_cli(str(path), 2, 1e-6, 1, None, True) == 0
-    out = capsys.readouterr().out
+    res = CliRunner().invoke(main, ["-q", "verify", "--dataset", str(path), "--bellman", "--samples", "2"])
+    assert res.exit_code == 0, res.output
+    out = res.output
     assert "(ipopt, 2 samples" in out and "(bonmin, 2 samples" in out
 
 
@@ -400,7 +403,7 @@ def test_two_builds_on_one_directory_are_refused(tmp_path, monkeypatch):
             build_dataset(path, **SMALL)
         return SOLVE_PART(task)
 
-    monkeypatch.setattr(ds, "solve_part", second_build_meanwhile)
+    monkeypatch.setattr(ds_build, "solve_part", second_build_meanwhile)
     build_dataset(path, **SMALL)
     monkeypatch.undo()
     assert check_dataset(path) == []

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from harness.checks.data_bellman import verify_dataset_bellman_cli
+from harness.checks.data_bellman import format_bellman_table, verify_dataset_bellman
 from harness.dataset import build_dataset, check_dataset
 from tests.test_dataset import rows
 
@@ -37,10 +37,8 @@ def test_dask_cluster_gives_the_same_rows(tmp_path, inline):
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
         build_dataset(tmp_path / "dask", **SPEC, scheduler=cluster.scheduler_address)
         # the data check runs on the same cluster through the same executor
-        assert (
-            verify_dataset_bellman_cli(str(tmp_path / "dask"), 3, 1e-6, None, cluster.scheduler_address, True)
-            == 0
-        )
+        results = verify_dataset_bellman(tmp_path / "dask", 3, 1e-6, None, cluster.scheduler_address, False)
+        assert all(r["passed"] for r in results)
     assert rows(tmp_path / "dask") == rows(inline)
 
 
@@ -102,7 +100,7 @@ def test_sigkill_mid_build_then_resume_gives_identical_rows(tmp_path, workers):
 
 
 @pytest.mark.slow
-def test_bellman_check_of_vehicle_default_passes_at_1e6(tmp_path, capsys):
+def test_bellman_check_of_vehicle_default_passes_at_1e6(tmp_path):
     path = tmp_path / "vehicle"
     build_dataset(
         path,
@@ -113,6 +111,7 @@ def test_bellman_check_of_vehicle_default_passes_at_1e6(tmp_path, capsys):
         workers=1,
         progress=False,
     )
-    assert verify_dataset_bellman_cli(str(path), None, 1e-6, 2, None, True) == 0
-    out = capsys.readouterr().out
+    results = verify_dataset_bellman(path, None, 1e-6, 2, None, False)
+    assert all(r["passed"] for r in results)
+    out = "\n".join(format_bellman_table(r) for r in results)
     assert out.strip().endswith("PASS") and " 15       56 " in out  # 4 samples x 14 tails at N = 15

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 import time
@@ -11,8 +10,9 @@ from pathlib import Path
 
 import click
 
-from harness.bench_report import BenchReportError, write_report
+from harness.bench_report import write_report
 from harness.cliutil import BadInput
+from harness.io import write_text_atomic
 
 ROOT = Path(__file__).resolve().parents[2]
 SUITE = ROOT / "tests" / "benchmarks"
@@ -36,9 +36,7 @@ def drop_raw_timings(json_path: Path) -> None:
     data = json.loads(json_path.read_text())
     for bench_record in data.get("benchmarks", []):
         bench_record.get("stats", {}).pop("data", None)
-    tmp = json_path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(data, indent=1))
-    os.replace(tmp, json_path)
+    write_text_atomic(json_path, json.dumps(data, indent=1))
 
 
 @click.command()
@@ -95,10 +93,7 @@ def bench(ctx, report, quick, name, select, from_json, out_dir) -> None:
     else:
         json_path = from_json
     if report or from_json is not None:
-        try:
-            md, png, verdict = write_report(json_path, out_dir)
-        except BenchReportError as err:
-            raise BadInput(str(err)) from None
+        md, png, verdict = write_report(json_path, out_dir)
         click.echo(f"wrote {md} and {png}")
         if verdict:
             for solver in ("ipopt", "fatrop"):

@@ -8,11 +8,9 @@ from pathlib import Path
 
 import click
 
-from harness.cliutil import BadInput, parse_int_list, parse_key_values, problem_option
-from harness.dataset import DatasetError, build_dataset, check_dataset, describe, format_summary
-from harness.parallel import SchedulerError
-from harness.problems import ProblemError
-from solvers import SolverError
+from harness.cliutil import parse_key_values, problem_option
+from harness.dataset import build_dataset, check_dataset, describe, format_summary
+from harness.ranges import parse_int_list
 
 
 @click.command("build-dataset")
@@ -90,24 +88,21 @@ def build_dataset_cmd(
     Exit codes: 0 built and every solve succeeded, 1 built with failed solves (kept and
     counted in the summary), 2 bad input.
     """
-    try:
-        summary = build_dataset(
-            out,
-            problem=problem,
-            solvers=list(solvers),
-            horizons=parse_int_list(horizons),
-            samples=samples,
-            seed=seed,
-            sampler=sampler,
-            points=points,
-            solver_options=parse_key_values(solver_options, "--solver-option"),
-            part_size=part_size,
-            workers=workers,
-            scheduler=scheduler,
-            progress=not (ctx.obj or {}).get("quiet", False),
-        )
-    except (DatasetError, ProblemError, SolverError, SchedulerError) as err:
-        raise BadInput(str(err)) from None
+    summary = build_dataset(
+        out,
+        problem=problem,
+        solvers=list(solvers),
+        horizons=parse_int_list(horizons),
+        samples=samples,
+        seed=seed,
+        sampler=sampler,
+        points=points,
+        solver_options=parse_key_values(solver_options, "--solver-option"),
+        part_size=part_size,
+        workers=workers,
+        scheduler=scheduler,
+        progress=not (ctx.obj or {}).get("quiet", False),
+    )
     click.echo(json.dumps(summary) if as_json else format_summary(summary))
     sys.exit(1 if any(summary["failures"].values()) else 0)
 
@@ -122,10 +117,7 @@ def dataset() -> None:
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 def info(path: Path, as_json: bool) -> None:
     """Rows, failures by status, retries and median solve time per horizon."""
-    try:
-        summary = describe(path)
-    except DatasetError as err:
-        raise BadInput(str(err)) from None
+    summary = describe(path)
     click.echo(json.dumps(summary) if as_json else format_summary(summary))
 
 
@@ -137,10 +129,7 @@ def check(path: Path) -> None:
     Exit codes: 0 intact, 1 a part is missing or corrupt (or the build is incomplete),
     2 PATH is not a dataset.
     """
-    try:
-        problems = check_dataset(path)
-    except DatasetError as err:
-        raise BadInput(str(err)) from None
+    problems = check_dataset(path)
     for line in problems:
         click.echo(f"FAIL {line}")
     click.echo("OK: every part matches its hash" if not problems else f"{len(problems)} problem(s) found")

@@ -6,9 +6,6 @@ from pathlib import Path
 
 import click
 
-from harness.cliutil import BadInput
-from harness.problems import ProblemError
-from policies.base import PolicyError
 from policies.export import FORMATS, export_policy
 
 
@@ -39,9 +36,5 @@ def export(policy_spec: str, fmt: str, out: Path, cycles: int | None) -> None:
     The C form needs no Python or CasADi at run time:
       cc -O3 -c rmpc_policy.c   # then call rmpc_policy(arg, res, iw, w, 0), see rmpc_policy.h
     """
-    try:
-        files = export_policy(policy_spec, fmt, out, cycles)
-    except (PolicyError, ProblemError) as err:
-        raise BadInput(str(err)) from None
-    for f in files:
+    for f in export_policy(policy_spec, fmt, out, cycles):
         click.echo(str(f))

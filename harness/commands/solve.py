@@ -9,25 +9,17 @@ from typing import Any
 
 import click
 
-from harness.cliutil import (
-    BadInput,
-    parse_floats,
-    parse_int_list,
-    parse_key_values,
-    problem_option,
-    read_jsonl,
-)
+from harness.cliutil import BadInput, parse_floats, parse_key_values, problem_option
+from harness.dataset.points import iter_point_lines
 from harness.problems import Problem, ProblemError, get_problem
-from solvers import Solution, SolverError, get_solver
+from harness.ranges import parse_int_list
+from solvers import Solution, get_solver
 
 
 def problem_and_solver(problem: str, solver: str, options: tuple[str, ...]) -> tuple[Problem, Any]:
-    """Resolve ``--problem``/``--solver``/``--solver-option`` or raise :class:`BadInput`."""
-    try:
-        pb = get_problem(problem)
-        return pb, get_solver(solver, pb, parse_key_values(options, "--solver-option"))
-    except (ProblemError, SolverError) as err:
-        raise BadInput(str(err)) from None
+    """Resolve ``--problem``/``--solver``/``--solver-option`` (a bad one raises a ``HarnessError``)."""
+    pb = get_problem(problem)
+    return pb, get_solver(solver, pb, parse_key_values(options, "--solver-option"))
 
 
 def solve_record(pb: Problem, solver: Any, x0: Any, ref: Any, horizon: int) -> dict[str, Any]:
@@ -87,10 +79,7 @@ def solve(problem, solver, solver_options, x0, ref, horizons, input_path, as_jso
     if x0 is None or ref is None:
         raise BadInput("give --x0 and --ref, or --input FILE.jsonl")
     x0_v, ref_v = parse_floats(x0, "--x0"), parse_floats(ref, "--ref")
-    try:
-        records = [solve_record(pb, slv, x0_v, ref_v, n) for n in (wanted or [len(ref_v)])]
-    except ProblemError as err:
-        raise BadInput(str(err)) from None
+    records = [solve_record(pb, slv, x0_v, ref_v, n) for n in (wanted or [len(ref_v)])]
     if as_json:
         click.echo(json.dumps(records))
     else:
@@ -100,16 +89,16 @@ def solve(problem, solver, solver_options, x0, ref, horizons, input_path, as_jso
 
 def _solve_batch(pb: Problem, slv: Any, path: Path, wanted: list[int] | None) -> int:
     bad = failed = 0
-    for number, obj, error in read_jsonl(path):
+    lines = iter_point_lines(path, pb, 0)  # each horizon's solve checks that ref is long enough
+    for number, point, error in lines:
         try:
             if error:
                 raise ProblemError(error)
-            if "x0" not in obj or "ref" not in obj:
-                raise ProblemError("needs keys x0 and ref")
+            obj = point.fields
             line_h = obj.get("horizon")
             hs = parse_int_list(str(line_h)) if line_h is not None else (wanted or [len(obj["ref"])])
             for n in hs:
-                record = solve_record(pb, slv, obj["x0"], obj["ref"], n)
+                record = solve_record(pb, slv, point.x0, point.ref, n)
                 if "id" in obj:
                     record = {"id": obj["id"], **record}
                 failed += not record["success"]

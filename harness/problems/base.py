@@ -16,10 +16,11 @@ from typing import Any
 import casadi
 import numpy as np
 
+from harness.errors import HarnessError
 from harness.ops import Ops, casadi_ops, numpy_ops
 
 
-class ProblemError(ValueError):
+class ProblemError(HarnessError):
     """A problem spec, parameter or input that cannot be used."""
 
 

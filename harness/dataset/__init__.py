@@ -1,0 +1,65 @@
+"""Datasets of exact optimal controls: build (resumable, parallel), load, describe, check.
+
+A dataset is a directory with ``dataset.json`` and Parquet part files under ``parts/``
+(``parts/part-00000.parquet``, ...; pandas, polars, DuckDB and Dask read that folder, or the
+glob ``parts/*.parquet``, directly). Part ``k`` holds
+samples ``[k P, (k+1) P)`` (``P`` = ``part_size``), one row per (sample, horizon, solver):
+
+=============  =========================  ==================================================
+column         type                       meaning
+=============  =========================  ==================================================
+sample_id      int64                      sample index (``--points``: 0-based line index)
+point_id       string (``--points`` only) the line's ``id`` (null when absent)
+horizon        int32                      N
+solver         string                     solver name
+x0             list<double> (n_x)         initial state
+ref            list<list<double>> (N,n_r) r_1..r_N of this N-step problem
+u              list<list<double>> (N,n_u) the full optimal sequence u_0..u_{N-1}
+x              list<list<double>> (N+1,n_x) its model rollout x_0..x_N
+cost           double                     V = sum of the problem's stage costs
+status         string                     the solver's return status
+success        bool                       the solver's verdict (failed rows are kept)
+retried        bool                       the first attempt failed and was retried once
+iterations     int32                      solver iterations (of the kept attempt)
+solve_time_s   double                     time inside solver calls, both attempts
+=============  =========================  ==================================================
+
+Parts are written by the client only, atomically (temporary name, fsync, rename), and the
+manifest is rewritten the same way after each part, so a build killed at any moment resumes
+with the same command and ends with exactly the rows of an uninterrupted build.
+
+Modules, by job: :mod:`~harness.dataset.schema` (the columns above, :class:`DatasetError`),
+:mod:`~harness.dataset.points` (JSON Lines points), :mod:`~harness.dataset.worker` (solve and
+retry, in the workers), :mod:`~harness.dataset.store` (manifest, hashes, lock, crash recovery),
+:mod:`~harness.dataset.build` (the build) and :mod:`~harness.dataset.load` (arrays, summary).
+"""
+
+from harness.dataset.build import DEFAULT_PART_SIZE, build_dataset
+from harness.dataset.load import DatasetArrays, describe, format_summary, load_dataset
+from harness.dataset.points import PointLine, Points, iter_point_lines, read_points
+from harness.dataset.schema import DatasetError, schema
+from harness.dataset.store import FORMAT, MANIFEST, PARTS, check_dataset, part_name, read_manifest
+from harness.dataset.worker import solve_part, solve_with_retry
+
+__all__ = [
+    "DEFAULT_PART_SIZE",
+    "FORMAT",
+    "MANIFEST",
+    "PARTS",
+    "DatasetArrays",
+    "DatasetError",
+    "PointLine",
+    "Points",
+    "build_dataset",
+    "check_dataset",
+    "describe",
+    "format_summary",
+    "iter_point_lines",
+    "load_dataset",
+    "part_name",
+    "read_manifest",
+    "read_points",
+    "schema",
+    "solve_part",
+    "solve_with_retry",
+]

@@ -1,0 +1,156 @@
+"""Building (or resuming) a dataset: validate everything, then solve the missing parts in workers.
+
+Bad input fails before the first solve. The points are cut into parts; the workers solve
+them (:func:`harness.dataset.worker.solve_part`) and the client writes each part and then
+the manifest, so a build killed at any moment resumes with the same command and ends with
+exactly the rows of an uninterrupted build.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Iterable, Sequence
+from concurrent.futures import Executor
+from contextlib import nullcontext
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+from tqdm import tqdm
+
+from harness.dataset import store
+from harness.dataset.load import describe
+from harness.dataset.points import Points, read_points
+from harness.dataset.schema import DatasetError, schema
+from harness.dataset.store import part_name, part_summary, sha256_file
+from harness.dataset.worker import solve_part
+from harness.io import write_atomic
+from harness.parallel import cached_solver, executor, run_tasks
+from harness.problems import Problem, get_problem
+from harness.sampling import make_sampler
+from solvers.options import parse_option_value
+
+DEFAULT_PART_SIZE = 25
+
+
+def build_dataset(
+    out: str | Path,
+    problem: str | dict | Problem = "vehicle",
+    solvers: Sequence[str] = ("ipopt",),
+    horizons: Iterable[int] = range(1, 16),
+    samples: int | None = None,
+    seed: int = 0,
+    sampler: str | Path | dict | None = None,
+    points: str | Path | None = None,
+    solver_options: dict[str, Any] | None = None,
+    part_size: int = DEFAULT_PART_SIZE,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    progress: bool = True,
+    pool: Executor | None = None,
+) -> dict[str, Any]:
+    """Build (or resume) a dataset at ``out``; returns :func:`describe` of the result.
+
+    Either ``samples`` points from the sampler (default 1000; ``sampler`` is a spec, TOML
+    path, or ``None`` for the problem's default) or the ``points`` JSON Lines file.
+    ``pool`` runs the parts on an executor that is already up (from :func:`executor`,
+    so several builds share the workers and their built solvers) instead of a new one.
+    Raises :class:`DatasetError`, ``ProblemError`` or ``SolverError`` on bad input before
+    any solve starts.
+    """
+    pb = get_problem(problem)
+    horizons = sorted({int(n) for n in horizons})
+    if not horizons or horizons[0] < 1:
+        raise DatasetError("horizons must be integers >= 1")
+    if part_size < 1:
+        raise DatasetError(f"part size must be >= 1, got {part_size}")
+    if not solvers or len(set(solvers)) != len(solvers):
+        raise DatasetError(f"give each solver once, got {list(solvers)}")
+    # values parsed as the solvers parse them ("1e-9" -> 1e-9): the API and the CLI write one spec
+    options = {
+        str(k): parse_option_value(v) if isinstance(v, str) else v for k, v in (solver_options or {}).items()
+    }
+    built = {name: cached_solver(pb.spec, name, options) for name in solvers}  # bad ones fail now
+    where, source = _points(pb, horizons[-1], samples, seed, sampler, points)
+    solver_specs = [
+        {"name": n, "options": options, "resolved": getattr(s, "options", None)} for n, s in built.items()
+    ]
+    spec = json.loads(
+        json.dumps(
+            {
+                "problem": pb.spec,
+                "solvers": solver_specs,
+                "horizons": horizons,
+                **source,
+                "part_size": int(part_size),
+            },
+            default=str,
+        )
+    )
+    out = Path(out)
+    count = len(where.sample_id)
+    bounds = {k: (lo, min(lo + part_size, count)) for k, lo in enumerate(range(0, count, part_size))}
+    per_sample = len(horizons) * len(solvers)
+    expected = {
+        k: (int(where.sample_id[lo]), int(where.sample_id[hi - 1]), (hi - lo) * per_sample)
+        for k, (lo, hi) in bounds.items()
+    }
+    manifest = store.open_dataset(out, spec, len(bounds), None if points is None else str(points))
+    with store.build_lock(out):
+        store.reconcile(out, manifest, expected)
+        todo = {
+            k: {
+                "problem": pb.spec,
+                "solvers": [(n, options) for n in solvers],
+                "horizons": horizons,
+                **where.part(lo, hi),
+            }
+            for k, (lo, hi) in bounds.items()
+            if part_name(k) not in manifest["parts"]
+        }
+        part_schema = schema(with_point_id=points is not None)
+        total = sum(expected[k][2] for k in todo)
+        with (
+            nullcontext(pool) if pool is not None else executor(workers, scheduler) as ex,
+            tqdm(total=total, unit="row", desc="build-dataset", disable=not progress or not todo) as bar,
+        ):
+            for k, rows in run_tasks(ex, solve_part, todo):
+                _save_part(out, manifest, k, pa.Table.from_pylist(rows, schema=part_schema), expected[k][:2])
+                bar.update(len(rows))
+    return describe(out)
+
+
+def _points(
+    pb: Problem, n_max: int, samples: int | None, seed: int, sampler: Any, points: str | Path | None
+) -> tuple[Points, dict[str, Any]]:
+    """Where to solve, and the part of the spec that says so (a points file enters by its hash)."""
+    if points is not None:
+        if samples is not None:
+            raise DatasetError("give either samples or points, not both")
+        where = read_points(points, pb, n_max)
+        return where, {"points": {"sha256": sha256_file(Path(points)), "count": len(where.sample_id)}}
+    samples = 1000 if samples is None else int(samples)
+    if samples < 1:
+        raise DatasetError(f"samples must be >= 1, got {samples}")
+    smp = make_sampler(pb, sampler, n_ref=n_max)
+    ids = np.arange(samples, dtype=np.int64)
+    source: dict[str, Any] = {"sampler": smp.spec, "seed": int(seed), "samples": samples}
+    if smp.reference.get("family") == "file":  # the references are that file's content
+        source["reference_file_sha256"] = sha256_file(Path(smp.reference["path"]))
+    return Points(ids, *smp.sample(seed, ids)), source
+
+
+def _save_part(
+    out: Path, manifest: dict[str, Any], k: int, table: pa.Table, samples: tuple[int, int]
+) -> None:
+    """Part k atomically, then the manifest that lists it (a kill between the two is reconciled)."""
+    sink = pa.BufferOutputStream()
+    pq.write_table(table, sink)
+    data = sink.getvalue().to_pybytes()
+    write_atomic(out / part_name(k), data)
+    manifest["parts"][part_name(k)] = part_summary(table, samples, hashlib.sha256(data).hexdigest())
+    manifest["parts"] = dict(sorted(manifest["parts"].items()))
+    store.write_manifest(out, manifest)
