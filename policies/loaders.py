@@ -1,10 +1,13 @@
 """Loaders behind the built-in policy kinds: ``(arg, problem) -> Policy``.
 
-Each imports its backend only when used, so a missing optional dependency
-shows up as a clear :class:`PolicyError`, not as an import crash at start-up.
+Each imports its backend only when used, so start-up needs none of them. The
+``onnx`` and ``casadi`` kinds first import their runtime (onnxruntime, casadi); if
+that fails they raise a :class:`PolicyError` naming the package.
 """
 
 from __future__ import annotations
+
+import importlib
 
 from harness.problems import Problem, parse_overrides
 from policies.base import Policy, PolicyError
@@ -52,6 +55,7 @@ def mlp(arg: str, problem: Problem | None) -> Policy:
 
 def onnx(arg: str, problem: Problem | None) -> Policy:
     """``onnx:PATH``: a model from ``harness export --format onnx`` (ONNX Runtime)."""
+    _require("onnx", "onnxruntime")
     from policies.onnx_backend import load_onnx
 
     return load_onnx(_need_path("onnx", arg), problem)
@@ -59,6 +63,7 @@ def onnx(arg: str, problem: Problem | None) -> Policy:
 
 def casadi(arg: str, problem: Problem | None) -> Policy:
     """``casadi:PATH``: a serialized CasADi Function from ``harness export --format casadi``."""
+    _require("casadi", "casadi")
     from policies.casadi_backend import load_casadi
 
     return load_casadi(_need_path("casadi", arg), problem)
@@ -68,3 +73,14 @@ def _need_path(kind: str, arg: str) -> str:
     if not arg:
         raise PolicyError(f"policy kind {kind!r} needs a file: {kind}:PATH")
     return arg
+
+
+def _require(kind: str, package: str) -> None:
+    """Import ``package`` or raise a :class:`PolicyError` that names it."""
+    try:
+        importlib.import_module(package)
+    except ImportError as err:
+        reason = str(err).partition("\n")[0]
+        raise PolicyError(
+            f"policy kind {kind!r} needs the {package} package, which cannot be imported ({reason})"
+        ) from None

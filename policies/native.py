@@ -31,7 +31,7 @@ from policies.base import PolicyError, check_inputs
 
 #: compiler flags; -ffast-math lets gcc call glibc's vector expf (libmvec); the kernel's
 #: NaN/inf check reads exponent bits, which fast-math cannot optimise away; 512-bit vectors
-#: measured ~1.5x faster than gcc's default 256 on this machine's AVX-512 CPU.
+#: are preferred on x86-64 (gcc defaults to 256 even where AVX-512 is available).
 #: Only the compile step gets -ffast-math: linking with it (gcc < 13 does so even for -shared)
 #: pulls in crtfastmath.o, which switches the whole process to flush-to-zero on load and
 #: silently changes numpy's and CasADi's arithmetic.

@@ -93,6 +93,13 @@ def test_specs_with_a_missing_file_raise(tmp_path, kind):
         load_policy(f"{kind}:")
 
 
+@pytest.mark.parametrize("kind, package", [("onnx", "onnxruntime"), ("casadi", "casadi")])
+def test_a_backend_whose_package_cannot_be_imported_names_it(tmp_path, monkeypatch, kind, package):
+    monkeypatch.setitem(sys.modules, package, None)  # makes `import package` raise ImportError
+    with pytest.raises(PolicyError, match=f"policy kind '{kind}' needs the {package} package"):
+        load_policy(f"{kind}:{tmp_path / 'policy'}")
+
+
 def test_checkpoint_of_another_problem_is_refused(trained):
     with pytest.raises(CheckpointError, match="trained for problem"):
         load_policy(f"rmpc:{trained / 'rmpc.pt'}", "vehicle")

@@ -13,6 +13,7 @@ from policies import load_policy
 from policies.base import PolicyError
 from policies.checkpoint import CheckpointError, save_checkpoint
 from policies.rmpc import Arch
+from policies.runs import train_runs
 from policies.training import Evaluator, Trainer, TrainSettings, rmpc_objective
 
 TINY = Arch(hidden=8, head=(8,), activation="relu")
@@ -98,6 +99,24 @@ def test_evaluator_gives_zero_for_the_exact_policy_and_more_for_a_fresh_network(
 def test_bad_settings_are_refused(kw, match):
     with pytest.raises(PolicyError, match=match):
         settings(**kw)
+
+
+def test_train_runs_reports_a_diverged_run_as_a_typed_outcome(tmp_path, monkeypatch):
+    trainers = [Trainer(settings(seed=s)) for s in (3, 4)]
+
+    def diverge():
+        raise PolicyError("training diverged at iteration 1 (loss nan)")
+
+    monkeypatch.setattr(trainers[1], "step", diverge)
+    outs = [tmp_path / "a.pt", tmp_path / "b.pt"]
+    log = tmp_path / "log.jsonl"
+    ok, bad = train_runs(trainers, outs, iterations=2, log_path=log, checkpoint_every=None, quiet=True)
+    assert (ok.run, ok.seed, ok.failed, ok.result.iterations, ok.total_iterations) == (0, 3, False, 2, 2)
+    assert ok.note.startswith("run 0 (seed 3): 2 iterations this session, 2 in total")
+    assert ok.note.endswith(f"checkpoint {outs[0]}")
+    assert bad.failed and bad.result is None and "diverged" in bad.error
+    assert bad.note == f"run 1: {bad.error}; the last good weights are in {outs[1]}"
+    assert {json.loads(line)["run"] for line in log.read_text().splitlines()} == {0}
 
 
 # -- the command ------------------------------------------------------------------------------------

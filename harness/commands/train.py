@@ -2,21 +2,18 @@
 
 from __future__ import annotations
 
-import json
-import multiprocessing
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
 import click
-import torch
 
-from harness.cliutil import BadInput, parse_int_list, problem_option
-from harness.problems import ProblemError, get_problem
+from harness.cliutil import BadInput, problem_option
+from harness.problems import get_problem
+from harness.ranges import parse_int_list
 from harness.sampling import load_spec
-from policies.base import PolicyError
 from policies.rmpc import parse_arch
-from policies.training import OBJECTIVES, Evaluator, RunResult, Trainer, TrainSettings
+from policies.runs import run_paths, train_runs
+from policies.training import OBJECTIVES, Trainer, TrainSettings
 
 #: options a resumed run takes from its checkpoint; giving a different value is an error
 FIXED_ON_RESUME = (
@@ -47,10 +44,6 @@ def parse_duration(text: str | None) -> float | None:
     if not value > 0:
         raise BadInput("--time-limit must be positive")
     return value
-
-
-def run_paths(out: Path, runs: int) -> list[Path]:
-    return [out] if runs == 1 else [out.with_name(f"{out.stem}-run{r}{out.suffix}") for r in range(runs)]
 
 
 def settings_from_options(opts: dict[str, Any], seed: int) -> TrainSettings:
@@ -187,7 +180,6 @@ def train(ctx: click.Context, **opts: Any) -> None:
     JSON Lines log with the loss and, with --eval-dataset, e_N per horizon over wall time.
     """
     quiet = bool((ctx.obj or {}).get("quiet"))
-    torch.set_num_threads(opts["threads"])
     time_limit = parse_duration(opts["time_limit"])
     try:
         if opts["resume"] is not None:
@@ -203,97 +195,27 @@ def train(ctx: click.Context, **opts: Any) -> None:
             kind, name = opts["policy_kind"], trainers[0].problem.name
             base = opts["out"] or Path("checkpoints") / f"{kind}-{name}.pt"
             outs = run_paths(base, opts["runs"])
-        evaluator = None
-        if opts["eval_dataset"] is not None:
-            evaluator = Evaluator.from_dataset(opts["eval_dataset"], trainers[0].problem)
-    except (PolicyError, ProblemError, OSError) as err:
+    except OSError as err:
         raise BadInput(str(err)) from None
-    except ValueError as err:  # a dataset that cannot be read
-        raise BadInput(str(err).splitlines()[0]) from None
-
     log_path = opts["log_path"] or base.with_suffix(".jsonl")
-    log_path.parent.mkdir(parents=True, exist_ok=True)
-    if not opts["resume"]:
-        log_path.write_text("")
-    jobs = [
-        (t.settings, out, r, len(trainers)) for r, (t, out) in enumerate(zip(trainers, outs, strict=True))
-    ]
-    common = (opts, log_path, quiet, time_limit)
-    if opts["workers"] > 1 and len(jobs) > 1:
-        with ProcessPoolExecutor(opts["workers"], mp_context=multiprocessing.get_context("spawn")) as pool:
-            notes = list(pool.map(train_in_process, *zip(*[(*job, *common) for job in jobs], strict=True)))
-    else:
-        notes = [run_one(t, *job[1:], evaluator, *common) for t, job in zip(trainers, jobs, strict=True)]
-    failed = [n.removeprefix("Error: ") for n in notes if n.startswith("Error: ")]
-    for note in notes:
-        if not note.startswith("Error: "):
-            click.echo(note)
+    outcomes = train_runs(
+        trainers,
+        outs,
+        iterations=opts["iterations"],
+        log_path=log_path,
+        append_log=opts["resume"] is not None,
+        time_limit=time_limit,
+        evaluator_path=opts["eval_dataset"],
+        eval_every=opts["eval_every"],
+        checkpoint_every=opts["checkpoint_every"],
+        threads=opts["threads"],
+        workers=opts["workers"],
+        quiet=quiet,
+    )
+    for outcome in outcomes:
+        if not outcome.failed:
+            click.echo(outcome.note)
+    failed = [o.note for o in outcomes if o.failed]
     if failed:
         raise BadInput("; ".join(failed))
     click.echo(f"log: {log_path}")
-
-
-def run_one(
-    trainer: Trainer,
-    out: Path,
-    run: int,
-    n_runs: int,
-    evaluator: Evaluator | None,
-    opts: dict[str, Any],
-    log_path: Path,
-    quiet: bool,
-    time_limit: float | None,
-) -> str:
-    """Train one run, appending its records to the shared log; returns its closing note."""
-    meta = {"run": run, "seed": trainer.settings.seed, "objective": trainer.settings.objective}
-    with open(log_path, "a") as log_file:
-
-        def log(rec: dict[str, Any]) -> None:
-            log_file.write(json.dumps({**meta, **rec}) + "\n")  # one short line: atomic append
-            log_file.flush()
-
-        try:
-            result = trainer.run(
-                opts["iterations"],
-                time_limit=time_limit,
-                evaluator=evaluator,
-                eval_every=opts["eval_every"],
-                log=log,
-                checkpoint_path=out,
-                checkpoint_every=opts["checkpoint_every"],
-                quiet=quiet,
-                label=f"run {run}" if n_runs > 1 else "train",
-            )
-        except PolicyError as err:
-            return f"Error: run {run}: {err}; the last good weights are in {out}"
-    return closing_note(run, trainer, result, out)
-
-
-def train_in_process(
-    settings: TrainSettings,
-    out: Path,
-    run: int,
-    n_runs: int,
-    opts: dict[str, Any],
-    log_path: Path,
-    quiet: bool,
-    time_limit: float | None,
-) -> str:
-    """``run_one`` in a worker process (``--workers``): rebuilds the seeded trainer there."""
-    torch.set_num_threads(opts["threads"])
-    trainer = Trainer(settings)
-    evaluator = (
-        Evaluator.from_dataset(opts["eval_dataset"], trainer.problem) if opts["eval_dataset"] else None
-    )
-    return run_one(trainer, out, run, n_runs, evaluator, opts, log_path, quiet, time_limit)
-
-
-def closing_note(run: int, trainer: Trainer, result: RunResult, out: Path) -> str:
-    note = (
-        f"run {run} (seed {trainer.settings.seed}): {result.iterations} iterations this session, "
-        f"{trainer.iteration} in total, {result.it_per_s:.2f} it/s ({torch.get_num_threads()} threads), "
-        f"stopped: {result.stopped}; checkpoint {out}"
-    )
-    if result.last_eval:
-        note += "\n  " + "  ".join(f"e_{n}={e:.2%}" for n, e in sorted(result.last_eval.items()))
-    return note
