@@ -1,7 +1,7 @@
 """Solver-comparison and verification harness for learned (recurrent) MPC.
 
 Python entry points (imported lazily): ``harness.get_problem``, ``harness.load_dataset``,
-``harness.load_policy``.
+``harness.load_policy``, ``harness.build_dataset`` and ``harness.verify``.
 """
 
 from __future__ import annotations
@@ -13,6 +13,8 @@ _LAZY = {
     "get_problem": "harness.problems:get_problem",
     "load_dataset": "harness.dataset:load_dataset",
     "load_policy": "policies:load_policy",
+    "build_dataset": "harness.dataset:build_dataset",
+    "verify": "harness.verification:verify",
 }
 
 

@@ -19,6 +19,8 @@ from typing import Any
 
 import numpy as np
 
+from harness.checks.closed_loop import MAX_COST_RATIO
+from harness.checks.policy_error import ERROR_FROM, MAX_ERROR
 from harness.pipeline import Run, Stage
 from harness.report import format_table, mean_ci, pyplot
 
@@ -192,7 +194,7 @@ def plot_training(curves: dict[str, Any], path: Path, title: str) -> str | None:
         (line,) = ax.plot(curves["iterations"], c["mean"], lw=1.3, label=f"N={n}")
         lo = np.maximum(np.asarray(c["lo"], dtype=float), 1e-4)
         ax.fill_between(curves["iterations"], lo, c["hi"], color=line.get_color(), alpha=0.15, lw=0)
-    ax.axhline(0.02, color="k", ls="--", lw=1, label="2%")
+    ax.axhline(MAX_ERROR.default, color="k", ls="--", lw=1, label=f"{MAX_ERROR.default:.0%}")
     ax.set_yscale("log")
     ax.set(xlabel="iteration", ylabel="policy error e_N", title=f"{title}, {curves['runs']} runs")
     ax.grid(alpha=0.3)
@@ -204,20 +206,20 @@ def plot_training(curves: dict[str, Any], path: Path, title: str) -> str | None:
 
 
 def plot_objectives(paper: dict[str, Any], balanced: dict[str, Any], path: Path) -> str | None:
-    """Worst e_N over N >= 5 and e_3 against wall time: the paper objective vs the balanced one."""
+    """Worst e_N over the gated N and e_3 against wall time: the paper objective vs the balanced one."""
     if not paper or not balanced:
         return None
     series = []
     for name, cur in (("paper", paper), ("balanced", balanced)):
-        worst = np.max([cur["curves"][n]["mean"] for n in cur["curves"] if n >= 5], axis=0)
-        series.append({"label": f"{name}: max e_N, N>=5", "x": cur["wall_s"], "y": worst})
+        worst = np.max([cur["curves"][n]["mean"] for n in cur["curves"] if n >= ERROR_FROM.default], axis=0)
+        series.append({"label": f"{name}: max e_N, N>={ERROR_FROM.default}", "x": cur["wall_s"], "y": worst})
         if 3 in cur["curves"]:
             series.append({"label": f"{name}: e_3", "x": cur["wall_s"], "y": cur["curves"][3]["mean"]})
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 3.6))
     for s in series:
         ax.plot(s["x"], s["y"], marker="o", ms=2, label=s["label"])
-    ax.axhline(0.02, color="k", ls="--", lw=1, label="2%")
+    ax.axhline(MAX_ERROR.default, color="k", ls="--", lw=1, label=f"{MAX_ERROR.default:.0%}")
     ax.set_yscale("log")
     ax.set(xlabel="training wall time [s]", ylabel="policy error", title="Paper objective vs balanced")
     ax.grid(alpha=0.3)
@@ -233,22 +235,31 @@ def _verdict(ok: bool | None) -> str:
     return "not measured" if ok is None else ("held" if ok else "not held")
 
 
+def _limits(verify: dict[str, Any]) -> tuple[float, int, float]:
+    """The verify run's own e_N gate, its first gated N and the L-ratio gate (the checks' defaults
+    when the report has none): the claims are judged by the thresholds the checks declare."""
+    given = verify.get("thresholds", {})
+    return tuple(given.get(t.name, t.default) for t in (MAX_ERROR, ERROR_FROM, MAX_COST_RATIO))
+
+
 def claims(
     paper_curves: dict[str, Any], verify: dict[str, Any], timing: dict[str, float] | None
 ) -> list[dict[str, Any]]:
     """One row per claim of the paper: what it says, what this run measured, held or not."""
     rows = []
+    max_error, n_from, max_ratio = _limits(verify)
     if paper_curves:
         last = {n: c["mean"][-1] for n, c in paper_curves["curves"].items()}
-        worst_n = max((n for n in last if n >= 5), key=lambda n: last[n])
+        worst_n = max((n for n in last if n >= n_from), key=lambda n: last[n])
         its = paper_curves["iterations"][-1]
         reached = its >= 10_000
         rows.append(
             {
-                "claim": "e_N < 2% for all N >= 5 after 1e4 iterations (paper objective)",
-                "measured": f"max e_N (N>=5) = {last[worst_n]:.2%} at N={worst_n} after {its} iterations "
-                f"(mean of {paper_curves['runs']} runs)",
-                "verdict": _verdict(last[worst_n] < 0.02)
+                "claim": f"e_N < {max_error:.0%} for all N >= {n_from} after 1e4 iterations "
+                "(paper objective)",
+                "measured": f"max e_N (N>={n_from}) = {last[worst_n]:.2%} at N={worst_n} after {its} "
+                f"iterations (mean of {paper_curves['runs']} runs)",
+                "verdict": _verdict(last[worst_n] < max_error)
                 if reached
                 else f"not reached ({its} < 1e4 iterations)",
             }
@@ -256,13 +267,13 @@ def claims(
     pe = verify.get("checks", {}).get("policy_error")
     if pe:
         per_n = {h["N"]: h["e"] for h in pe["horizons"]}
-        worst_n = max((n for n in per_n if n >= 5), key=lambda n: per_n[n])
+        worst_n = max((n for n in per_n if n >= n_from), key=lambda n: per_n[n])
         rows.append(
             {
-                "claim": "e_N < 2% for all N >= 5 (verified policy)",
-                "measured": f"max e_N (N>=5) = {per_n[worst_n]:.2%} at N={worst_n}; e_1..e_4 = "
-                + ", ".join(f"{per_n[n]:.2%}" for n in sorted(per_n) if n < 5),
-                "verdict": _verdict(per_n[worst_n] < 0.02),
+                "claim": f"e_N < {max_error:.0%} for all N >= {n_from} (verified policy)",
+                "measured": f"max e_N (N>={n_from}) = {per_n[worst_n]:.2%} at N={worst_n}; "
+                f"e_1..e_{n_from - 1} = " + ", ".join(f"{per_n[n]:.2%}" for n in sorted(per_n) if n < n_from),
+                "verdict": _verdict(per_n[worst_n] < max_error),
             }
         )
     cl = verify.get("checks", {}).get("closed_loop")
@@ -277,7 +288,7 @@ def claims(
                 "measured": f"worst excess L_policy/L_ipopt - 1 = {ratios[worse_c]:+.2%} at c={worse_c}; "
                 f"largest difference either way {ratios[apart_c]:+.2%} at c={apart_c} "
                 f"(c = {min(ratios)}..{max(ratios)})",
-                "verdict": _verdict(all(r <= 0.05 for r in ratios.values())),
+                "verdict": _verdict(all(r <= max_ratio for r in ratios.values())),
             }
         )
         from scipy.stats import spearmanr

@@ -113,14 +113,15 @@ def imitation_objective(
     return total / len(targets)
 
 
-def rmpc_objective(net: Any, problem: Problem, x0: Tensor, ref: Tensor, starts: Tensor | None) -> Tensor:
-    """Batch mean of ``sum_i l(x_i, r_i, u_{i-1})`` with ``u_{i-1} = pi^{N-i+1}(x_{i-1}, r_{i..N})``.
+def rollout_cost(net: Any, problem: Problem, x0: Tensor, ref: Tensor, starts: Tensor | None) -> Tensor:
+    """Per row ``sum_i l(x_i, r_i, u_{i-1})`` with ``u_{i-1} = pi^{N-i+1}(x_{i-1}, r_{i..N})``.
 
-    ``starts`` (B,) gives each row's first step (1 = the paper's rollout); before it the
-    row holds its ``x0`` and adds no cost, so ``pi^{N-s+1}`` meets a fresh state.
+    The differentiable twin of :func:`harness.simulation.shrinking_horizon_rollout` (a test
+    proves they agree). ``starts`` (B,) gives each row's first step (1 = the paper's rollout);
+    before it the row holds its ``x0`` and adds no cost, so ``pi^{N-s+1}`` meets a fresh state.
     """
     ops = torch_ops()
-    x, total = x0, torch.zeros(x0.shape[0])
+    x, total = x0, torch.zeros(x0.shape[0], dtype=x0.dtype)
     for i in range(1, ref.shape[1] + 1):
         u = net.last(x, ref[:, i - 1 :])
         x_next = problem.step(x, u, ops)
@@ -131,7 +132,12 @@ def rmpc_objective(net: Any, problem: Problem, x0: Tensor, ref: Tensor, starts: 
             active = starts <= i
             x = torch.where(active[:, None], x_next, x)
             total = total + torch.where(active, cost, torch.zeros_like(cost))
-    return total.mean()
+    return total
+
+
+def rmpc_objective(net: Any, problem: Problem, x0: Tensor, ref: Tensor, starts: Tensor | None) -> Tensor:
+    """The batch mean of :func:`rollout_cost`: Algorithm 1's loss (or the balanced variant's)."""
+    return rollout_cost(net, problem, x0, ref, starts).mean()
 
 
 def mlp_objective(bank: MLPBank, problem: Problem, x0: Tensor, ref: Tensor) -> Tensor:
@@ -180,7 +186,6 @@ class RunResult:
     it_per_s: float
     stopped: str  # "done", "time-limit" or "interrupted"
     last_eval: dict[int, float] | None
-    checkpoint: Path | None
 
 
 class Trainer:
@@ -374,4 +379,4 @@ class Trainer:
                 save_checkpoint(checkpoint_path, self.checkpoint())
         elapsed = time.perf_counter() - session_t0
         done = self.iteration - start_it
-        return RunResult(done, done / elapsed if elapsed > 0 else 0.0, stopped, last_eval, checkpoint_path)
+        return RunResult(done, done / elapsed if elapsed > 0 else 0.0, stopped, last_eval)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from harness.checks.anytime import AnytimeError, budget_profile, check_anytime
+from harness.checks.anytime import AnytimeError, anytime_section, budget_profile, plot_cycles
 from harness.sampling import parse_reference
 from policies.rmpc import RMPCPolicy, build_net, parse_arch
 
@@ -57,7 +57,11 @@ def test_bad_trace_contents(tmp_path):
 def test_check_section(tiny, vehicle, tmp_path):
     reference, _ = parse_reference("sine:amplitude=1,period=5")
     x0 = np.array([[0.5, 0.02, -0.1, 0.05], [0.1, 0.0, 0.0, 0.0]])
-    section = check_anytime(tiny, vehicle, x0, reference, 25, 0.05, ["constant", "random"], tmp_path, False)
+    result = anytime_section(tiny, vehicle, x0, reference, 25, 0.05, ["constant", "random"])
+    section = {
+        **result.as_dict(),
+        "figures": [plot_cycles(tmp_path / "cycles.png", result.details["profiles"])],
+    }
     assert isinstance(section["passed"], bool)
     assert [row["profile"] for row in section["summary"]] == ["constant", "random"]
     assert (tmp_path / section["figures"][0]).stat().st_size > 1000
@@ -72,6 +76,6 @@ def test_check_section(tiny, vehicle, tmp_path):
 def test_bad_budget_refused(tiny, vehicle, tmp_path):
     reference, _ = parse_reference("sine")
     with pytest.raises(AnytimeError, match="budget"):
-        check_anytime(tiny, vehicle, np.zeros(4), reference, 5, 0.0, None, tmp_path, False)
+        anytime_section(tiny, vehicle, np.zeros(4), reference, 5, 0.0, None)
     with pytest.raises(AnytimeError, match="unknown budget profile"):
-        check_anytime(tiny, vehicle, np.zeros(4), reference, 5, 0.2, ["nope"], tmp_path, False)
+        anytime_section(tiny, vehicle, np.zeros(4), reference, 5, 0.2, ["nope"])

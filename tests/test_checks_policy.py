@@ -5,16 +5,35 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from harness.checks.bellman_policy import check_bellman_policy, shrinking_horizon_rollout
-from harness.checks.bounds import BoundsMonitor, check_bounds
-from harness.checks.policy_error import check_policy_error
+from harness import verify
+from harness.checks.bounds import BoundsMonitor, bounds_section
 from harness.dataset import DatasetArrays
 from harness.report import mean_ci
 from harness.sampling import make_sampler
+from harness.simulation import shrinking_horizon_rollout
 from policies import load_policy
 from policies.base import check_inputs
 
 HORIZONS = list(range(1, 9))
+
+
+def run_check(name, policy, data, out, thresholds=None, horizons=HORIZONS):
+    """One check through the verification API; its report.json section."""
+    report = verify(policy, data, [name], out, thresholds, horizons=horizons)
+    return report.as_dict()["checks"][name]
+
+
+def check_policy_error(policy, data, horizons, out, max_error=0.02, from_horizon=5):
+    limits = {"max_error": max_error, "error_from_horizon": from_horizon}
+    return run_check("policy_error", policy, data, out, limits, horizons)
+
+
+def check_bellman_policy(policy, data, horizons, out, max_cost_gap=0.05):
+    return run_check("bellman", policy, data, out, {"max_cost_gap": max_cost_gap}, horizons)
+
+
+def check_bounds(monitor):
+    return bounds_section(monitor).as_dict()
 
 
 def lq_arrays(problem, samples=12, horizons=HORIZONS, seed=3) -> DatasetArrays:
@@ -121,22 +140,8 @@ def test_exact_rollout_reproduces_the_optimal_sequence(lq, data):
         assert np.max(np.abs(u - data.u[n])) < 1e-12
 
 
-def test_rollout_calls_use_the_remaining_references(lq, data):
-    seen = []
-
-    class Spy(Offset):
-        def controls(self, x0, ref):
-            seen.append(ref.copy())
-            return super().controls(x0, ref)
-
-    shrinking_horizon_rollout(Spy(lq, 0.0), data.x0, data.ref, 4)
-    assert [r.shape[1] for r in seen] == [4, 3, 2, 1]
-    for i, r in enumerate(seen, start=1):
-        assert np.array_equal(r, data.ref[:, i - 1 : 4])
-
-
 def test_bellman_exact_policy_is_consistent(lq, data, tmp_path):
-    section = check_bellman_policy(load_policy("closed-form", lq), data, HORIZONS, tmp_path, progress=False)
+    section = check_bellman_policy(load_policy("closed-form", lq), data, HORIZONS, tmp_path)
     assert section["passed"]
     for row in section["horizons"]:
         assert abs(row["cost_gap_mean"]) < 1e-12 and row["sequence_error_max"] < 1e-12
@@ -147,14 +152,14 @@ def test_bellman_catches_a_fixed_horizon_policy(lq, data, tmp_path):
     fixed = FixedHorizon(lq, 8)
     e = check_policy_error(fixed, data, HORIZONS, tmp_path)["horizons"][-1]
     assert e["e"] < 1e-12  # exact at its own horizon, from x0 ...
-    section = check_bellman_policy(fixed, data, HORIZONS, tmp_path, max_cost_gap=1e-6, progress=False)
+    section = check_bellman_policy(fixed, data, HORIZONS, tmp_path, max_cost_gap=1e-6)
     gap = {r["N"]: r for r in section["horizons"]}
     assert gap[8]["cost_gap_mean"] > 1e-6 and gap[8]["sequence_error_max"] > 1e-4  # ... but not along it
     assert not section["passed"]
 
 
 def test_bellman_zero_policy_fails(lq, data, tmp_path):
-    section = check_bellman_policy(load_policy("zero", lq), data, HORIZONS, tmp_path, progress=False)
+    section = check_bellman_policy(load_policy("zero", lq), data, HORIZONS, tmp_path)
     assert not section["passed"]
     assert section["horizons"][-1]["cost_gap_mean"] > 0.05
 

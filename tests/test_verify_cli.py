@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
+from harness import verify as run_verify
+from harness.checks import VerifyError
 from harness.cli import main
-from harness.commands.verify import VerifyError, run_verify
 from harness.dataset import build_dataset
 from harness.problems import get_problem
 from policies.exact import ZeroPolicy
@@ -193,14 +194,17 @@ def test_dataset_bellman_without_a_policy(lq_data):
     assert result.exit_code == 0, result.output
 
 
-def test_run_verify_python_entry_point(lq_data, tmp_path):
+def test_verify_python_entry_point(lq_data, tmp_path):
     report = run_verify(
-        "closed-form", lq_data, ["closed_loop"], tmp_path, cycles=[8], initial_states=2, steps=10,
-        workers=1, progress=False, max_cost_ratio=1e-6,
+        "closed-form", lq_data, ["closed_loop"], tmp_path, {"max_cost_ratio": 1e-6}, cycles=[8],
+        initial_states=2, steps=10, workers=1, progress=False,
     )  # fmt: skip
-    assert report["passed"] and list(report["checks"]) == ["closed_loop"]
-    assert np.isfinite(report["checks"]["closed_loop"]["cycles"][0]["L_policy_mean"])
+    assert report.passed and list(report.sections) == ["closed_loop"]
+    assert np.isfinite(report.sections["closed_loop"].details["cycles"][0]["L_policy_mean"])
+    assert json.loads((tmp_path / "report.json").read_text()) == json.loads(json.dumps(report.as_dict()))
     with pytest.raises(VerifyError, match="unknown check"):
         run_verify("closed-form", lq_data, "timing", tmp_path)
-    with pytest.raises(TypeError, match="unknown option"):
+    with pytest.raises(VerifyError, match="unknown threshold"):
+        run_verify("closed-form", lq_data, "bounds", tmp_path, {"max_eror": 0.1})
+    with pytest.raises(TypeError, match="unknown setting"):
         run_verify("closed-form", lq_data, "bounds", tmp_path, cycels=[3])

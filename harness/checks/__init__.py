@@ -1,1 +1,125 @@
-"""Checks of datasets and policies; each returns a JSON-able report section."""
+"""Verify checks, found the way problems and policies are: built-ins, the ``harness.checks``
+entry point group, or an import path (``--checks mypkg.mycheck:MyCheck``).
+
+Each check is one module with a :class:`~harness.checks.base.Check` subclass; adding a check is
+adding that file (and, to ship it in a package, one entry point).
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+from importlib import metadata
+
+from harness.checks.base import Check, Context, Section, Threshold, VerifyError
+
+#: name -> "module:Class", in report order; plugins run before ``bounds`` (which judges every
+#: control the run produced) and ``anytime`` (which times the policy on its own)
+BUILTIN: dict[str, str] = {
+    "policy_error": "harness.checks.policy_error:PolicyErrorCheck",
+    "bellman": "harness.checks.bellman_policy:BellmanCheck",
+    "closed_loop": "harness.checks.closed_loop:ClosedLoopCheck",
+    "plant": "harness.checks.plant:PlantCheck",
+    "bounds": "harness.checks.bounds:BoundsCheck",
+    "anytime": "harness.checks.anytime:AnytimeCheck",
+}
+LAST = ("bounds", "anytime")
+log = logging.getLogger(__name__)
+
+
+def _load(target: str, what: str) -> type[Check]:
+    module, _, attr = target.partition(":")
+    try:
+        cls = getattr(importlib.import_module(module), attr)
+    except (ImportError, AttributeError) as err:
+        raise VerifyError(f"cannot import check {what!r}: {err}") from None
+    if not (isinstance(cls, type) and issubclass(cls, Check) and isinstance(getattr(cls, "name", None), str)):
+        raise VerifyError(f"{what!r} is not a harness Check class (subclass harness.checks.base.Check)")
+    return cls
+
+
+def registered() -> dict[str, str]:
+    """Built-in checks and the entry point group's, name -> "module:Class" (built-ins win)."""
+    found = dict(BUILTIN)
+    for ep in metadata.entry_points(group="harness.checks"):
+        found.setdefault(ep.name, ep.value)
+    return found
+
+
+def get_check(name: str) -> Check:
+    """A check by registered name or by import path ``package.module:Class``."""
+    known = registered()
+    if name in known:
+        return _load(known[name], name)()
+    if ":" in name:
+        return _load(name, name)()
+    raise VerifyError(f"unknown check(s) {name}; known: {', '.join(known)}, all, or package.module:Class")
+
+
+def resolve_checks(text: str | list) -> list[Check]:
+    """``"all"`` (every check with ``in_all``), names, import paths or Check instances -> report order."""
+    items = text.split(",") if isinstance(text, str) else list(text)
+    wanted: list[Check] = []
+    names = [s.strip() if isinstance(s, str) else s for s in items if not isinstance(s, str) or s.strip()]
+    if not names:
+        raise VerifyError("unknown check(s) (none); give names, all, or package.module:Class")
+    unknown = [
+        n for n in names if isinstance(n, str) and n != "all" and ":" not in n and n not in registered()
+    ]
+    if unknown:
+        raise VerifyError(
+            f"unknown check(s) {', '.join(unknown)}; known: {', '.join(registered())}, all, "
+            "or package.module:Class"
+        )
+    for item in names:
+        if item == "all":
+            wanted += [get_check(n) for n in registered() if _load(registered()[n], n).in_all]
+        else:
+            wanted.append(item if isinstance(item, Check) else get_check(item))
+    unique = list({c.name: c for c in wanted}.values())
+    first = [c for c in unique if c.name in BUILTIN and c.name not in LAST]
+    plugins = [c for c in unique if c.name not in BUILTIN]
+    last = [c for c in unique if c.name in LAST]
+    order = list(BUILTIN)
+    return (
+        sorted(first, key=lambda c: order.index(c.name))
+        + plugins
+        + sorted(last, key=lambda c: order.index(c.name))
+    )
+
+
+def _loadable() -> list[type[Check]]:
+    """Every registered check class; an entry point that cannot load is skipped here (and refused
+    with its error when it is asked for), so one broken plugin never breaks ``--help``."""
+    classes = []
+    for name, target in registered().items():
+        try:
+            classes.append(_load(target, name))
+        except VerifyError as err:
+            log.warning("%s", err)
+    return classes
+
+
+def all_thresholds(checks: list[Check] | None = None) -> dict[str, Threshold]:
+    """Thresholds by name of ``checks`` (default: every registered one); one name, one declaration."""
+    classes = [type(c) for c in checks] if checks is not None else _loadable()
+    out: dict[str, Threshold] = {}
+    for cls in classes:
+        for t in cls.thresholds:
+            if out.setdefault(t.name, t) != t:
+                raise VerifyError(f"check {cls.name!r} redeclares threshold {t.name!r} differently")
+    return out
+
+
+__all__ = [
+    "BUILTIN",
+    "Check",
+    "Context",
+    "Section",
+    "Threshold",
+    "VerifyError",
+    "all_thresholds",
+    "get_check",
+    "registered",
+    "resolve_checks",
+]

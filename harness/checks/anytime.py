@@ -40,9 +40,17 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from harness.ops import numpy_ops
+from harness.checks.base import Check, Context, Section, VerifyError
 from harness.problems import Problem, parse_overrides
 from harness.report import pyplot
+from harness.simulation import (
+    closed_loop_cost,
+    model_step,
+    reference_values,
+    reference_window,
+    shift_warm,
+    simulate,
+)
 from policies.anytime import AnytimeController, RecurrentStepper, recurrent_stepper
 from policies.base import Policy, PolicyError
 from solvers import get_solver
@@ -143,11 +151,6 @@ def worst_case_times(stepper: RecurrentStepper, x0: np.ndarray, ref: np.ndarray,
     return np.quantile(times, WORST_CASE_QUANTILE, axis=1)
 
 
-def _refs(reference: Callable[[np.ndarray], np.ndarray], k: int, c: int, dt: float, n_r: int) -> np.ndarray:
-    """``r_{k+1..k+c}`` for step k (r_i is the reference for x_i, at t_i = i dt)."""
-    return np.asarray(reference(np.arange(k + 1, k + c + 1) * dt), dtype=float).reshape(c, n_r)
-
-
 @dataclasses.dataclass
 class Run:
     """One controller's closed loop: controls, time per step, cycles per step, misses, L."""
@@ -159,18 +162,25 @@ class Run:
     cost: float
 
 
-def _closed_loop(problem: Problem, x0, reference, steps, horizon, control) -> Run:
-    """Drive the nominal model; ``control(k, x, ref) -> (u, elapsed_s, cycles)``."""
-    x, us, elapsed, cycles = np.asarray(x0, dtype=float), [], [], []
-    for k in range(steps):
-        u, took, c = control(k, x, _refs(reference, k, horizon, problem.dt, problem.n_r))
-        x = problem.step(x, u, numpy_ops)
-        us.append(u)
-        elapsed.append(took)
-        cycles.append(c)
-    u = np.array(us)
-    r = _refs(reference, 0, steps, problem.dt, problem.n_r)
-    return Run(u, np.array(elapsed), np.array(cycles), np.zeros(steps, bool), float(problem.cost(x0, u, r)))
+class _Timed:
+    """A controller for one state from ``control(k, x, ref) -> (u, elapsed_s, cycles)``, recording both."""
+
+    def __init__(self, control: Callable[[int, np.ndarray, np.ndarray], tuple[np.ndarray, float, int]]):
+        self.fn, self.elapsed, self.cycles = control, [], []
+
+    def control(self, k: int, x: np.ndarray, ref: np.ndarray) -> np.ndarray:
+        u, took, c = self.fn(k, x[0], ref[0])
+        self.elapsed.append(took)
+        self.cycles.append(c)
+        return np.asarray(u, dtype=float)[None]
+
+
+def _closed_loop(problem: Problem, x0, r: np.ndarray, steps: int, horizon: int, control) -> Run:
+    """Drive the nominal model; ``control(k, x, ref) -> (u, elapsed_s, cycles)``, ``r`` time-indexed."""
+    timed = _Timed(control)
+    run = simulate(timed, model_step(problem), x0, r, steps, horizon)
+    cost = float(closed_loop_cost(problem, run.x, run.u, r)[0])
+    return Run(run.u[0], np.array(timed.elapsed), np.array(timed.cycles), np.zeros(steps, bool), cost)
 
 
 def _mpc_levels(budgets_s: np.ndarray) -> np.ndarray:
@@ -182,14 +192,14 @@ def run_profile(
     stepper: RecurrentStepper,
     problem: Problem,
     x0: np.ndarray,
-    reference: Callable[[np.ndarray], np.ndarray],
+    r: np.ndarray,
     budgets_s: np.ndarray,
     worst_s: np.ndarray,
 ) -> dict[str, Any]:
-    """The three controllers under one budget profile from one initial state."""
+    """The three controllers under one budget profile from one initial state (``r`` time-indexed)."""
     steps, n_max = len(budgets_s), stepper.max_cycles
     ctrl = AnytimeController(stepper)
-    ctrl.warm_up(x0, _refs(reference, 0, n_max, problem.dt, problem.n_r))
+    ctrl.warm_up(x0, reference_window(r, 0, n_max))
     records, cpu = [], []
 
     def anytime(k, x, ref):
@@ -199,7 +209,7 @@ def run_profile(
         records.append(rec)
         return u, rec.elapsed_s, rec.cycles
 
-    any_run = _closed_loop(problem, x0, reference, steps, n_max, anytime)
+    any_run = _closed_loop(problem, x0, r, steps, n_max, anytime)
     any_run.missed = np.array([r.missed for r in records])
     overrun = np.array([r.overrun_s for r in records])
     longest = np.array([r.longest_cycle_s for r in records])
@@ -219,7 +229,7 @@ def run_profile(
         u = stepper.output()
         return u, time.perf_counter() - t0, c_fixed
 
-    fixed_run = _closed_loop(problem, x0, reference, steps, n_max, fixed)
+    fixed_run = _closed_loop(problem, x0, r, steps, n_max, fixed)
     fixed_run.missed = fixed_run.elapsed_s > budgets_s
 
     levels = _mpc_levels(budgets_s)
@@ -234,10 +244,10 @@ def run_profile(
             state["timeouts"] += "CpuTime" in sol.status
             converged = exact.solve(x, ref, n_max, warm=state["warm"])
             state["gap"].append(float(np.max(np.abs(sol.u[0] - converged.u[0]))))
-        state["warm"] = dataclasses.replace(sol, u=np.concatenate([sol.u[1:], sol.u[-1:]]))
+        state["warm"] = shift_warm(sol)
         return sol.u[0], sol.solve_time_s, n_max
 
-    mpc_run = _closed_loop(problem, x0, reference, steps, n_max, mpc)
+    mpc_run = _closed_loop(problem, x0, r, steps, n_max, mpc)
     mpc_run.missed = mpc_run.elapsed_s > budgets_s
     return {
         "steps": steps,
@@ -301,7 +311,7 @@ def plot_cycles(path: Path, results: dict[str, dict[str, Any]]) -> str:
     return path.name
 
 
-def check_anytime(
+def anytime_section(
     policy: Policy,
     problem: Problem,
     x0: np.ndarray,
@@ -309,35 +319,36 @@ def check_anytime(
     steps: int,
     budget_ms: float,
     profiles: list[str] | None,
-    out_dir: Path,
-    progress: bool,
+    progress: bool = False,
     max_initial_states: int = 1,
     backend: str = "auto",
-) -> dict:
-    """The anytime report section (see the module doc), from the first ``max_initial_states`` of ``x0``."""
+) -> Section:
+    """The anytime section (see the module doc), from the first ``max_initial_states`` of ``x0``."""
     if not budget_ms > 0:
         raise AnytimeError(f"--budget-ms must be > 0, got {budget_ms}")
     specs = list(profiles or DEFAULT_PROFILES)
     budgets = {spec: budget_profile(spec, budget_ms, steps) for spec in specs}  # refuse bad specs first
     stepper = recurrent_stepper(policy, backend)
     starts = np.atleast_2d(np.asarray(x0, dtype=float))[:max_initial_states]
-    ref0 = _refs(reference, 0, stepper.max_cycles, problem.dt, problem.n_r)
+    r = reference_values(reference, problem.dt, steps + stepper.max_cycles + 1)
     with collector_paused(), single_threaded_torch():
-        worst = worst_case_times(stepper, starts[0], ref0, CALIBRATION_RUNS)
+        worst = worst_case_times(
+            stepper, starts[0], reference_window(r, 0, stepper.max_cycles), CALIBRATION_RUNS
+        )
     results: dict[str, dict[str, Any]] = {}
     rows = []
     for spec in tqdm(specs, desc="anytime profiles", disable=not progress):
         with collector_paused(), single_threaded_torch():
-            runs = [run_profile(stepper, problem, s, reference, budgets[spec], worst) for s in starts]
+            runs = [run_profile(stepper, problem, s, r, budgets[spec], worst) for s in starts]
         res = runs[0]
         if len(runs) > 1:
             res["initial_states"] = runs
         results[spec] = res
         a, f, m = res["anytime"], res["fixed"], res["mpc"]
         total = steps * len(runs)
-        unforced = total - sum(r["anytime"]["forced"] for r in runs)
-        over = sum(r["anytime"]["over_one_cycle"] for r in runs)
-        reached = sum(r["anytime"]["steps_k_at_least_fixed"] for r in runs)
+        unforced = total - sum(run["anytime"]["forced"] for run in runs)
+        over = sum(run["anytime"]["over_one_cycle"] for run in runs)
+        reached = sum(run["anytime"]["steps_k_at_least_fixed"] for run in runs)
         rows.append(
             {
                 "profile": spec,
@@ -349,23 +360,63 @@ def check_anytime(
                 "L ipopt": round(m["L"], 4),
                 "misses anytime/fixed/ipopt": "/".join(str(d["deadline_misses"]) for d in (a, f, m)),
                 "ipopt timeouts": m["timeouts"],
-                "forced": sum(r["anytime"]["forced"] for r in runs),
-                "preempted": sum(r["anytime"]["preempted"] for r in runs),
+                "forced": sum(run["anytime"]["forced"] for run in runs),
+                "preempted": sum(run["anytime"]["preempted"] for run in runs),
                 "steps over 1 cycle": f"{over}/{unforced}",
                 "steps k >= fixed c": f"{reached}/{total}",
                 "overrun <= 1 cycle": over <= (1 - PASS_SHARE) * unforced,
                 "k >= fixed c": reached >= PASS_SHARE * total,
             }
         )
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    figure = plot_cycles(out_dir / "anytime_cycles.png", results)
-    return {
-        "passed": all(r["overrun <= 1 cycle"] and r["k >= fixed c"] for r in rows),
-        "summary": rows,
-        "figures": [figure],
-        "backend": type(stepper).__name__,
-        "budget_ms": budget_ms,
-        "worst_case_us_per_cycles": (worst * 1e6).round(2).tolist(),
-        "profiles": results,
-    }
+    return Section(
+        passed=all(row["overrun <= 1 cycle"] and row["k >= fixed c"] for row in rows),
+        summary=rows,
+        details={
+            "backend": type(stepper).__name__,
+            "budget_ms": budget_ms,
+            "worst_case_us_per_cycles": (worst * 1e6).round(2).tolist(),
+            "profiles": results,
+        },
+    )
+
+
+class AnytimeCheck(Check):
+    """Only on request (``--checks anytime``): it needs a recurrent policy and ``--budget-ms``."""
+
+    name = "anytime"
+    needs = frozenset({"closed_loop", "timing"})
+
+    def validate(self, ctx: Context) -> None:
+        s = ctx.settings
+        if s.budget_ms is None or s.budget_ms <= 0:
+            raise VerifyError("--checks anytime needs --budget-ms > 0")
+        try:
+            for spec in s.budget_profiles or DEFAULT_PROFILES:
+                budget_profile(spec, s.budget_ms, s.steps)
+            recurrent_stepper(ctx.policy, "torch")  # refuses a policy that is not recurrent
+        except PolicyError as err:
+            raise VerifyError(str(err)) from None
+
+    def run(self, ctx: Context) -> Section:
+        s = ctx.settings
+        return anytime_section(
+            ctx.policy,
+            ctx.problem,
+            ctx.x0,
+            ctx.reference,
+            s.steps,
+            s.budget_ms,
+            s.budget_profiles,
+            ctx.progress,
+        )
+
+    def figures(self, section: Section, ctx: Context) -> list[str]:
+        return [plot_cycles(ctx.out / "anytime_cycles.png", section.details["profiles"])]
+
+    def describe(self, section: Section, ctx: Context) -> str:
+        return (
+            f"Budget {section.details['budget_ms']:g} ms per step: the anytime controller, the fixed cycle "
+            "count whose 99% worst case fits the smallest budget, and ipopt with max_cpu_time = the budget. "
+            f"Passes when, in {PASS_SHARE:.0%} of the steps, the overrun is at most one cycle and k >= the "
+            "fixed c."
+        )

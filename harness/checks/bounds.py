@@ -1,4 +1,4 @@
-"""Check 5: every control a policy returns lies in ``[u_min, u_max]``; one violation fails.
+"""Every control a policy returns lies in ``[u_min, u_max]``; one violation fails.
 
 :class:`BoundsMonitor` wraps the policy for the whole verify run, so the controls of every
 other check (dataset inputs, Bellman rollouts, closed loops) are checked too, not a sample.
@@ -6,11 +6,13 @@ other check (dataset inputs, Bellman rollouts, closed loops) are checked too, no
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 
+from harness.checks.base import Check, Context, Section, Threshold
+from harness.sampling import make_sampler
 from policies.base import Policy
+
+BOUND_TOL = Threshold("bound_tol", 1e-9, "Tolerance on [u_min, u_max].")
 
 
 class BoundsMonitor:
@@ -53,8 +55,35 @@ class BoundsMonitor:
             self.u_seen_max = np.maximum(self.u_seen_max, np.where(finite, flat, -np.inf).max(axis=0))
 
 
-def check_bounds(monitor: BoundsMonitor) -> dict[str, Any]:
-    """The section for everything ``monitor`` saw during the run."""
+class BoundsCheck(Check):
+    name = "bounds"
+    thresholds = (BOUND_TOL,)
+    in_all = True
+
+    def run(self, ctx: Context) -> Section:
+        """The section for everything the run's monitor saw (run last, after every other check)."""
+        monitor = ctx.policy
+        if "policy_error" not in ctx.checks:  # no dataset pass: look at the dataset's (or sampled) inputs
+            if ctx.data is not None:
+                monitor.controls(ctx.data.x0, ctx.data.ref[:, : max(ctx.horizons or ctx.cycles)])
+            else:
+                x0, ref = make_sampler(ctx.problem, n_ref=max(ctx.cycles)).sample(
+                    ctx.settings.seed, range(len(ctx.x0))
+                )
+                monitor.controls(x0, ref)
+        return bounds_section(monitor)
+
+    def describe(self, section: Section, ctx: Context) -> str:
+        tol = section.details["tol"]
+        return (
+            "Every control returned by the policy during this run (all checks) must satisfy "
+            f"u_min - {tol:g} <= u <= u_max + {tol:g}; inf is a violation, NaN a missing "
+            "answer (counted; the check that needed it fails)."
+        )
+
+
+def bounds_section(monitor: BoundsMonitor) -> Section:
+    """The section for everything ``monitor`` saw: passes when something was seen and nothing violated."""
     pb = monitor.problem
     passed = monitor.controls_checked > 0 and monitor.violations == 0
     row = {
@@ -68,15 +97,5 @@ def check_bounds(monitor: BoundsMonitor) -> dict[str, Any]:
         "u_seen_max": monitor.u_seen_max.tolist(),
         "passed": passed,
     }
-    return {
-        "passed": passed,
-        "description": (
-            "Every control returned by the policy during this run (all checks) must satisfy "
-            f"u_min - {monitor.tol:g} <= u <= u_max + {monitor.tol:g}; inf is a violation, NaN a missing "
-            "answer (counted; the check that needed it fails)."
-        ),
-        "tol": monitor.tol,
-        **{k: v for k, v in row.items() if k != "passed"},
-        "summary": [row],
-        "figures": [],
-    }
+    details = {"tol": monitor.tol, **{k: v for k, v in row.items() if k != "passed"}}
+    return Section(passed=passed, summary=[row], details=details)

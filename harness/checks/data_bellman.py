@@ -9,15 +9,15 @@ tolerances and failed solves in the data before anything is trained or scored on
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import Any
 
-import click
 import numpy as np
 from tqdm import tqdm
 
-from harness.cliutil import BadInput
-from harness.dataset import DatasetArrays, DatasetError, load_dataset, read_manifest
-from harness.parallel import SchedulerError, cached_solver, executor, run_tasks
+from harness.checks.base import VerifyError
+from harness.dataset import DatasetArrays, load_dataset, read_manifest
+from harness.parallel import cached_solver, executor, run_tasks
 from harness.problems import get_problem
 from solvers import SolverError
 
@@ -157,45 +157,43 @@ def _fmt(value: float | None) -> str:
     return "-" if value is None else f"{value:.2e}"
 
 
-def print_bellman_table(result: dict) -> None:
-    """The per-horizon PASS/FAIL table and the first flagged rows."""
-    click.echo(
-        f"Bellman check of the data ({result['solver']}, {result['samples']} samples, tol {result['tol']:g})"
-    )
-    click.echo(f"{'N':>3} {'checked':>8} {'max|du|':>10} {'max|dV|':>10} {'flagged':>8}  result")
+def format_bellman_table(result: dict) -> str:
+    """The per-horizon PASS/FAIL table and the first flagged rows, as text."""
+    lines = [
+        f"Bellman check of the data ({result['solver']}, {result['samples']} samples, tol {result['tol']:g})",
+        f"{'N':>3} {'checked':>8} {'max|du|':>10} {'max|dV|':>10} {'flagged':>8}  result",
+    ]
     for h in result["horizons"]:
-        click.echo(
+        lines.append(
             f"{h['N']:>3} {h['checked']:>8} {_fmt(h['max_u_dev']):>10} {_fmt(h['max_v_dev']):>10} "
             f"{h['flagged']:>8}  {'FAIL' if h['flagged'] else 'PASS'}"
         )
     for f in result["flagged_rows"][:10]:
-        click.echo(
+        lines.append(
             f"  flagged: sample {f['sample_id']} N={f['horizon']} i={f['i']} "
             f"du={_fmt(f['u_dev'])} dV={_fmt(f['v_dev'])} {f['status']}"
         )
     if len(result["flagged_rows"]) > 10:
-        click.echo(f"  ... and {len(result['flagged_rows']) - 10} more flagged")
-    click.echo("PASS" if result["passed"] else f"FAIL: {len(result['flagged_rows'])} flagged")
+        lines.append(f"  ... and {len(result['flagged_rows']) - 10} more flagged")
+    lines.append("PASS" if result["passed"] else f"FAIL: {len(result['flagged_rows'])} flagged")
+    return "\n".join(lines)
 
 
-def verify_dataset_bellman_cli(
-    path: str, samples: int | None, tol: float, workers: int | None, scheduler: str | None, quiet: bool
-) -> int:
-    """``harness verify --dataset PATH --bellman``: every solver's rows; exit code 0 pass, 1 fail."""
+def verify_dataset_bellman(
+    path: str | Path,
+    samples: int | None,
+    tol: float,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    progress: bool = True,
+) -> list[dict]:
+    """The Bellman check of every solver's rows of the dataset at ``path``."""
     if samples is not None and samples < 1:
-        raise BadInput(f"--samples must be >= 1, got {samples}")
+        raise VerifyError(f"--samples must be >= 1, got {samples}")
     if not tol > 0:
-        raise BadInput(f"--tol must be > 0, got {tol}")
-    try:
-        solvers = [s["name"] for s in read_manifest(path)["spec"]["solvers"]]
-        results = [
-            check_dataset_bellman(
-                load_dataset(path, name), samples, tol, workers, scheduler, progress=not quiet
-            )
-            for name in solvers
-        ]
-    except (DatasetError, SchedulerError) as err:
-        raise BadInput(str(err)) from None
-    for result in results:
-        print_bellman_table(result)
-    return 0 if all(r["passed"] for r in results) else 1
+        raise VerifyError(f"--tol must be > 0, got {tol}")
+    solvers = [s["name"] for s in read_manifest(path)["spec"]["solvers"]]
+    return [
+        check_dataset_bellman(load_dataset(path, name), samples, tol, workers, scheduler, progress)
+        for name in solvers
+    ]

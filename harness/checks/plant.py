@@ -1,0 +1,54 @@
+"""The closed-loop check on plants that differ from the model (MPC keeps the nominal model).
+
+The paper's HIL plant differs from the training model; ``--plant`` specs reproduce that gap
+(:mod:`harness.plants`). Without ``--plant`` the problem's default mismatched plants are used.
+"""
+
+from __future__ import annotations
+
+from harness.checks.base import Check, Context, Section, VerifyError
+from harness.checks.closed_loop import (
+    COST_FROM,
+    MAX_COST_RATIO,
+    closed_loop_description,
+    closed_loop_figures,
+    closed_loop_section,
+    validate_closed_loop,
+)
+
+
+class PlantCheck(Check):
+    name = "plant"
+    needs = frozenset({"closed_loop", "solver"})
+    thresholds = (MAX_COST_RATIO, COST_FROM)
+    in_all = True
+
+    def validate(self, ctx: Context) -> None:
+        if not ctx.plants:
+            raise VerifyError(f"no default mismatched plant for {ctx.problem.name!r}; give --plant SPEC")
+        validate_closed_loop(ctx)
+
+    def run(self, ctx: Context) -> Section:
+        sections = {
+            spec: closed_loop_section(ctx, spec, f"plant{k}") for k, spec in enumerate(ctx.plants, start=1)
+        }
+        return Section(
+            passed=all(s.passed for s in sections.values()),
+            summary=[{"plant": spec, **row} for spec, s in sections.items() for row in s.summary],
+            details={"plants": sections},
+        )
+
+    def figures(self, section: Section, ctx: Context) -> list[str]:
+        figures = []
+        for k, sub in enumerate(section.details["plants"].values(), start=1):
+            sub.figures = closed_loop_figures(sub, ctx, f"plant{k}")
+            sub.description = closed_loop_description(sub)
+            figures += sub.figures
+        return figures
+
+    def describe(self, section: Section, ctx: Context) -> str:
+        return (
+            "Closed loop on plants that differ from the model: "
+            + "; ".join(f"plant{k} = {spec!r}" for k, spec in enumerate(section.details["plants"], start=1))
+            + ". Same thresholds as closed_loop."
+        )

@@ -1,0 +1,168 @@
+"""The one closed-loop simulator: a plant, a controller, a reference, a driver.
+
+Conventions, written down once: arrays of references are indexed by time, row ``i`` is
+``r_i``, the reference of ``x_i`` (``r_0`` belongs to the initial state and is never
+tracked). At step ``k`` the controller sees the window ``r_{k+1..k+L}`` and the plant moves
+``x_k`` to ``x_{k+1}``. A receding-horizon loop uses the same ``L`` at every step; the
+shrinking-horizon rollout of an N-step problem uses ``L = N - k``. A warm-started MPC gets
+its previous solution shifted by one step (the last control repeated).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Callable
+from functools import lru_cache
+from typing import Any, Protocol
+
+import numpy as np
+
+from harness.ops import numpy_ops
+from harness.parallel import cached_solver
+from harness.plants import Plant, parse_plant
+from harness.problems import Problem, get_problem
+from solvers import Solution, Solver
+
+Step = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+def reference_values(reference: Callable[[np.ndarray], np.ndarray], dt: float, count: int) -> np.ndarray:
+    """``r(t_i)`` for i = 0..count-1 as ``(count, n_r)``, ``t_i = i dt`` (row i is the reference of x_i)."""
+    r = np.asarray(reference(np.arange(count) * dt), dtype=float)
+    return r.reshape(count, -1)
+
+
+def from_first(ref: np.ndarray) -> np.ndarray:
+    """Time-indexed references from a dataset's ``r_1..r_N`` ``(S, N, n_r)``: a NaN row for ``r_0``."""
+    return np.concatenate([np.full_like(ref[:, :1], np.nan), ref], axis=1)
+
+
+def reference_window(r: np.ndarray, k: int, length: int) -> np.ndarray:
+    """``r_{k+1..k+length}``: what a controller sees at step k (``r`` time-indexed, axis -2)."""
+    return r[..., k + 1 : k + 1 + length, :]
+
+
+def shift_warm(sol: Solution) -> Solution:
+    """The warm start for the next step: the solution one step on, its last control repeated."""
+    return dataclasses.replace(sol, u=np.concatenate([sol.u[1:], sol.u[-1:]]))
+
+
+class Controller(Protocol):
+    """``control(k, x (K, n_x), ref (K, L, n_r)) -> u (K, n_u)`` at step k."""
+
+    def control(self, k: int, x: np.ndarray, ref: np.ndarray) -> np.ndarray: ...
+
+
+class PolicyController:
+    """A policy at as many cycles as the window is long: ``pi^L(x_k, r_{k+1..k+L})``."""
+
+    def __init__(self, policy: Any) -> None:
+        self.policy = policy
+
+    def control(self, k: int, x: np.ndarray, ref: np.ndarray) -> np.ndarray:
+        return self.policy.controls(x, ref)[:, ref.shape[1] - 1]
+
+
+class MPCController:
+    """Exact MPC at ``N = L`` for one state, warm-started with its shifted previous solution.
+
+    A failed solve's last iterate is applied (as a real controller would) and counted.
+    """
+
+    def __init__(self, solver: Solver) -> None:
+        self.solver = solver
+        self.warm: Solution | None = None
+        self.failures = 0
+        self.solutions: list[Solution] = []
+
+    def control(self, k: int, x: np.ndarray, ref: np.ndarray) -> np.ndarray:
+        sol = self.solver.solve(x[0], ref[0], ref.shape[1], warm=self.warm)
+        self.failures += not sol.success
+        self.solutions.append(sol)
+        self.warm = shift_warm(sol)
+        return sol.u[:1]
+
+
+@dataclasses.dataclass
+class Trajectory:
+    """States ``x (K, steps+1, n_x)`` and applied controls ``u (K, steps, n_u)``."""
+
+    x: np.ndarray
+    u: np.ndarray
+
+
+def simulate(
+    controller: Controller,
+    step: Step,
+    x0: np.ndarray,
+    r: np.ndarray,
+    steps: int,
+    horizon: int | Callable[[int], int],
+) -> Trajectory:
+    """Drive ``step`` (a plant's, or the model's) for ``steps`` steps from every row of ``x0``.
+
+    ``r`` is time-indexed, shared ``(R, n_r)`` or per state ``(K, R, n_r)``; ``horizon`` is the
+    window length, fixed or a function of the step (``lambda k: N - k`` shrinks it).
+    """
+    x = np.atleast_2d(np.asarray(x0, dtype=float))
+    r = np.asarray(r, dtype=float)
+    r = np.broadcast_to(r, (x.shape[0], *r.shape[-2:])) if r.ndim == 2 else r
+    length = horizon if callable(horizon) else (lambda k: horizon)
+    xs, us = [x], []
+    for k in range(steps):
+        u = np.asarray(controller.control(k, xs[-1], reference_window(r, k, length(k))), dtype=float)
+        us.append(u)
+        xs.append(step(xs[-1], u))
+    return Trajectory(np.stack(xs, axis=1), np.stack(us, axis=1))
+
+
+def model_step(problem: Problem) -> Step:
+    """The problem's own discrete step (the nominal plant)."""
+    return lambda x, u: problem.step(x, u, numpy_ops)
+
+
+def closed_loop_cost(problem: Problem, x: np.ndarray, u: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """``L = sum_{i=1..T} l(x_i, r_i, u_{i-1})`` per trajectory: ``x (K, T+1, n_x)``, ``u (K, T, n_u)``."""
+    steps = u.shape[1]
+    return problem.utility(x[:, 1:], r[..., 1 : steps + 1, :], u, numpy_ops).sum(axis=-1)
+
+
+def shrinking_horizon_rollout(policy: Any, x0: np.ndarray, ref: np.ndarray, horizon: int) -> np.ndarray:
+    """Controls ``(S, N, n_u)`` of ``u_{i-1} = pi^{N-i+1}(x_{i-1}, r_{i..N})`` on the model.
+
+    ``ref`` is a dataset's ``r_1..`` ``(S, >=N, n_r)``: the rollout an optimal recurrent policy
+    produces if it learned the principle of optimality.
+    """
+    run = simulate(
+        PolicyController(policy),
+        model_step(policy.problem),
+        x0,
+        from_first(ref),
+        horizon,
+        lambda k: horizon - k,
+    )
+    return run.u
+
+
+@lru_cache(maxsize=16)
+def _cached_plant(problem_spec: str, plant_spec: str) -> Plant:
+    """One plant per process and spec: an RK4 plant compiles its CasADi step once, not per task."""
+    return parse_plant(plant_spec, get_problem(json.loads(problem_spec)))
+
+
+def mpc_closed_loop(
+    problem_spec: dict[str, Any],
+    plant_spec: str,
+    solver: str,
+    options: dict[str, Any],
+    x0: np.ndarray,
+    r: np.ndarray,
+    steps: int,
+    horizon: int,
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """Exact MPC at ``N = horizon`` from one state (a task for a worker): states, controls, failures."""
+    plant = _cached_plant(json.dumps(problem_spec, sort_keys=True), plant_spec)
+    mpc = MPCController(cached_solver(problem_spec, solver, options))
+    run = simulate(mpc, plant.step, x0, r, steps, horizon)
+    return run.x[0], run.u[0], mpc.failures

@@ -1,0 +1,275 @@
+"""Verification as a library: ``harness.verify(policy, dataset=..., checks=...) -> Report``.
+
+Is a policy a faithful and safe approximation of N-step MPC, for every N? Every input is
+resolved and validated first (:class:`~harness.checks.base.VerifyError`, nothing has run),
+then the checks run in report order, and ``report.json``/``report.md`` are rewritten after each
+one, so a later failure loses nothing. ``harness verify`` only parses its options into this.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from collections.abc import Callable, Mapping, Sequence
+from contextlib import nullcontext
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from harness.checks import Check, Context, Section, VerifyError, all_thresholds, resolve_checks
+from harness.checks.bounds import BOUND_TOL, BoundsMonitor
+from harness.errors import HarnessError
+from harness.parallel import InlineExecutor, executor
+from harness.problems import Problem, get_problem
+from harness.ranges import parse_int_list
+from harness.report import SCHEMA, header, write_report
+
+
+@dataclasses.dataclass(frozen=True)
+class Settings:
+    """What a verify run does besides its thresholds; the CLI's defaults are these."""
+
+    #: which solver's rows of the dataset to compare with (default: its first)
+    solver: str | None = None
+    #: used when no dataset is given
+    problem: str = "vehicle"
+    horizons: list[int] | None = None
+    cycles: list[int] | None = None
+    samples: int | None = None
+    initial_states: int = 50
+    initial_states_file: str | Path | None = None
+    seed: int = 1
+    reference: str = "sine:amplitude=1,period=5"
+    steps: int = 200
+    plants: tuple[str, ...] = ()
+    mpc_solver: str = "ipopt"
+    mpc_options: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    workers: int | None = None
+    scheduler: str | None = None
+    budget_ms: float | None = None
+    budget_profiles: tuple[str, ...] | None = None
+    threads: int = 1
+    progress: bool = True
+
+
+@dataclasses.dataclass
+class Report:
+    """A verify run's result; :meth:`as_dict` is ``report.json`` (``docs/report-schema.md``)."""
+
+    header: dict[str, Any]
+    options: dict[str, Any]
+    thresholds: dict[str, Any]
+    planned: list[str]
+    sections: dict[str, Section] = dataclasses.field(default_factory=dict)
+
+    @property
+    def complete(self) -> bool:
+        return list(self.sections) == self.planned
+
+    @property
+    def passed(self) -> bool:
+        """Every planned check ran and passed (an incomplete report never passes)."""
+        return self.complete and all(s.passed for s in self.sections.values())
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "schema": SCHEMA,
+            "passed": self.passed,
+            "complete": self.complete,
+            "header": self.header,
+            "options": self.options,
+            "thresholds": self.thresholds,
+            "checks": {name: s.as_dict() for name, s in self.sections.items()},
+        }
+
+
+def read_initial_states(path: Path, problem: Problem) -> np.ndarray:
+    """``{"x0": [...]}`` per line -> ``(K, n_x)``; any bad line is an error naming it."""
+    from harness.dataset import read_points
+
+    try:
+        return read_points(path, problem, 0, need_ref=False).x0
+    except HarnessError as err:
+        raise VerifyError(str(err)) from None
+
+
+def _subset(data: Any, samples: int | None) -> Any:
+    """The first ``samples`` samples of a dataset (all when ``None``)."""
+    if samples is None:
+        return data
+    if samples < 1:
+        raise VerifyError(f"--samples must be >= 1, got {samples}")
+    cut = slice(0, samples)
+    per_n = {key: {n: v[cut] for n, v in getattr(data, key).items()} for key in ("u", "x", "cost", "success")}
+    return dataclasses.replace(
+        data, sample_id=data.sample_id[cut], x0=data.x0[cut], ref=data.ref[cut], **per_n
+    )
+
+
+def _thresholds(checks: list[Check], given: Mapping[str, Any] | None) -> dict[str, Any]:
+    """Every threshold of the built-ins and the planned checks: given values parsed, the rest default."""
+    known = {**all_thresholds(None), **all_thresholds(checks)}
+    unknown = sorted(set(given or {}) - set(known))
+    if unknown:
+        raise VerifyError(f"unknown threshold(s) {', '.join(unknown)}; known: {', '.join(known)}")
+    return {name: t.parse((given or {}).get(name, t.default)) for name, t in known.items()}
+
+
+def _load_data(dataset: Any, settings: Settings) -> Any:
+    if dataset is None:
+        return None
+    if isinstance(dataset, (str, Path)):
+        from harness.dataset import load_dataset
+
+        dataset = load_dataset(dataset, settings.solver)
+    return _subset(dataset, settings.samples)
+
+
+def _int_list(value: Any, what: str) -> list[int] | None:
+    if value is None:
+        return None
+    if isinstance(value, str):
+        return parse_int_list(value, what)
+    return sorted({int(v) for v in value})
+
+
+def plan(
+    policy: Any,
+    dataset: Any,
+    checks: str | Sequence[str | Check],
+    out: Path,
+    thresholds: Mapping[str, Any] | None,
+    settings: Settings,
+) -> tuple[Context, list[Check]]:
+    """Resolve and validate every input; raises :class:`VerifyError` (nothing has run yet)."""
+    from harness.plants import default_plants, parse_plant
+    from harness.sampling import make_sampler, parse_reference
+    from policies import load_policy
+
+    s = settings
+    wanted = resolve_checks(checks)
+    names = [c.name for c in wanted]
+    needs = set().union(*(c.needs for c in wanted))
+    limits = _thresholds(wanted, thresholds)
+    try:
+        data = _load_data(dataset, s)
+        if data is None and "dataset" in needs:
+            need = sorted(c.name for c in wanted if "dataset" in c.needs)
+            raise VerifyError(f"checks {', '.join(need)} need --dataset PATH")
+        problem = data.problem if data is not None else get_problem(s.problem)
+        pol = load_policy(policy, problem) if isinstance(policy, str) else policy
+        if pol.problem.spec != problem.spec:
+            where = f"dataset {data.path}" if data is not None else "--problem"
+            raise VerifyError(
+                f"policy {pol.name!r} is for problem {pol.problem.spec} but {where} is for {problem.spec}"
+            )
+        horizons = _int_list(s.horizons, "--horizons") or (data.horizons if data is not None else [])
+        if data is not None:
+            missing = sorted(set(horizons) - set(data.horizons))
+            if missing:
+                raise VerifyError(f"dataset has no horizon(s) {missing}; it holds {data.horizons}")
+        n_max = max(data.horizons) if data is not None else 15
+        cycles = _int_list(s.cycles, "--cycles") or list(range(1, n_max + 1))
+        asked = max([*horizons, *cycles] if "closed_loop" in needs else horizons or cycles)
+        if asked > pol.max_cycles:
+            raise VerifyError(f"policy {pol.name} answers for at most {pol.max_cycles} cycles, asked {asked}")
+        if min(s.steps, s.initial_states, s.threads) < 1 or (s.workers is not None and s.workers < 1):
+            raise VerifyError("--steps, --initial-states, --threads and --workers must be >= 1")
+        if s.initial_states_file:
+            x0 = read_initial_states(Path(s.initial_states_file), problem)
+        else:
+            x0, _ = make_sampler(problem, n_ref=1).sample(s.seed, range(s.initial_states))
+        reference, _ = parse_reference(s.reference)
+        plants = list(s.plants) or (default_plants(problem) if "plant" in names else [])
+        for spec in plants:
+            parse_plant(spec, problem)
+    except VerifyError:
+        raise
+    except HarnessError as err:
+        raise VerifyError(str(err)) from None
+    monitor = BoundsMonitor(pol, limits[BOUND_TOL.name])
+    ctx = Context(
+        monitor,
+        problem,
+        data,
+        horizons,
+        cycles,
+        x0,
+        reference,
+        plants,
+        limits,
+        s,
+        Path(out),
+        InlineExecutor(),
+        names,
+    )
+    for check in wanted:
+        check.validate(ctx)
+    return ctx, wanted
+
+
+def verify(
+    policy: Any,
+    dataset: Any = None,
+    checks: str | Sequence[str | Check] = "all",
+    out: str | Path = "reports/verify",
+    thresholds: Mapping[str, Any] | None = None,
+    on_section: Callable[[str, Section], None] | None = None,
+    **settings: Any,
+) -> Report:
+    """Run ``checks`` on ``policy`` (a spec string or a Policy) and write the report under ``out``.
+
+    ``dataset`` is a path or loaded :class:`~harness.dataset.DatasetArrays`; ``thresholds`` maps
+    threshold names (``max_error``...) to values; ``settings`` are :class:`Settings` fields.
+    ``on_section(name, section)`` is called after each check (the CLI prints its table there).
+    """
+    fields = {f.name for f in dataclasses.fields(Settings)}
+    unknown = sorted(set(settings) - fields)
+    if unknown:
+        raise TypeError(
+            f"verify got unknown setting(s) {', '.join(unknown)}; known: {', '.join(sorted(fields))}"
+        )
+    s = Settings(**settings)
+    ctx, wanted = plan(policy, dataset, checks, Path(out), thresholds, s)
+    if "torch" in sys.modules:  # small torch batches thrash with more threads next to MPC workers
+        sys.modules["torch"].set_num_threads(s.threads)
+    ctx.out.mkdir(parents=True, exist_ok=True)
+    data = ctx.data
+    report = Report(
+        header=header(
+            policy=policy if isinstance(policy, str) else ctx.policy.name,
+            dataset=str(data.path) if data is not None else None,
+            dataset_hash=data.content_hash if data is not None and data.manifest else None,
+            dataset_solver=data.solver if data is not None else None,
+            samples=int(data.x0.shape[0]) if data is not None else 0,
+            problem=ctx.problem.spec,
+        ),
+        options={
+            "checks": ctx.checks,
+            "horizons": ctx.horizons,
+            "cycles": ctx.cycles,
+            "initial_states": int(ctx.x0.shape[0]),
+            "initial_states_file": str(s.initial_states_file) if s.initial_states_file else None,
+            "seed": s.seed,
+            "reference": s.reference,
+            "steps": s.steps,
+            "plants": ctx.plants,
+            "mpc_solver": s.mpc_solver,
+            "mpc_options": dict(s.mpc_options),
+        },
+        thresholds=ctx.thresholds,
+        planned=ctx.checks,
+    )
+    needs_pool = any("solver" in c.needs for c in wanted)
+    with executor(s.workers, s.scheduler) if needs_pool else nullcontext(InlineExecutor()) as pool:
+        ctx.pool = pool
+        for check in wanted:
+            section = check.run(ctx)
+            section.figures = check.figures(section, ctx)
+            section.description = check.describe(section, ctx)
+            report.sections[check.name] = section
+            write_report(report.as_dict(), ctx.out)
+            if on_section is not None:
+                on_section(check.name, section)
+    return report
