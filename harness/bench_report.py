@@ -9,13 +9,13 @@ run, so the ratios are conservative.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from harness.errors import HarnessError
-from harness.report import pyplot
+from harness.io import read_json, write_text_atomic
+from harness.report import pyplot, save_figure
 
 #: required speed-up of one control at c = 15 through the native backend, per exact solver at N = 15
 TARGETS = {"ipopt": 40.0, "fatrop": 10.0}
@@ -57,17 +57,35 @@ class Timing:
 
 def load_run(path: Path) -> tuple[dict[str, Any], list[Timing]]:
     """``(machine_info + datetime, timings)`` from a ``--benchmark-json`` file."""
-    try:
-        data = json.loads(Path(path).read_text())
-    except OSError as err:
-        raise BenchReportError(f"cannot read {path}: {err.strerror}") from None
-    except json.JSONDecodeError as err:
-        raise BenchReportError(f"{path} is not valid JSON ({err.msg})") from None
+    data = read_json(path)
     if not isinstance(data, dict) or not isinstance(data.get("benchmarks"), list):
         raise BenchReportError(f"{path} is not a pytest-benchmark JSON file (no 'benchmarks' list)")
+    try:
+        timings = _timings(data["benchmarks"])
+    except (TypeError, ValueError, KeyError, AttributeError) as err:
+        raise BenchReportError(
+            f"{path}: a benchmark entry is malformed ({type(err).__name__}: {err})"
+        ) from None
+    if not isinstance(data.get("machine_info", {}), dict):
+        raise BenchReportError(f"{path}: machine_info is not an object")
+    if not timings:
+        raise BenchReportError(f"{path} holds no timings (was it run with --benchmark-disable?)")
+    meta = dict(data.get("machine_info") or {})
+    meta["datetime"] = data.get("datetime", "")
+    meta["policies"] = sorted(
+        {str(b["extra_info"]["policy"]) for b in data["benchmarks"] if "policy" in b["extra_info"]}
+    )
+    return meta, timings
+
+
+def _timings(benchmarks: list[Any]) -> list[Timing]:
+    """One Timing per benchmark with statistics (entries normalised: ``extra_info`` a dict)."""
     timings = []
-    for bench in data["benchmarks"]:
-        stats, info = bench.get("stats") or {}, bench.get("extra_info") or {}
+    for bench in benchmarks:
+        bench["extra_info"] = bench.get("extra_info") or {}
+        if not isinstance(bench["extra_info"], dict):
+            raise TypeError("extra_info is not an object")
+        stats, info = bench.get("stats") or {}, bench["extra_info"]
         if "median" not in stats:
             continue
         timings.append(
@@ -84,18 +102,7 @@ def load_run(path: Path) -> tuple[dict[str, Any], list[Timing]]:
                 name=str(bench.get("name", "?")),
             )
         )
-    if not timings:
-        raise BenchReportError(f"{path} holds no timings (was it run with --benchmark-disable?)")
-    meta = dict(data.get("machine_info") or {})
-    meta["datetime"] = data.get("datetime", "")
-    meta["policies"] = sorted(
-        {
-            str(b["extra_info"]["policy"])
-            for b in data["benchmarks"]
-            if "policy" in (b.get("extra_info") or {})
-        }
-    )
-    return meta, timings
+    return timings
 
 
 def per_horizon(timings: list[Timing]) -> dict[int, list[Timing]]:
@@ -241,8 +248,7 @@ def figure(timings: list[Timing], path: Path) -> Path:
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
     fig.tight_layout()
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
+    save_figure(fig, path, 130)
     return path
 
 
@@ -256,5 +262,5 @@ def write_report(json_path: Path, out_dir: Path) -> tuple[Path, Path, dict[str, 
     except ValueError:
         json_name = str(json_path)
     md = out_dir / "timing.md"
-    md.write_text(markdown(meta, timings, json_name, png.name))
+    write_text_atomic(md, markdown(meta, timings, json_name, png.name))
     return md, png, target_verdict(timings)

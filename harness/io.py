@@ -1,4 +1,5 @@
-"""Small I/O mechanisms every part of the harness shares: atomic writes, JSON Lines, versions.
+"""Small I/O mechanisms every part of the harness shares: atomic writes, JSON Lines, strict JSON,
+versions.
 
 One place, so that every file the harness writes survives a crash the same way, every
 JSON Lines input is read with the same per-line errors, and every result records the
@@ -9,6 +10,7 @@ and the command line turns it into its own error.
 from __future__ import annotations
 
 import json
+import math
 import os
 import platform
 import tempfile
@@ -16,6 +18,8 @@ from collections.abc import Iterable, Iterator
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from harness.errors import HarnessError
 
@@ -35,6 +39,43 @@ _FILE_MODE = 0o666 & ~_umask()
 
 class InputError(HarnessError):
     """An input file that cannot be read at all (missing, unreadable, not UTF-8)."""
+
+
+class OutputError(HarnessError):
+    """An output path that cannot be written (a file in the way, a folder, no permission)."""
+
+
+def _nearest_existing(path: Path) -> Path:
+    while not path.exists() and path != path.parent:
+        path = path.parent
+    return path
+
+
+def _probe(folder: Path, what: str, path: Path) -> None:
+    """Create and remove a file in ``folder``: read-only file systems and permissions show now."""
+    try:
+        fd, probe = tempfile.mkstemp(dir=folder, prefix=".harness-probe-")
+    except OSError as err:
+        raise OutputError(f"{what} {path}: cannot write to {folder} ({err.strerror or err})") from None
+    os.close(fd)
+    os.unlink(probe)
+
+
+def writable_dir(path: Path, what: str = "output directory") -> None:
+    """:class:`OutputError` unless ``path`` is, or can be made, a folder files can be written to."""
+    path = Path(path)
+    base = _nearest_existing(path)
+    if not base.is_dir():
+        raise OutputError(f"{what} {path}: {base} is not a directory")
+    _probe(base, what, path)
+
+
+def writable_file(path: Path, what: str = "output file") -> None:
+    """:class:`OutputError` unless a file can be written at ``path`` (missing folders are made on save)."""
+    path = Path(path)
+    if path.is_dir() or os.fspath(path).endswith(os.sep):
+        raise OutputError(f"{what} {path} is a directory")
+    writable_dir(path.parent, what)
 
 
 def write_atomic(path: Path, data: bytes) -> None:
@@ -72,24 +113,45 @@ def write_text_atomic(path: Path, text: str) -> None:
     write_atomic(path, text.encode("utf-8"))
 
 
+def read_text(path: Path) -> str:
+    """A UTF-8 text file, or :class:`InputError` with one line (missing, a folder, not UTF-8...)."""
+    try:
+        return Path(path).read_text(encoding="utf-8")
+    except OSError as err:
+        raise InputError(f"cannot read {path}: {err.strerror or err}") from None
+    except UnicodeDecodeError as err:
+        raise InputError(f"cannot read {path}: not UTF-8 text (byte {err.start})") from None
+
+
+def _loads(text: str) -> Any:
+    """``json.loads`` whose every failure is a ``ValueError`` (deep nesting is a RecursionError)."""
+    try:
+        return json.loads(text)
+    except RecursionError:
+        raise ValueError("nested too deeply") from None
+
+
+def read_json(path: Path) -> Any:
+    """A JSON file's value, or :class:`InputError` with one line; the caller checks its shape."""
+    try:
+        return _loads(read_text(path))
+    except ValueError as err:
+        raise InputError(f"{path} is not valid JSON ({getattr(err, 'msg', err)})") from None
+
+
 def read_jsonl(path: Path) -> Iterator[tuple[int, dict[str, Any] | None, str | None]]:
     """``(line_number, object, error)`` per non-blank line; a bad line yields its error, not a crash.
 
     A file that cannot be read at all raises :class:`InputError` with a one-line message.
     """
-    try:
-        lines = Path(path).read_text(encoding="utf-8").splitlines()
-    except OSError as err:
-        raise InputError(f"cannot read {path}: {err.strerror}") from None
-    except UnicodeDecodeError as err:
-        raise InputError(f"cannot read {path}: not UTF-8 text (byte {err.start})") from None
+    lines = read_text(path).splitlines()
     for number, line in enumerate(lines, start=1):
         if not line.strip():
             continue
         try:
-            obj = json.loads(line)
-        except json.JSONDecodeError as err:
-            yield number, None, f"not valid JSON ({err.msg})"
+            obj = _loads(line)
+        except ValueError as err:
+            yield number, None, f"not valid JSON ({getattr(err, 'msg', err)})"
             continue
         if not isinstance(obj, dict):
             yield number, None, "expected a JSON object"
@@ -111,3 +173,27 @@ def package_versions(names: Iterable[str]) -> dict[str, str]:
 def versions() -> dict[str, str]:
     """Python and :data:`VERSIONED`: what a result (dataset, checkpoint, run) was made with."""
     return {"python": platform.python_version(), **package_versions(VERSIONED)}
+
+
+def _finite_or_none(obj: Any) -> Any:
+    """``obj`` with every non-finite float (numpy's too) replaced by None, numpy values and paths plain."""
+    if isinstance(obj, dict):
+        return {k: _finite_or_none(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite_or_none(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _finite_or_none(obj.tolist())
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def strict_json(obj: Any, **dumps_kwargs: Any) -> str:
+    """``json.dumps`` that writes standard JSON: NaN and +-inf become null (never ``Infinity``)."""
+    return json.dumps(_finite_or_none(obj), allow_nan=False, **dumps_kwargs)

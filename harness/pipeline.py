@@ -18,12 +18,43 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-from harness.io import versions, write_text_atomic
+from harness.errors import HarnessError
+from harness.io import strict_json, versions, writable_dir, write_text_atomic
 from harness.report import cpu_name
+
+
+class RunError(HarnessError):
+    """An output directory that cannot be used, or a ``run.json`` that is not one."""
 
 
 class StageFailed(RuntimeError):
     """A stage's command exited with an unexpected code."""
+
+
+def _previous_record(path: Path) -> dict[str, Any]:
+    """The ``run.json`` of an earlier run ({} if there is none); :class:`RunError` if it is not one."""
+    if not path.exists():
+        return {}
+    try:
+        previous = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as err:
+        raise RunError(f"cannot read {path}: {err.strerror or err}") from None
+    except UnicodeDecodeError:
+        raise RunError(f"{path} is not a run record (not UTF-8 text); move it away to start afresh") from None
+    except (json.JSONDecodeError, RecursionError):
+        raise RunError(f"{path} is not a run record (not valid JSON); move it away to start afresh") from None
+    stages = previous.get("stages", {}) if isinstance(previous, dict) else None
+    if not isinstance(stages, dict) or not all(
+        isinstance(rec, dict)
+        and isinstance(rec.get("command"), str)
+        and all(isinstance(rec.get(k), str) for k in ("started", "finished") if k in rec)
+        for rec in stages.values()
+    ):
+        raise RunError(
+            f"{path} is not a run record (expected an object with a 'stages' object of stage records); "
+            "move it away to start afresh"
+        )
+    return previous
 
 
 @dataclass
@@ -41,13 +72,19 @@ class Stage:
 
 
 class Run:
-    """A directory with ``run.json``; stages run in order, finished ones are reused."""
+    """A directory with ``run.json``; stages run in order, finished ones are reused.
+
+    Raises :class:`RunError` when ``out`` cannot be written or its ``run.json`` is not a run record.
+    """
 
     def __init__(self, out: Path, meta: dict[str, Any]) -> None:
         self.out = out
         self.path = out / "run.json"
+        writable_dir(out)
+        if self.path.is_dir():
+            raise RunError(f"{self.path} is a directory")
+        previous = _previous_record(self.path)
         out.mkdir(parents=True, exist_ok=True)
-        previous = json.loads(self.path.read_text()) if self.path.exists() else {}
         self.record: dict[str, Any] = {
             **meta,
             "versions": versions(),
@@ -59,7 +96,7 @@ class Run:
         self.save()
 
     def save(self) -> None:
-        write_text_atomic(self.path, json.dumps(self.record, indent=2))
+        write_text_atomic(self.path, strict_json(self.record, indent=2))
 
     def done(self, stage: Stage) -> bool:
         rec = self.record["stages"].get(stage.name)

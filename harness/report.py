@@ -10,6 +10,7 @@ file, so every check (including ones from other modules) renders the same way. S
 from __future__ import annotations
 
 import datetime
+import io
 import json
 import math
 import platform
@@ -19,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from harness.io import package_versions
+from harness.io import package_versions, strict_json, write_atomic, write_text_atomic
 
 #: report.json ``schema`` value; bump when a documented key changes meaning
 SCHEMA = "harness.verify/1"
@@ -34,6 +35,15 @@ def pyplot() -> Any:
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def save_figure(fig: Any, path: Path, dpi: int) -> str:
+    """Render to memory, then one atomic write (never through a symlink or a half-written PNG)."""
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=dpi)
+    pyplot().close(fig)
+    write_atomic(Path(path), buffer.getvalue())
+    return Path(path).name
 
 
 def mean_ci(values: np.ndarray, level: float = 0.95) -> tuple[float, float, float]:
@@ -128,9 +138,7 @@ def plot_series(
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return Path(path).name
+    return save_figure(fig, path, 110)
 
 
 def plot_tracking(path: Path, t: np.ndarray, ref: np.ndarray, runs: dict[int, dict[str, np.ndarray]]) -> str:
@@ -155,30 +163,7 @@ def plot_tracking(path: Path, t: np.ndarray, ref: np.ndarray, runs: dict[int, di
         axes[1, j].set_ylabel("u" if j == 0 else "")
     axes[0, 0].legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return Path(path).name
-
-
-def _json_default(value: Any) -> Any:
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, Path):
-        return str(value)
-    raise TypeError(f"not JSON-able: {type(value).__name__}")
-
-
-def _finite(value: Any) -> Any:
-    """NaN/inf become null so report.json is strict JSON."""
-    if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_finite(v) for v in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
+    return save_figure(fig, path, 100)
 
 
 def render_markdown(report: dict[str, Any]) -> str:
@@ -208,8 +193,8 @@ def render_markdown(report: dict[str, Any]) -> str:
 def write_report(report: dict[str, Any], out: Path) -> tuple[Path, Path]:
     """Write ``report.json`` and ``report.md`` under ``out`` (figures are already there)."""
     out.mkdir(parents=True, exist_ok=True)
-    clean = _finite(json.loads(json.dumps(report, default=_json_default)))
+    clean = json.loads(strict_json(report))
     json_path, md_path = out / "report.json", out / "report.md"
-    json_path.write_text(json.dumps(clean, indent=2, allow_nan=False) + "\n")
-    md_path.write_text(render_markdown(clean))
+    write_text_atomic(json_path, strict_json(clean, indent=2) + "\n")
+    write_text_atomic(md_path, render_markdown(clean))
     return json_path, md_path

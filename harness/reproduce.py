@@ -21,7 +21,8 @@ import numpy as np
 
 from harness.checks.closed_loop import MAX_COST_RATIO
 from harness.checks.policy_error import ERROR_FROM, MAX_ERROR
-from harness.pipeline import Run, Stage
+from harness.io import strict_json, write_text_atomic
+from harness.pipeline import Run, RunError, Stage
 from harness.report import format_table, mean_ci, pyplot
 
 PRETRAINED = Path(__file__).resolve().parent.parent / "policies" / "pretrained" / "vehicle-rmpc.pt"
@@ -173,7 +174,9 @@ def training_curves(records: list[dict[str, Any]]) -> dict[str, Any]:
     horizons = sorted(int(n) for n in runs[0][0]["e_N"])
     curves = {}
     for n in horizons:
-        stats = [mean_ci(np.array([run[k]["e_N"][str(n)] for run in runs])) for k in range(length)]
+        # a null e_N (a diverged run's log) is NaN here, not an object array
+        at = [np.array([run[k]["e_N"][str(n)] for run in runs], dtype=float) for k in range(length)]
+        stats = [mean_ci(e) for e in at]
         curves[n] = {"mean": [s[0] for s in stats], "lo": [s[1] for s in stats], "hi": [s[2] for s in stats]}
     return {"iterations": iterations, "wall_s": wall, "runs": len(runs), "curves": curves}
 
@@ -401,8 +404,8 @@ def write_report(p: Profile, out: Path, run: Run) -> Path:
     for title, rel in made:
         lines += [f"### {title}", "", f"![{title}]({rel})", ""]
     report = out / "report.md"
-    report.write_text("\n".join(lines))
-    (out / "claims.json").write_text(json.dumps(rows, indent=2))
+    write_text_atomic(report, "\n".join(lines))
+    write_text_atomic(out / "claims.json", strict_json(rows, indent=2))
     return report
 
 
@@ -445,13 +448,29 @@ def _stage_figures(out: Path, verify: dict[str, Any]) -> list[tuple[Path, str]]:
 RESULTS_START, RESULTS_END = "<!-- results:start -->", "<!-- results:end -->"
 
 
+def check_readme(readme: Path) -> str:
+    """The README's text; :class:`RunError` if it cannot be read or lacks the results markers.
+
+    Called before a run too, so a README that cannot take the results fails in seconds, not
+    after hours of stages.
+    """
+    try:
+        text = readme.read_text(encoding="utf-8")
+    except OSError as err:
+        raise RunError(f"cannot read {readme}: {err.strerror or err}") from None
+    except UnicodeDecodeError:
+        raise RunError(f"cannot read {readme}: not UTF-8 text") from None
+    head, sep, rest = text.partition(RESULTS_START)
+    if not sep or RESULTS_END not in rest:
+        raise RunError(f"{readme} needs the markers {RESULTS_START} and {RESULTS_END}")
+    return text
+
+
 def readme_results(report: Path, readme: Path) -> None:
     """Put the claims table and the figures of ``report`` between the README's results markers."""
-    text = readme.read_text()
-    head, sep, rest = text.partition(RESULTS_START)
-    _, sep2, tail = rest.partition(RESULTS_END)
-    if not sep or not sep2:
-        raise ValueError(f"{readme} needs the markers {RESULTS_START} and {RESULTS_END}")
+    text = check_readme(readme)
+    head, _, rest = text.partition(RESULTS_START)
+    _, _, tail = rest.partition(RESULTS_END)
     base = Path(os.path.relpath(report.parent, readme.parent))
     lines = report.read_text().splitlines()
     table = lines[lines.index("| claim | measured | verdict |") :]
@@ -467,4 +486,4 @@ def readme_results(report: Path, readme: Path) -> None:
         "",
         *figures,
     ]
-    readme.write_text(f"{head}{RESULTS_START}\n" + "\n".join(block) + f"\n{RESULTS_END}{tail}")
+    write_text_atomic(readme, f"{head}{RESULTS_START}\n" + "\n".join(block) + f"\n{RESULTS_END}{tail}")

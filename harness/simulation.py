@@ -55,13 +55,23 @@ class Controller(Protocol):
 
 
 class PolicyController:
-    """A policy at as many cycles as the window is long: ``pi^L(x_k, r_{k+1..k+L})``."""
+    """A policy at as many cycles as the window is long: ``pi^L(x_k, r_{k+1..k+L})``.
+
+    A state that is no longer finite (a NaN answer earlier, or a divergence) gets NaN controls
+    without asking the policy, so one lost trajectory fails its check instead of the run.
+    """
 
     def __init__(self, policy: Any) -> None:
         self.policy = policy
 
     def control(self, k: int, x: np.ndarray, ref: np.ndarray) -> np.ndarray:
-        return self.policy.controls(x, ref)[:, ref.shape[1] - 1]
+        ok = np.all(np.isfinite(x), axis=-1) & np.all(np.isfinite(ref), axis=(-2, -1))
+        if ok.all():
+            return self.policy.controls(x, ref)[:, ref.shape[1] - 1]
+        u = np.full((x.shape[0], self.policy.problem.n_u), np.nan)
+        if ok.any():
+            u[ok] = self.policy.controls(x[ok], ref[ok])[:, ref.shape[1] - 1]
+        return u
 
 
 class MPCController:

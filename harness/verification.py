@@ -20,6 +20,7 @@ import numpy as np
 from harness.checks import Check, Context, Section, VerifyError, all_thresholds, resolve_checks
 from harness.checks.bounds import BOUND_TOL, BoundsMonitor
 from harness.errors import HarnessError
+from harness.io import writable_dir
 from harness.parallel import InlineExecutor, executor
 from harness.problems import Problem, get_problem
 from harness.ranges import parse_int_list
@@ -122,7 +123,7 @@ def _load_data(dataset: Any, settings: Settings) -> Any:
     if isinstance(dataset, (str, Path)):
         from harness.dataset import load_dataset
 
-        dataset = load_dataset(dataset, settings.solver)
+        dataset = load_dataset(dataset, settings.solver, problem=settings.problem)
     return _subset(dataset, settings.samples)
 
 
@@ -148,6 +149,7 @@ def plan(
     from policies import load_policy
 
     s = settings
+    writable_dir(Path(out), "--out")
     wanted = resolve_checks(checks)
     names = [c.name for c in wanted]
     needs = set().union(*(c.needs for c in wanted))

@@ -58,3 +58,36 @@ def to_bounds(policy: Policy, u: np.ndarray) -> np.ndarray:
     0.2000000030: above the bound by 3e-9. The clip removes exactly that rounding.
     """
     return np.clip(np.asarray(u, dtype=float), policy.problem.u_min, policy.problem.u_max)
+
+
+def checked_controls(policy: Policy, x0: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """``policy.controls`` held to the contract, for every backend in one place.
+
+    The answer must be a real array of exactly ``(B, C, n_u)``; NaN is allowed (a missing
+    answer), anything else is a :class:`PolicyError` naming the policy, and so is an exception
+    the policy's own code raised (a one-line message, not a traceback).
+    """
+    from harness.errors import HarnessError
+
+    batch, cycles = np.shape(x0)[0], np.shape(ref)[1]
+    try:
+        u = policy.controls(x0, ref)
+    except HarnessError:
+        raise
+    except Exception as err:  # a policy's own code: report it as the policy's failure
+        raise PolicyError(f"policy {policy.name!r} raised {type(err).__name__}: {err}") from None
+    expected = (batch, cycles, policy.problem.n_u)
+    try:
+        arr = np.asarray(u)
+    except Exception:  # noqa: BLE001 - a ragged or odd object is not an array of controls
+        arr = None
+    if arr is None or arr.dtype.kind not in "fiu" or arr.shape != expected:
+        got = (
+            "None"
+            if u is None
+            else f"{type(u).__name__} {getattr(arr, 'shape', '?')} {getattr(arr, 'dtype', '')}"
+        )
+        raise PolicyError(
+            f"policy {policy.name!r} returned {got.strip()}; expected a real array of shape {expected}"
+        )
+    return arr.astype(float, copy=False)

@@ -3,10 +3,52 @@
 The function maps one ``x0 (n_x,1)`` and ``ref (cycles*n_r,1)`` to all ``cycles`` controls;
 a batch is evaluated with ``Function.map``. Fewer cycles are answered by padding the
 references (the recurrence is causal, so earlier columns do not see the padding).
+
+Which policy kinds can run code from a file
+-------------------------------------------
+* ``package.module:factory`` and entry-point kinds import Python code: by design, that
+  is what they are for.
+* ``rmpc:PATH`` and ``mlp:PATH`` never run code from the file: checkpoints are read with
+  ``torch.load(weights_only=True)`` (tensors and plain containers only) and sealed by
+  digests (:mod:`policies.checkpoint`).
+* ``onnx:PATH`` runs the graph with ONNX Runtime's CPU provider; no custom-op library is
+  registered, so a graph cannot pull in native code.
+* ``casadi:PATH`` is refused *before* CasADi reads it if the file could load or build
+  native code (below). ``casadi:PATH,allow_native`` is the explicit opt-in for a file you
+  trust: it skips the scan, and ``Function.load`` may then ``dlopen`` libraries or run a
+  compiler, as CasADi does.
+
+Why: ``Function.load`` instantiates every function in the file while reading it. An
+``external`` function ``dlopen``s the library it names (its constructors run at once), a
+JIT function (``jit`` option) recompiles its source with a compiler command taken from
+the file, or ``dlopen``s a library it names (``jit_serialize`` ``link``) or one it
+carries and writes to disk (``embed``), and plugin objects (nlpsol, conic, linsol, ...)
+load ``libcasadi_<kind>_<name>`` from CasADi's search path, which includes ``.``.
+
+What :func:`scan_casadi` checks (CasADi's stream: every byte is two letters, low nibble
+first, ``'a'`` = 0; strings are an int32 length and the bytes; a function is defined as
+``'d'``, a null flag ``0`` and its class name):
+
+1. the header: CasADi's check number, and the debug flag off (a debug stream interleaves
+   descriptions, which would defeat the byte patterns below);
+2. every function definition is an ``MXFunction`` or ``SXFunction`` (no ``External``,
+   no plugin-based solver, interpolant, FMU, ...);
+3. in every such function, the ``jit`` flag is off and ``jit_serialize`` is ``source``
+   (found by parsing its header: name, flags, sparsities, input and output names);
+4. no plugin object (``'d'``, plugin name, version, name: a linear solver, an importer) and
+   no length-prefixed string naming a library (``.so``, ``.dll``, ``.dylib``), and none of
+   the class names ``External``, ``Importer``, ``DllLibrary`` anywhere in the stream.
+
+This is a scan of the stream, not a full parser: anything it does not recognise is
+refused, and the opt-in is the way to load such a file on purpose. Not checked: the
+``dump_in``/``dump_out`` options (they write the inputs/outputs as text files when the
+function is evaluated), which a harness export never sets.
 """
 
 from __future__ import annotations
 
+import re
+import struct
 from pathlib import Path
 
 import casadi
@@ -16,20 +58,161 @@ from harness.problems import Problem
 from policies.base import PolicyError, check_inputs
 from policies.export import pad_cycles, read_meta
 
+#: the spec suffix that opts in to native code: ``casadi:PATH,allow_native``
+ALLOW_NATIVE = "allow_native"
+#: function classes that only evaluate an expression graph
+SAFE_CLASSES = (b"MXFunction", b"SXFunction")
+_CHECK = 123456789012345  # CasADi's serialization sanity number, the stream's first int64
+_FORBIDDEN = (b"External", b"Importer", b"DllLibrary")
+_IDENT = re.compile(rb"[A-Za-z_][A-Za-z0-9_]*")
+_FUNCTION = re.compile(rb"d\x00([\x01-\xff])\x00\x00\x00(?=[A-Za-z_])")
+_PLUGIN = re.compile(rb"d([\x01-\xff])\x00\x00\x00")
+_LIBRARY = re.compile(rb"[\x01-\xff]\x00\x00\x00")
+_LIB_SUFFIX = re.compile(rb"\.(?:so|dll|dylib|bundle)(?:\.[0-9.]+)?", re.IGNORECASE)
+
+
+def decode(data: bytes) -> bytes:
+    """CasADi's text stream as the bytes its deserializer reads (``(c0-97) + (c1-97)*16`` mod 256)."""
+    pairs = np.frombuffer(data[: len(data) // 2 * 2], dtype=np.uint8).astype(np.int32).reshape(-1, 2)
+    return (((pairs[:, 0] - 97) + ((pairs[:, 1] - 97) << 4)) & 0xFF).astype(np.uint8).tobytes()
+
+
+class _Reader:
+    def __init__(self, data: bytes, pos: int) -> None:
+        self.data, self.pos = data, pos
+
+    def take(self, n: int) -> bytes:
+        if n < 0 or self.pos + n > len(self.data):
+            raise ValueError("truncated")
+        out = self.data[self.pos : self.pos + n]
+        self.pos += n
+        return out
+
+    def int32(self) -> int:
+        return struct.unpack("<i", self.take(4))[0]
+
+    def int64(self) -> int:
+        return struct.unpack("<q", self.take(8))[0]
+
+    def count(self) -> int:
+        n = self.int64()
+        if not 0 <= n <= len(self.data):
+            raise ValueError("bad count")
+        return n
+
+    def string(self) -> bytes:
+        return self.take(self.int32())
+
+    def sparsity(self) -> None:
+        flag = self.take(1)
+        if flag == b"r":
+            self.int64()
+        elif flag == b"d":
+            self.take(8 * self.count())
+        else:
+            raise ValueError("bad sparsity")
+
+
+def _jit_fields(data: bytes, pos: int) -> tuple[int, bytes]:
+    """``(jit flag, jit_serialize)`` of the MX/SX function whose class name ends at ``pos``."""
+    r = _Reader(data, pos)
+    r.int32()  # ProtoFunction version
+    r.string()  # name
+    r.take(5)  # verbose, print_time, record_time, regularity_check, error_on_fail
+    r.int32()  # FunctionInternal version
+    for _ in range(2):  # is_diff_in, is_diff_out
+        r.take(r.count())
+    for _ in range(2):  # sp_in, sp_out
+        for _ in range(r.count()):
+            r.sparsity()
+    for _ in range(2):  # name_in, name_out
+        for _ in range(r.count()):
+            r.string()
+    jit = r.take(1)[0]
+    r.take(1)  # jit_cleanup
+    return jit, r.string()
+
+
+class UnreadableStream(ValueError):
+    """A stream the scan cannot follow (no CasADi header, truncated): never handed to CasADi."""
+
+
+def scan_casadi(data: bytes) -> str | None:
+    """Why a serialized Function could run native code when loaded, or None (see the module doc).
+
+    Raises :class:`UnreadableStream` for a file that is not a CasADi stream this scan can read.
+    """
+    stream = decode(data)
+    if len(stream) < 17 or struct.unpack_from("<q", stream)[0] != _CHECK:
+        raise UnreadableStream("no CasADi serialization header")
+    if stream[16] != 0:
+        return "is a debug-mode CasADi stream, which this scan does not read"
+    for m in _FUNCTION.finditer(stream):
+        end = m.end() + m.group(1)[0]
+        name = stream[m.end() : end]
+        if not _IDENT.fullmatch(name):
+            continue
+        if name not in SAFE_CLASSES:
+            return f"defines a function of class {name.decode()} (only MXFunction and SXFunction are read)"
+        try:
+            jit, how = _jit_fields(stream, end)
+        except (ValueError, struct.error):
+            raise UnreadableStream(f"the header of a {name.decode()} is truncated or malformed") from None
+        if jit != 0 or how != b"source":
+            return "has a JIT-compiled function (option jit / jit_serialize)"
+    for m in _PLUGIN.finditer(stream):
+        end = m.end() + m.group(1)[0]
+        name = stream[m.end() : end]
+        if len(name) < m.group(1)[0] or not re.fullmatch(rb"[!-~]+", name) or end + 8 > len(stream):
+            continue
+        version, length = struct.unpack_from("<ii", stream, end)
+        if 1 <= version <= 63 and 0 <= length <= len(stream) - end - 8:
+            return f"uses the plugin {name.decode()!r} (plugins are loaded as shared libraries)"
+    for marker in _FORBIDDEN:
+        if marker in stream:
+            return f"mentions {marker.decode()} (a function backed by a shared library)"
+    for m in _LIBRARY.finditer(stream):
+        text = stream[m.end() : m.end() + m.group()[0]]
+        if len(text) == m.group()[0] and re.fullmatch(rb"[ -~]+", text):
+            suffix = _LIB_SUFFIX.search(text)
+            if suffix and suffix.end() == len(text):
+                return f"names the library {text.decode()!r}"
+    return None
+
 
 class CasadiPolicy:
-    def __init__(self, path: Path, problem: Problem | None = None) -> None:
+    def __init__(self, path: Path, problem: Problem | None = None, allow_native: bool = False) -> None:
         meta, self.problem = read_meta(path, problem)
+        if not allow_native:
+            try:
+                data = path.read_bytes()
+            except OSError as err:
+                raise PolicyError(f"cannot read {path}: {err.strerror or err}") from None
+            try:
+                why = scan_casadi(data)
+            except UnreadableStream as err:
+                raise PolicyError(f"{path} is not a loadable CasADi Function: {err}") from None
+            if why is not None:
+                raise PolicyError(
+                    f"{path} {why}; refused because loading it could run native code "
+                    f"(use casadi:{path},{ALLOW_NATIVE} only for a file you trust)"
+                )
         try:
             self.function = casadi.Function.load(str(path))
         except RuntimeError as err:
             raise PolicyError(f"{path} is not a loadable CasADi Function: {err}".splitlines()[0]) from None
-        self.max_cycles = int(meta["cycles"])
+        self.max_cycles = meta["cycles"]
         pb = self.problem
         expected = [(pb.n_x, 1), (self.max_cycles * pb.n_r, 1)]
-        if self.function.n_in() != 2 or [self.function.size_in(i) for i in range(2)] != expected:
+        if (
+            self.function.n_in() != 2
+            or self.function.n_out() != 1
+            or [self.function.size_in(i) for i in range(2)] != expected
+            or self.function.size_out(0) != (self.max_cycles * pb.n_u, 1)
+        ):
             raise PolicyError(
-                f"{path}: function inputs do not match {path}.json (x0 {pb.n_x}, ref {expected[1]})"
+                f"{path}: function inputs/outputs do not match {path}.json "
+                f"(x0 {pb.n_x}, ref {expected[1][0]}, u {self.max_cycles * pb.n_u})"
             )
         self.name = f"casadi:{path}"
         self._maps: dict[int, casadi.Function] = {}  # batch size -> mapped function (built once)
@@ -44,5 +227,16 @@ class CasadiPolicy:
         return u.reshape(batch, self.max_cycles, self.problem.n_u)[:, :cycles]
 
 
+def parse_spec(arg: str | Path) -> tuple[Path, bool]:
+    """``PATH`` or ``PATH,allow_native`` -> (path, allow_native)."""
+    text = str(arg)
+    suffix = f",{ALLOW_NATIVE}"
+    if text.endswith(suffix):
+        return Path(text[: -len(suffix)]), True
+    return Path(text), False
+
+
 def load_casadi(path: str | Path, problem: Problem | None = None) -> CasadiPolicy:
-    return CasadiPolicy(Path(path), problem)
+    """``casadi:PATH`` (scanned, see the module doc) or ``casadi:PATH,allow_native`` (trusted)."""
+    file, allow_native = parse_spec(path)
+    return CasadiPolicy(file, problem, allow_native)

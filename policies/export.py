@@ -6,12 +6,22 @@ problem, the cycles and the shapes, so the ``onnx:`` and ``casadi:`` backends kn
 they control. The CasADi form rebuilds the GRU from the weights (float64, input part of
 the gates computed once since ``x0`` is the same every cycle); the C form is CasADi's code
 generation of it: one ``.c`` and one ``.h``, no Python, no CasADi needed at run time.
+
+Every file is written with :func:`harness.io.write_atomic` (a temporary file renamed over
+the target), and the output path is checked before the policy is even loaded: a folder,
+a path ending in a separator or a place that cannot be written is a :class:`PolicyError`.
+For ``c`` the model is ``OUT`` if it ends in ``.c``, else ``OUT.c``; its stem (a C
+identifier) names the function and the ``.h``. :func:`export_policy` returns exactly the
+files written.
 """
 
 from __future__ import annotations
 
+import io
 import json
+import os
 import re
+import tempfile
 import warnings
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -19,7 +29,8 @@ from typing import TYPE_CHECKING, Any
 import casadi
 import numpy as np
 
-from harness.problems import Problem, ProblemError, get_problem
+from harness.io import writable_file, write_atomic, write_text_atomic
+from harness.problems import Problem, ProblemError, problem_from_stored
 from policies.base import PolicyError
 
 if TYPE_CHECKING:
@@ -48,29 +59,48 @@ def write_meta(path: Path, policy: RMPCPolicy, fmt: str, cycles: int) -> Path:
         "output": {"u": [cycles, pb.n_u], "column c-1": "first control of the c-step problem"},
     }
     out = meta_path(path)
-    out.write_text(json.dumps(meta, indent=2) + "\n")
+    write_text_atomic(out, json.dumps(meta, indent=2) + "\n")
     return out
 
 
 def read_meta(path: Path, problem: Problem | None) -> tuple[dict[str, Any], Problem]:
-    """The sidecar of an exported policy, and its problem (``problem`` must be the same one)."""
+    """The sidecar of an exported policy, and its problem (``problem`` must be the same one).
+
+    Every way the sidecar can be unusable (missing, not UTF-8 JSON, not an object, a field
+    missing or of the wrong type, sizes that are not the problem's) is a :class:`PolicyError`.
+    """
     side = meta_path(path)
     if not Path(path).is_file():
-        raise PolicyError(f"exported policy {path} does not exist")
+        raise PolicyError(f"exported policy {path} does not exist or is not a file")
+    if not side.exists():
+        raise PolicyError(f"{side} (written by harness export next to the model) is missing")
     try:
-        meta = json.loads(side.read_text())
-    except OSError:
-        raise PolicyError(f"{side} (written by harness export next to the model) is missing") from None
+        meta = json.loads(side.read_text(encoding="utf-8"))
+    except OSError as err:
+        raise PolicyError(f"cannot read {side}: {err.strerror or err}") from None
+    except UnicodeDecodeError:
+        raise PolicyError(f"{side} is not UTF-8 text") from None
     except json.JSONDecodeError as err:
         raise PolicyError(f"{side} is not valid JSON: {err.msg}") from None
-    if meta.get("format") != META_FORMAT:
+    except RecursionError:
+        raise PolicyError(f"{side} is not valid JSON: nested too deeply") from None
+    if not isinstance(meta, dict) or meta.get("format") != META_FORMAT:
         raise PolicyError(f"{side} is not a harness export description")
-    if problem is not None and problem.spec != meta["problem"]:
-        raise PolicyError(f"{path} controls {json.dumps(meta['problem'])}, not {json.dumps(problem.spec)}")
+    cycles = meta.get("cycles")
+    if not isinstance(cycles, int) or isinstance(cycles, bool) or cycles < 1:
+        raise PolicyError(f"{side}: 'cycles' must be an integer >= 1")
+    spec = meta.get("problem")
+    if problem is not None and problem.spec != spec:
+        raise PolicyError(f"{path} controls {json.dumps(spec)}, not {json.dumps(problem.spec)}")
     try:
-        return meta, problem or get_problem(meta["problem"])
+        pb = problem or problem_from_stored(spec, source=str(side))  # a sidecar never picks code
     except ProblemError as err:
-        raise PolicyError(f"{side}: {err}") from None
+        raise PolicyError(str(err)) from None
+    sizes = {"n_x": pb.n_x, "n_r": pb.n_r, "n_u": pb.n_u}
+    wrong = [k for k, n in sizes.items() if k in meta and meta[k] != n]
+    if wrong:
+        raise PolicyError(f"{side}: {', '.join(wrong)} do not match problem {pb.name!r} ({sizes})")
+    return meta, pb
 
 
 def pad_cycles(ref: np.ndarray, cycles: int) -> np.ndarray:
@@ -136,8 +166,8 @@ def to_casadi_function(policy: RMPCPolicy, cycles: int, name: str = "rmpc_policy
 
 
 def _c_identifier(path: Path) -> str:
-    name = path.stem
-    if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", name):
+    name = path.name[: -len(".c")]
+    if not path.name.endswith(".c") or not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", name):
         raise PolicyError(f"C output {path.name!r} must be a C identifier plus .c (e.g. rmpc_policy.c)")
     return name
 
@@ -146,8 +176,19 @@ def _export_c(policy: RMPCPolicy, out: Path, cycles: int) -> list[Path]:
     name = _c_identifier(out)
     gen = casadi.CodeGenerator(f"{name}.c", {"with_header": True})
     gen.add(to_casadi_function(policy, cycles, name))
-    gen.generate(str(out.parent) + "/")
-    return [out, out.with_suffix(".h")]
+    files = [out, out.with_name(f"{name}.h")]
+    with tempfile.TemporaryDirectory(dir=out.parent, prefix=".export-") as tmp:
+        gen.generate(tmp + os.sep)  # CasADi writes NAME.c and NAME.h; they are then moved in atomically
+        for f in files:
+            write_atomic(f, (Path(tmp) / f.name).read_bytes())
+    return files
+
+
+def _export_casadi(policy: RMPCPolicy, out: Path, cycles: int) -> list[Path]:
+    stream = casadi.StringSerializer()  # the bytes Function.save writes, without writing through out
+    stream.pack(to_casadi_function(policy, cycles))
+    write_text_atomic(out, stream.encode())
+    return [out]
 
 
 # -- torch-based ---------------------------------------------------------------------------
@@ -167,10 +208,11 @@ def _export_onnx(policy: RMPCPolicy, out: Path, cycles: int) -> list[Path]:
         # The exporter warns that a GRU without an explicit h0 input may misbehave at other batch
         # sizes; h_0 = 0 is built from the input's shape, and the tests run batch 1 and 32.
         warnings.filterwarnings("ignore", message="Exporting a model to ONNX with a batch_size other than 1")
+        buffer = io.BytesIO()
         torch.onnx.export(
             policy.net,
             _example_inputs(policy, cycles),
-            str(out),
+            buffer,
             input_names=["x0", "ref"],
             output_names=["u"],
             dynamic_axes={
@@ -181,37 +223,75 @@ def _export_onnx(policy: RMPCPolicy, out: Path, cycles: int) -> list[Path]:
             dynamo=False,
             opset_version=17,
         )
+    write_atomic(out, buffer.getvalue())
     return [out]
 
 
 def _export_torchscript(policy: RMPCPolicy, out: Path, cycles: int) -> list[Path]:
     import torch
 
-    torch.jit.script(policy.net).save(str(out))
+    buffer = io.BytesIO()
+    torch.jit.save(torch.jit.script(policy.net), buffer)
+    write_atomic(out, buffer.getvalue())
     return [out]
 
 
-EXPORTERS = {"onnx": _export_onnx, "c": _export_c, "torchscript": _export_torchscript}
+EXPORTERS = {
+    "onnx": _export_onnx,
+    "casadi": _export_casadi,
+    "c": _export_c,
+    "torchscript": _export_torchscript,
+}
 
 
-def export_policy(policy_spec: str, fmt: str, out: Path, cycles: int | None = None) -> list[Path]:
-    """Export ``rmpc:PATH`` as ``fmt``; returns the files written (model, header, ``.json``)."""
+def output_files(fmt: str, out: str | Path) -> list[Path]:
+    """The files an export to ``out`` writes (model, header for ``c``, ``.json``), checked first.
+
+    ``out`` must name a file: not an existing folder, not a path ending in a separator, in a
+    folder that exists or can be created and is writable, with no target that is a folder.
+    """
+    text = os.fspath(out)
+    if fmt not in FORMATS:
+        raise PolicyError(f"unknown export format {fmt!r}; use one of {', '.join(FORMATS)}")
+    if not text or text.endswith(("/", os.sep)) or Path(text).is_dir():
+        example = os.path.join(text or ".", f"policy.{fmt}")
+        raise PolicyError(f"--out {text!r} names a folder; give a file name, e.g. {example}")
+    model = Path(text)
+    if fmt == "c" and model.suffix != ".c":
+        model = model.with_name(model.name + ".c")
+    files = [model]
+    if fmt == "c":
+        files.append(model.with_name(f"{_c_identifier(model)}.h"))
+    files.append(meta_path(model))
+    for f in files:
+        writable_file(f, "cannot write")
+    return files
+
+
+def export_policy(
+    policy_spec: str, fmt: str, out: str | Path, cycles: int | None = None, problem: str | None = None
+) -> list[Path]:
+    """Export ``rmpc:PATH`` as ``fmt``; returns exactly the files written (model, header, ``.json``).
+
+    The output is checked (:func:`output_files`) before the policy is loaded; ``problem`` names
+    the checkpoint's problem when it is an import path (a stored name never imports code).
+    """
     from policies import load_policy
     from policies.rmpc import RMPCPolicy
 
-    if fmt not in FORMATS:
-        raise PolicyError(f"unknown export format {fmt!r}; use one of {', '.join(FORMATS)}")
-    policy = load_policy(policy_spec)
+    files = output_files(fmt, out)
+    model = files[0]
+    policy = load_policy(policy_spec, problem)
     if not isinstance(policy, RMPCPolicy):
         raise PolicyError(f"export takes an rmpc:PATH policy, got {policy_spec!r}")
     cycles = policy.max_cycles if cycles is None else int(cycles)
     if not 1 <= cycles <= policy.max_cycles:
         raise PolicyError(f"--cycles must be in 1..{policy.max_cycles} (the policy's N_max), got {cycles}")
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    if fmt == "casadi":
-        to_casadi_function(policy, cycles).save(str(out))
-        files = [out]
-    else:
-        files = EXPORTERS[fmt](policy, out, cycles)
-    return [*files, write_meta(out, policy, fmt, cycles)]
+    try:
+        model.parent.mkdir(parents=True, exist_ok=True)
+        written = EXPORTERS[fmt](policy, model, cycles)
+        written.append(write_meta(model, policy, fmt, cycles))
+    except OSError as err:
+        raise PolicyError(f"cannot write {model}: {err.strerror or err}") from None
+    assert written == files, (written, files)
+    return written

@@ -15,8 +15,18 @@ import torch
 from torch import Tensor, nn
 
 from harness.problems import Problem
-from policies.checkpoint import load_checkpoint
-from policies.rmpc import Arch, Normaliser, TorchPolicy, default_box, mlp_head, problem_of, restore
+from policies.checkpoint import CheckpointError, config_field, load_checkpoint
+from policies.rmpc import (
+    Arch,
+    Normaliser,
+    TorchPolicy,
+    arch_of,
+    box_of,
+    default_box,
+    mlp_head,
+    problem_of,
+    restore,
+)
 
 
 class MLPNet(nn.Module):
@@ -71,10 +81,13 @@ class MLPPolicy(TorchPolicy):
 
 
 def load_mlp(path: str | Path, problem: Problem | None = None) -> MLPPolicy:
-    """``mlp:PATH``: a checkpoint written by ``harness train --policy mlp``."""
+    """``mlp:PATH``: a checkpoint written by ``harness train --policy mlp`` (never runs code)."""
     path = Path(path)
     ckpt = load_checkpoint(path, "mlp")
     pb = problem_of(ckpt.config, problem, path)
-    arch, box = Arch.from_dict(ckpt.config["arch"]), ckpt.config["box"]
-    bank = restore(lambda: MLPBank(pb, list(ckpt.config["horizons"]), arch, box), ckpt, path)
+    arch, box = arch_of(ckpt.config, path), box_of(ckpt.config, pb, path)
+    horizons = config_field(ckpt.config, "horizons", list, path)
+    if not horizons or not all(isinstance(n, int) and not isinstance(n, bool) and n >= 1 for n in horizons):
+        raise CheckpointError(f"{path}: config field 'horizons' must be a non-empty list of integers >= 1")
+    bank = restore(lambda: MLPBank(pb, list(horizons), arch, box), ckpt, path)
     return MLPPolicy(bank, pb, f"mlp:{path}")

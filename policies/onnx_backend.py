@@ -1,7 +1,9 @@
 """``onnx:PATH``: a policy exported by ``harness export --format onnx``, run by ONNX Runtime.
 
 The model's cycle axis is dynamic; ``max_cycles`` (the N_max it was trained for) comes from
-the ``PATH.json`` written next to it.
+the ``PATH.json`` written next to it. The graph runs on ONNX Runtime's CPU provider with no
+custom-op library registered, so a model file cannot load native code (see
+:mod:`policies.casadi_backend` for which policy kinds can).
 """
 
 from __future__ import annotations
@@ -28,7 +30,13 @@ class OnnxPolicy:
             )
         except Exception as err:  # onnxruntime raises its own untyped errors for bad files
             raise PolicyError(f"{path} is not a loadable ONNX model: {err}".splitlines()[0]) from None
-        self.max_cycles = int(meta["cycles"])
+        inputs = sorted(i.name for i in self.session.get_inputs())
+        if inputs != ["ref", "x0"] or len(self.session.get_outputs()) != 1:
+            raise PolicyError(
+                f"{path} is not a harness export: it takes {inputs} and gives "
+                f"{len(self.session.get_outputs())} outputs (expected x0, ref -> u)"
+            )
+        self.max_cycles = meta["cycles"]
         self.name = f"onnx:{path}"
 
     def controls(self, x0: np.ndarray, ref: np.ndarray) -> np.ndarray:

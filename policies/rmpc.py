@@ -18,9 +18,9 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from harness.problems import Problem, ProblemError, get_problem
+from harness.problems import Problem, ProblemError, problem_from_stored
 from policies.base import PolicyError, check_inputs, to_bounds
-from policies.checkpoint import Checkpoint, CheckpointError, check_problem, load_checkpoint
+from policies.checkpoint import Checkpoint, CheckpointError, check_problem, config_field, load_checkpoint
 
 ACTIVATIONS = {"relu": nn.ReLU, "elu": nn.ELU, "tanh": nn.Tanh, "gelu": nn.GELU}
 
@@ -172,9 +172,48 @@ def problem_of(config: dict[str, Any], problem: Problem | None, path: Path) -> P
     """The checkpoint's problem, or ``problem`` after checking it is the same one."""
     check_problem(config, problem, path)
     try:
-        return problem or get_problem(config["problem"])
+        return problem or problem_from_stored(config["problem"])  # a checkpoint never picks code
     except ProblemError as err:
         raise CheckpointError(f"{path}: {err}") from None
+    except (KeyError, TypeError, AttributeError, ValueError) as err:  # a spec of the wrong shape
+        raise CheckpointError(f"{path}: config field 'problem' is not a problem spec ({err!r})") from None
+
+
+def arch_of(config: dict[str, Any], path: Path) -> Arch:
+    """The stored architecture, checked like :func:`parse_arch` checks a typed one."""
+    d = config_field(config, "arch", dict, path)
+    try:
+        arch = Arch.from_dict(d)
+    except (KeyError, TypeError, ValueError) as err:
+        raise CheckpointError(f"{path}: config field 'arch' is not an architecture ({err!r})") from None
+    if arch.activation not in ACTIVATIONS or arch.hidden < 1 or any(w < 1 for w in arch.head):
+        raise CheckpointError(
+            f"{path}: config field 'arch' is not an architecture (activation one of "
+            f"{', '.join(ACTIVATIONS)}, widths >= 1)"
+        )
+    return arch
+
+
+def box_of(config: dict[str, Any], problem: Problem, path: Path) -> dict[str, list[float]]:
+    """The stored normalisation box: four lists of finite numbers of the problem's sizes."""
+    box = config_field(config, "box", dict, path)
+    sizes = {"x_low": problem.n_x, "x_high": problem.n_x, "r_low": problem.n_r, "r_high": problem.n_r}
+    for key, n in sizes.items():
+        v = box.get(key)
+        if not (
+            isinstance(v, list)
+            and len(v) == n
+            and all(isinstance(e, int | float) and not isinstance(e, bool) and np.isfinite(e) for e in v)
+        ):
+            raise CheckpointError(f"{path}: config field 'box' needs {key!r}: {n} finite numbers")
+    return {key: [float(e) for e in box[key]] for key in sizes}
+
+
+def horizon_of(config: dict[str, Any], key: str, path: Path) -> int:
+    value = config_field(config, key, int, path)
+    if value < 1:
+        raise CheckpointError(f"{path}: config field {key!r} must be >= 1, got {value}")
+    return value
 
 
 def restore(build: Callable[[], nn.Module], ckpt: Checkpoint, path: Path) -> nn.Module:
@@ -190,9 +229,15 @@ def restore(build: Callable[[], nn.Module], ckpt: Checkpoint, path: Path) -> nn.
 
 
 def load_rmpc(path: str | Path, problem: Problem | None = None) -> RMPCPolicy:
-    """``rmpc:PATH``: a checkpoint written by ``harness train``."""
+    """``rmpc:PATH``: a checkpoint written by ``harness train``.
+
+    Never runs code from the file: the checkpoint is read with ``weights_only`` (see
+    :mod:`policies.checkpoint`) and every config field is checked before use.
+    """
     path = Path(path)
     ckpt = load_checkpoint(path, "rmpc")
     pb = problem_of(ckpt.config, problem, path)
-    net = restore(lambda: build_net(pb, Arch.from_dict(ckpt.config["arch"]), ckpt.config["box"]), ckpt, path)
-    return RMPCPolicy(net, pb, ckpt.config["horizon"], f"rmpc:{path}")
+    arch, box = arch_of(ckpt.config, path), box_of(ckpt.config, pb, path)
+    horizon = horizon_of(ckpt.config, "horizon", path)
+    net = restore(lambda: build_net(pb, arch, box), ckpt, path)
+    return RMPCPolicy(net, pb, horizon, f"rmpc:{path}")

@@ -10,7 +10,6 @@ torch threads. A run whose training fails (it diverged) is reported in its
 
 from __future__ import annotations
 
-import json
 import multiprocessing
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -20,6 +19,7 @@ from typing import Any
 
 import torch
 
+from harness.io import OutputError, strict_json, writable_file
 from policies.base import PolicyError
 from policies.training import Evaluator, RunResult, Trainer, TrainSettings
 
@@ -79,6 +79,19 @@ def run_paths(out: Path, runs: int) -> list[Path]:
     return [out] if runs == 1 else [out.with_name(f"{out.stem}-run{r}{out.suffix}") for r in range(runs)]
 
 
+def check_outputs(outs: Sequence[Path], log_path: Path) -> None:
+    """Every checkpoint path and the log path are writable and distinct (:class:`~harness.io.OutputError`)."""
+    for out in outs:
+        writable_file(out, "checkpoint path")
+    writable_file(log_path, "log path")
+    seen: dict[Path, str] = {}
+    for path, what in [*((Path(o), "checkpoint path") for o in outs), (Path(log_path), "log path")]:
+        key = path.resolve()
+        if key in seen:
+            raise OutputError(f"{what} {path} is also the {seen[key]}; give them different names")
+        seen[key] = what
+
+
 def train_runs(
     trainers: Sequence[Trainer],
     outs: Sequence[Path],
@@ -96,16 +109,19 @@ def train_runs(
 ) -> list[RunOutcome]:
     """Train ``trainers[r]`` to ``outs[r]`` (``iterations`` in total each); one outcome per run, in order.
 
-    ``evaluator_path`` is a dataset whose ``e_N`` is logged every ``eval_every`` iterations;
-    it is loaded (and so checked) before anything is written. The log is emptied first
-    unless ``append_log`` (a resumed run). ``threads`` sets torch's thread count in this
-    process and in every worker (``None``: leave it). With ``workers > 1`` and several runs,
-    ``workers`` processes train them at once from the trainers' settings, so the trainers
-    must be fresh (not resumed) ones. A run that fails with a :class:`PolicyError` gives an
+    Every checkpoint path and the log path are checked first (:func:`check_outputs`), so a
+    path that cannot be written fails before any training. ``evaluator_path`` is a dataset
+    whose ``e_N`` is logged every ``eval_every`` iterations; it is loaded (and so checked)
+    before anything is written. The log is emptied first unless ``append_log`` (a resumed
+    run). ``threads`` sets torch's thread count in this process and in every worker
+    (``None``: leave it). With ``workers > 1`` and several runs, ``workers`` processes train
+    them at once from the trainers' settings, so the trainers must be fresh (not resumed)
+    ones. A run that fails with a :class:`PolicyError` gives an
     outcome with ``error`` set; other errors propagate.
     """
     if len(trainers) != len(outs):
         raise ValueError(f"{len(trainers)} trainers but {len(outs)} checkpoint paths")
+    check_outputs(outs, log_path)
     if threads is not None:
         torch.set_num_threads(threads)
     evaluator = Evaluator.from_dataset(evaluator_path, trainers[0].problem) if evaluator_path else None
@@ -143,7 +159,8 @@ def run_one(
     with open(session.log_path, "a") as log_file:
 
         def log(rec: dict[str, Any]) -> None:
-            log_file.write(json.dumps({**meta, **rec}) + "\n")  # one short line: atomic append
+            # one short line (an atomic append) of standard JSON: a diverged loss is null, not NaN
+            log_file.write(strict_json({**meta, **rec}) + "\n")
             log_file.flush()
 
         try:

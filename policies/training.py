@@ -32,7 +32,7 @@ from tqdm import tqdm
 
 from harness.metrics import control_range, policy_error
 from harness.ops import torch_ops
-from harness.problems import Problem, get_problem
+from harness.problems import Problem, get_problem, problem_from_stored
 from harness.sampling import Sampler, make_sampler
 from policies.base import Policy, PolicyError
 from policies.checkpoint import Checkpoint, CheckpointError, load_checkpoint, save_checkpoint, versions
@@ -172,7 +172,7 @@ class Evaluator:
     def from_dataset(cls, path: Path, problem: Problem) -> Evaluator:
         from harness.dataset import load_dataset
 
-        data = load_dataset(path)
+        data = load_dataset(path, problem=problem)
         if data.problem.spec != problem.spec:
             raise PolicyError(
                 f"eval dataset {path} is for {json.dumps(data.problem.spec)}, not {json.dumps(problem.spec)}"
@@ -293,24 +293,37 @@ class Trainer:
         return Checkpoint(config, self.net.state_dict(), resume)
 
     @classmethod
-    def resume(cls, path: Path) -> Trainer:
+    def resume(cls, path: Path, problem: str | Problem | None = None) -> Trainer:
+        """Continue a run from its checkpoint; only a resume state sealed by its digest is used."""
+        path = Path(path)
         ckpt = load_checkpoint(path)
         if not ckpt.resume:
             raise CheckpointError(f"{path} has no optimizer/RNG state to resume from")
+        if not ckpt.resume_sealed:
+            raise CheckpointError(
+                f"{path} has an optimizer/RNG state without a resume digest (written by an older "
+                "harness), so it cannot be checked: it loads as a policy, but --resume refuses it"
+            )
+        training = ckpt.config.get("training")
         try:
             settings = TrainSettings.from_dict(
-                {k: v for k, v in ckpt.config["training"].items() if k not in ("iteration", "wall_s")}
+                {k: v for k, v in training.items() if k not in ("iteration", "wall_s")}
             )
-        except (KeyError, TypeError) as err:
-            raise CheckpointError(f"{path}: no usable training settings ({err})") from None
+            iteration, wall_s = int(training["iteration"]), float(training["wall_s"])
+        except (AttributeError, KeyError, TypeError, ValueError) as err:
+            raise CheckpointError(f"{path}: no usable training settings ({err})".splitlines()[0]) from None
+        problem_from_stored(settings.problem, problem, source=str(path))  # a checkpoint never picks code
         trainer = cls(settings)
-        trainer.net = restore(trainer._build, ckpt, Path(path))
+        trainer.net = restore(trainer._build, ckpt, path)
         trainer.optimizer = torch.optim.Adam(trainer.net.parameters(), lr=settings.lr)
-        trainer.optimizer.load_state_dict(ckpt.resume["optimizer"])
-        trainer.rng.bit_generator.state = json.loads(ckpt.resume["numpy_rng"])
-        torch.set_rng_state(ckpt.resume["torch_rng"])
-        trainer.iteration = int(ckpt.config["training"]["iteration"])
-        trainer.wall_s = float(ckpt.config["training"]["wall_s"])
+        resume = ckpt.resume
+        try:
+            trainer.optimizer.load_state_dict(resume["optimizer"])
+            trainer.rng.bit_generator.state = json.loads(resume["numpy_rng"])
+            torch.set_rng_state(resume["torch_rng"])
+        except (KeyError, TypeError, ValueError, RuntimeError) as err:
+            raise CheckpointError(f"{path}: unusable optimizer/RNG state ({err})".splitlines()[0]) from None
+        trainer.iteration, trainer.wall_s = iteration, wall_s
         return trainer
 
     # -- the loop -------------------------------------------------------------------------

@@ -19,8 +19,10 @@ class Solution:
     """An N-step solve. ``u (N, n_u)``; ``x (N+1, n_x)`` is the model rollout of ``u`` from ``x0``.
 
     ``cost`` is ``V = sum_i l(x_i, r_i, u_{i-1})`` of the returned (bounded) controls.
-    ``success`` is the solver's own verdict; a failed solve keeps its last iterate.
-    ``bound_violation`` is how far the raw iterate left ``[u_min, u_max]`` before clipping.
+    ``success`` is the solver's own word; a failed solve keeps its last iterate.
+    ``bound_violation`` is how far the raw iterate left ``[u_min, u_max]`` before clipping and
+    ``defect`` how far its states left the rollout of its controls. ``certificate`` is the
+    harness's own verdict (:mod:`solvers.certificate`), attached by :func:`solvers.get_solver`.
     """
 
     u: np.ndarray
@@ -32,10 +34,21 @@ class Solution:
     solve_time_s: float
     solver: str = ""
     bound_violation: float = 0.0
+    defect: float = 0.0
+    certificate: Any = None
 
     @property
     def horizon(self) -> int:
         return int(self.u.shape[0])
+
+    @property
+    def certified(self) -> bool:
+        """Certified optimal; a solution without a certificate is not."""
+        return self.certificate is not None and self.certificate.certified
+
+    @property
+    def verdict(self) -> str:
+        return self.certificate.verdict if self.certificate is not None else "uncertified"
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-able record (the keys `harness solve --json` prints)."""
@@ -46,6 +59,8 @@ class Solution:
             "cost": float(self.cost),
             "status": self.status,
             "success": bool(self.success),
+            "verdict": self.verdict,
+            **(self.certificate.residuals() if self.certificate is not None else {}),
             "iterations": int(self.iterations),
             "solve_time_s": float(self.solve_time_s),
             "solver": self.solver,

@@ -132,6 +132,9 @@ class CasadiSolver:
 
     def solve(self, x0: np.ndarray, ref: np.ndarray, horizon: int, warm: Solution | None = None) -> Solution:
         pb = self.problem
+        if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 1:
+            raise SolverError(f"horizon must be an integer >= 1, got {horizon!r}")
+        horizon = int(horizon)
         x0, ref = pb.check_point(x0, ref, horizon)
         fn, lbw, ubw = self._nlp(horizon)
         u_guess = np.zeros((horizon, pb.n_u)) if warm is None else _fit(warm.u, horizon)
@@ -164,6 +167,7 @@ class CasadiSolver:
         u = np.clip(u_raw, pb.u_min, pb.u_max)
         violation = float(np.max(np.abs(u_raw - u)))
         x = self.rollout(x0, u)
+        defect = float(np.max(np.abs(w[:, pb.n_u :] - x[1:])))
         return Solution(
             u=u,
             x=x,
@@ -174,6 +178,7 @@ class CasadiSolver:
             solve_time_s=elapsed,
             solver=self.name,
             bound_violation=violation,
+            defect=defect,
         )
 
 

@@ -3,10 +3,11 @@
 import json
 
 import numpy as np
+import pytest
 from click.testing import CliRunner
 
 from harness.cli import main
-from harness.dataset import build_dataset, load_dataset
+from harness.dataset import DatasetError, build_dataset, load_dataset
 from harness.problems import get_problem
 from policies import load_policy
 
@@ -26,8 +27,22 @@ def test_own_problem_is_solved_by_every_backend_and_round_trips():
 
 def test_own_problem_builds_a_dataset(tmp_path):
     build_dataset(tmp_path / "d", problem=PROBLEM, horizons=range(1, 6), samples=4, workers=1, progress=False)
-    data = load_dataset(tmp_path / "d")
+    # the manifest alone may not choose code to import: the problem is named by the user
+    with pytest.raises(DatasetError, match=f"name the problem yourself.*--problem {PROBLEM}"):
+        load_dataset(tmp_path / "d")
+    data = load_dataset(tmp_path / "d", problem=PROBLEM)
     assert data.problem.name == PROBLEM and all(data.success[n].all() for n in data.horizons)
+    assert load_dataset(tmp_path / "d", problem=data.problem).problem is data.problem
+    check = CliRunner().invoke(main, ["dataset", "check", str(tmp_path / "d")])
+    assert check.exit_code == 1 and f"--problem {PROBLEM}" in check.output
+    check = CliRunner().invoke(main, ["dataset", "check", str(tmp_path / "d"), "--problem", PROBLEM])
+    assert check.exit_code == 0, check.output
+    args = ["verify", "--policy", "zero", "--dataset", str(tmp_path / "d"), "--checks", "policy_error"]
+    res = CliRunner().invoke(main, [*args, "--out", str(tmp_path / "r")])
+    assert res.exit_code == 2 and f"--problem {PROBLEM}" in res.output
+    res = CliRunner().invoke(main, [*args, "--problem", PROBLEM, "--out", str(tmp_path / "r")])
+    assert res.exit_code in (0, 1), res.output
+    assert json.loads((tmp_path / "r" / "report.json").read_text())["header"]["problem"]["name"] == PROBLEM
 
 
 def test_own_policy_is_verified_and_fails_where_it_should(tmp_path):

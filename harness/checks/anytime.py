@@ -42,7 +42,7 @@ from tqdm import tqdm
 
 from harness.checks.base import Check, Context, Section, VerifyError
 from harness.problems import Problem, parse_overrides
-from harness.report import pyplot
+from harness.report import pyplot, save_figure
 from harness.simulation import (
     closed_loop_cost,
     model_step,
@@ -306,9 +306,7 @@ def plot_cycles(path: Path, results: dict[str, dict[str, Any]]) -> str:
         ax.legend(fontsize=7, loc="lower right")
     axes[-1, 0].set_xlabel("control step")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path.name
+    return save_figure(fig, path, 120)
 
 
 def anytime_section(

@@ -10,13 +10,14 @@ import numpy as np
 
 from harness.checks.base import Check, Context, Section, Threshold
 from harness.sampling import make_sampler
-from policies.base import Policy
+from policies.base import Policy, checked_controls
 
 BOUND_TOL = Threshold("bound_tol", 1e-9, "Tolerance on [u_min, u_max].")
 
 
 class BoundsMonitor:
-    """A :class:`~policies.base.Policy` that forwards to ``policy`` and records bound violations.
+    """A :class:`~policies.base.Policy` that forwards to ``policy``, holds every answer to the
+    output contract (:func:`~policies.base.checked_controls`) and records bound violations.
 
     ``inf`` is a violation; NaN is a missing answer (a fixed-horizon backend leaves the columns it
     has no network for NaN), counted as ``missing``: the check that needed the column fails there.
@@ -36,7 +37,7 @@ class BoundsMonitor:
         self.u_seen_max = np.full(policy.problem.n_u, -np.inf)
 
     def controls(self, x0: np.ndarray, ref: np.ndarray) -> np.ndarray:
-        u = self.policy.controls(x0, ref)
+        u = checked_controls(self.policy, x0, ref)
         self.record(u)
         return u
 

@@ -9,6 +9,7 @@ c) on the run's executor. :mod:`harness.checks.plant` runs the same on mismatche
 
 from __future__ import annotations
 
+import io
 import time
 from concurrent.futures import Executor, as_completed
 from typing import Any
@@ -17,6 +18,7 @@ import numpy as np
 from tqdm import tqdm
 
 from harness.checks.base import Check, Context, Section, Threshold, VerifyError
+from harness.io import write_atomic
 from harness.plants import Plant, parse_plant
 from harness.problems import Problem
 from harness.report import mean_ci, plot_series, plot_tracking
@@ -119,12 +121,14 @@ def closed_loop_section(ctx: Context, plant_spec: str, name: str) -> Section:
             }
         )
     trajectories = f"{name}_trajectories.npz"
+    buffer = io.BytesIO()
     np.savez_compressed(
-        ctx.out / trajectories,
+        buffer,
         cycles=np.asarray(cycles), t=np.arange(steps + 1) * problem.dt, r=r[: steps + 1], x0=x0,
         x_policy=x_pol.astype(np.float32), u_policy=u_pol.astype(np.float32),
         x_mpc=x_mpc.astype(np.float32), u_mpc=u_mpc.astype(np.float32),
     )  # fmt: skip
+    write_atomic(ctx.out / trajectories, buffer.getvalue())
     return Section(
         passed=all(row["passed"] for row in rows),
         summary=[

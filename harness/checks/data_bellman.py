@@ -186,14 +186,18 @@ def verify_dataset_bellman(
     workers: int | None = None,
     scheduler: str | None = None,
     progress: bool = True,
+    problem: Any = None,
 ) -> list[dict]:
-    """The Bellman check of every solver's rows of the dataset at ``path``."""
+    """The Bellman check of every solver's rows of the dataset at ``path`` (``problem`` names an
+    import-path problem the manifest refers to, see :func:`harness.problems.problem_from_stored`)."""
     if samples is not None and samples < 1:
         raise VerifyError(f"--samples must be >= 1, got {samples}")
     if not tol > 0:
         raise VerifyError(f"--tol must be > 0, got {tol}")
     solvers = [s["name"] for s in read_manifest(path)["spec"]["solvers"]]
     return [
-        check_dataset_bellman(load_dataset(path, name), samples, tol, workers, scheduler, progress)
+        check_dataset_bellman(
+            load_dataset(path, name, problem=problem), samples, tol, workers, scheduler, progress
+        )
         for name in solvers
     ]

@@ -12,7 +12,7 @@ import click
 
 from harness.bench_report import write_report
 from harness.cliutil import BadInput
-from harness.io import write_text_atomic
+from harness.io import strict_json, writable_dir, write_text_atomic
 
 ROOT = Path(__file__).resolve().parents[2]
 SUITE = ROOT / "tests" / "benchmarks"
@@ -36,7 +36,7 @@ def drop_raw_timings(json_path: Path) -> None:
     data = json.loads(json_path.read_text())
     for bench_record in data.get("benchmarks", []):
         bench_record.get("stats", {}).pop("data", None)
-    write_text_atomic(json_path, json.dumps(data, indent=1))
+    write_text_atomic(json_path, strict_json(data, indent=1))
 
 
 @click.command()
@@ -73,12 +73,21 @@ def bench(ctx, report, quick, name, select, from_json, out_dir) -> None:
     """
     quiet = bool((ctx.obj or {}).get("quiet"))
     failed = False
+    # every output is checked before the suite runs (minutes): not when its JSON is written
+    writable_dir(out_dir, "--out")
+    if report or from_json is not None:
+        for made in ("timing.md", "timing.png"):
+            if (out_dir / made).is_dir():
+                raise BadInput(f"--out {out_dir}: {out_dir / made} is a directory")
     if from_json is None:
         if not SUITE.is_dir():
             raise BadInput(f"benchmark suite not found at {SUITE} (run from a source checkout)")
-        if name is not None and (not name or "/" in name):
+        if name is not None and (not name or "/" in name or name in (".", "..")):
             raise BadInput(f"--name must be a plain file name, got {name!r}")
         json_path = out_dir / "benchmarks" / f"{name or time.strftime('%Y%m%d-%H%M%S')}.json"
+        writable_dir(json_path.parent, "--out")
+        if json_path.is_dir():
+            raise BadInput(f"--out {out_dir}: {json_path} is a directory")
         json_path.parent.mkdir(parents=True, exist_ok=True)
         done = subprocess.run(pytest_command(json_path.resolve(), quick, select, quiet), cwd=ROOT)
         if done.returncode == 5:

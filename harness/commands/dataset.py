@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
@@ -10,6 +9,7 @@ import click
 
 from harness.cliutil import parse_key_values, problem_option
 from harness.dataset import build_dataset, check_dataset, describe, format_summary
+from harness.io import strict_json
 from harness.ranges import parse_int_list
 
 
@@ -103,7 +103,7 @@ def build_dataset_cmd(
         scheduler=scheduler,
         progress=not (ctx.obj or {}).get("quiet", False),
     )
-    click.echo(json.dumps(summary) if as_json else format_summary(summary))
+    click.echo(strict_json(summary) if as_json else format_summary(summary))
     sys.exit(1 if any(summary["failures"].values()) else 0)
 
 
@@ -112,25 +112,43 @@ def dataset() -> None:
     """Inspect built datasets."""
 
 
-@dataset.command()
-@click.argument("path", type=click.Path(path_type=Path))
-@click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
-def info(path: Path, as_json: bool) -> None:
-    """Rows, failures by status, retries and median solve time per horizon."""
-    summary = describe(path)
-    click.echo(json.dumps(summary) if as_json else format_summary(summary))
+NAMED = "Problem the dataset was built for, when it is loaded by import path (package.module:Class)."
 
 
 @dataset.command()
 @click.argument("path", type=click.Path(path_type=Path))
-def check(path: Path) -> None:
-    """Re-hash every part against the manifest.
+@click.option("--problem", help=NAMED)
+@click.option("--json", "as_json", is_flag=True, help="Print the summary as (strict) JSON.")
+def info(path: Path, problem: str | None, as_json: bool) -> None:
+    """Rows, failures by status, retries and median solve time per horizon.
 
-    Exit codes: 0 intact, 1 a part is missing or corrupt (or the build is incomplete),
-    2 PATH is not a dataset.
+    Every part is re-hashed on the way: missing and damaged parts are named (the counts
+    cover the intact ones). Exit codes: 0 summary printed (also for an incomplete or damaged
+    dataset: the summary says so; `harness dataset check` exits 1 then), 2 PATH is not a
+    dataset (no or a malformed dataset.json).
     """
-    problems = check_dataset(path)
+    summary = describe(path, problem=problem)
+    click.echo(strict_json(summary) if as_json else format_summary(summary))
+
+
+@dataset.command()
+@click.argument("path", type=click.Path(path_type=Path))
+@click.option("--problem", help=NAMED)
+def check(path: Path, problem: str | None) -> None:
+    """Re-hash every part against the manifest and check its problem can be loaded.
+
+    A problem given by import path is only loaded when you name it with --problem (a data
+    file never chooses code to run); registered problems need nothing.
+
+    Exit codes: 0 intact and usable, 1 a part is missing or corrupt, the build is incomplete,
+    or the problem cannot be loaded (not registered here, or an import path not named with
+    --problem), 2 PATH is not a dataset (no or a malformed dataset.json).
+    """
+    problems = check_dataset(path, problem=problem)
     for line in problems:
         click.echo(f"FAIL {line}")
-    click.echo("OK: every part matches its hash" if not problems else f"{len(problems)} problem(s) found")
+    if problems:
+        click.echo(f"{len(problems)} problem(s) found")
+    else:
+        click.echo("OK: every part matches its hash and the problem loads")
     sys.exit(1 if problems else 0)

@@ -8,7 +8,7 @@ from pathlib import Path
 import click
 
 from harness.pipeline import Run, StageFailed
-from harness.reproduce import PROFILES, readme_results, stages, write_report
+from harness.reproduce import PROFILES, check_readme, readme_results, stages, write_report
 
 
 @click.command()
@@ -35,8 +35,10 @@ def reproduce(ctx: click.Context, profile: str, out: Path, workers: int | None, 
     interrupted `paper` run continues where it stopped.
     """
     p = PROFILES[profile]
+    if readme is not None:
+        check_readme(readme)  # before the run: a README without the markers would fail at the end
+    run = Run(out, {"profile": p.name, "workers": workers})  # checks OUT and its run.json first
     click.echo(f"harness reproduce --profile {p.name}: expect {p.expected}; results in {out}/report.md")
-    run = Run(out, {"profile": p.name, "workers": workers})
     start = time.monotonic()
     try:
         for stage in stages(p, out, workers):

@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 from typing import Any
 
 import click
+import numpy as np
 
 from harness.cliutil import BadInput, parse_floats, parse_key_values, problem_option
 from harness.dataset.points import iter_point_lines
+from harness.errors import HarnessError
+from harness.io import strict_json
 from harness.problems import Problem, ProblemError, get_problem
 from harness.ranges import parse_int_list
 from solvers import Solution, get_solver
@@ -23,7 +25,8 @@ def problem_and_solver(problem: str, solver: str, options: tuple[str, ...]) -> t
 
 
 def solve_record(pb: Problem, solver: Any, x0: Any, ref: Any, horizon: int) -> dict[str, Any]:
-    sol: Solution = solver.solve(x0, ref, horizon)
+    with np.errstate(all="ignore"):  # a cost that overflows is reported as null, not warned about
+        sol: Solution = solver.solve(x0, ref, horizon)
     return {**sol.as_dict(), "problem": pb.name}
 
 
@@ -79,32 +82,51 @@ def solve(problem, solver, solver_options, x0, ref, horizons, input_path, as_jso
     if x0 is None or ref is None:
         raise BadInput("give --x0 and --ref, or --input FILE.jsonl")
     x0_v, ref_v = parse_floats(x0, "--x0"), parse_floats(ref, "--ref")
-    records = [solve_record(pb, slv, x0_v, ref_v, n) for n in (wanted or [len(ref_v)])]
+    if not ref_v:
+        raise BadInput("--ref needs at least one value")
+    hs = wanted or [len(ref_v)]
+    pb.check_point(x0_v, ref_v, max(hs))  # every horizon is checked before the first solve
+    records = [solve_record(pb, slv, x0_v, ref_v, n) for n in hs]
     if as_json:
-        click.echo(json.dumps(records))
+        click.echo(strict_json(records))
     else:
         print_table(records)
     sys.exit(0 if all(r["success"] for r in records) else 1)
 
 
+def _line_horizons(obj: dict[str, Any], ref: np.ndarray, wanted: list[int] | None) -> list[int]:
+    line_h = obj.get("horizon")
+    if line_h is None:
+        return wanted or [len(ref)]
+    if isinstance(line_h, bool) or not isinstance(line_h, (int, str)):
+        raise ProblemError(f"horizon must be an integer, a range A-B or a comma list, got {line_h!r}")
+    return parse_int_list(str(line_h))
+
+
 def _solve_batch(pb: Problem, slv: Any, path: Path, wanted: list[int] | None) -> int:
+    """Solve every good line; each bad one is an ``Error: FILE:LINE: ...`` on stderr. Exit code."""
     bad = failed = 0
-    lines = iter_point_lines(path, pb, 0)  # each horizon's solve checks that ref is long enough
-    for number, point, error in lines:
+    # the shared reader: a line that is not JSON (or nested too deeply for the parser), not an
+    # object or without a usable x0 and ref is an error of its own; an unreadable file is one error
+    for number, point, error in iter_point_lines(path, pb, 0):
         try:
             if error:
                 raise ProblemError(error)
-            obj = point.fields
-            line_h = obj.get("horizon")
-            hs = parse_int_list(str(line_h)) if line_h is not None else (wanted or [len(obj["ref"])])
+            obj, x0, ref = point.fields, point.x0, point.ref
+            hs = _line_horizons(obj, ref, wanted)
+            if not hs or hs[0] < 1:
+                raise ProblemError("ref needs at least one value")
+            pb.check_point(x0, ref, hs[-1])  # all of the line's horizons, before its first solve
+            records = []
             for n in hs:
-                record = solve_record(pb, slv, point.x0, point.ref, n)
-                if "id" in obj:
-                    record = {"id": obj["id"], **record}
-                failed += not record["success"]
-                click.echo(json.dumps(record))
-        except (ProblemError, BadInput, TypeError, ValueError) as err:
+                record = solve_record(pb, slv, x0, ref, n)
+                records.append({"id": obj["id"], **record} if "id" in obj else record)
+        except (HarnessError, BadInput, TypeError, ValueError) as err:
             bad += 1
-            message = err.message if isinstance(err, BadInput) else str(err)
+            message = err.message if isinstance(err, BadInput) else str(err).partition("\n")[0]
             click.echo(f"Error: {path}:{number}: {message}", err=True)
+            continue
+        for record in records:
+            failed += not record["success"]
+            click.echo(strict_json(record))
     return 2 if bad else (1 if failed else 0)

@@ -185,7 +185,8 @@ def train(ctx: click.Context, **opts: Any) -> None:
         if opts["resume"] is not None:
             if opts["runs"] != 1:
                 raise BadInput("--resume continues one run; drop --runs")
-            trainer = Trainer.resume(opts["resume"])
+            named = ctx.get_parameter_source("problem") == click.core.ParameterSource.COMMANDLINE
+            trainer = Trainer.resume(opts["resume"], problem=opts["problem"] if named else None)
             check_resume_options(ctx, trainer, opts)
             trainers = [trainer]
             base = opts["out"] or opts["resume"]

@@ -43,7 +43,7 @@ def echo_section(name: str, section: Section) -> None:
     "--dataset", type=click.Path(path_type=Path), help="Dataset of exact solutions (harness build-dataset)."
 )
 @click.option("--solver", help="Which solver's rows of the dataset to compare with (default: its first).")
-@problem_option("Used when no --dataset is given. ")
+@problem_option("Used when no --dataset is given, or to name a dataset's import-path problem. ")
 @click.option(
     "--checks",
     default="all",
@@ -138,7 +138,13 @@ def verify(ctx: click.Context, policy_spec, dataset, checks, out, bellman, tol, 
         from harness.checks.data_bellman import format_bellman_table, verify_dataset_bellman
 
         results = verify_dataset_bellman(
-            dataset, options["samples"], tol, options["workers"], options["scheduler"], progress=not quiet
+            dataset,
+            options["samples"],
+            tol,
+            options["workers"],
+            options["scheduler"],
+            not quiet,
+            options["problem"],
         )
         for result in results:
             click.echo(format_bellman_table(result))

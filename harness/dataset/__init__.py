@@ -38,7 +38,15 @@ from harness.dataset.build import DEFAULT_PART_SIZE, build_dataset
 from harness.dataset.load import DatasetArrays, describe, format_summary, load_dataset
 from harness.dataset.points import PointLine, Points, iter_point_lines, read_points
 from harness.dataset.schema import DatasetError, schema
-from harness.dataset.store import FORMAT, MANIFEST, PARTS, check_dataset, part_name, read_manifest
+from harness.dataset.store import (
+    FORMAT,
+    MANIFEST,
+    PARTS,
+    check_dataset,
+    part_name,
+    read_manifest,
+    validate_manifest,
+)
 from harness.dataset.worker import solve_part, solve_with_retry
 
 __all__ = [
@@ -62,4 +70,5 @@ __all__ = [
     "schema",
     "solve_part",
     "solve_with_retry",
+    "validate_manifest",
 ]

@@ -34,6 +34,8 @@ from harness.sampling import make_sampler
 from solvers.options import parse_option_value
 
 DEFAULT_PART_SIZE = 25
+#: the longest horizon a build accepts (the sampler holds samples x N_max references in memory)
+MAX_HORIZON = 10_000
 
 
 def build_dataset(
@@ -62,9 +64,7 @@ def build_dataset(
     any solve starts.
     """
     pb = get_problem(problem)
-    horizons = sorted({int(n) for n in horizons})
-    if not horizons or horizons[0] < 1:
-        raise DatasetError("horizons must be integers >= 1")
+    horizons = _horizons(horizons)
     if part_size < 1:
         raise DatasetError(f"part size must be >= 1, got {part_size}")
     if not solvers or len(set(solvers)) != len(solvers):
@@ -98,29 +98,44 @@ def build_dataset(
         k: (int(where.sample_id[lo]), int(where.sample_id[hi - 1]), (hi - lo) * per_sample)
         for k, (lo, hi) in bounds.items()
     }
-    manifest = store.open_dataset(out, spec, len(bounds), None if points is None else str(points))
-    with store.build_lock(out):
-        store.reconcile(out, manifest, expected)
-        todo = {
-            k: {
-                "problem": pb.spec,
-                "solvers": [(n, options) for n in solvers],
-                "horizons": horizons,
-                **where.part(lo, hi),
+    # the executor first: a scheduler that cannot be used is refused before --out is created
+    with nullcontext(pool) if pool is not None else executor(workers, scheduler) as ex:
+        manifest = store.open_dataset(out, spec, len(bounds), None if points is None else str(points))
+        with store.build_lock(out):
+            store.reconcile(out, manifest, expected)
+            todo = {
+                k: {
+                    "problem": pb.spec,
+                    "solvers": [(n, options) for n in solvers],
+                    "horizons": horizons,
+                    **where.part(lo, hi),
+                }
+                for k, (lo, hi) in bounds.items()
+                if part_name(k) not in manifest["parts"]
             }
-            for k, (lo, hi) in bounds.items()
-            if part_name(k) not in manifest["parts"]
-        }
-        part_schema = schema(with_point_id=points is not None)
-        total = sum(expected[k][2] for k in todo)
-        with (
-            nullcontext(pool) if pool is not None else executor(workers, scheduler) as ex,
-            tqdm(total=total, unit="row", desc="build-dataset", disable=not progress or not todo) as bar,
-        ):
-            for k, rows in run_tasks(ex, solve_part, todo):
-                _save_part(out, manifest, k, pa.Table.from_pylist(rows, schema=part_schema), expected[k][:2])
-                bar.update(len(rows))
-    return describe(out)
+            part_schema = schema(with_point_id=points is not None)
+            total = sum(expected[k][2] for k in todo)
+            with tqdm(total=total, unit="row", desc="build-dataset", disable=not progress or not todo) as bar:
+                for k, rows in run_tasks(ex, solve_part, todo):
+                    table = pa.Table.from_pylist(rows, schema=part_schema)
+                    _save_part(out, manifest, k, table, expected[k][:2])
+                    bar.update(len(rows))
+    return describe(out, problem=pb)
+
+
+def _horizons(horizons: Iterable[int]) -> list[int]:
+    """Sorted unique horizons, each in ``1..MAX_HORIZON`` (refused before anything is allocated)."""
+    if isinstance(horizons, range):  # range(1, 10**9) is checked without expanding it
+        if len(horizons) and (min(horizons) < 1 or max(horizons) > MAX_HORIZON):
+            raise DatasetError(f"horizons must be integers in 1..{MAX_HORIZON}, got {horizons}")
+    out: set[int] = set()
+    for n in horizons:
+        if isinstance(n, bool) or int(n) != n or not 1 <= int(n) <= MAX_HORIZON:
+            raise DatasetError(f"horizons must be integers in 1..{MAX_HORIZON}, got {n!r}")
+        out.add(int(n))
+    if not out:
+        raise DatasetError("give at least one horizon")
+    return sorted(out)
 
 
 def _points(
@@ -151,6 +166,7 @@ def _save_part(
     pq.write_table(table, sink)
     data = sink.getvalue().to_pybytes()
     write_atomic(out / part_name(k), data)
-    manifest["parts"][part_name(k)] = part_summary(table, samples, hashlib.sha256(data).hexdigest())
+    digest = hashlib.sha256(data).hexdigest()
+    manifest["parts"][part_name(k)] = part_summary(table, samples, digest)
     manifest["parts"] = dict(sorted(manifest["parts"].items()))
     store.write_manifest(out, manifest)

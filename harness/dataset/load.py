@@ -4,6 +4,7 @@ and the summary that ``harness dataset info`` and the end of a build print.
 
 from __future__ import annotations
 
+import hashlib
 import math
 from collections import Counter
 from dataclasses import dataclass
@@ -16,31 +17,89 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from harness.dataset.schema import DatasetError, schema
-from harness.dataset.store import check_dataset, content_hash, read_manifest
-from harness.problems import Problem, get_problem
+from harness.dataset.store import content_hash, part_problems, problem_status, read_manifest
+from harness.problems import Problem, ProblemError, problem_from_stored
+
+#: the columns the summary reads
+SUMMARY_COLUMNS = ["horizon", "solver", "status", "success", "retried", "solve_time_s"]
+#: missing or damaged parts the text summary names one by one
+SHOWN = 5
+
+
+def _first_line(err: BaseException) -> str:
+    return (str(err).strip().splitlines() or [type(err).__name__])[0]
 
 
 def _read_table(path: Path, manifest: dict[str, Any], columns: list[str] | None = None) -> pa.Table:
-    problems = check_dataset(path)
+    """Every part's rows, after checking every hash and each part's columns."""
+    problems = part_problems(path, manifest)
     if problems:
         raise DatasetError(
             f"{path}: {problems[0]}" + (f" (and {len(problems) - 1} more)" if len(problems) > 1 else "")
         )
-    tables = [pq.read_table(path / name, columns=columns) for name in manifest["parts"]]
+    expected = schema(with_point_id="points" in manifest["spec"])
+    tables = []
+    for name in manifest["parts"]:
+        try:
+            table = pq.read_table(path / name, columns=columns)
+        except (OSError, pa.ArrowException) as err:
+            raise DatasetError(f"{path}: {name} is not a readable Parquet file: {_first_line(err)}") from None
+        if not table.schema.remove_metadata().equals(expected if columns is None else _select(columns)):
+            raise DatasetError(f"{path}: {name} does not have the dataset's columns and types")
+        tables.append(table)
     return pa.concat_tables(tables)
 
 
-def describe(path: str | Path) -> dict[str, Any]:
-    """JSON-able summary: rows, failures by status, retries, median solve time per horizon."""
+def _select(columns: list[str]) -> pa.Schema:
+    full = schema(with_point_id=True)
+    return pa.schema([full.field(c) for c in columns])
+
+
+def _summary_part(file: Path, info: dict[str, Any]) -> tuple[pa.Table | None, str | None]:
+    """One part's summary columns, or why it cannot be counted (missing, hash, unreadable)."""
+    try:
+        data = file.read_bytes()
+    except FileNotFoundError:
+        return None, "missing"
+    except OSError as err:
+        return None, f"unreadable ({err.strerror or err})"
+    digest = hashlib.sha256(data).hexdigest()
+    if digest != info["sha256"]:
+        return None, f"sha256 {digest[:12]}... does not match the manifest's {info['sha256'][:12]}..."
+    try:
+        table = pq.read_table(pa.BufferReader(data), columns=SUMMARY_COLUMNS)
+    except (OSError, pa.ArrowException) as err:
+        return None, f"not a readable Parquet file ({_first_line(err)})"
+    if not table.schema.remove_metadata().equals(_select(SUMMARY_COLUMNS)) or table.num_rows != info["rows"]:
+        return None, "columns or row count do not match the manifest"
+    return table, None
+
+
+def describe(path: str | Path, problem: str | Problem | None = None) -> dict[str, Any]:
+    """JSON-able summary: rows, failures by status, retries, median solve time per horizon.
+
+    Every listed part is re-hashed while it is read (about a fifth of the time reading it
+    takes), so ``missing_parts`` and ``damaged_parts`` (part -> reason) are what
+    :func:`~harness.dataset.store.check_dataset` would find; ``complete`` is true only when
+    every part is listed, present and intact. The counts cover the intact parts only.
+    ``problem_error`` says why the data's problem cannot be loaded (``None``: it can; an
+    import-path problem needs ``problem``, the one the user names). Raises
+    :class:`DatasetError` only when ``path`` is not a dataset (no or a malformed manifest).
+    """
     path = Path(path)
     manifest = read_manifest(path)
     spec = manifest["spec"]
     solvers = [s["name"] for s in spec["solvers"]]
-    cols = ["horizon", "solver", "status", "success", "retried", "solve_time_s"]
-    tables = [
-        pq.read_table(path / name, columns=cols) for name in manifest["parts"] if (path / name).exists()
-    ]
-    table = pa.concat_tables(tables) if tables else schema().empty_table().select(cols)
+    tables, missing, damaged = [], [], {}
+    for name, info in manifest["parts"].items():
+        table, reason = _summary_part(path / name, info)
+        if reason == "missing":
+            missing.append(name)
+        elif reason is not None:
+            damaged[name] = reason
+        else:
+            tables.append(table)
+    table = pa.concat_tables(tables) if tables else _select(SUMMARY_COLUMNS).empty_table()
     horizon = table["horizon"].to_numpy()
     solver = np.asarray(table["solver"].to_pylist(), dtype=object)
     success = table["success"].to_numpy(zero_copy_only=False)
@@ -58,12 +117,15 @@ def describe(path: str | Path) -> dict[str, Any]:
     return {
         "path": str(path),
         "problem": spec["problem"],
+        "problem_error": problem_status(manifest, problem, source=str(path)),
         "solvers": solvers,
         "horizons": spec["horizons"],
         "samples": spec.get("samples", spec.get("points", {}).get("count")),
         "rows": int(table.num_rows),
-        "complete": bool(manifest["complete"]),
+        "complete": bool(manifest["complete"]) and not missing and not damaged,
         "parts": [len(manifest["parts"]), manifest["n_parts"]],
+        "missing_parts": missing,
+        "damaged_parts": damaged,
         "failures": {name: dict(Counter(status[(solver == name) & ~success])) for name in solvers},
         "retried": int(retried.sum()),
         "recovered": int((retried & success).sum()),
@@ -75,12 +137,30 @@ def describe(path: str | Path) -> dict[str, Any]:
 
 def format_summary(summary: dict[str, Any]) -> str:
     """The summary as text for people (``harness dataset info`` and the end of a build)."""
-    params = ",".join(f"{k}={v:g}" for k, v in summary["problem"]["params"].items())
+    params = ",".join(f"{k}={v:g}" for k, v in summary["problem"].get("params", {}).items())
     done, n_parts = summary["parts"]
+    missing, damaged = summary.get("missing_parts", []), summary.get("damaged_parts", {})
+    state = "complete" if summary["complete"] else "INCOMPLETE"
+    state += "".join(
+        f", {len(bad)} part{'s' if len(bad) > 1 else ''} {what}"
+        for bad, what in ((missing, "MISSING"), (damaged, "DAMAGED"))
+        if bad
+    )
     lines = [
-        f"dataset   {summary['path']} ({'complete' if summary['complete'] else 'INCOMPLETE'}, "
-        f"{done}/{n_parts} parts)",
+        f"dataset   {summary['path']} ({state}; {done}/{n_parts} parts listed)",
+        *(f"MISSING   {name}" for name in missing[:SHOWN]),
+        *(f"DAMAGED   {name}: {why}" for name, why in list(damaged.items())[:SHOWN]),
+    ]
+    hidden = max(0, len(missing) - SHOWN) + max(0, len(damaged) - SHOWN)
+    if hidden:
+        lines.append(f"          ... and {hidden} more (harness dataset check lists them all)")
+    if missing or damaged:
+        lines.append(
+            "          the counts below cover the intact parts only; rerun the build to redo the rest"
+        )
+    lines += [
         f"problem   {summary['problem']['name']}:{params}",
+        *([f"NOTE      {summary['problem_error']}"] if summary.get("problem_error") else []),
         f"rows      {summary['rows']} ({summary['samples']} samples x {len(summary['horizons'])} horizons "
         f"x {len(summary['solvers'])} solver(s): {', '.join(summary['solvers'])})",
     ]
@@ -130,8 +210,16 @@ def _matrix(column: pa.ChunkedArray, shape: tuple[int, ...]) -> np.ndarray:
     return flat.to_numpy().reshape(len(column), *shape)
 
 
-def load_dataset(path: str | Path, solver: str | None = None) -> DatasetArrays:
-    """One solver's rows (default: the first) as numpy arrays, after checking every part's hash."""
+def load_dataset(
+    path: str | Path, solver: str | None = None, problem: str | Problem | None = None
+) -> DatasetArrays:
+    """One solver's rows (default: the first) as numpy arrays, after checking every part's hash.
+
+    A registered problem is built from the manifest. A problem known only by import path
+    (``package.module:Class``) is never imported because a manifest says so: name it as
+    ``problem`` (the spec string or a Problem object; the manifest's spec must be its spec),
+    e.g. ``load_dataset(path, problem="examples.double_integrator:DoubleIntegrator")``.
+    """
     path = Path(path)
     manifest = read_manifest(path)
     spec = manifest["spec"]
@@ -139,12 +227,22 @@ def load_dataset(path: str | Path, solver: str | None = None) -> DatasetArrays:
     solver = names[0] if solver is None else solver
     if solver not in names:
         raise DatasetError(f"{path} has no rows of solver {solver!r}; it holds {', '.join(names)}")
-    pb = get_problem(spec["problem"])
+    try:
+        pb = problem_from_stored(spec["problem"], problem, source=str(path))
+    except ProblemError as err:
+        raise DatasetError(str(err)) from None
     table = _read_table(path, manifest)
     table = table.filter(pc.equal(table["solver"], solver)).sort_by(
         [("horizon", "ascending"), ("sample_id", "ascending")]
     )
-    horizons = spec["horizons"]
+    try:
+        return _arrays(path, manifest, pb, solver, table)
+    except (ValueError, pa.ArrowException) as err:  # lists of the wrong length for the problem
+        raise DatasetError(f"{path}: rows do not fit problem {pb.name} ({_first_line(err)})") from None
+
+
+def _arrays(path: Path, manifest: dict, pb: Problem, solver: str, table: pa.Table) -> DatasetArrays:
+    horizons = manifest["spec"]["horizons"]
     ids = np.unique(table["sample_id"].to_numpy())
     u, x, cost, success = {}, {}, {}, {}
     for n in horizons:

@@ -13,6 +13,7 @@ import hashlib
 import json
 import logging
 import os
+import re
 from collections.abc import Iterator
 from contextlib import contextmanager
 from datetime import datetime, timezone
@@ -23,8 +24,9 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from harness.dataset.schema import DatasetError
+from harness.dataset.schema import DatasetError, schema
 from harness.io import versions, write_atomic
+from harness.problems import ProblemError, parse_stored_spec, problem_from_stored
 
 log = logging.getLogger(__name__)
 
@@ -43,14 +45,125 @@ def sha256_file(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
+_PART = re.compile(r"parts/part-(\d{5,})\.parquet")
+_SHA256 = re.compile(r"[0-9a-f]{64}")
+
+
 def read_manifest(path: str | Path) -> dict[str, Any]:
+    """``dataset.json`` of the dataset at ``path``, checked by :func:`validate_manifest`."""
     file = Path(path) / MANIFEST
     try:
-        return json.loads(file.read_text())
+        manifest = json.loads(file.read_text())
     except FileNotFoundError:
         raise DatasetError(f"{path} is not a dataset (no {MANIFEST})") from None
     except (OSError, ValueError) as err:
         raise DatasetError(f"cannot read {file}: {err}") from None
+    return validate_manifest(manifest, file)
+
+
+def validate_manifest(manifest: Any, file: str | Path) -> dict[str, Any]:
+    """``manifest`` if it has the shape this module writes, else :class:`DatasetError` naming
+    ``file`` and the first thing wrong. Every reader goes through here, so no later code meets a
+    missing key, a wrong type or a part name outside ``parts/`` (a foreign or edited file)."""
+    problem = _manifest_problem(manifest)
+    if problem:
+        raise DatasetError(f"{file} is not a valid dataset manifest: {problem}")
+    return manifest
+
+
+def _is_int(value: Any, low: int = 0) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= low
+
+
+def _kind(value: Any) -> str:
+    return {dict: "an object", list: "a list", str: "a string", bool: "a boolean"}.get(
+        type(value), "null" if value is None else "a number" if isinstance(value, (int, float)) else "?"
+    )
+
+
+def _manifest_problem(m: Any) -> str | None:
+    """The first way ``m`` differs from a manifest's shape (None: it has the shape)."""
+    if not isinstance(m, dict):
+        return f"expected a JSON object, got {_kind(m)}"
+    if m.get("format") != FORMAT:
+        return f"format is {json.dumps(m.get('format'))}, expected {json.dumps(FORMAT)}"
+    spec = m.get("spec")
+    if not isinstance(spec, dict):
+        return f"spec must be an object, got {_kind(spec)}"
+    for key in ("problem", "solvers", "horizons", "part_size"):
+        if key not in spec:
+            return f"spec.{key} is missing"
+    try:
+        parse_stored_spec(spec["problem"], "spec.problem")
+    except ProblemError as err:
+        return str(err)
+    solvers = spec["solvers"]
+    if not isinstance(solvers, list) or not solvers:
+        return "spec.solvers must be a non-empty list"
+    for i, s in enumerate(solvers):
+        if (
+            not isinstance(s, dict)
+            or not isinstance(s.get("name"), str)
+            or not isinstance(s.get("options"), dict)
+        ):
+            return f'spec.solvers[{i}] must be {{"name": str, "options": {{...}}, ...}}'
+    if len({s["name"] for s in solvers}) != len(solvers):
+        return "spec.solvers names a solver twice"
+    horizons = spec["horizons"]
+    if not isinstance(horizons, list) or not horizons or not all(_is_int(n, 1) for n in horizons):
+        return "spec.horizons must be a non-empty list of integers >= 1"
+    if horizons != sorted(set(horizons)):
+        return "spec.horizons must be increasing"
+    if not _is_int(spec["part_size"], 1):
+        return "spec.part_size must be an integer >= 1"
+    if "points" in spec:
+        points = spec["points"]
+        if not isinstance(points, dict) or not _is_int(points.get("count")):
+            return 'spec.points must be {"sha256": str, "count": int}'
+        count = points["count"]
+    else:
+        if not _is_int(spec.get("samples"), 1) or not _is_int(spec.get("seed"), -(2**63)):
+            return "spec needs samples (an integer >= 1) and seed (an integer), or points"
+        if not isinstance(spec.get("sampler"), dict):
+            return "spec.sampler must be an object"
+        count = spec["samples"]
+    n_parts = m.get("n_parts")
+    want = -(-count // spec["part_size"])
+    if not _is_int(n_parts) or n_parts != want:
+        return f"n_parts must be {want} ({count} samples in parts of {spec['part_size']})"
+    parts = m.get("parts")
+    if not isinstance(parts, dict):
+        return f"parts must be an object, got {_kind(parts)}"
+    for name, info in parts.items():
+        match = _PART.fullmatch(name)
+        if not match or int(match[1]) >= n_parts or name != part_name(int(match[1])):
+            return f"parts lists {json.dumps(name)}, not a part name parts/part-NNNNN.parquet below n_parts"
+        if not (
+            isinstance(info, dict)
+            and isinstance(info.get("sha256"), str)
+            and _SHA256.fullmatch(info["sha256"])
+            and _is_int(info.get("rows"))
+            and _is_int(info.get("failures"))
+            and isinstance(info.get("samples"), list)
+            and len(info["samples"]) == 2
+            and all(_is_int(v) for v in info["samples"])
+        ):
+            shape = '{"sha256": hex, "rows": int, "samples": [int, int], "failures": int}'
+            return f"parts[{json.dumps(name)}] must be {shape}"
+    if not isinstance(m.get("complete"), bool) or not _is_int(m.get("rows")):
+        return "complete (a boolean) and rows (an integer) are required"
+    if not isinstance(m.get("points_path"), (str, type(None))):
+        return "points_path must be a string or null"
+    return None
+
+
+def problem_status(manifest: dict[str, Any], problem: Any = None, source: str = "") -> str | None:
+    """Why the manifest's problem cannot be loaded (None: it can), with ``problem`` the user named."""
+    try:
+        problem_from_stored(manifest["spec"]["problem"], problem, source=source or "the dataset")
+    except ProblemError as err:
+        return str(err)
+    return None
 
 
 def write_manifest(path: Path, manifest: dict[str, Any]) -> None:
@@ -83,6 +196,12 @@ def open_dataset(out: Path, spec: dict[str, Any], n_parts: int, points_path: str
             )
         if manifest.get("versions") != versions():
             log.warning("resuming %s with other package versions than it was started with", out)
+        try:  # a removed parts/ folder is rebuilt: reconcile redoes every part it listed
+            (out / PARTS).mkdir(exist_ok=True)
+        except OSError as err:
+            raise DatasetError(f"cannot use {out / PARTS}: {err.strerror or err}") from None
+        if not (out / PARTS).is_dir():
+            raise DatasetError(f"{out / PARTS} is not a directory; move it away to resume the build")
         return manifest
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise DatasetError(f"{out} exists, is not empty and holds no {MANIFEST}; choose another --out")
@@ -134,6 +253,7 @@ def reconcile(out: Path, manifest: dict[str, Any], expected: dict[int, tuple[int
     for tmp in [*(out / PARTS).glob(".part-*.tmp"), *out.glob(f".{MANIFEST}.*.tmp")]:
         tmp.unlink()
     parts = manifest["parts"]
+    part_schema = schema(with_point_id="points" in manifest["spec"])
     for k, (first, last, rows) in expected.items():
         name, file = part_name(k), out / part_name(k)
         if name in parts:
@@ -144,10 +264,15 @@ def reconcile(out: Path, manifest: dict[str, Any], expected: dict[int, tuple[int
         elif file.exists():
             try:
                 table = pq.read_table(file)
-            except (OSError, pa.ArrowException):
-                table = None
-            ids = None if table is None else table["sample_id"].to_numpy()
-            if table is not None and table.num_rows == rows and (ids.min(), ids.max()) == (first, last):
+                ids = table["sample_id"].to_numpy()
+                fits = (
+                    table.schema.remove_metadata().equals(part_schema)
+                    and table.num_rows == rows
+                    and (ids.min(), ids.max()) == (first, last)
+                )
+            except (OSError, pa.ArrowException, KeyError, ValueError):
+                fits = False
+            if fits:
                 parts[name] = part_summary(table, (first, last), sha256_file(file))
                 log.info("adopted %s (written before the manifest was updated)", file)
     write_manifest(out, manifest)
@@ -159,10 +284,23 @@ def content_hash(manifest: dict[str, Any]) -> str:
     return hashlib.sha256(digests.encode()).hexdigest()
 
 
-def check_dataset(path: str | Path) -> list[str]:
-    """Re-hash every part: one message per missing or corrupt part (empty = intact)."""
+def check_dataset(path: str | Path, problem: Any = None) -> list[str]:
+    """Re-hash every part and check that the problem can be loaded: one message per missing or
+    corrupt part, for an incomplete build, and for a problem that cannot be loaded (not
+    registered here, or an import path the user did not name as ``problem``, a spec string or
+    a Problem). Empty = intact and usable. A missing or malformed manifest raises
+    :class:`DatasetError`."""
     path = Path(path)
     manifest = read_manifest(path)
+    problems = part_problems(path, manifest)
+    status = problem_status(manifest, problem, source=f"{path}")
+    if status:
+        problems.append(f"problem: {status}")
+    return problems
+
+
+def part_problems(path: Path, manifest: dict[str, Any]) -> list[str]:
+    """Re-hash every part: one message per missing or corrupt part, and one if incomplete."""
     problems = []
     for name, info in manifest["parts"].items():
         file = path / name

@@ -3,13 +3,24 @@
 Third-party packages add problems through the ``harness.problems`` entry point
 group (``name = "package.module:ProblemClass"``); the class is called with no
 arguments and must implement :class:`~harness.problems.base.Problem`.
+
+Two doors, by who chose the problem:
+
+* :func:`get_problem` takes a spec *the user* wrote (command line, Python): an import path
+  ``package.module:Class`` is imported, because the user named that code.
+* :func:`problem_from_stored` takes a spec *read from a file* (dataset manifest, checkpoint,
+  export sidecar, training settings): a data file must never choose code to run, so only
+  registered problems load from it; a problem known only by import path loads only when the
+  user also names that same problem (``given``), and then the stored spec must be its spec.
 """
 
 from __future__ import annotations
 
 import importlib
+import json
 from collections.abc import Callable
 from importlib.metadata import entry_points
+from typing import Any
 
 from harness.problems.base import Params, Problem, ProblemError
 from harness.problems.lq import LinearVehicle
@@ -59,10 +70,12 @@ def _import_problem(path: str) -> Problem:
 
 
 def get_problem(spec: str | dict | Problem) -> Problem:
-    """A problem from a spec string or a stored ``Problem.spec``.
+    """A problem from a spec the caller vouches for: a string the user typed, a ``Problem.spec``
+    dict the program built itself (a worker's task), or a Problem.
 
     Spec strings: ``name[:key=value,...]`` for registered problems, or
-    ``package.module:Class[:key=value,...]`` for a problem class of your own.
+    ``package.module:Class[:key=value,...]`` for a problem class of your own (imported).
+    Never pass a spec read from a file here: use :func:`problem_from_stored`.
     """
     if isinstance(spec, Problem):
         return spec
@@ -83,6 +96,87 @@ def get_problem(spec: str | dict | Problem) -> Problem:
     return problem.with_params(**overrides) if overrides else problem
 
 
+def parse_stored_spec(spec: Any, source: str = "stored problem spec") -> tuple[str, dict[str, float]]:
+    """``(name, params)`` of a stored spec after checking its shape (it came from a file); nothing
+    is loaded. Raises :class:`ProblemError` prefixed by ``source``."""
+    shape = 'a problem spec {"name": str, "params": {str: number}}'
+    if not isinstance(spec, dict) or not isinstance(spec.get("name"), str) or not spec["name"]:
+        raise ProblemError(f"{source}: expected {shape}, got {_short(spec)}")
+    params = spec.get("params", {})
+    numbers = isinstance(params, dict) and all(
+        isinstance(k, str) and isinstance(v, (int, float)) and not isinstance(v, bool)
+        for k, v in params.items()
+    )
+    if not numbers:
+        raise ProblemError(f"{source}: expected {shape}, got params {_short(params)}")
+    unknown = sorted(set(spec) - {"name", "params"})
+    if unknown:
+        raise ProblemError(f"{source}: unexpected key(s) {', '.join(unknown)} in {shape}")
+    return spec["name"], dict(params)
+
+
+def _short(value: Any, limit: int = 80) -> str:
+    text = json.dumps(value, default=repr)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def is_registered(name: str) -> bool:
+    """Whether ``name`` is a built-in or an installed ``harness.problems`` entry point."""
+    return name in available_problems()
+
+
+def problem_from_stored(
+    spec: Any, given: str | Problem | None = None, *, source: str = "stored problem spec"
+) -> Problem:
+    """The problem a file names (manifest, checkpoint, sidecar), without letting the file choose code.
+
+    A registered problem (built-ins, ``harness.problems`` entry points) is built from the
+    stored name and parameters; ``given`` is not consulted (callers that need the same problem
+    compare specs themselves). Any other name (``package.module:Class``, or the name of a
+    Problem class built in Python) loads only from ``given``, the problem the user named (a spec
+    string as for :func:`get_problem`, or a Problem object), and only when the stored spec is
+    ``given``'s spec. Raises :class:`ProblemError` (prefixed by ``source``) otherwise, saying
+    how to name the problem.
+    """
+    name, params = parse_stored_spec(spec, source)
+    factories = available_problems()
+    if name in factories:
+        problem = factories[name]()
+        try:
+            return problem.with_params(**params) if params else problem
+        except ProblemError as err:
+            raise ProblemError(f"{source}: {err}") from None
+    named = None if given is None else get_problem(given)
+    if named is not None and named.name == name:
+        if not _same_params(named, params):
+            stored = {"name": name, "params": params}
+            raise ProblemError(
+                f"{source} is for problem {json.dumps(stored)}, but the problem named is "
+                f"{json.dumps(named.spec)}"
+            )
+        return named
+    other = "" if named is None else f" (the problem named, {named.name!r}, is another one)"
+    if ":" in name:
+        raise ProblemError(
+            f"{source}: problem {name!r} is loaded by import path, and a data file may not choose "
+            f"code to run; name the problem yourself to use it (--problem {name} on the command "
+            f"line, problem={name!r} or a Problem object in Python){other}"
+        )
+    raise ProblemError(
+        f"{source}: unknown problem {name!r} (not registered here; available: "
+        f"{', '.join(sorted(factories))}); pass the Problem object (problem=...) or install the "
+        f"package that registers it{other}"
+    )
+
+
+def _same_params(problem: Problem, params: dict[str, float]) -> bool:
+    """Every stored parameter has ``problem``'s value (a stored spec may omit the defaults)."""
+    try:
+        return not params or problem.with_params(**params).spec == problem.spec
+    except ProblemError:
+        return False
+
+
 __all__ = [
     "LinearVehicle",
     "Params",
@@ -92,4 +186,7 @@ __all__ = [
     "VehicleParams",
     "available_problems",
     "get_problem",
+    "is_registered",
+    "parse_stored_spec",
+    "problem_from_stored",
 ]

@@ -9,6 +9,7 @@ costs, the CasADi functions) is derived from those two methods.
 from __future__ import annotations
 
 import dataclasses
+import math
 from abc import ABC, abstractmethod
 from functools import cached_property
 from typing import Any
@@ -39,6 +40,9 @@ class Params:
             values = {k: float(v) for k, v in overrides.items()}
         except (TypeError, ValueError) as err:
             raise ProblemError(f"parameter values must be numbers: {err}") from None
+        bad = sorted(k for k, v in values.items() if not math.isfinite(v))
+        if bad:
+            raise ProblemError(f"parameter values must be finite, got {', '.join(bad)} = {values[bad[0]]}")
         return dataclasses.replace(self, **values)
 
     def as_dict(self) -> dict[str, float]:
@@ -135,14 +139,41 @@ class Problem(ABC):
         """Validate one ``(x0, r)`` for an N-step problem; return them as float arrays.
 
         ``x0`` has ``n_x`` finite numbers; ``ref`` has at least ``horizon`` finite
-        references (``r_i`` is the reference for ``x_i``, i = 1..N).
+        references (``r_i`` is the reference for ``x_i``, i = 1..N) of ``n_r`` numbers each
+        (leading axes of length 1, a batch of one, are allowed). ``horizon`` is an integer
+        >= 0 (0: no reference is needed). Anything else (strings, booleans, None, ragged
+        lists, an int too large for a float) raises :class:`ProblemError`, never another error.
         """
-        x0 = np.asarray(x0, dtype=float).reshape(-1)
+
+        def numbers(value: Any, what: str) -> np.ndarray:
+            try:
+                arr = np.asarray(value)
+            except (TypeError, ValueError, OverflowError, RecursionError):
+                raise ProblemError(f"{what} must be a list of numbers") from None
+            # str, bool, None and objects (an int > 1e308) are refused; so are booleans that numpy
+            # would silently turn into numbers when mixed with them ([true, 0.5])
+            if arr.dtype.kind not in "iuf" or (
+                not isinstance(value, np.ndarray)
+                and any(isinstance(v, (bool, np.bool_)) for v in np.asarray(value, dtype=object).flat)
+            ):
+                raise ProblemError(f"{what} must be a list of numbers")
+            return arr.astype(float)
+
+        if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)):
+            raise ProblemError(f"horizon must be an integer, got {horizon!r}")
+        if horizon < 0:
+            raise ProblemError(f"horizon must be >= 0, got {horizon}")
+        x0 = numbers(x0, "x0").reshape(-1)
         if x0.shape != (self.n_x,):
             raise ProblemError(f"x0 needs {self.n_x} values ({', '.join(self.state_names)}), got {x0.size}")
         if not np.all(np.isfinite(x0)):
             raise ProblemError(f"x0 must be finite, got {x0.tolist()}")
-        ref = np.asarray(ref, dtype=float).reshape(-1, self.n_r)
+        ref = numbers(ref, "ref")
+        if ref.size % self.n_r or (
+            ref.ndim >= 2 and (ref.shape[-1] != self.n_r or any(d != 1 for d in ref.shape[:-2]))
+        ):
+            raise ProblemError(f"ref must be references of {self.n_r} value(s) each, got shape {ref.shape}")
+        ref = ref.reshape(-1, self.n_r)
         if ref.shape[0] < horizon:
             raise ProblemError(f"horizon {horizon} needs {horizon} reference values, got {ref.shape[0]}")
         if not np.all(np.isfinite(ref)):

@@ -1,0 +1,237 @@
+"""Property-based fuzzing of the whole CLI: random argument lists and random file contents.
+
+For every subcommand, hypothesis draws options (from the command's own click parameters) with
+hostile values, and fills the files they may point at (points, initial states, sampler TOML,
+dataset manifest and parts, checkpoints, benchmark JSON, budget traces) with random bytes or
+with a valid file mutated at random. The property: the exit code is 0, 1 or 2, nothing escapes
+as an exception (no traceback), every file that existed before is unchanged, and new files
+appear only under the output paths the command was given.
+
+The domain is bounded where a valid run would be expensive: sizes are small integers (so a
+run that is valid stays seconds long), ``reproduce`` always gets an unknown profile and
+``bench`` always ``--from-json`` (both would otherwise start minutes of real work), and import
+paths (code by design) are never drawn. ``make test`` runs ``FUZZ_EXAMPLES`` = 100 examples (about 15 s);
+``HARNESS_FUZZ_EXAMPLES=2000 HARNESS_FUZZ_RANDOM=1 pytest tests/test_cli_fuzz.py`` is the longer
+run (fresh random examples; without HARNESS_FUZZ_RANDOM the examples are the same every run).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import click
+import pytest
+from click.testing import CliRunner
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from harness.cli import main
+from harness.dataset import build_dataset
+
+FUZZ_EXAMPLES = int(os.environ.get("HARNESS_FUZZ_EXAMPLES", "100"))
+REPO = Path(__file__).resolve().parent.parent
+PRETRAINED = REPO / "policies" / "pretrained" / "vehicle-rmpc.pt"
+
+#: each subcommand with arguments that keep a valid run small (random options come after them)
+BASE = {
+    "solve": ["solve", "--problem", "lq", "--x0", "0.1,0,0,0", "--ref", "0.1,0.2"],
+    "build-dataset": ["build-dataset", "--problem", "lq", "--samples", "2", "--horizons", "1-2",
+                      "--workers", "1", "--out", "outputs/ds"],
+    "dataset info": ["dataset", "info", "ds"],
+    "dataset check": ["dataset", "check", "ds"],
+    "verify": ["verify", "--policy", "zero", "--problem", "lq", "--checks", "bounds", "--steps", "2",
+               "--initial-states", "1", "--cycles", "1", "--workers", "1", "--out", "outputs/v"],
+    "train": ["train", "--problem", "lq", "--iterations", "1", "--batch", "4", "--arch", "gru=4,head=4x1",
+              "--workers", "1", "--out", "outputs/c.pt"],
+    "export": ["export", "--policy", "rmpc:ckpt.pt", "--format", "onnx", "--out", "outputs/p.onnx"],
+    "bench": ["bench", "--out", "outputs/b"],
+    "reproduce": ["reproduce", "--out", "outputs/r"],
+}  # fmt: skip
+#: appended last, so no random option can turn these commands into minutes of real work
+LAST = {"bench": ["--from-json", "bench.json"], "reproduce": ["--profile", "nonesuch"]}
+#: the only option values never drawn (valid runs that take long; code by design)
+EXPENSIVE = {"--workers": {"2"}, "--runs": set(), "--profile": {"paper", "quick", "tiny"}}
+OUTPUT_OPTIONS = {"--out", "--log"}
+FILES = ["points.jsonl", "x0.jsonl", "sampler.toml", "ckpt.pt", "bench.json", "budgets.txt", "nowhere/x"]
+
+ints = st.sampled_from(["-1", "0", "1", "2", "3", "x", "1.5", "", "1e3", "99999999999999999999"])
+floats = st.sampled_from(["0", "-1", "1e-9", "1e300", "-1e300", "nan", "inf", "-inf", "", "x", "0.5"])
+texts = st.sampled_from(
+    ["", " ", "lq", "vehicle", "ipopt", "zero", "closed-form", "all", "1-3", "0-3", "1-1000000000", "a=b",
+     "tol=1e-300", "max_iter=x", "rmpc:ckpt.pt", "mlp:ckpt.pt", "onnx:ckpt.pt", "casadi:ckpt.pt",
+     "rmpc:" + str(PRETRAINED), "solver:ipopt", "vehicle:mass=-1", "lq:nosuch=1", "rk4:substeps=0",
+     "sine:amplitude=nan", "random:low=2,high=1", "trace:budgets.txt", "policy_error,bellman", "\x00",
+     "0.1,0,0,0", "1,2", "nan,0,0,0", "é", "-", "--", "tcp://", "nope"]
+)  # fmt: skip
+paths = st.sampled_from([*FILES, "ds", "ds/dataset.json", "ds/parts", "outputs", ".", "/", "/dev/null"])
+
+
+#: values a user would plausibly give, so that examples get past parsing into the real work
+PLAUSIBLE = {
+    "--problem": ["lq", "vehicle"], "--horizons": ["1-2", "2", "1,3"], "--horizon": ["1-2", "2"],
+    "--cycles": ["1", "1,2"], "--checks": ["policy_error", "bellman", "bounds", "closed_loop", "all"],
+    "--policy": ["zero", "closed-form", "solver:ipopt", "rmpc:ckpt.pt", "rmpc:" + str(PRETRAINED)],
+    "--solver": ["ipopt", "fatrop", "sqpmethod"], "--mpc-solver": ["ipopt"], "--dataset": ["ds"],
+    "--x0": ["0.1,0,0,0", "0,0,0,0"], "--ref": ["0.1,0.2", "0"], "--input": ["points.jsonl"],
+    "--points": ["points.jsonl"], "--sampler": ["sampler.toml"], "--initial-states-file": ["x0.jsonl"],
+    "--eval-dataset": ["ds"], "--imitation-dataset": ["ds"], "--resume": ["ckpt.pt"],
+    "--budget-profile": ["constant", "trace:budgets.txt"], "--plant": ["model", "lq:mass=1700"],
+    "--arch": ["gru=4,head=4x1", "small"], "--reference": ["sine", "sine:amplitude=1,period=5"],
+}  # fmt: skip
+
+
+def option_value(param: click.Parameter) -> st.SearchStrategy[str]:
+    plausible = PLAUSIBLE.get(param.opts[0])
+    hostile = _hostile(param)
+    return st.one_of(st.sampled_from(plausible), hostile) if plausible else hostile
+
+
+def _hostile(param: click.Parameter) -> st.SearchStrategy[str]:
+    kind = param.type
+    if isinstance(kind, click.Choice):
+        return st.sampled_from([*kind.choices, "nonesuch", ""])
+    if isinstance(kind, (click.types.IntParamType, click.IntRange)):
+        return ints
+    if isinstance(kind, (click.types.FloatParamType, click.FloatRange)):
+        return floats
+    if isinstance(kind, click.Path):
+        return paths
+    return st.one_of(texts, paths, floats)
+
+
+def subcommand(words: list[str]) -> click.Command:
+    cmd: click.Command = main
+    ctx = click.Context(main)
+    for word in words:
+        if isinstance(cmd, click.Group) and word in cmd.list_commands(ctx):
+            cmd = cmd.get_command(ctx, word)
+    return cmd
+
+
+@st.composite
+def invocation(draw) -> list[str]:
+    name = draw(st.sampled_from(sorted(BASE)))
+    base = BASE[name]
+    cmd = subcommand(base[:2])
+    options = [p for p in cmd.params if isinstance(p, click.Option) and p.opts[0] != "--help"]
+    extra: list[str] = []
+    for param in draw(st.lists(st.sampled_from(options), max_size=4)) if options else []:
+        flag = param.opts[0]
+        if param.is_flag:
+            extra.append(flag)
+            continue
+        value = draw(option_value(param).filter(lambda v, f=flag: v not in EXPENSIVE.get(f, set())))
+        if flag in OUTPUT_OPTIONS:
+            value = draw(st.sampled_from(["outputs/o", "outputs/o/", "ds", "points.jsonl", "nowhere/x/y"]))
+        extra += [flag, value]
+    if draw(st.integers(0, 4)) == 0:
+        extra.insert(draw(st.integers(0, len(extra))), draw(texts))  # a stray token
+    return [*base, *extra, *LAST.get(name, [])]
+
+
+json_values = st.recursive(
+    st.none() | st.booleans() | st.integers(-3, 3) | st.floats(allow_nan=False) | st.text(max_size=5),
+    lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=4), inner, max_size=3),
+    max_leaves=8,
+)
+
+
+def mutate(data: bytes, draw) -> bytes:
+    """A valid file with a few bytes changed, cut short, or left alone."""
+    how = draw(st.sampled_from(["keep", "flip", "truncate"]))
+    if how == "keep" or not data:
+        return data
+    if how == "truncate":
+        return data[: draw(st.integers(0, len(data) - 1))]
+    at = draw(st.integers(0, len(data) - 1))
+    return data[:at] + bytes([data[at] ^ draw(st.integers(1, 255))]) + data[at + 1 :]
+
+
+@st.composite
+def file_contents(draw, name: str, valid: dict[str, bytes]) -> bytes:
+    if name in valid and draw(st.integers(0, 3)) > 0:  # mostly the valid file, often altered
+        return mutate(valid[name], draw)
+    if name.endswith(".jsonl") and draw(st.booleans()):
+        lines = draw(st.lists(json_values, max_size=4))
+        good = {"x0": [0.1, 0, 0, 0], "ref": [0.1, 0.2]}
+        return "\n".join(json.dumps(v) for v in [*lines, good]).encode()
+    if name.endswith(".json") and draw(st.booleans()):
+        return json.dumps(draw(json_values)).encode()
+    return draw(st.binary(max_size=64))
+
+
+@pytest.fixture(scope="module")
+def valid_files(tmp_path_factory) -> dict[str, bytes]:
+    """Valid versions of the files the fuzz mutates: a tiny lq dataset and a checkpoint."""
+    root = tmp_path_factory.mktemp("valid")
+    build_dataset(root / "ds", "lq", horizons=[1, 2], samples=2, part_size=1, workers=1, progress=False)
+    files = {
+        f"ds/{p.relative_to(root / 'ds')}": p.read_bytes() for p in (root / "ds").rglob("*") if p.is_file()
+    }
+    files["ckpt.pt"] = PRETRAINED.read_bytes()
+    files["points.jsonl"] = b'{"x0": [0.1, 0, 0, 0], "ref": [0.1, 0.2]}\n'
+    files["x0.jsonl"] = b'{"x0": [0.1, 0, 0, 0]}\n'
+    files["sampler.toml"] = b'[reference]\nfamily = "sine"\n'
+    files["budgets.txt"] = b"0.1\n0.2\n"
+    return files
+
+
+def snapshot(root: Path) -> dict[str, bytes]:
+    return {
+        str(p.relative_to(root)): p.read_bytes()
+        for p in root.rglob("*")
+        if p.is_file() and not p.is_symlink()
+    }
+
+
+def allowed(path: str, args: list[str]) -> bool:
+    """New files may appear under the output paths given (or the defaults when none is)."""
+    outs = [args[i + 1] for i, a in enumerate(args[:-1]) if a in OUTPUT_OPTIONS]
+    roots = [o.rstrip("/") for o in outs] + ["checkpoints", "reports", "outputs"]
+    stems = [str(Path(o).with_suffix("")) for o in outs]
+    return any(
+        path == r or path.startswith(r + "/") or path.startswith(s) for r in roots for s in [*stems, r]
+    )
+
+
+@settings(
+    max_examples=FUZZ_EXAMPLES,
+    deadline=None,
+    suppress_health_check=[
+        HealthCheck.too_slow,
+        HealthCheck.data_too_large,
+        HealthCheck.function_scoped_fixture,
+    ],
+    derandomize=not os.environ.get("HARNESS_FUZZ_RANDOM"),
+)
+@given(data=st.data())
+def test_cli_never_crashes_and_writes_only_its_outputs(data, valid_files, tmp_path_factory):
+    root = tmp_path_factory.mktemp("fuzz")
+    for name in [*FILES[:-1], *[k for k in valid_files if k.startswith("ds/")]]:
+        target = root / name
+        target.parent.mkdir(parents=True, exist_ok=True)
+        target.write_bytes(data.draw(file_contents(name, valid_files), label=name))
+    (root / "outputs").mkdir()
+    args = data.draw(invocation(), label="args")
+    before = snapshot(root)
+    home = os.getcwd()
+    os.chdir(root)
+    try:
+        result = CliRunner().invoke(main, ["-q", *args])
+    finally:
+        os.chdir(home)
+    trace = f"harness {' '.join(args)}\n{result.output}"
+    assert result.exit_code in (0, 1, 2), trace
+    assert result.exception is None or isinstance(result.exception, SystemExit), (
+        f"{trace}\n{type(result.exception).__name__}: {result.exception}"
+    )
+    assert "Traceback" not in result.output, trace
+    after = snapshot(root)
+    changed = [name for name, content in before.items() if after.get(name) != content]
+    assert not changed, f"{trace}\nmodified or removed: {changed}"
+    strays = [name for name in after if name not in before and not allowed(name, args)]
+    assert not strays, f"{trace}\nwritten outside its outputs: {strays}"
+    shutil.rmtree(root, ignore_errors=True)

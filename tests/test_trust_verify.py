@@ -1,0 +1,121 @@
+"""verify on hostile or broken inputs: NaN answers fail their checks, a policy's output is held to
+its contract, nothing is written through a symlink, and bad outputs are refused before work."""
+
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from harness.cli import main
+from harness.dataset import build_dataset
+from policies.checkpoint import save_checkpoint
+from policies.exact import ZeroPolicy
+from policies.rmpc import Arch
+from policies.training import Trainer, TrainSettings
+
+
+@pytest.fixture(scope="module")
+def lq_data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("data") / "lq"
+    build_dataset(out, "lq", horizons=range(1, 4), samples=6, workers=1, progress=False)
+    return out
+
+
+def verify(*args):
+    return CliRunner().invoke(main, ["-q", "verify", *map(str, args)])
+
+
+def test_nan_columns_fail_bellman_instead_of_crashing(lq_data, tmp_path):
+    """An mlp trained for horizons 1 and 3 has no answer at N = 2: its rollout goes NaN."""
+    settings = TrainSettings(
+        problem={"name": "lq", "params": {}}, kind="mlp", arch=Arch(hidden=8, head=(8,), activation="relu"),
+        horizons=(1, 3), batch=8,
+    )  # fmt: skip
+    ckpt = save_checkpoint(tmp_path / "mlp.pt", Trainer(settings).checkpoint())
+    result = verify("--policy", f"mlp:{ckpt}", "--dataset", lq_data, "--checks", "policy_error,bellman",
+                    "--out", tmp_path / "r")  # fmt: skip
+    assert result.exit_code == 1, result.output
+    report = json.loads((tmp_path / "r" / "report.json").read_text())
+    assert report["complete"] and not report["passed"]
+    bellman = {row["N"]: row for row in report["checks"]["bellman"]["horizons"]}
+    assert bellman[3]["nonfinite_rollouts"] == 6 and not bellman[3]["passed"]
+    assert report["checks"]["policy_error"]["horizons"][1]["nonfinite_policy_outputs"] == 6
+
+
+class Returns:
+    """A policy whose answer is whatever ``make(x0, ref)`` gives."""
+
+    def __init__(self, problem, make):
+        self.problem, self.make, self.name, self.max_cycles = problem, make, "returns", 100
+
+    def controls(self, x0, ref):
+        return self.make(x0, ref)
+
+
+def _raises(x0, ref):
+    raise ZeroDivisionError("my bug")
+
+
+ANSWERS = {
+    "raises": _raises,
+    "scalar": lambda x0, ref: 0.0,
+    "list": lambda x0, ref: [0.0, 0.1],
+    "none": lambda x0, ref: None,
+    "strings": lambda x0, ref: np.full((len(x0), ref.shape[1], 1), "a"),
+    "broadcast": lambda x0, ref: np.zeros((1, ref.shape[1], 1)),
+    "one_column_too_many": lambda x0, ref: np.zeros((len(x0), ref.shape[1] + 1, 1)),
+}
+
+
+def make_policy(problem, kind):
+    return Returns(problem, ANSWERS[kind])
+
+
+@pytest.mark.parametrize("kind", sorted(ANSWERS))
+def test_policy_output_contract(lq_data, tmp_path, kind, monkeypatch):
+    import tests.test_trust_verify as me
+
+    monkeypatch.setattr(me, "factory", lambda problem: make_policy(problem, kind), raising=False)
+    result = verify("--policy", "tests.test_trust_verify:factory", "--dataset", lq_data,
+                    "--checks", "policy_error", "--out", tmp_path / "r")  # fmt: skip
+    assert result.exit_code == 2, result.output
+    assert result.output.startswith("Error: policy 'returns'") and result.output.count("\n") == 1
+    assert "Traceback" not in result.output
+
+
+def test_writes_never_follow_a_symlink(lq_data, tmp_path):
+    out, target = tmp_path / "r", tmp_path / "precious.txt"
+    out.mkdir()
+    target.write_text("keep me")
+    for name in ("report.md", "report.json", "policy_error.png"):
+        (out / name).symlink_to(target)
+    result = verify("--policy", "closed-form", "--dataset", lq_data, "--checks", "policy_error", "--out", out)
+    assert result.exit_code == 0, result.output
+    assert target.read_text() == "keep me"
+    for name in ("report.md", "report.json", "policy_error.png"):
+        assert not (out / name).is_symlink() and (out / name).stat().st_size > 0
+
+
+@pytest.mark.parametrize("bad", ["file", "under_a_file"])
+def test_unusable_out_is_refused_before_any_work(lq_data, tmp_path, bad):
+    blocker = tmp_path / "blocker"
+    blocker.write_text("")
+    out = blocker if bad == "file" else blocker / "r"
+    result = verify("--policy", "closed-form", "--dataset", lq_data, "--out", out)
+    assert result.exit_code == 2 and "--out" in result.output and result.output.count("\n") == 1
+
+
+def test_workers_must_be_positive(lq_data, tmp_path):
+    result = verify("--policy", "zero", "--dataset", lq_data, "--workers", "0", "--out", tmp_path / "r")
+    assert result.exit_code == 2 and "--workers" in result.output
+    assert not (tmp_path / "r").exists()
+
+
+def test_zero_policy_stays_a_policy():
+    """The contract wrapper passes good answers through as float arrays (sanity for the above)."""
+    from harness.problems import get_problem
+    from policies.base import checked_controls
+
+    u = checked_controls(ZeroPolicy(get_problem("lq")), np.zeros((2, 4)), np.zeros((2, 3, 1)))
+    assert u.shape == (2, 3, 1) and u.dtype == float
