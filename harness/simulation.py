@@ -77,7 +77,9 @@ class PolicyController:
 class MPCController:
     """Exact MPC at ``N = L`` for one state, warm-started with its shifted previous solution.
 
-    A failed solve's last iterate is applied (as a real controller would) and counted.
+    A solve that is not certified optimal has its last iterate applied (as a real controller
+    would) and is counted in ``failures``; for a real-time solver (``exact = False``: one
+    iteration per step by design) a failure is a step its own solver reported failed.
     """
 
     def __init__(self, solver: Solver) -> None:
@@ -88,7 +90,7 @@ class MPCController:
 
     def control(self, k: int, x: np.ndarray, ref: np.ndarray) -> np.ndarray:
         sol = self.solver.solve(x[0], ref[0], ref.shape[1], warm=self.warm)
-        self.failures += not sol.success
+        self.failures += not (sol.certified if getattr(self.solver, "exact", True) else sol.success)
         self.solutions.append(sol)
         self.warm = shift_warm(sol)
         return sol.u[:1]

@@ -69,6 +69,9 @@ def plugin_options(plugin: str, overrides: dict[str, Any]) -> dict[str, Any]:
 class CasadiSolver:
     """One nlpsol plugin for one problem; NLPs are cached per horizon."""
 
+    #: solves to convergence (a dataset may be built with it; an RTI step may not)
+    exact = True
+
     def __init__(self, problem: Problem, plugin: str, options: dict[str, Any] | None = None) -> None:
         if plugin not in PLUGIN_DEFAULTS:
             raise SolverError(f"unknown CasADi plugin {plugin!r}")

@@ -93,7 +93,9 @@ def test_warm_start_saves_iterations(vehicle, vehicle_solvers):
 def test_options_are_checked_and_applied(vehicle):
     with pytest.raises(SolverError, match="No such IPOPT option: foo"):
         get_solver("ipopt", vehicle, {"foo": "1"})
-    with pytest.raises(SolverError, match="unknown solver 'snopt'; available: bonmin, fatrop, ipopt"):
+    with pytest.raises(
+        SolverError, match="unknown solver 'snopt'; available: acados, acados-rti, bonmin, fatrop, ipopt"
+    ):
         get_solver("snopt", vehicle)
     with pytest.raises(SolverError, match="Fatrop option not supported: foo"):
         get_solver("fatrop", vehicle, {"foo": "1"})

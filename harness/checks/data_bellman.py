@@ -48,7 +48,7 @@ def check_tails(task: dict[str, Any]) -> list[dict[str, Any]]:
                     "u_dev": float(np.max(np.abs(u[i] - tail.u[0]))),
                     "v_dev": float(abs(to_go[i - 1] - tail.cost)),
                     "status": tail.status,
-                    "success": bool(tail.success),
+                    "success": bool(tail.certified),
                 }
             )
     return out

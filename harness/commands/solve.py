@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import sys
 from pathlib import Path
 from typing import Any
@@ -16,6 +18,7 @@ from harness.io import strict_json
 from harness.problems import Problem, ProblemError, get_problem
 from harness.ranges import parse_int_list
 from solvers import Solution, get_solver
+from solvers.certificate import multistart
 
 
 def problem_and_solver(problem: str, solver: str, options: tuple[str, ...]) -> tuple[Problem, Any]:
@@ -24,19 +27,44 @@ def problem_and_solver(problem: str, solver: str, options: tuple[str, ...]) -> t
     return pb, get_solver(solver, pb, parse_key_values(options, "--solver-option"))
 
 
-def solve_record(pb: Problem, solver: Any, x0: Any, ref: Any, horizon: int) -> dict[str, Any]:
+def solve_record(
+    pb: Problem, solver: Any, x0: Any, ref: Any, horizon: int, starts: int = 0, seed: int = 0
+) -> dict[str, Any]:
+    """One solve as a JSON-able record, the certificate's verdict and residuals included; with
+    ``starts`` the multistart probe's best cost, gap and flag (``multistart``) too."""
     with np.errstate(all="ignore"):  # a cost that overflows is reported as null, not warned about
         sol: Solution = solver.solve(x0, ref, horizon)
-    return {**sol.as_dict(), "problem": pb.name}
+        record = {**sol.as_dict(), "problem": pb.name}
+        if starts:
+            x0_a, ref_a = pb.check_point(x0, ref, horizon)
+            record["multistart"] = dataclasses.asdict(multistart(solver, sol, x0_a, ref_a, starts, seed))
+    return json.loads(strict_json(record))
+
+
+def _ok(record: dict[str, Any]) -> bool:
+    """Certified optimal, and not beaten by the multistart probe when there was one."""
+    return record["verdict"] == "optimal" and not record.get("multistart", {}).get("flagged", False)
 
 
 def print_table(records: list[dict[str, Any]]) -> None:
-    click.echo(f"{'N':>3} {'u0':>12} {'cost':>12} {'status':<22} {'iter':>5} {'time [ms]':>10}")
+    head = f"{'N':>3} {'u0':>12} {'cost':>12} {'verdict':<12} {'stationarity':>12} {'status':<34}"
+    probe = any("multistart" in r for r in records)
+    click.echo(f"{head} {'iter':>5} {'time [ms]':>10}" + (f" {'multistart gap':>14}" if probe else ""))
     for r in records:
+        u0 = "-" if r["u"][0] is None else f"{r['u'][0]:.6f}"
+        cost = "-" if r["cost"] is None else f"{r['cost']:.6f}"
+        stat = "-" if r.get("stationarity") is None else f"{r['stationarity']:.1e}"
         click.echo(
-            f"{r['horizon']:>3} {r['u'][0]:>12.6f} {r['cost']:>12.6f} {r['status']:<22} "
-            f"{r['iterations']:>5} {r['solve_time_s'] * 1e3:>10.3f}"
+            f"{r['horizon']:>3} {u0:>12} {cost:>12} {r['verdict']:<12} {stat:>12} {r['status']:<34} "
+            f"{r['iterations']:>5} {r['solve_time_s'] * 1e3:>10.3f}" + (_probe_cell(r) if probe else "")
         )
+
+
+def _probe_cell(record: dict[str, Any]) -> str:
+    m = record.get("multistart") or {}
+    gap = m.get("gap")
+    text = "-" if gap is None else f"{gap:.1e}" + (" NOT GLOBAL" if m.get("flagged") else "")
+    return f" {text:>14}"
 
 
 @click.command()
@@ -66,19 +94,34 @@ def print_table(records: list[dict[str, Any]]) -> None:
     help="Batch mode: JSON Lines with x0, ref, optional horizon and id.",
 )
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON array instead of a table.")
-def solve(problem, solver, solver_options, x0, ref, horizons, input_path, as_json) -> None:
+@click.option(
+    "--multistart",
+    type=click.IntRange(0, 1000),
+    default=0,
+    show_default=True,
+    help="Global-optimality probe: re-solve from K random feasible starts and flag a solution "
+    "more than 1e-6 (relative) above the best certified one found.",
+)
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the multistart draws.")
+def solve(problem, solver, solver_options, x0, ref, horizons, input_path, as_json, multistart, seed) -> None:
     """Solve N-step MPC problems exactly.
 
     One point: --x0 and --ref, with --horizon 1-15 for all horizons at once.
     Batch: --input FILE.jsonl writes JSON Lines (one per line and horizon, id echoed);
     bad lines are reported on stderr and skipped, the rest is still solved.
 
-    Exit codes: 0 all solves succeeded, 1 a solve failed, 2 bad input.
+    Every solution gets the harness's own optimality certificate (primal infeasibility,
+    stationarity, complementarity from the NLP's KKT conditions) and a verdict: optimal,
+    uncertified (the solver said success, the residuals disagree), infeasible or solver_failed,
+    next to the solver's own status.
+
+    Exit codes: 0 every solution certified optimal (and, with --multistart, the best found),
+    1 one was not, 2 bad input.
     """
     pb, slv = problem_and_solver(problem, solver, solver_options)
     wanted = parse_int_list(horizons) if horizons else None
     if input_path is not None:
-        sys.exit(_solve_batch(pb, slv, input_path, wanted))
+        sys.exit(_solve_batch(pb, slv, input_path, wanted, multistart, seed))
     if x0 is None or ref is None:
         raise BadInput("give --x0 and --ref, or --input FILE.jsonl")
     x0_v, ref_v = parse_floats(x0, "--x0"), parse_floats(ref, "--ref")
@@ -86,12 +129,12 @@ def solve(problem, solver, solver_options, x0, ref, horizons, input_path, as_jso
         raise BadInput("--ref needs at least one value")
     hs = wanted or [len(ref_v)]
     pb.check_point(x0_v, ref_v, max(hs))  # every horizon is checked before the first solve
-    records = [solve_record(pb, slv, x0_v, ref_v, n) for n in hs]
+    records = [solve_record(pb, slv, x0_v, ref_v, n, multistart, seed) for n in hs]
     if as_json:
         click.echo(strict_json(records))
     else:
         print_table(records)
-    sys.exit(0 if all(r["success"] for r in records) else 1)
+    sys.exit(0 if all(_ok(r) for r in records) else 1)
 
 
 def _line_horizons(obj: dict[str, Any], ref: np.ndarray, wanted: list[int] | None) -> list[int]:
@@ -103,7 +146,7 @@ def _line_horizons(obj: dict[str, Any], ref: np.ndarray, wanted: list[int] | Non
     return parse_int_list(str(line_h))
 
 
-def _solve_batch(pb: Problem, slv: Any, path: Path, wanted: list[int] | None) -> int:
+def _solve_batch(pb: Problem, slv: Any, path: Path, wanted: list[int] | None, starts: int, seed: int) -> int:
     """Solve every good line; each bad one is an ``Error: FILE:LINE: ...`` on stderr. Exit code."""
     bad = failed = 0
     # the shared reader: a line that is not JSON (or nested too deeply for the parser), not an
@@ -119,7 +162,7 @@ def _solve_batch(pb: Problem, slv: Any, path: Path, wanted: list[int] | None) ->
             pb.check_point(x0, ref, hs[-1])  # all of the line's horizons, before its first solve
             records = []
             for n in hs:
-                record = solve_record(pb, slv, x0, ref, n)
+                record = solve_record(pb, slv, x0, ref, n, starts, seed)
                 records.append({"id": obj["id"], **record} if "id" in obj else record)
         except (HarnessError, BadInput, TypeError, ValueError) as err:
             bad += 1
@@ -127,6 +170,6 @@ def _solve_batch(pb: Problem, slv: Any, path: Path, wanted: list[int] | None) ->
             click.echo(f"Error: {path}:{number}: {message}", err=True)
             continue
         for record in records:
-            failed += not record["success"]
+            failed += not _ok(record)
             click.echo(strict_json(record))
     return 2 if bad else (1 if failed else 0)

@@ -18,8 +18,12 @@ u              list<list<double>> (N,n_u) the full optimal sequence u_0..u_{N-1}
 x              list<list<double>> (N+1,n_x) its model rollout x_0..x_N
 cost           double                     V = sum of the problem's stage costs
 status         string                     the solver's return status
-success        bool                       the solver's verdict (failed rows are kept)
-retried        bool                       the first attempt failed and was retried once
+success        bool                       the solver's own word (failed rows are kept)
+verdict        string                     the harness's: optimal, uncertified, infeasible,
+                                          solver_failed (:mod:`solvers.certificate`)
+primal_infeasibility, stationarity, complementarity
+               double                     the certificate's residuals (NaN: no solution)
+retried        bool                       the first attempt was not certified; retried once
 iterations     int32                      solver iterations (of the kept attempt)
 solve_time_s   double                     time inside solver calls, both attempts
 =============  =========================  ==================================================

@@ -74,6 +74,12 @@ def build_dataset(
         str(k): parse_option_value(v) if isinstance(v, str) else v for k, v in (solver_options or {}).items()
     }
     built = {name: cached_solver(pb.spec, name, options) for name in solvers}  # bad ones fail now
+    inexact = [name for name, s in built.items() if not getattr(s, "exact", True)]
+    if inexact:
+        raise DatasetError(
+            f"{', '.join(inexact)}: a real-time solver (one iteration per call) gives no optima to store; "
+            "build datasets with an exact solver (ipopt, fatrop, acados...)"
+        )
     where, source = _points(pb, horizons[-1], samples, seed, sampler, points)
     solver_specs = [
         {"name": n, "options": options, "resolved": getattr(s, "options", None)} for n, s in built.items()
@@ -138,6 +144,10 @@ def _horizons(horizons: Iterable[int]) -> list[int]:
     return sorted(out)
 
 
+#: the most samples a build takes (checked before the sample ids are allocated)
+MAX_SAMPLES = 10_000_000
+
+
 def _points(
     pb: Problem, n_max: int, samples: int | None, seed: int, sampler: Any, points: str | Path | None
 ) -> tuple[Points, dict[str, Any]]:
@@ -148,8 +158,8 @@ def _points(
         where = read_points(points, pb, n_max)
         return where, {"points": {"sha256": sha256_file(Path(points)), "count": len(where.sample_id)}}
     samples = 1000 if samples is None else int(samples)
-    if samples < 1:
-        raise DatasetError(f"samples must be >= 1, got {samples}")
+    if not 1 <= samples <= MAX_SAMPLES:
+        raise DatasetError(f"samples must be in 1..{MAX_SAMPLES}, got {samples}")
     smp = make_sampler(pb, sampler, n_ref=n_max)
     ids = np.arange(samples, dtype=np.int64)
     source: dict[str, Any] = {"sampler": smp.spec, "seed": int(seed), "samples": samples}

@@ -21,7 +21,7 @@ from harness.dataset.store import content_hash, part_problems, problem_status, r
 from harness.problems import Problem, ProblemError, problem_from_stored
 
 #: the columns the summary reads
-SUMMARY_COLUMNS = ["horizon", "solver", "status", "success", "retried", "solve_time_s"]
+SUMMARY_COLUMNS = ["horizon", "solver", "status", "success", "verdict", "retried", "solve_time_s"]
 #: missing or damaged parts the text summary names one by one
 SHOWN = 5
 
@@ -76,7 +76,7 @@ def _summary_part(file: Path, info: dict[str, Any]) -> tuple[pa.Table | None, st
 
 
 def describe(path: str | Path, problem: str | Problem | None = None) -> dict[str, Any]:
-    """JSON-able summary: rows, failures by status, retries, median solve time per horizon.
+    """JSON-able summary: rows, failures by verdict (status), retries, median solve time per horizon.
 
     Every listed part is re-hashed while it is read (about a fifth of the time reading it
     takes), so ``missing_parts`` and ``damaged_parts`` (part -> reason) are what
@@ -102,7 +102,9 @@ def describe(path: str | Path, problem: str | Problem | None = None) -> dict[str
     table = pa.concat_tables(tables) if tables else _select(SUMMARY_COLUMNS).empty_table()
     horizon = table["horizon"].to_numpy()
     solver = np.asarray(table["solver"].to_pylist(), dtype=object)
-    success = table["success"].to_numpy(zero_copy_only=False)
+    certified = np.asarray(table["verdict"].to_pylist(), dtype=object) == "optimal"
+    said = table["success"].to_numpy(zero_copy_only=False)
+    verdicts = np.asarray(table["verdict"].to_pylist(), dtype=object)
     status = np.asarray(table["status"].to_pylist(), dtype=object)
     seconds = table["solve_time_s"].to_numpy()
     retried = table["retried"].to_numpy(zero_copy_only=False)
@@ -126,9 +128,14 @@ def describe(path: str | Path, problem: str | Problem | None = None) -> dict[str
         "parts": [len(manifest["parts"]), manifest["n_parts"]],
         "missing_parts": missing,
         "damaged_parts": damaged,
-        "failures": {name: dict(Counter(status[(solver == name) & ~success])) for name in solvers},
+        "failures": {
+            name: dict(Counter(f"{v} ({s})" for v, s in zip(verdicts[pick], status[pick], strict=True)))
+            for name in solvers
+            for pick in [(solver == name) & ~certified]
+        },
+        "false_failures": {name: int(np.sum((solver == name) & certified & ~said)) for name in solvers},
         "retried": int(retried.sum()),
-        "recovered": int((retried & success).sum()),
+        "recovered": int((retried & certified).sum()),
         "solve_time_s": float(seconds.sum()),
         "median_solve_time_s": median,
         "content_hash": content_hash(manifest),
@@ -167,6 +174,11 @@ def format_summary(summary: dict[str, Any]) -> str:
     for name, by_status in summary["failures"].items():
         text = ", ".join(f"{s} {c}" for s, c in sorted(by_status.items())) or "none"
         lines.append(f"failures  {name}: {text}")
+        if summary["false_failures"][name]:
+            lines.append(
+                f"certified {name}: {summary['false_failures'][name]} solve(s) the solver called failed are "
+                "certified optima (kept as optimal)"
+            )
     lines.append(f"retried   {summary['retried']} ({summary['recovered']} recovered)")
     lines.append(f"solver time {summary['solve_time_s']:.2f} s; hash {summary['content_hash'][:16]}")
     lines.append("median solve time [ms] per horizon:")
@@ -179,8 +191,8 @@ def format_summary(summary: dict[str, Any]) -> str:
 
 @dataclass
 class DatasetArrays:
-    """One solver's rows as arrays; failed solves are NaN in ``u``, ``x``, ``cost`` and False in
-    ``success``, so every metric has to exclude them explicitly."""
+    """One solver's rows as arrays; solves not certified optimal (whatever the solver said) are NaN
+    in ``u``, ``x``, ``cost`` and False in ``success``, so every metric has to exclude them explicitly."""
 
     path: Path
     manifest: dict
@@ -249,7 +261,7 @@ def _arrays(path: Path, manifest: dict, pb: Problem, solver: str, table: pa.Tabl
         rows = table.filter(pc.equal(table["horizon"], n))
         if not np.array_equal(rows["sample_id"].to_numpy(), ids):
             raise DatasetError(f"{path}: horizon {n} does not hold exactly one row per sample")
-        ok = rows["success"].to_numpy(zero_copy_only=False)
+        ok = pc.equal(rows["verdict"], "optimal").to_numpy(zero_copy_only=False)
         bad = np.where(ok, 1.0, math.nan)
         u[n] = _matrix(rows["u"], (n, pb.n_u)) * bad[:, None, None]
         x[n] = _matrix(rows["x"], (n + 1, pb.n_x)) * bad[:, None, None]

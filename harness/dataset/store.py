@@ -31,7 +31,8 @@ from harness.problems import ProblemError, parse_stored_spec, problem_from_store
 log = logging.getLogger(__name__)
 
 MANIFEST = "dataset.json"
-FORMAT = "rmpc-harness-dataset/1"
+#: /2: every row carries its optimality certificate (verdict and residuals)
+FORMAT = "rmpc-harness-dataset/2"
 #: parts live in their own folder so that ``pandas.read_parquet(DIR / "parts")`` and friends read it
 PARTS = "parts"
 
@@ -239,7 +240,9 @@ def part_summary(table: pa.Table, lo_hi: tuple[int, int], digest: str) -> dict[s
         "sha256": digest,
         "rows": table.num_rows,
         "samples": list(lo_hi),
-        "failures": int(table.num_rows - pc.sum(table["success"].cast(pa.int64())).as_py()),
+        "failures": int(
+            table.num_rows - pc.sum(pc.equal(table["verdict"], "optimal").cast(pa.int64())).as_py()
+        ),
     }
 
 

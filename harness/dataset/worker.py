@@ -15,6 +15,7 @@ import numpy as np
 from harness.parallel import cached_solver
 from harness.problems import Problem, get_problem
 from solvers import Solution, Solver, SolverError
+from solvers.certificate import TOLERANCES
 
 log = logging.getLogger(__name__)
 
@@ -41,17 +42,25 @@ def _attempt(
 def solve_with_retry(
     solver: Solver, pb: Problem, x0: np.ndarray, ref: np.ndarray, n: int, previous: Solution | None
 ) -> tuple[Solution, bool, float]:
-    """Cold start; on failure one retry from another guess (the last horizon's optimum, or mid-bound).
+    """Cold start; unless certified optimal, one retry from another guess (the last horizon's
+    optimum, or mid-bound).
 
-    Returns the kept solution (the retry if it succeeded), whether it was retried, and the
+    Returns the kept solution (the retry if it was certified), whether it was retried, and the
     time spent inside both solver calls.
     """
     first = _attempt(solver, x0, ref, n, None, pb)
-    if first.success:
+    if first.certified:
         return first, False, first.solve_time_s
     warm = previous if previous is not None else _guess(np.tile(0.5 * pb.u_max, (n, 1)))
     second = _attempt(solver, x0, ref, n, warm, pb)
-    return (second if second.success else first), True, first.solve_time_s + second.solve_time_s
+    return (second if second.certified else first), True, first.solve_time_s + second.solve_time_s
+
+
+def _residuals(sol: Solution) -> dict[str, float]:
+    """The certificate's residuals (NaN when the solve raised and has none)."""
+    if sol.certificate is None:
+        return dict.fromkeys(TOLERANCES, math.nan)
+    return sol.certificate.residuals()
 
 
 def solve_part(task: dict[str, Any]) -> list[dict[str, Any]]:
@@ -65,7 +74,7 @@ def solve_part(task: dict[str, Any]) -> list[dict[str, Any]]:
             previous = None
             for n in task["horizons"]:
                 sol, retried, seconds = solve_with_retry(solver, pb, x0, ref, n, previous)
-                previous = sol if sol.success else previous
+                previous = sol if sol.certified else previous
                 row = {
                     "sample_id": int(sample_id),
                     "horizon": n,
@@ -77,6 +86,8 @@ def solve_part(task: dict[str, Any]) -> list[dict[str, Any]]:
                     "cost": float(sol.cost),
                     "status": sol.status,
                     "success": bool(sol.success),
+                    "verdict": sol.verdict,
+                    **_residuals(sol),
                     "retried": retried,
                     "iterations": int(sol.iterations),
                     "solve_time_s": float(seconds),

@@ -1,0 +1,254 @@
+"""acados: converged SQP against ipopt, bounds, warm starts, SQP-RTI in a closed loop, the
+compiled-solver cache across processes, and a missing runtime reported instead of crashing.
+
+The solvers here use the default cache (``~/.cache/rmpc-harness/acados``): one compiled
+library per solver kind serves every horizon, so a cold cache costs two builds (a few seconds
+each) and a warm one nothing. The cache test builds in its own temporary directory.
+"""
+
+import dataclasses
+import json
+import os
+import pickle
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from harness.cli import main
+from harness.problems import ProblemError
+from harness.sampling import make_sampler, parse_reference
+from harness.simulation import (
+    MPCController,
+    closed_loop_cost,
+    model_step,
+    reference_values,
+    shift_warm,
+    simulate,
+)
+from solvers import SolverError, get_solver, solver_status
+from solvers.acados import (
+    CACHE_ENV,
+    RUNTIME_ENV,
+    AcadosSolver,
+    load_runtime,
+    runtime_status,
+    solver_options,
+)
+from tests.conftest import sample_points
+
+ROOT = Path(__file__).resolve().parents[1]
+
+#: Without the runtime (a venv that `make` did not set up) these are skipped, but not in CI,
+#: where `make test` installs it: a missing runtime there is a failure, not a skip.
+pytestmark = pytest.mark.skipif(
+    runtime_status() is not None and not os.environ.get("CI"), reason=f"{runtime_status()}"
+)
+
+
+@pytest.fixture(scope="module")
+def acados(vehicle):
+    return get_solver("acados", vehicle)
+
+
+@pytest.fixture(scope="module")
+def rti(vehicle):
+    return get_solver("acados-rti", vehicle)
+
+
+@pytest.fixture(scope="module")
+def ipopt(vehicle):
+    return get_solver("ipopt", vehicle)
+
+
+def test_agrees_with_ipopt_for_every_horizon(vehicle, acados, ipopt):
+    x0, ref = sample_points(vehicle, 3, seed=2)
+    for n in range(1, 16):
+        for i in range(3):
+            sol, exact = acados.solve(x0[i], ref[i], n), ipopt.solve(x0[i], ref[i], n)
+            assert sol.success and exact.success, (n, i, sol.status)
+            assert sol.status == "success" and sol.solver == "acados" and sol.iterations >= 1
+            assert abs(sol.u[0, 0] - exact.u[0, 0]) <= 1e-8, (n, i)
+            np.testing.assert_allclose(sol.u, exact.u, atol=1e-8, rtol=0)
+            assert sol.cost == pytest.approx(exact.cost, rel=1e-9)
+            # the stored states are the model rollout of the stored controls, the cost their cost
+            np.testing.assert_allclose(sol.x, vehicle.rollout(x0[i], sol.u), atol=1e-12, rtol=0)
+            assert sol.cost == pytest.approx(float(vehicle.cost(x0[i], sol.u, ref[i])), rel=1e-12)
+            assert sol.defect < 1e-9 and 0 < sol.solve_time_s < 1
+
+
+def test_controls_stay_in_bounds(vehicle, acados):
+    """Large offsets saturate the steering; the returned controls never leave [-0.2, 0.2]."""
+    sol = acados.solve(np.array([1.5, 0.15, 0.5, 0.3]), -2 * np.ones(15), 15)
+    assert sol.success
+    assert np.all(np.abs(sol.u) <= 0.2) and np.isclose(np.abs(sol.u).max(), 0.2)  # the bound is active
+    assert sol.bound_violation < 1e-10
+
+
+def test_warm_start_reaches_the_same_optimum(vehicle, acados):
+    x0, ref = sample_points(vehicle, 2, seed=5)
+    for i in range(2):
+        cold = acados.solve(x0[i], ref[i], 15)
+        again = acados.solve(x0[i], ref[i], 15, warm=cold)
+        shifted = acados.solve(x0[i], ref[i], 15, warm=dataclasses.replace(cold, u=cold.u[5:]))  # padded
+        for warm in (again, shifted):
+            assert warm.success
+            np.testing.assert_allclose(warm.u, cold.u, atol=1e-9, rtol=0)
+        assert again.iterations < cold.iterations
+        # a solve depends on its arguments only, not on what was solved before
+        assert acados.solve(x0[i], ref[i], 15).iterations == cold.iterations
+
+
+def test_bad_input_and_options_are_solver_errors(vehicle, acados):
+    with pytest.raises(SolverError, match="horizon must be an integer >= 1"):
+        acados.solve(np.zeros(4), np.zeros(3), 0)
+    with pytest.raises(ProblemError, match="x0 needs 4 values"):
+        acados.solve(np.zeros(3), np.zeros(3), 3)
+    with pytest.raises(SolverError, match="unknown acados option 'foo'"):
+        get_solver("acados", vehicle, {"foo": "1"})
+    with pytest.raises(SolverError, match="'nlp_solver_type' is set by the formulation"):
+        get_solver("acados", vehicle, {"nlp_solver_type": "SQP_RTI"})
+    with pytest.raises(SolverError, match="acados option qp_solver='FOO'"):
+        get_solver("acados", vehicle, {"qp_solver": "FOO"})
+    parsed = solver_options(
+        load_runtime().template, {"tol": "1e-9", "max_iter": "50", "qp_solver_iter_max": 9}
+    )
+    assert parsed["tol"] == 1e-9 and parsed["nlp_solver_max_iter"] == 50 and parsed["qp_solver_iter_max"] == 9
+    assert parsed["hessian_approx"] == "EXACT" and parsed["regularize_method"] == "PROJECT"
+
+
+@pytest.mark.slow
+def test_failed_solve_is_reported_as_failed(vehicle):
+    sol = get_solver("acados", vehicle, {"max_iter": "1"}).solve(
+        np.array([1.5, 0.1, 0.4, 0.3]), -np.ones(15), 15
+    )
+    assert not sol.success and sol.status == "max_iter" and sol.iterations == 1
+    assert np.all(np.abs(sol.u) <= 0.2) and np.isfinite(sol.cost)  # the last iterate, clipped, is kept
+
+
+def test_solvers_pickle_as_what_rebuilds_them(vehicle):
+    solver = AcadosSolver(vehicle, {})
+    again = pickle.loads(pickle.dumps(solver))
+    x0, ref = sample_points(vehicle, 1, seed=9)
+    assert type(again) is AcadosSolver and again.options == solver.options
+    np.testing.assert_array_equal(again.solve(x0[0], ref[0], 6).u, solver.solve(x0[0], ref[0], 6).u)
+
+
+def test_rti_says_it_is_one_iteration(vehicle, acados, rti):
+    assert acados.exact is True and rti.exact is False
+    x0, ref = sample_points(vehicle, 1, seed=7)
+    start = rti.solve(x0[0], ref[0], 15)  # no warm start: iterated from zero until converged
+    assert start.status == "rti_start" and start.success and start.iterations > 1
+    np.testing.assert_allclose(start.u, acados.solve(x0[0], ref[0], 15).u, atol=1e-8, rtol=0)
+    # the tail from x_1 (principle of optimality): one Newton step from its optimum stays there
+    tail = rti.solve(start.x[1], ref[0, 1:], 14, warm=shift_warm(start))
+    assert tail.status == "rti" and tail.success and tail.iterations == 1 and tail.solver == "acados-rti"
+    np.testing.assert_allclose(tail.u, start.u[1:], atol=1e-8, rtol=0)
+    # a receding step (a new reference at the end): one step towards the new optimum, not onto it
+    ref2 = np.concatenate([ref[0, 1:], [[-1.0]]])
+    step = rti.solve(start.x[1], ref2, 15, warm=shift_warm(start))
+    exact = acados.solve(start.x[1], ref2, 15)
+    assert step.iterations == 1 and 1e-9 < np.abs(step.u - exact.u).max() < 1e-2
+    # the multipliers go with the solution they belong to: kept for its shift, not for another start
+    assert rti.multipliers(15, shift_warm(step).u) is not None
+    assert rti.multipliers(15, exact.u) is None
+    other = rti.solve(start.x[1], ref2, 15, warm=exact)  # from the optimum, with zero multipliers
+    assert other.status == "rti" and np.abs(other.u - exact.u).max() < 1e-7
+
+
+@pytest.mark.slow
+def test_rti_closed_loop_is_within_one_percent_of_ipopt(vehicle, rti, ipopt):
+    """N = 15, 200 steps, the sine reference, one state: L within 1% of exact MPC's."""
+    horizon, steps = 15, 200
+    reference, _ = parse_reference("sine:amplitude=1,period=5")
+    r = reference_values(reference, vehicle.dt, steps + horizon + 1)
+    x0 = make_sampler(vehicle).sample(0, range(1))[0]
+    cost = {}
+    for name, solver in (("ipopt", ipopt), ("acados-rti", rti)):
+        mpc = MPCController(solver)
+        run = simulate(mpc, model_step(vehicle), x0, r, steps, horizon)
+        cost[name] = float(closed_loop_cost(vehicle, run.x, run.u, r)[0])
+        assert all(s.success for s in mpc.solutions)  # RTI: every QP solved
+    assert [s.status for s in mpc.solutions] == ["rti_start"] + ["rti"] * (steps - 1)
+    assert abs(cost["acados-rti"] / cost["ipopt"] - 1) < 0.01, cost
+
+
+def test_cli_solve_with_acados(vehicle, ipopt):
+    x0 = [0.5, 0.02, -0.1, 0.05]
+    args = ["--x0", ",".join(map(str, x0)), "--ref", ",".join(["0.3"] * 15), "--horizon", "1-15", "--json"]
+    res = CliRunner().invoke(main, ["solve", "--solver", "acados", *args])
+    assert res.exit_code == 0, res.output
+    records = json.loads(res.stdout)  # nothing acados prints reaches stdout
+    assert [r["horizon"] for r in records] == list(range(1, 16))
+    for r in records:
+        assert r["success"] and r["solver"] == "acados" and r["status"] == "success"
+        exact = ipopt.solve(np.array(x0), 0.3 * np.ones(15), r["horizon"])
+        assert abs(r["u"][0] - exact.u[0, 0]) <= 1e-8
+
+
+def test_missing_runtime_is_reported_not_a_crash(vehicle, tmp_path, monkeypatch):
+    monkeypatch.setenv(RUNTIME_ENV, str(tmp_path))
+    with pytest.raises(SolverError, match=f"acados runtime not found at {tmp_path}.*: run make"):
+        get_solver("acados", vehicle)
+    with pytest.raises(SolverError, match="acados runtime not found"):
+        get_solver("acados-rti", vehicle)
+    status = solver_status()
+    assert status["acados"] == status["acados-rti"] == runtime_status() and "run make" in status["acados"]
+    assert all(status[name] is None for name in ("ipopt", "bonmin", "fatrop", "sqpmethod"))
+    res = CliRunner().invoke(main, ["solve", "--solver", "acados", "--x0", "0,0,0,0", "--ref", "1,1"])
+    assert res.exit_code == 2 and "acados runtime not found" in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1
+
+
+def test_status_lists_acados_as_available_here():
+    assert solver_status()["acados"] is None and solver_status()["acados-rti"] is None
+
+
+def test_importing_solvers_loads_no_acados():
+    code = "import sys, harness.cli, solvers; print(sorted(m for m in sys.modules if 'acados' in m))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
+    assert out.stdout.strip() == "[]"
+
+
+_BUILD = textwrap.dedent(
+    """
+    import json, sys
+    import numpy as np
+    from harness.problems import get_problem
+    from solvers import get_solver
+
+    solver = get_solver("acados", get_problem("vehicle"))
+    sol = solver.solve(np.array([0.5, 0.02, -0.1, 0.05]), 0.3 * np.ones(3), 3)
+    seconds, built = solver.library_time
+    where = str(solver.library())
+    print(json.dumps({"built": built, "seconds": seconds, "u": sol.u.ravel().tolist(), "dir": where}))
+    """
+)
+
+
+@pytest.mark.slow
+def test_compiled_solver_is_cached_across_processes(tmp_path):
+    """Two processes building one key at once both succeed; a third process reuses the build."""
+    env = {**os.environ, CACHE_ENV: str(tmp_path)}
+
+    def start():
+        return subprocess.Popen(
+            [sys.executable, "-c", _BUILD], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE
+        )
+
+    def result(proc):
+        out, err = proc.communicate(timeout=300)
+        assert proc.returncode == 0, err.decode()
+        return json.loads(out.decode().strip().splitlines()[-1])
+
+    racers = [start(), start()]
+    results = [result(p) for p in racers]
+    results.append(result(start()))  # after the first two finished
+    assert all(r["built"] for r in results[:2]) and not results[2]["built"]
+    assert results[2]["seconds"] < 1.0
+    assert len({r["dir"] for r in results}) == 1 and all(r["u"] == results[0]["u"] for r in results)
+    assert [p.name for p in tmp_path.iterdir()] == [Path(results[0]["dir"]).name]  # no temp dirs left
