@@ -119,3 +119,29 @@ def test_zero_policy_stays_a_policy():
 
     u = checked_controls(ZeroPolicy(get_problem("lq")), np.zeros((2, 4)), np.zeros((2, 3, 1)))
     assert u.shape == (2, 3, 1) and u.dtype == float
+
+
+def test_huge_sizes_are_refused_before_anything_is_allocated(tmp_path):
+    """Found by the CLI fuzz test: --samples 99999999999999999999 was a numpy traceback."""
+    big = "99999999999999999999"
+    build = CliRunner().invoke(
+        main, ["build-dataset", "--problem", "lq", "--samples", big, "--out", tmp_path / "d"]
+    )
+    assert build.exit_code == 2 and "samples must be in 1..10000000" in build.output
+    for flag in ("--steps", "--initial-states"):
+        result = verify(
+            "--policy", "zero", "--problem", "lq", "--checks", "bounds", flag, big, "--out", tmp_path / "r"
+        )
+        assert result.exit_code == 2 and "must be <= 1000000" in result.output
+
+
+@pytest.mark.parametrize("command", ["build-dataset", "verify", "train"])
+def test_negative_seeds_are_refused(tmp_path, command):
+    """Found by the CLI fuzz test: --seed -1 was a numpy traceback."""
+    extra = {
+        "build-dataset": ["--samples", "1", "--horizons", "1", "--out", tmp_path / "d"],
+        "verify": ["--policy", "zero", "--checks", "bounds", "--out", tmp_path / "r"],
+        "train": ["--iterations", "1", "--out", tmp_path / "c.pt"],
+    }[command]
+    result = CliRunner().invoke(main, [command, "--problem", "lq", "--seed", "-1", *map(str, extra)])
+    assert result.exit_code == 2 and "seed must be an integer >= 0" in result.output
