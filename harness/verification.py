@@ -26,6 +26,9 @@ from harness.problems import Problem, get_problem
 from harness.ranges import parse_int_list
 from harness.report import SCHEMA, header, write_report
 
+#: the most closed-loop steps or initial states a run takes (checked before anything is allocated)
+MAX_RUN = 1_000_000
+
 
 @dataclasses.dataclass(frozen=True)
 class Settings:
@@ -178,6 +181,8 @@ def plan(
             raise VerifyError(f"policy {pol.name} answers for at most {pol.max_cycles} cycles, asked {asked}")
         if min(s.steps, s.initial_states, s.threads) < 1 or (s.workers is not None and s.workers < 1):
             raise VerifyError("--steps, --initial-states, --threads and --workers must be >= 1")
+        if max(s.steps, s.initial_states) > MAX_RUN:
+            raise VerifyError(f"--steps and --initial-states must be <= {MAX_RUN}")
         if s.initial_states_file:
             x0 = read_initial_states(Path(s.initial_states_file), problem)
         else:

@@ -1,5 +1,6 @@
 """Datasets: contents against the lq oracle, plain readers, resume after crashes, refusals, failures."""
 
+import dataclasses
 import json
 import os
 
@@ -218,11 +219,13 @@ def test_failed_solves_are_kept_counted_retried_and_nan(tmp_path):
         ],
     )
     assert res.exit_code == 1, res.output
-    assert "failures  ipopt: Maximum_Iterations_Exceeded 6" in res.output and "retried   6" in res.output
+    failures = "failures  ipopt: solver_failed (Maximum_Iterations_Exceeded) 6"
+    assert failures in res.output and "retried   6" in res.output
     table = pq.read_table(path / "parts" / "part-00000.parquet").to_pylist()
     assert all(
         r["retried"] and not r["success"] and r["status"] == "Maximum_Iterations_Exceeded" for r in table
     )
+    assert all(r["verdict"] == "solver_failed" and r["stationarity"] > 1e-6 for r in table)
     data = load_dataset(path)
     assert not data.success[2].any() and np.isnan(data.u[3]).all() and np.isnan(data.cost[2]).all()
     result = check_dataset_bellman(data, None, 1e-6, workers=1, progress=False)
@@ -231,22 +234,47 @@ def test_failed_solves_are_kept_counted_retried_and_nan(tmp_path):
 
 
 def test_retry_recovers_from_another_guess(vehicle):
-    from harness.parallel import cached_solver
+    from solvers import CasadiSolver
+    from solvers.certificate import CertifiedSolver
 
     class FailsCold:
-        """Fails every cold start: the retry from another guess must be kept."""
+        """Its cold starts end off the optimum: the retry from another guess must be kept."""
+
+        name = "fails-cold"
 
         def __init__(self):
-            self.inner = cached_solver(vehicle.spec, "ipopt")
+            self.inner = CasadiSolver(vehicle, "ipopt")
 
         def solve(self, x0, ref, n, warm=None):
             sol = self.inner.solve(x0, ref, n, warm)
             if warm is None:
-                sol.success, sol.status = False, "made_to_fail"
+                u = np.clip(sol.u + 0.01, vehicle.u_min, vehicle.u_max)
+                sol = dataclasses.replace(sol, u=u, success=False, status="made_to_fail")
             return sol
 
-    sol, retried, seconds = ds.solve_with_retry(FailsCold(), vehicle, np.zeros(4), np.ones((3, 1)), 3, None)
-    assert retried and sol.success and sol.status == "Solve_Succeeded" and seconds > sol.solve_time_s
+    solver = CertifiedSolver(FailsCold(), vehicle)
+    sol, retried, seconds = ds.solve_with_retry(solver, vehicle, np.zeros(4), np.ones((3, 1)), 3, None)
+    assert retried and sol.certified and sol.status == "Solve_Succeeded" and seconds > sol.solve_time_s
+
+
+def test_a_false_failure_is_kept_as_optimal_without_a_retry(vehicle):
+    from solvers import CasadiSolver
+    from solvers.certificate import CertifiedSolver
+
+    class SaysFailed:
+        name = "says-failed"
+
+        def __init__(self):
+            self.inner = CasadiSolver(vehicle, "ipopt")
+
+        def solve(self, x0, ref, n, warm=None):
+            return dataclasses.replace(
+                self.inner.solve(x0, ref, n, warm), success=False, status="made_to_fail"
+            )
+
+    solver = CertifiedSolver(SaysFailed(), vehicle)
+    sol, retried, _ = ds.solve_with_retry(solver, vehicle, np.zeros(4), np.ones((3, 1)), 3, None)
+    assert not retried and not sol.success and sol.verdict == "optimal"
 
 
 def test_points_file(tmp_path, lq):
