@@ -120,7 +120,7 @@ NAMED = "Problem the dataset was built for, when it is loaded by import path (pa
 @click.option("--problem", help=NAMED)
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as (strict) JSON.")
 def info(path: Path, problem: str | None, as_json: bool) -> None:
-    """Rows, failures by status, retries and median solve time per horizon.
+    """Rows, failures by verdict (and status), retries and median solve time per horizon.
 
     Every part is re-hashed on the way: missing and damaged parts are named (the counts
     cover the intact ones). Exit codes: 0 summary printed (also for an incomplete or damaged

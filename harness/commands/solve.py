@@ -73,7 +73,7 @@ def _probe_cell(record: dict[str, Any]) -> str:
     "--solver",
     default="ipopt",
     show_default=True,
-    help="ipopt, bonmin, fatrop or sqpmethod (or a registered one).",
+    help="ipopt, bonmin, fatrop, sqpmethod, acados or acados-rti (or a registered one).",
 )
 @click.option(
     "--solver-option",

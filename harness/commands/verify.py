@@ -91,7 +91,10 @@ def echo_section(name: str, section: Section) -> None:
     help="Mismatched plant (repeatable): vehicle:mass=1650,mu=0.8 or rk4:substeps=10.",
 )
 @click.option(
-    "--mpc-solver", default=DEFAULT.mpc_solver, show_default=True, help="Exact MPC for the closed loop."
+    "--mpc-solver",
+    default=DEFAULT.mpc_solver,
+    show_default=True,
+    help="MPC for the closed loop: an exact solver, or acados-rti (one real-time iteration per step).",
 )
 @click.option("--mpc-option", "mpc_options", multiple=True, metavar="KEY=VALUE", help="MPC solver option.")
 @click.option("--workers", type=int, help="Processes for closed-loop MPC (default: all cores).")
