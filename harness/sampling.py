@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from harness.io import InputError, read_text
 from harness.problems import Problem, ProblemError
 
 try:
@@ -111,15 +112,27 @@ class Sampler:
         self._validate()
 
     def _validate(self) -> None:
-        x0 = self.spec.get("x0", {})
-        low = np.asarray(x0.get("low", self.problem.x0_low), dtype=float)
-        high = np.asarray(x0.get("high", self.problem.x0_high), dtype=float)
+        if not isinstance(self.spec, dict):
+            raise SamplerError(f"a sampler spec is a table, got {type(self.spec).__name__}")
+        unknown = sorted(set(self.spec) - {"x0", "reference"})
+        if unknown:
+            raise SamplerError(f"sampler spec has unknown key(s) {', '.join(unknown)}; known: x0, reference")
+        x0, reference = self.spec.get("x0", {}), self.spec.get("reference", {})
+        if not isinstance(x0, dict) or not isinstance(reference, dict):
+            raise SamplerError("sampler spec: [x0] and [reference] must be tables")
+        if set(x0) - {"low", "high"}:
+            raise SamplerError(f"[x0] takes low and high, got {', '.join(sorted(x0))}")
+        try:
+            low = np.asarray(x0.get("low", self.problem.x0_low), dtype=float)
+            high = np.asarray(x0.get("high", self.problem.x0_high), dtype=float)
+        except (TypeError, ValueError):
+            raise SamplerError("x0 low/high must be lists of numbers") from None
         if low.shape != (self.problem.n_x,) or high.shape != (self.problem.n_x,):
             raise SamplerError(f"x0 low/high need {self.problem.n_x} values each")
         if np.any(high < low) or not np.all(np.isfinite(low) & np.isfinite(high)):
             raise SamplerError("x0 box needs finite low <= high")
         family = self.reference.get("family", "sine")
-        if family not in FAMILIES and family not in OTHER_FAMILIES:
+        if not isinstance(family, str) or (family not in FAMILIES and family not in OTHER_FAMILIES):
             known = ", ".join([*FAMILIES, *OTHER_FAMILIES])
             raise SamplerError(f"unknown reference family {family!r}; known: {known}")
         known_keys = set(FAMILIES[family][1] if family in FAMILIES else OTHER_FAMILIES[family]) | {"family"}
@@ -131,6 +144,9 @@ class Sampler:
         elif family in FAMILIES:
             for name, value in self._params().items():
                 _range(value, f"reference.{name}")
+        else:  # uniform
+            params = {**OTHER_FAMILIES["uniform"], **self.reference}
+            _range([params["low"], params["high"]], "reference low/high")
 
     @property
     def reference(self) -> dict[str, Any]:
@@ -153,9 +169,9 @@ class Sampler:
         if not path:
             raise SamplerError("reference family 'file' needs path = FILE (JSON Lines of reference lists)")
         try:
-            lines = [ln for ln in Path(path).read_text().splitlines() if ln.strip()]
+            lines = [ln for ln in read_text(Path(path)).splitlines() if ln.strip()]
             seqs = [np.asarray(json.loads(ln), dtype=float).reshape(-1) for ln in lines]
-        except (OSError, ValueError) as err:
+        except (InputError, ValueError, TypeError, RecursionError) as err:
             raise SamplerError(f"cannot read reference file {path}: {err}") from None
         if not seqs or min(len(s) for s in seqs) < self.n_ref:
             raise SamplerError(f"reference file {path} needs sequences of at least {self.n_ref} values")
@@ -203,11 +219,10 @@ def load_spec(source: str | Path | dict | None) -> dict[str, Any]:
     if isinstance(source, dict):
         return source
     try:
-        with open(source, "rb") as fh:
-            return tomllib.load(fh)
-    except OSError as err:
-        raise SamplerError(f"cannot read sampler spec {source}: {err.strerror}") from None
-    except tomllib.TOMLDecodeError as err:
+        return tomllib.loads(read_text(Path(source)))
+    except InputError as err:
+        raise SamplerError(f"cannot read sampler spec {source}: {str(err).rpartition(': ')[2]}") from None
+    except (tomllib.TOMLDecodeError, RecursionError) as err:
         raise SamplerError(f"sampler spec {source} is not valid TOML: {err}") from None
 
 

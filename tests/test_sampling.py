@@ -99,6 +99,27 @@ def test_bad_toml_and_missing_file(vehicle, tmp_path):
         make_sampler(vehicle, bad)
     with pytest.raises(SamplerError, match="cannot read sampler spec"):
         make_sampler(vehicle, tmp_path / "missing.toml")
+    bad.write_bytes(b"\x80")  # found by the CLI fuzz test: not UTF-8 was a traceback
+    with pytest.raises(SamplerError, match="not UTF-8"):
+        make_sampler(vehicle, bad)
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ('[x0]\nlow = "a"\n', "lists of numbers"),
+        ("x0_low = [1]\n", "unknown key"),
+        ('[reference]\nfamily = "uniform"\nlow = "a"\n', "must be a number"),
+        ('[reference]\nfamily = "file"\npath = 3\n', "cannot read reference file"),
+        ("x0 = 3\n", "must be tables"),
+        ("[reference]\nfamily = [1]\n", "unknown reference family"),
+    ],
+)
+def test_malformed_sampler_specs_are_sampler_errors(vehicle, tmp_path, text, message):
+    spec = tmp_path / "s.toml"
+    spec.write_text(text)
+    with pytest.raises(SamplerError, match=message):
+        make_sampler(vehicle, spec)
 
 
 def test_parse_reference():
