@@ -7,7 +7,6 @@ and a finished stage whose outputs still exist is skipped when the run is restar
 
 from __future__ import annotations
 
-import json
 import os
 import shlex
 import subprocess
@@ -19,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from harness.errors import HarnessError
-from harness.io import strict_json, versions, writable_dir, write_text_atomic
+from harness.io import InputError, read_json, strict_json, versions, writable_dir, write_text_atomic
 from harness.report import cpu_name
 
 
@@ -36,13 +35,9 @@ def _previous_record(path: Path) -> dict[str, Any]:
     if not path.exists():
         return {}
     try:
-        previous = json.loads(path.read_text(encoding="utf-8"))
-    except OSError as err:
-        raise RunError(f"cannot read {path}: {err.strerror or err}") from None
-    except UnicodeDecodeError:
-        raise RunError(f"{path} is not a run record (not UTF-8 text); move it away to start afresh") from None
-    except (json.JSONDecodeError, RecursionError):
-        raise RunError(f"{path} is not a run record (not valid JSON); move it away to start afresh") from None
+        previous = read_json(path)
+    except InputError as err:
+        raise RunError(f"{path} is not a run record ({err}); move it away to start afresh") from None
     stages = previous.get("stages", {}) if isinstance(previous, dict) else None
     if not isinstance(stages, dict) or not all(
         isinstance(rec, dict)

@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Any
 import casadi
 import numpy as np
 
-from harness.io import writable_file, write_atomic, write_text_atomic
+from harness.io import InputError, read_json, writable_file, write_atomic, write_text_atomic
 from harness.problems import Problem, ProblemError, problem_from_stored
 from policies.base import PolicyError
 
@@ -75,15 +75,9 @@ def read_meta(path: Path, problem: Problem | None) -> tuple[dict[str, Any], Prob
     if not side.exists():
         raise PolicyError(f"{side} (written by harness export next to the model) is missing")
     try:
-        meta = json.loads(side.read_text(encoding="utf-8"))
-    except OSError as err:
-        raise PolicyError(f"cannot read {side}: {err.strerror or err}") from None
-    except UnicodeDecodeError:
-        raise PolicyError(f"{side} is not UTF-8 text") from None
-    except json.JSONDecodeError as err:
-        raise PolicyError(f"{side} is not valid JSON: {err.msg}") from None
-    except RecursionError:
-        raise PolicyError(f"{side} is not valid JSON: nested too deeply") from None
+        meta = read_json(side)
+    except InputError as err:
+        raise PolicyError(str(err)) from None
     if not isinstance(meta, dict) or meta.get("format") != META_FORMAT:
         raise PolicyError(f"{side} is not a harness export description")
     cycles = meta.get("cycles")

@@ -25,7 +25,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from harness.dataset.schema import DatasetError, schema
-from harness.io import versions, write_atomic
+from harness.io import InputError, read_json, versions, write_atomic
 from harness.problems import ProblemError, parse_stored_spec, problem_from_stored
 
 log = logging.getLogger(__name__)
@@ -53,12 +53,12 @@ _SHA256 = re.compile(r"[0-9a-f]{64}")
 def read_manifest(path: str | Path) -> dict[str, Any]:
     """``dataset.json`` of the dataset at ``path``, checked by :func:`validate_manifest`."""
     file = Path(path) / MANIFEST
+    if not file.exists():
+        raise DatasetError(f"{path} is not a dataset (no {MANIFEST})")
     try:
-        manifest = json.loads(file.read_text())
-    except FileNotFoundError:
-        raise DatasetError(f"{path} is not a dataset (no {MANIFEST})") from None
-    except (OSError, ValueError) as err:
-        raise DatasetError(f"cannot read {file}: {err}") from None
+        manifest = read_json(file)
+    except InputError as err:
+        raise DatasetError(str(err)) from None
     return validate_manifest(manifest, file)
 
 
