@@ -252,3 +252,26 @@ def test_compiled_solver_is_cached_across_processes(tmp_path):
     assert results[2]["seconds"] < 1.0
     assert len({r["dir"] for r in results}) == 1 and all(r["u"] == results[0]["u"] for r in results)
     assert [p.name for p in tmp_path.iterdir()] == [Path(results[0]["dir"]).name]  # no temp dirs left
+
+
+def test_verify_closed_loop_against_rti_through_the_cli(tmp_path):
+    """``--mpc-solver acados-rti``: the deployable baseline in the closed-loop check, on workers."""
+    pretrained = ROOT / "policies" / "pretrained" / "vehicle-rmpc.pt"
+    args = ["-q", "verify", "--policy", f"rmpc:{pretrained}", "--problem", "vehicle"]
+    args += [
+        "--checks",
+        "closed_loop",
+        "--mpc-solver",
+        "acados-rti",
+        "--cycles",
+        "15",
+        "--initial-states",
+        "2",
+    ]
+    args += ["--steps", "60", "--workers", "2", "--out", str(tmp_path)]
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code in (0, 1), result.output
+    report = json.loads((tmp_path / "report.json").read_text())
+    row = report["checks"]["closed_loop"]["cycles"][0]
+    assert report["options"]["mpc_solver"] == "acados-rti" and row["mpc_failed_solves"] == 0
+    assert abs(row["ratio"] - 1) < 0.05, row  # the pretrained policy and RTI are both near exact MPC
