@@ -57,35 +57,33 @@ def get_check(name: str) -> Check:
 
 
 def resolve_checks(text: str | list) -> list[Check]:
-    """``"all"`` (every check with ``in_all``), names, import paths or Check instances -> report order."""
-    items = text.split(",") if isinstance(text, str) else list(text)
-    wanted: list[Check] = []
-    names = [s.strip() if isinstance(s, str) else s for s in items if not isinstance(s, str) or s.strip()]
-    if not names:
-        raise VerifyError("unknown check(s) (none); give names, all, or package.module:Class")
-    unknown = [
-        n for n in names if isinstance(n, str) and n != "all" and ":" not in n and n not in registered()
+    """``"all"`` (every check with ``in_all``), names, import paths or Check instances -> report order:
+    the built-ins in :data:`BUILTIN` order, then plugins as given, then :data:`LAST`."""
+    items = [
+        i.strip() if isinstance(i, str) else i for i in (text.split(",") if isinstance(text, str) else text)
     ]
-    if unknown:
+    items = [i for i in items if i != ""]
+    known = registered()
+    unknown = [i for i in items if isinstance(i, str) and i != "all" and ":" not in i and i not in known]
+    if unknown or not items:
         raise VerifyError(
-            f"unknown check(s) {', '.join(unknown)}; known: {', '.join(registered())}, all, "
+            f"unknown check(s) {', '.join(unknown) or '(none)'}; known: {', '.join(known)}, all, "
             "or package.module:Class"
         )
-    for item in names:
+    wanted: list[Check] = []
+    for item in items:
         if item == "all":
-            wanted += [get_check(n) for n in registered() if _load(registered()[n], n).in_all]
+            wanted += [check for check in map(get_check, known) if check.in_all]
         else:
             wanted.append(item if isinstance(item, Check) else get_check(item))
-    unique = list({c.name: c for c in wanted}.values())
-    first = [c for c in unique if c.name in BUILTIN and c.name not in LAST]
-    plugins = [c for c in unique if c.name not in BUILTIN]
-    last = [c for c in unique if c.name in LAST]
-    order = list(BUILTIN)
-    return (
-        sorted(first, key=lambda c: order.index(c.name))
-        + plugins
-        + sorted(last, key=lambda c: order.index(c.name))
-    )
+    rank = {name: k for k, name in enumerate(BUILTIN)}
+
+    def place(check: Check) -> tuple[int, int]:
+        if check.name not in rank:
+            return 1, 0  # sorted() is stable: plugins keep their given order
+        return (2 if check.name in LAST else 0), rank[check.name]
+
+    return sorted({c.name: c for c in wanted}.values(), key=place)
 
 
 def _loadable() -> list[type[Check]]:
