@@ -14,7 +14,7 @@ import math
 import os
 import platform
 import tempfile
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
@@ -70,12 +70,20 @@ def writable_dir(path: Path, what: str = "output directory") -> None:
     _probe(base, what, path)
 
 
-def writable_file(path: Path, what: str = "output file") -> None:
-    """:class:`OutputError` unless a file can be written at ``path`` (missing folders are made on save)."""
+def writable_file(path: Path, what: str = "output file", ours: Callable[[Path], bool] | None = None) -> None:
+    """:class:`OutputError` unless a file can be written at ``path`` (missing folders are made on save).
+
+    With ``ours``, an existing file is replaced only if ``ours(path)`` says the harness wrote it
+    (an earlier export, checkpoint or log): a user's file named by mistake is never overwritten.
+    """
     path = Path(path)
     if path.is_dir() or os.fspath(path).endswith(os.sep):
         raise OutputError(f"{what} {path} is a directory")
     writable_dir(path.parent, what)
+    if ours is not None and path.exists() and not ours(path):
+        raise OutputError(
+            f"{what} {path} exists and was not written by the harness; move it or choose another"
+        )
 
 
 def write_atomic(path: Path, data: bytes) -> None:

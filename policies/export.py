@@ -257,9 +257,19 @@ def output_files(fmt: str, out: str | Path) -> list[Path]:
     if fmt == "c":
         files.append(model.with_name(f"{_c_identifier(model)}.h"))
     files.append(meta_path(model))
+    earlier = lambda _: _is_export(meta_path(model))  # noqa: E731 - an earlier export may be replaced
     for f in files:
-        writable_file(f, "cannot write")
+        writable_file(f, "cannot write", ours=earlier)
     return files
+
+
+def _is_export(side: Path) -> bool:
+    """``side`` is the description ``harness export`` writes (so its model is one of ours)."""
+    try:
+        meta = read_json(side)
+    except InputError:
+        return False
+    return isinstance(meta, dict) and meta.get("format") == META_FORMAT
 
 
 def export_policy(

@@ -10,6 +10,7 @@ torch threads. A run whose training fails (it diverged) is reported in its
 
 from __future__ import annotations
 
+import json
 import multiprocessing
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -19,8 +20,9 @@ from typing import Any
 
 import torch
 
-from harness.io import OutputError, strict_json, writable_file
+from harness.io import InputError, OutputError, read_text, strict_json, writable_file
 from policies.base import PolicyError
+from policies.checkpoint import CheckpointError, load_checkpoint
 from policies.training import Evaluator, RunResult, Trainer, TrainSettings
 
 
@@ -79,11 +81,28 @@ def run_paths(out: Path, runs: int) -> list[Path]:
     return [out] if runs == 1 else [out.with_name(f"{out.stem}-run{r}{out.suffix}") for r in range(runs)]
 
 
+def _is_checkpoint(path: Path) -> bool:
+    try:
+        load_checkpoint(path)
+    except CheckpointError:
+        return False
+    return True
+
+
+def _is_log(path: Path) -> bool:
+    """Empty, or a training log (JSON Lines whose first record has an iteration)."""
+    try:
+        first = next((line for line in read_text(path).splitlines() if line.strip()), None)
+        return first is None or "iteration" in json.loads(first)
+    except (InputError, ValueError, TypeError, RecursionError):
+        return False
+
+
 def check_outputs(outs: Sequence[Path], log_path: Path) -> None:
     """Every checkpoint path and the log path are writable and distinct (:class:`~harness.io.OutputError`)."""
     for out in outs:
-        writable_file(out, "checkpoint path")
-    writable_file(log_path, "log path")
+        writable_file(out, "checkpoint path", ours=_is_checkpoint)
+    writable_file(log_path, "log path", ours=_is_log)
     seen: dict[Path, str] = {}
     for path, what in [*((Path(o), "checkpoint path") for o in outs), (Path(log_path), "log path")]:
         key = path.resolve()

@@ -7,6 +7,7 @@ that overflow, and output paths that cannot be written are found before any work
 
 import json
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -225,3 +226,19 @@ def test_reproduce_refuses_a_corrupt_run_json(tmp_path, content):
     one_error_line(res, "run.json")
     assert (tmp_path / "run.json").read_bytes() == content  # left for the user to look at
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run.json"]
+
+
+def test_a_users_file_named_as_an_output_is_never_overwritten(tmp_path):
+    """Found by the CLI fuzz test: export --out points.jsonl replaced the user's file. Outputs the
+    harness wrote itself (an earlier export, checkpoint or log) are still replaced."""
+    mine = tmp_path / "points.jsonl"
+    mine.write_text("mine\n")
+    pretrained = Path(__file__).resolve().parent.parent / "policies" / "pretrained" / "vehicle-rmpc.pt"
+    export = ["export", "--policy", f"rmpc:{pretrained}", "--format", "onnx"]
+    one_error_line(run(*export, "--out", mine), "was not written by the harness")
+    one_error_line(run(*TRAIN, "--out", mine), "was not written by the harness")
+    one_error_line(run(*TRAIN, "--out", tmp_path / "c.pt", "--log", mine), "was not written by the harness")
+    assert mine.read_text() == "mine\n"
+    for _ in range(2):  # the second run replaces what the first wrote
+        assert run(*export, "--out", tmp_path / "p.onnx").exit_code == 0
+        assert run(*TRAIN, "--out", tmp_path / "c.pt").exit_code == 0

@@ -19,6 +19,7 @@ from click.testing import CliRunner
 
 from harness.cli import main
 from harness.dataset import build_dataset
+from harness.io import OutputError
 from harness.problems import get_problem
 from policies import load_policy
 from policies.base import PolicyError
@@ -341,17 +342,23 @@ def test_export_c_prints_exactly_the_files_it_writes(tmp_path, checkpoint):
 
 
 @pytest.mark.parametrize("fmt", ["onnx", "casadi", "c", "torchscript"])
-def test_export_replaces_a_planted_symlink_instead_of_writing_through_it(tmp_path, checkpoint, fmt):
+def test_export_never_writes_through_a_planted_symlink(tmp_path, checkpoint, fmt):
+    """A symlink at an output is not an earlier export: refused before any work, its target kept;
+    an earlier export of ours is replaced by regular files."""
     victim = tmp_path / "victim.txt"
     victim.write_text("keep me")
     out = tmp_path / ("rmpc_policy.c" if fmt == "c" else f"p.{fmt}")
     targets = [out, Path(f"{out}.json")] + ([out.with_suffix(".h")] if fmt == "c" else [])
     for t in targets:
         t.symlink_to(victim)
-    files = export_policy(f"rmpc:{checkpoint}", fmt, out)
-    assert sorted(files) == sorted(targets)
+    with pytest.raises(OutputError, match="was not written by the harness"):
+        export_policy(f"rmpc:{checkpoint}", fmt, out)
     assert victim.read_text() == "keep me"
-    assert all(t.is_file() and not t.is_symlink() for t in targets)
+    for t in targets:
+        t.unlink()
+    for _ in range(2):
+        assert sorted(export_policy(f"rmpc:{checkpoint}", fmt, out)) == sorted(targets)
+    assert all(t.is_file() and not t.is_symlink() for t in targets) and victim.read_text() == "keep me"
 
 
 # -- other bad exported files -----------------------------------------------------------
