@@ -246,9 +246,17 @@ def _limits(verify: dict[str, Any]) -> tuple[float, int, float]:
 
 
 def claims(
-    paper_curves: dict[str, Any], verify: dict[str, Any], timing: dict[str, float] | None
+    paper_curves: dict[str, Any],
+    verify: dict[str, Any],
+    timing: dict[str, float] | None,
+    bench: dict[str, Any] | None = None,
 ) -> list[dict[str, Any]]:
-    """One row per claim of the paper: what it says, what this run measured, held or not."""
+    """One row per claim of the paper: what it says, what this run measured, held or not.
+
+    ``timing`` is each RMPC backend's speed-up on ipopt at N = c = 15; ``bench`` the rest of the
+    bench run (:func:`bench_numbers`): the fastest exact solver and the RTI claim, whose row is
+    there whenever ``bench`` is (not measured without the closed-loop benchmark).
+    """
     rows = []
     max_error, n_from, max_ratio = _limits(verify)
     if paper_curves:
@@ -308,29 +316,80 @@ def claims(
             }
         )
     if timing:
+        measured = "; ".join(f"{k}: {v:.1f}x" for k, v in timing.items())
+        fastest = (bench or {}).get("fastest_exact")
+        if fastest:
+            measured += (
+                f" (against the fastest exact solver at N = 15, {fastest['solver']} "
+                f"{fastest['median_s'] * 1e6:,.1f} us: "
+                + "; ".join(f"{k}: {v:.1f}x" for k, v in fastest["ratios"].items())
+                + ")"
+            )
         rows.append(
             {
                 "claim": "RMPC over 5x faster than ipopt at N = c = 15",
-                "measured": "; ".join(f"{k}: {v:.1f}x" for k, v in timing.items()),
+                "measured": measured,
                 "verdict": _verdict(max(timing.values()) > 5),
             }
         )
+    if bench is not None:
+        rows.append(rti_row(bench.get("rti")))
     return rows
+
+
+RTI_CLAIM = "RMPC (native) against acados SQP-RTI at c = N = 15"
+
+
+def rti_row(rti: dict[str, Any] | None) -> dict[str, Any]:
+    """The RTI claim from the bench run's closed loop (:func:`harness.bench_report.rti_claim`):
+    held when RMPC's step is faster and its L at most ``MAX_COST_RATIO.default`` above RTI's."""
+    from harness.bench_report import rti_claim_text
+
+    if rti is None:
+        return {
+            "claim": RTI_CLAIM,
+            "measured": "no closed-loop benchmark of both acados-rti and rmpc native in this run",
+            "verdict": _verdict(None),
+        }
+    return {
+        "claim": RTI_CLAIM,
+        "measured": f"closed loop, median time per step: {rti_claim_text(rti)}",
+        "verdict": _verdict(rti["held"]),
+    }
 
 
 def speedups(bench_json: Path) -> dict[str, float] | None:
     """ipopt's best median at N = 15 over each policy backend's median at c = 15."""
-    from harness.bench_report import BenchReportError, load_run, per_horizon, reference_times
+    numbers = bench_numbers(bench_json)
+    return None if numbers is None else numbers["vs_ipopt"]
+
+
+def bench_numbers(bench_json: Path) -> dict[str, Any] | None:
+    """From one bench JSON, at N = c = 15: ``vs_ipopt`` (each policy backend's speed-up on ipopt's
+    best median, or None without ipopt), ``fastest_exact`` (the fastest exact solver, its median
+    and each backend's speed-up on it, or None) and ``rti`` (the RTI claim, or None)."""
+    from harness.bench_report import BenchReportError, fastest_exact, load_run, per_horizon, reference_times
+    from harness.bench_report import rti_claim as rti_numbers
 
     try:
         _, timings = load_run(bench_json)
     except BenchReportError:
         return None
     rows = per_horizon(timings).get(15, [])
+    policies = [t for t in rows if t.kind == "policy"]
     ipopt = reference_times(rows)["ipopt"]
-    if ipopt is None:
-        return None
-    return {f"rmpc {t.backend}": ipopt / t.median for t in rows if t.kind == "policy"}
+    best = fastest_exact(rows)
+    return {
+        "vs_ipopt": None if ipopt is None else {f"rmpc {t.backend}": ipopt / t.median for t in policies},
+        "fastest_exact": None
+        if best is None
+        else {
+            "solver": best.label,
+            "median_s": best.median,
+            "ratios": {f"rmpc {t.backend}": best.median / t.median for t in policies},
+        },
+        "rti": rti_numbers(timings),
+    }
 
 
 WHY = """\
@@ -351,9 +410,9 @@ def write_report(p: Profile, out: Path, run: Run) -> Path:
     verify_path = out / "verify" / "report.json"
     verify = json.loads(verify_path.read_text()) if verify_path.exists() else {}
     bench_jsons = sorted((out / "bench" / "benchmarks").glob("*.json"))
-    timing = speedups(bench_jsons[-1]) if bench_jsons else None
+    bench = bench_numbers(bench_jsons[-1]) if bench_jsons else None
     policy = verify.get("header", {}).get("policy", "?")
-    rows = claims(paper, verify, timing)
+    rows = claims(paper, verify, bench["vs_ipopt"] if bench else None, bench)
 
     made: list[tuple[str, str]] = []
     for title, make in _figure_plan(paper, balanced, figures):

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from harness.reproduce import PROFILES, claims, training_curves
+from harness.reproduce import PROFILES, RTI_CLAIM, claims, training_curves
 
 pytestmark = pytest.mark.slow
 
@@ -29,7 +29,14 @@ def test_report_opens_with_the_claims_table(tiny_run):
     assert lines[4] == "| claim | measured | verdict |"
     rows = json.loads((out / "claims.json").read_text())
     claims_made = " ".join(r["claim"] for r in rows)
-    for words in ("after 1e4 iterations", "as well as ipopt", "more recurrent cycles", "5x faster"):
+    words_in_claims = (
+        "after 1e4 iterations",
+        "as well as ipopt",
+        "more recurrent cycles",
+        "5x faster",
+        "SQP-RTI",
+    )
+    for words in words_in_claims:
         assert words in claims_made
     # 20 iterations are not the paper's 1e4: the table must say so rather than claim a verdict
     assert rows[0]["verdict"].startswith("not reached")
@@ -105,6 +112,29 @@ def test_claims_verdicts_follow_the_numbers():
     cycles[9]["L_policy_mean"] = 1.06 * cycles[9]["L_mpc_mean"]
     worse = {r["claim"]: r for r in claims({}, verify, None)}[as_good]
     assert worse["verdict"] == "not held" and "+6.00% at c=10" in worse["measured"]
+
+
+def test_rti_and_fastest_exact_claims_follow_the_numbers():
+    rti = {
+        "N": 15, "rti_step_s": 300e-6, "rmpc_step_s": 20e-6, "rti_p99_s": 900e-6, "rmpc_p99_s": 40e-6,
+        "speed_ratio": 15.0, "L_rti": 10.0, "L_rmpc": 10.3, "L_excess": 0.03, "threshold": 0.05,
+        "faster": True, "within": True, "held": True,
+    }  # fmt: skip
+    fastest = {"solver": "acados (warm)", "median_s": 400e-6, "ratios": {"rmpc native": 40.0}}
+    bench = {"vs_ipopt": {"rmpc native": 200.0}, "fastest_exact": fastest, "rti": rti}
+    rows = {r["claim"]: r for r in claims({}, {}, bench["vs_ipopt"], bench)}
+    five = rows["RMPC over 5x faster than ipopt at N = c = 15"]
+    assert five["verdict"] == "held" and "rmpc native: 200.0x" in five["measured"]
+    assert "fastest exact solver at N = 15, acados (warm) 400.0 us: rmpc native: 40.0x" in five["measured"]
+    row = rows[RTI_CLAIM]
+    assert row["verdict"] == "held"
+    assert "speed ratio RTI / RMPC 15.00x" in row["measured"] and "+3.00%" in row["measured"]
+    rti.update(L_rmpc=10.6, L_excess=0.06, within=False, held=False)
+    row = {r["claim"]: r for r in claims({}, {}, None, bench)}[RTI_CLAIM]
+    assert row["verdict"] == "not held" and "+6.00% (threshold 5%)" in row["measured"]
+    bench["rti"] = None  # a bench run without the closed loop: the claim is there, not measured
+    assert {r["claim"]: r for r in claims({}, {}, None, bench)}[RTI_CLAIM]["verdict"] == "not measured"
+    assert RTI_CLAIM not in {r["claim"] for r in claims({}, {}, None)}  # no bench run at all
 
 
 def test_profiles_have_the_papers_sizes():

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -10,7 +11,7 @@ from pathlib import Path
 
 import click
 
-from harness.bench_report import write_report
+from harness.bench_report import tail_stats, write_report
 from harness.cliutil import BadInput
 from harness.io import strict_json, writable_dir, write_text_atomic
 
@@ -30,12 +31,20 @@ def pytest_command(json_path: Path, quick: bool, select: str | None, quiet: bool
     return cmd
 
 
-def drop_raw_timings(json_path: Path) -> None:
+def drop_raw_timings(json_path: Path, load_before: list[float] | None = None) -> None:
     """pytest-benchmark's JSON keeps every single timing (tens of MB for microsecond calls);
-    the statistics it also stores are what the report and a reader need."""
+    the statistics it also stores are what the report and a reader need, plus the tail its
+    statistics lack: ``stats["p99"]``, computed here from the raw timings before they go
+    (the worst case is ``stats["max"]``). ``load_before`` (the load average before pytest
+    started) is kept as ``machine_info["load_average_before"]``."""
     data = json.loads(json_path.read_text())
     for bench_record in data.get("benchmarks", []):
-        bench_record.get("stats", {}).pop("data", None)
+        stats = bench_record.get("stats") or {}
+        raw = stats.pop("data", None)
+        if raw:
+            stats.update(tail_stats(raw))
+    if load_before is not None and isinstance(data.get("machine_info"), dict):
+        data["machine_info"]["load_average_before"] = list(load_before)
     write_text_atomic(json_path, strict_json(data, indent=1))
 
 
@@ -89,6 +98,7 @@ def bench(ctx, report, quick, name, select, from_json, out_dir) -> None:
         if json_path.is_dir():
             raise BadInput(f"--out {out_dir}: {json_path} is a directory")
         json_path.parent.mkdir(parents=True, exist_ok=True)
+        load_before = list(os.getloadavg())
         done = subprocess.run(pytest_command(json_path.resolve(), quick, select, quiet), cwd=ROOT)
         if done.returncode == 5:
             raise BadInput(f"no benchmark matches -k {select!r}" if select else "no benchmarks collected")
@@ -97,7 +107,7 @@ def bench(ctx, report, quick, name, select, from_json, out_dir) -> None:
             click.echo(f"Error: benchmark run failed (pytest exit {done.returncode})", err=True)
         if not json_path.exists():
             sys.exit(1 if failed else 2)
-        drop_raw_timings(json_path)
+        drop_raw_timings(json_path, load_before)
         click.echo(f"wrote {json_path}")
     else:
         json_path = from_json

@@ -21,6 +21,9 @@ HORIZONS = (1, 3, 5, 7, 10, 15)
 #: Points per benchmark: the timed calls cycle through them.
 POINTS = 5
 _VERSIONED = ("casadi", "numpy", "torch", "onnxruntime", "pytest-benchmark")
+#: The load when the suite was collected, before any benchmark ran (pytest-benchmark asks for
+#: the machine info only when it saves the JSON, at the end of the session).
+LOAD_AT_START = list(os.getloadavg())
 
 
 def cpu_model() -> str:
@@ -43,10 +46,15 @@ def _version(name: str) -> str:
 
 
 def pytest_benchmark_update_machine_info(config, machine_info):
-    """Load and versions: a timing is only comparable with the conditions it was taken under."""
+    """Load and versions: a timing is only comparable with the conditions it was taken under.
+
+    ``load_average`` is the load at the start of the run (``harness bench`` replaces it with the
+    load it measured before starting pytest), ``load_average_end`` the load at its end.
+    """
     machine_info["cpu_model"] = cpu_model()
     machine_info["cpu_count"] = os.cpu_count()
-    machine_info["load_average"] = list(os.getloadavg())
+    machine_info["load_average"] = LOAD_AT_START
+    machine_info["load_average_end"] = list(os.getloadavg())
     machine_info["versions"] = {name: _version(name) for name in _VERSIONED}
 
 

@@ -25,9 +25,19 @@ set into it beforehand (untimed, a pytest-benchmark setup per round). Rows:
   solve, so it must not become "the fastest exact solver"): one SQP-RTI step from the shifted
   solution; its QP must succeed, and its distance from the optimum is recorded
   (``extra_info["max_du_from_optimum"]``);
-- the whole Python ``Solver.solve`` of each (kind ``wrapper``): checks, setting the point,
-  the call, reading back, rollout and cost (not the certificate ``get_solver`` attaches).
-  Its median minus the row above is the Python-call overhead.
+Every backend (the CasADi plugins and acados alike) also has two rows around its core call:
+
+- ``wrapper``: the backend's whole Python ``Solver.solve`` (checks, setting the point, the
+  call, reading back, rollout and cost), not the certificate ``get_solver`` attaches. Its
+  median minus the core row's is the Python-call overhead;
+- ``wall``: the whole ``get_solver(...).solve``, certificate included: what a caller waits for.
+
+Success by the certificate: every row records in ``extra_info["certified_rate"]`` the share of
+its timed problems whose ``get_solver(...).solve`` solution (the same problem from the same
+start) is certified optimal; the RTI rows record instead the share whose QP succeeded
+(``qp_success_rate``) and the distance from the optimum (``max_du_from_optimum``). Worst case
+and the 99th percentile of the per-call time come from the raw timings (``harness bench``
+keeps them as ``stats["p99"]`` and ``stats["max"]``).
 """
 
 from __future__ import annotations
@@ -69,15 +79,38 @@ def timed_problems(bench_problem, bench_points):
 
 @pytest.fixture(scope="module")
 def solver_cache(bench_problem):
-    """Solvers built once per module (building is not what is timed)."""
+    """``get(name)``: ``get_solver(name)`` (certificate attached) built once per module (building is
+    not what is timed); an acados solver is skipped without its runtime."""
     cache = {}
 
     def get(name):
+        reason = solver_status().get(name)
+        if reason is not None:
+            pytest.skip(reason)
         if name not in cache:
             cache[name] = get_solver(name, bench_problem)
         return cache[name]
 
     return get
+
+
+def warm_solution(shifted: np.ndarray, n_x: int) -> Solution:
+    """The shifted previous solution as a warm start (only its controls are read)."""
+    return Solution(shifted, np.zeros((shifted.shape[0] + 1, n_x)), 0.0, "shifted", True, 0, 0.0)
+
+
+def certified_solutions(solver, rows, horizon: int, start: str) -> list[Solution]:
+    """``get_solver(...).solve`` of every timed problem from the same start (untimed)."""
+    n_x = solver.problem.n_x
+    return [
+        solver.solve(x1, ref1, horizon, warm=None if start == "cold" else warm_solution(shifted, n_x))
+        for x1, ref1, shifted, _ in rows
+    ]
+
+
+def certified_rate(solutions: list[Solution]) -> float:
+    """The share of the timed problems whose solution is certified optimal."""
+    return sum(sol.certified for sol in solutions) / len(solutions)
 
 
 def solve_arguments(solver, rows, horizon: int, start: str) -> list[tuple[dict, np.ndarray]]:
@@ -112,10 +145,12 @@ def test_exact_solve(benchmark, solver_cache, timed_problems, solver_name, start
         assert err < U_TOL, f"{solver_name} {start} N={horizon}: |u - u*| = {err:.2e}"
         flagged += not fn.stats()["success"]
     points = itertools.cycle([args for args, _ in cases])
+    rate = certified_rate(certified_solutions(solver, timed_problems[horizon], horizon, start))
     benchmark.group = f"N={horizon}"
     benchmark.extra_info.update(
-        kind="solver", backend=solver_name, start=start, N=horizon, points=POINTS, not_success_flagged=flagged
-    )
+        kind="solver", backend=solver_name, start=start, N=horizon, points=POINTS,
+        not_success_flagged=flagged, certified_rate=rate,
+    )  # fmt: skip
     benchmark(lambda: fn(**next(points)))
 
 
@@ -145,13 +180,10 @@ def acados_solver(bench_problem):
 
 def acados_cases(rows, horizon: int, start: str, n_x: int) -> list[tuple]:
     """``(x1, r_2..r_{N+1}, warm Solution or None, optimal controls)`` per point."""
-    out = []
-    for x1, ref1, shifted, u_opt in rows:
-        warm = None
-        if start == "warm":
-            warm = Solution(shifted, np.zeros((horizon + 1, n_x)), 0.0, "shifted", True, 0, 0.0)
-        out.append((x1, ref1, warm, u_opt))
-    return out
+    return [
+        (x1, ref1, warm_solution(shifted, n_x) if start == "warm" else None, u_opt)
+        for x1, ref1, shifted, u_opt in rows
+    ]
 
 
 def pedantic_rounds(request, seconds_per_call: float) -> int:
@@ -181,7 +213,7 @@ def time_generated_call(benchmark, request, solver, cases, horizon: int) -> None
 
 @pytest.mark.parametrize("horizon", HORIZONS, ids=lambda n: f"N{n}")
 @pytest.mark.parametrize("start", STARTS)
-def test_acados_solve(benchmark, request, acados_solver, timed_problems, start, horizon):
+def test_acados_solve(benchmark, request, acados_solver, solver_cache, timed_problems, start, horizon):
     solver = acados_solver("acados")
     cases = acados_cases(timed_problems[horizon], horizon, start, solver.problem.n_x)
     flagged = 0
@@ -190,42 +222,71 @@ def test_acados_solve(benchmark, request, acados_solver, timed_problems, start, 
         flagged += compiled.solve() != 0
         err = np.abs(compiled.result()[0] - u_opt).max()
         assert err < U_TOL, f"acados {start} N={horizon}: |u - u*| = {err:.2e}"
+    rate = certified_rate(
+        certified_solutions(solver_cache("acados"), timed_problems[horizon], horizon, start)
+    )
     benchmark.group = f"N={horizon}"
     benchmark.extra_info.update(
-        kind="solver", backend="acados", start=start, N=horizon, points=POINTS, not_success_flagged=flagged
-    )
+        kind="solver", backend="acados", start=start, N=horizon, points=POINTS,
+        not_success_flagged=flagged, certified_rate=rate,
+    )  # fmt: skip
     time_generated_call(benchmark, request, solver, cases, horizon)
 
 
 @pytest.mark.parametrize("horizon", HORIZONS, ids=lambda n: f"N{n}")
 def test_acados_rti_step(benchmark, request, acados_solver, timed_problems, horizon):
+    """One SQP-RTI iteration from the shifted solution: the share whose QP succeeded (not asserted:
+    a failed QP is part of what RTI costs) and how far the step lands from the optimum."""
     solver = acados_solver("acados-rti")
     cases = acados_cases(timed_problems[horizon], horizon, "warm", solver.problem.n_x)
-    du = 0.0
+    ok, du = 0, []
     for x1, ref1, warm, u_opt in cases:
         compiled = solver.load(x1, ref1, horizon, warm)[0]
-        assert compiled.solve() == 0, f"acados-rti N={horizon}: the QP failed"
-        du = max(du, float(np.abs(compiled.result()[0] - u_opt).max()))
+        ok += compiled.solve() == 0
+        du.append(float(np.abs(compiled.result()[0] - u_opt).max()))
+    assert ok > 0, f"acados-rti N={horizon}: every QP failed"
     benchmark.group = f"N={horizon}"
     benchmark.extra_info.update(
-        kind="rti", backend="acados-rti", start="warm", N=horizon, points=POINTS, max_du_from_optimum=du
-    )
+        kind="rti", backend="acados-rti", start="warm", N=horizon, points=POINTS,
+        qp_success_rate=ok / len(cases), max_du_from_optimum=max(du),
+        median_du_from_optimum=float(np.median(du)),
+    )  # fmt: skip
     time_generated_call(benchmark, request, solver, cases, horizon)
 
 
+#: (backend, start) of every wrapper and wall row: each exact solver cold and warm, RTI warm
+PYTHON_CALLS = [(name, start) for name in (*SOLVERS, "acados") for start in STARTS] + [("acados-rti", "warm")]
+
+
 @pytest.mark.parametrize("horizon", HORIZONS, ids=lambda n: f"N{n}")
-@pytest.mark.parametrize("name, start", [("acados", "cold"), ("acados", "warm"), ("acados-rti", "warm")])
-def test_acados_python_call(benchmark, acados_solver, timed_problems, name, start, horizon):
-    """The whole ``Solver.solve``: with the row above, the Python-call overhead."""
-    solver = acados_solver(name)
-    cases = acados_cases(timed_problems[horizon], horizon, start, solver.problem.n_x)
+@pytest.mark.parametrize("name, start", PYTHON_CALLS)
+@pytest.mark.parametrize("layer", ["wrapper", "wall"])
+def test_python_call(benchmark, solver_cache, timed_problems, layer, name, start, horizon):
+    """``wrapper``: the backend's own ``Solver.solve`` (minus the core row: the Python-call
+    overhead); ``wall``: ``get_solver(...).solve``, the certificate included."""
+    certified = solver_cache(name)
+    rows = timed_problems[horizon]
+    solutions = certified_solutions(certified, rows, horizon, start)
+    if name != "acados-rti":  # the same problems as the core rows: they reach the optimum
+        for sol, (*_, u_opt) in zip(solutions, rows, strict=True):
+            assert np.abs(sol.u - u_opt).max() < U_TOL, f"{name} {start} N={horizon} ({layer})"
+    solve = certified.solve if layer == "wall" else certified.solver.solve
+    cases = acados_cases(rows, horizon, start, certified.problem.n_x)
     points = itertools.cycle(cases)
     benchmark.group = f"N={horizon}"
-    benchmark.extra_info.update(kind="wrapper", backend=name, start=start, N=horizon, points=POINTS)
+    benchmark.extra_info.update(
+        kind=layer,
+        backend=name,
+        start=start,
+        N=horizon,
+        points=POINTS,
+        certified_rate=certified_rate(solutions),
+    )
+    if name == "acados-rti":
+        benchmark.extra_info["qp_success_rate"] = sum(sol.success for sol in solutions) / len(solutions)
 
     def call():
         x1, ref1, warm, _ = next(points)
-        return solver.solve(x1, ref1, horizon, warm=warm)
+        return solve(x1, ref1, horizon, warm=warm)
 
-    sol = benchmark(call)
-    assert sol.success
+    benchmark(call)
