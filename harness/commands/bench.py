@@ -71,11 +71,13 @@ def drop_raw_timings(json_path: Path, load_before: list[float] | None = None) ->
 def bench(ctx, report, quick, name, select, from_json, out_dir) -> None:
     """Time exact solvers and RMPC policy backends with pytest-benchmark.
 
-    Runs tests/benchmarks (every solver, cold and warm, at N = 1, 3, 5, 7, 10, 15; every
-    policy backend at the same cycle counts; batched throughput) and saves the JSON with
-    machine info (CPU, load, versions) under OUT/benchmarks/. --report turns it into
-    OUT/timing.md (a table per N with median, IQR and speed-ups against ipopt and the
-    fastest exact solver) and OUT/timing.png (time against N, log scale).
+    Runs tests/benchmarks (every solver, cold and warm, at N = 1, 3, 5, 7, 10, 15: the core
+    call, the Python wrapper and the wall time with the certificate; acados SQP-RTI; every
+    policy backend at the same cycle counts; closed loops at N = c = 15; batched throughput)
+    and saves the JSON with machine info (CPU, load at the start, versions) under
+    OUT/benchmarks/. --report turns it into OUT/timing.md (per N: median, p99, worst, IQR,
+    certified share, speed-ups against ipopt and the fastest exact solver; the overhead split;
+    the closed-loop table) and OUT/timing.png (time against N, log scale).
 
     Timings are only as good as the machine is quiet: check `uptime` first.
     Exit codes: 0 done, 1 a benchmark failed (the JSON and report are still written), 2 bad input.
