@@ -53,7 +53,11 @@ BASE = {
 #: appended last, so no random option can turn these commands into minutes of real work
 LAST = {"bench": ["--from-json", "bench.json"], "reproduce": ["--profile", "nonesuch"]}
 #: the only option values never drawn (valid runs that take long; code by design)
-EXPENSIVE = {"--workers": {"2"}, "--runs": set(), "--profile": {"paper", "quick", "tiny"}}
+EXPENSIVE = {
+    "--workers": {"2"},
+    "--iterations": {"99999999999999999999"},  # a valid run of 1e20 training iterations
+    "--profile": {"paper", "quick", "tiny"},
+}
 OUTPUT_OPTIONS = {"--out", "--log"}
 FILES = ["points.jsonl", "x0.jsonl", "sampler.toml", "ckpt.pt", "bench.json", "budgets.txt", "nowhere/x"]
 

@@ -123,14 +123,20 @@ def check_resume_options(ctx: click.Context, trainer: Trainer, opts: dict[str, A
     help="Share of each batch that restarts (balanced objective).",
 )
 @click.option("--lr", type=float, default=2e-4, show_default=True, help="Adam learning rate.")
-@click.option("--batch", type=click.IntRange(1), default=256, show_default=True, help="Batch size.")
+@click.option(
+    "--batch", type=click.IntRange(1, 1_000_000), default=256, show_default=True, help="Batch size."
+)
 @click.option(
     "--iterations", type=click.IntRange(1), default=10000, show_default=True, help="Total iterations per run."
 )
 @click.option("--time-limit", help="Stop each run after this long (90s, 20m, 1h); the checkpoint is kept.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the first run.")
 @click.option(
-    "--runs", type=click.IntRange(1), default=1, show_default=True, help="Runs with seeds seed, seed+1, ..."
+    "--runs",
+    type=click.IntRange(1, 1000),
+    default=1,
+    show_default=True,
+    help="Runs with seeds seed, seed+1, ...",
 )
 @click.option(
     "--eval-dataset",
