@@ -204,8 +204,8 @@ class Sampler:
 
     def sample(self, seed: int, indices: Sequence[int] | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Samples ``indices``; sample ``i`` is drawn from ``default_rng([seed, i])`` alone."""
-        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-            raise SamplerError(f"seed must be an integer >= 0, got {seed!r}")
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**63:
+            raise SamplerError(f"seed must be an integer in 0..2**63-1, got {seed!r}")
         pairs = [self.draw(np.random.default_rng([int(seed), int(i)]), 1) for i in indices]
         if not pairs:
             return np.zeros((0, self.problem.n_x)), np.zeros((0, self.n_ref, self.problem.n_r))

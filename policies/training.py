@@ -78,8 +78,8 @@ class TrainSettings:
             raise PolicyError("horizons must be >= 1")
         if not 0.0 <= self.balanced_fraction <= 1.0:
             raise PolicyError("balanced fraction must be in [0, 1]")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise PolicyError(f"seed must be an integer >= 0, got {self.seed!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < 2**63:
+            raise PolicyError(f"seed must be an integer in 0..2**63-1, got {self.seed!r}")
         if self.batch < 1 or not (self.lr > 0 and math.isfinite(self.lr)):
             raise PolicyError("batch must be >= 1 and lr a positive number")
 

@@ -143,5 +143,6 @@ def test_negative_seeds_are_refused(tmp_path, command):
         "verify": ["--policy", "zero", "--checks", "bounds", "--out", tmp_path / "r"],
         "train": ["--iterations", "1", "--out", tmp_path / "c.pt"],
     }[command]
-    result = CliRunner().invoke(main, [command, "--problem", "lq", "--seed", "-1", *map(str, extra)])
-    assert result.exit_code == 2 and "seed must be an integer >= 0" in result.output
+    for seed in ("-1", "99999999999999999999"):  # the fuzz test found both: numpy and torch tracebacks
+        result = CliRunner().invoke(main, [command, "--problem", "lq", "--seed", seed, *map(str, extra)])
+        assert result.exit_code == 2 and "seed must be an integer in 0..2**63-1" in result.output
