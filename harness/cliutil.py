@@ -6,6 +6,9 @@ from collections.abc import Callable
 
 import click
 
+#: the most processes or threads an option may ask for (a typo must not exhaust the machine)
+MAX_PROCESSES = 256
+
 
 class BadInput(click.ClickException):
     """Bad user input: a one-line ``Error: ...`` and exit code 2."""

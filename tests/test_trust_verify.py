@@ -146,3 +146,13 @@ def test_negative_seeds_are_refused(tmp_path, command):
     for seed in ("-1", "99999999999999999999"):  # the fuzz test found both: numpy and torch tracebacks
         result = CliRunner().invoke(main, [command, "--problem", "lq", "--seed", seed, *map(str, extra)])
         assert result.exit_code == 2 and "seed must be an integer in 0..2**63-1" in result.output
+
+
+@pytest.mark.parametrize("command", ["build-dataset", "verify", "train"])
+def test_huge_worker_and_thread_counts_are_refused(tmp_path, command):
+    """Found by the CLI fuzz test: --threads 99999999999999999999 was a torch overflow traceback."""
+    flag = "--threads" if command != "build-dataset" else "--workers"
+    result = CliRunner().invoke(
+        main, [command, "--problem", "lq", flag, "99999999999999999999", "--out", tmp_path / "o"]
+    )
+    assert result.exit_code == 2 and "1<=x<=256" in result.output

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from harness.cliutil import parse_key_values, problem_option
+from harness.cliutil import MAX_PROCESSES, parse_key_values, problem_option
 from harness.dataset import build_dataset, check_dataset, describe, format_summary
 from harness.io import strict_json
 from harness.ranges import parse_int_list
@@ -56,7 +56,7 @@ from harness.ranges import parse_int_list
 )
 @click.option(
     "--workers",
-    type=click.IntRange(min=1),
+    type=click.IntRange(1, MAX_PROCESSES),
     help="Local worker processes (default: all cores; 1 = in-process).",
 )
 @click.option("--scheduler", help="Dask scheduler address (tcp://host:8786): run the parts on that cluster.")

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import click
 
+from harness.cliutil import MAX_PROCESSES
 from harness.pipeline import Run, StageFailed
 from harness.reproduce import PROFILES, check_readme, readme_results, stages, write_report
 
@@ -20,7 +21,9 @@ from harness.reproduce import PROFILES, check_readme, readme_results, stages, wr
     help="quick: small sizes, every figure and table in minutes; paper: the paper's sizes (hours).",
 )
 @click.option("--out", type=click.Path(path_type=Path), default=Path("reports/reproduce"), show_default=True)
-@click.option("--workers", type=click.IntRange(1), help="Processes for solves (default: all cores).")
+@click.option(
+    "--workers", type=click.IntRange(1, MAX_PROCESSES), help="Processes for solves (default: all cores)."
+)
 @click.option(
     "--readme",
     type=click.Path(exists=True, dir_okay=False, path_type=Path),

@@ -7,7 +7,7 @@ from typing import Any
 
 import click
 
-from harness.cliutil import BadInput, problem_option
+from harness.cliutil import MAX_PROCESSES, BadInput, problem_option
 from harness.problems import get_problem
 from harness.ranges import parse_int_list
 from harness.sampling import load_spec
@@ -162,14 +162,14 @@ def check_resume_options(ctx: click.Context, trainer: Trainer, opts: dict[str, A
 )
 @click.option(
     "--threads",
-    type=click.IntRange(1),
+    type=click.IntRange(1, MAX_PROCESSES),
     default=2,
     show_default=True,
     help="torch threads (2 = both cores; on a machine busy with other jobs, 1 is often faster).",
 )
 @click.option(
     "--workers",
-    type=click.IntRange(1),
+    type=click.IntRange(1, MAX_PROCESSES),
     default=1,
     show_default=True,
     help="Train --runs in this many processes at once (each with --threads threads).",

@@ -12,7 +12,7 @@ from pathlib import Path
 import click
 
 from harness.checks import Section, Threshold, all_thresholds, registered
-from harness.cliutil import BadInput, parse_key_values, problem_option
+from harness.cliutil import MAX_PROCESSES, BadInput, parse_key_values, problem_option
 from harness.report import format_table
 from harness.verification import Settings
 from harness.verification import verify as run_verify
@@ -97,11 +97,15 @@ def echo_section(name: str, section: Section) -> None:
     help="MPC for the closed loop: an exact solver, or acados-rti (one real-time iteration per step).",
 )
 @click.option("--mpc-option", "mpc_options", multiple=True, metavar="KEY=VALUE", help="MPC solver option.")
-@click.option("--workers", type=int, help="Processes for closed-loop MPC (default: all cores).")
+@click.option(
+    "--workers",
+    type=click.IntRange(1, MAX_PROCESSES),
+    help="Processes for closed-loop MPC (default: all cores).",
+)
 @click.option("--scheduler", help="dask.distributed scheduler address for closed-loop MPC.")
 @click.option(
     "--threads",
-    type=click.IntRange(min=1),
+    type=click.IntRange(1, MAX_PROCESSES),
     default=DEFAULT.threads,
     show_default=True,
     help="torch threads for policy inference (more threads thrash next to busy MPC workers).",
