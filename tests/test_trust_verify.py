@@ -156,3 +156,13 @@ def test_huge_worker_and_thread_counts_are_refused(tmp_path, command):
         main, [command, "--problem", "lq", flag, "99999999999999999999", "--out", tmp_path / "o"]
     )
     assert result.exit_code == 2 and "1<=x<=256" in result.output
+
+
+@pytest.mark.parametrize("value, code", [("99999999999999999999", 0), ("1e400", 2), ("nan", 2)])
+def test_threshold_values_never_crash(tmp_path, value, code):
+    """Found by the CLI fuzz test: a 20-digit --error-from-horizon was a numpy traceback."""
+    flag = "--error-from-horizon" if value.isdigit() else "--max-error"
+    result = verify(
+        "--policy", "zero", "--problem", "lq", "--checks", "bounds", flag, value, "--out", tmp_path
+    )
+    assert result.exit_code == code, result.output

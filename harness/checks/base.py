@@ -9,6 +9,7 @@ them from there) and ``run(context) -> Section``, which only computes. ``figures
 from __future__ import annotations
 
 import dataclasses
+import math
 from concurrent.futures import Executor
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
@@ -49,11 +50,12 @@ class Threshold:
     def parse(self, value: Any) -> float | int:
         try:
             parsed = self.type(value)
-        except (TypeError, ValueError):
+            finite = math.isfinite(parsed) and abs(parsed) < 1e300  # an int of 20 digits is no gate
+        except (TypeError, ValueError, OverflowError):
             raise VerifyError(
                 f"threshold {self.name} must be a {self.type.__name__}, got {value!r}"
             ) from None
-        if not np.isfinite(parsed):
+        if not finite:
             raise VerifyError(f"threshold {self.name} must be finite, got {value!r}")
         return parsed
 
