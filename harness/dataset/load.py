@@ -4,7 +4,6 @@ and the summary that ``harness dataset info`` and the end of a build print.
 
 from __future__ import annotations
 
-import hashlib
 import math
 from collections import Counter
 from dataclasses import dataclass
@@ -17,7 +16,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from harness.dataset.schema import DatasetError, schema
-from harness.dataset.store import content_hash, part_problems, problem_status, read_manifest
+from harness.dataset.store import content_hash, incomplete, problem_status, read_manifest, read_part
 from harness.problems import Problem, ProblemError, problem_from_stored
 
 #: the columns the summary reads
@@ -30,21 +29,24 @@ def _first_line(err: BaseException) -> str:
     return (str(err).strip().splitlines() or [type(err).__name__])[0]
 
 
-def _read_table(path: Path, manifest: dict[str, Any], columns: list[str] | None = None) -> pa.Table:
-    """Every part's rows, after checking every hash and each part's columns."""
-    problems = part_problems(path, manifest)
+def _read_table(path: Path, manifest: dict[str, Any]) -> pa.Table:
+    """Every part's rows, each part read once: its hash checked on the bytes that are then parsed."""
+    parts = {name: read_part(path, name, info) for name, info in manifest["parts"].items()}
+    problems = [f"{name}: {why}" for name, (_, why) in parts.items() if why is not None] + incomplete(
+        manifest
+    )
     if problems:
         raise DatasetError(
             f"{path}: {problems[0]}" + (f" (and {len(problems) - 1} more)" if len(problems) > 1 else "")
         )
     expected = schema(with_point_id="points" in manifest["spec"])
     tables = []
-    for name in manifest["parts"]:
+    for name, (data, _) in parts.items():
         try:
-            table = pq.read_table(path / name, columns=columns)
+            table = pq.read_table(pa.BufferReader(data))
         except (OSError, pa.ArrowException) as err:
             raise DatasetError(f"{path}: {name} is not a readable Parquet file: {_first_line(err)}") from None
-        if not table.schema.remove_metadata().equals(expected if columns is None else _select(columns)):
+        if not table.schema.remove_metadata().equals(expected):
             raise DatasetError(f"{path}: {name} does not have the dataset's columns and types")
         tables.append(table)
     return pa.concat_tables(tables)
@@ -55,17 +57,11 @@ def _select(columns: list[str]) -> pa.Schema:
     return pa.schema([full.field(c) for c in columns])
 
 
-def _summary_part(file: Path, info: dict[str, Any]) -> tuple[pa.Table | None, str | None]:
+def _summary_part(path: Path, name: str, info: dict[str, Any]) -> tuple[pa.Table | None, str | None]:
     """One part's summary columns, or why it cannot be counted (missing, hash, unreadable)."""
-    try:
-        data = file.read_bytes()
-    except FileNotFoundError:
-        return None, "missing"
-    except OSError as err:
-        return None, f"unreadable ({err.strerror or err})"
-    digest = hashlib.sha256(data).hexdigest()
-    if digest != info["sha256"]:
-        return None, f"sha256 {digest[:12]}... does not match the manifest's {info['sha256'][:12]}..."
+    data, reason = read_part(path, name, info)
+    if reason is not None:
+        return None, reason
     try:
         table = pq.read_table(pa.BufferReader(data), columns=SUMMARY_COLUMNS)
     except (OSError, pa.ArrowException) as err:
@@ -92,7 +88,7 @@ def describe(path: str | Path, problem: str | Problem | None = None) -> dict[str
     solvers = [s["name"] for s in spec["solvers"]]
     tables, missing, damaged = [], [], {}
     for name, info in manifest["parts"].items():
-        table, reason = _summary_part(path / name, info)
+        table, reason = _summary_part(path, name, info)
         if reason == "missing":
             missing.append(name)
         elif reason is not None:

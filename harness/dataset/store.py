@@ -302,20 +302,32 @@ def check_dataset(path: str | Path, problem: Any = None) -> list[str]:
     return problems
 
 
+def read_part(path: Path, name: str, info: dict[str, Any]) -> tuple[bytes | None, str | None]:
+    """A listed part's bytes, read once and checked against its hash; or why it cannot be used
+    (``"missing"``, unreadable, a hash that does not match), so the bytes hashed are the bytes used."""
+    try:
+        data = (path / name).read_bytes()
+    except FileNotFoundError:
+        return None, "missing"
+    except OSError as err:
+        return None, f"unreadable ({err.strerror or err})"
+    digest = hashlib.sha256(data).hexdigest()
+    if digest != info["sha256"]:
+        return None, f"sha256 {digest[:12]}... does not match the manifest's {info['sha256'][:12]}..."
+    return data, None
+
+
+def incomplete(manifest: dict[str, Any]) -> list[str]:
+    """The message for a build that has not written every part (empty when it has)."""
+    if manifest["complete"]:
+        return []
+    return [
+        f"incomplete: {len(manifest['parts'])} of {manifest['n_parts']} parts; "
+        "resume the build with the same command"
+    ]
+
+
 def part_problems(path: Path, manifest: dict[str, Any]) -> list[str]:
     """Re-hash every part: one message per missing or corrupt part, and one if incomplete."""
-    problems = []
-    for name, info in manifest["parts"].items():
-        file = path / name
-        if not file.exists():
-            problems.append(f"{name}: missing")
-        elif (digest := sha256_file(file)) != info["sha256"]:
-            problems.append(
-                f"{name}: sha256 {digest[:12]}... does not match the manifest's {info['sha256'][:12]}..."
-            )
-    if not manifest["complete"]:
-        problems.append(
-            f"incomplete: {len(manifest['parts'])} of {manifest['n_parts']} parts; "
-            "resume the build with the same command"
-        )
-    return problems
+    reasons = {name: read_part(path, name, info)[1] for name, info in manifest["parts"].items()}
+    return [f"{name}: {why}" for name, why in reasons.items() if why is not None] + incomplete(manifest)
