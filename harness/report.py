@@ -193,8 +193,8 @@ def render_markdown(report: dict[str, Any]) -> str:
 def write_report(report: dict[str, Any], out: Path) -> tuple[Path, Path]:
     """Write ``report.json`` and ``report.md`` under ``out`` (figures are already there)."""
     out.mkdir(parents=True, exist_ok=True)
-    clean = json.loads(strict_json(report))
+    text = strict_json(report, indent=2)
     json_path, md_path = out / "report.json", out / "report.md"
-    write_text_atomic(json_path, strict_json(clean, indent=2) + "\n")
-    write_text_atomic(md_path, render_markdown(clean))
+    write_text_atomic(json_path, text + "\n")
+    write_text_atomic(md_path, render_markdown(json.loads(text)))
     return json_path, md_path
