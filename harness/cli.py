@@ -21,6 +21,7 @@ COMMANDS = {
     "dataset": "harness.commands.dataset:dataset",
     "train": "harness.commands.train:train",
     "export": "harness.commands.export:export",
+    "problems": "harness.commands.problems:problems",
 }
 
 

@@ -27,6 +27,9 @@ class Ops:
     cos: Callable
     tan: Callable
     atan: Callable
+    exp: Callable
+    sqrt: Callable
+    tanh: Callable
     abs: Callable
     sign: Callable
     where: Callable
@@ -41,6 +44,9 @@ numpy_ops = Ops(
     cos=np.cos,
     tan=np.tan,
     atan=np.arctan,
+    exp=np.exp,
+    sqrt=np.sqrt,
+    tanh=np.tanh,
     abs=np.abs,
     sign=np.sign,
     where=np.where,
@@ -55,6 +61,9 @@ casadi_ops = Ops(
     cos=casadi.cos,
     tan=casadi.tan,
     atan=casadi.atan,
+    exp=casadi.exp,
+    sqrt=casadi.sqrt,
+    tanh=casadi.tanh,
     abs=casadi.fabs,
     sign=casadi.sign,
     where=casadi.if_else,
@@ -77,6 +86,9 @@ def _torch_ops(torch: ModuleType) -> Ops:
         cos=torch.cos,
         tan=torch.tan,
         atan=torch.atan,
+        exp=torch.exp,
+        sqrt=torch.sqrt,
+        tanh=torch.tanh,
         abs=torch.abs,
         sign=torch.sign,
         where=torch.where,

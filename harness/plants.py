@@ -27,6 +27,7 @@ import numpy as np
 from harness.errors import HarnessError
 from harness.ops import casadi_ops, numpy_ops
 from harness.problems import Problem, ProblemError, parse_overrides
+from harness.problems.base import integrate
 
 
 class PlantError(HarnessError):
@@ -55,13 +56,7 @@ class Plant:
         """One sampling period of classical RK4 as CasADi SX (numpy would cost ~40 Python calls a step)."""
         pb = self.dynamics
         x0, u = casadi.SX.sym("x", pb.n_x), casadi.SX.sym("u", pb.n_u)
-        h, x = pb.dt / self.substeps, x0
-        for _ in range(self.substeps):
-            k1 = pb.derivative(x, u, casadi_ops)
-            k2 = pb.derivative(x + 0.5 * h * k1, u, casadi_ops)
-            k3 = pb.derivative(x + 0.5 * h * k2, u, casadi_ops)
-            k4 = pb.derivative(x + h * k3, u, casadi_ops)
-            x = x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        x = integrate(pb.derivative, x0, u, pb.dt, "rk4", self.substeps, casadi_ops)
         return casadi.Function("rk4", [x0, u], [x])
 
 

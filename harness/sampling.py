@@ -184,7 +184,7 @@ class Sampler:
         family = self.reference.get("family", "sine")
         if family == "uniform":
             params = {**OTHER_FAMILIES["uniform"], **self.reference}
-            ref = rng.uniform(params["low"], params["high"], size=(n, self.n_ref))
+            ref = rng.uniform(params["low"], params["high"], size=(n, self.n_ref * self.problem.n_r))
         elif family == "file":
             seqs = self._file_sequences()
             rows = []
@@ -194,12 +194,16 @@ class Sampler:
             ref = np.stack(rows)
         else:
             fn = FAMILIES[family][0]
+            # each reference component draws its own parameters from the same ranges
+            n_r = self.problem.n_r
+            size, t = (n, 1), np.arange(1, self.n_ref + 1) * self.problem.dt
+            if n_r > 1:
+                size, t = (n, 1, n_r), t[:, None]
             drawn = {}
             for name, value in self._params().items():
                 lo, hi = _range(value, name)
-                drawn[name] = rng.uniform(lo, hi, size=(n, 1))
-            t = np.arange(1, self.n_ref + 1) * self.problem.dt
-            ref = fn(t[None, :], **drawn)
+                drawn[name] = rng.uniform(lo, hi, size=size)
+            ref = fn(t[None], **drawn)
         return x0, ref.reshape(n, self.n_ref, self.problem.n_r)
 
     def sample(self, seed: int, indices: Sequence[int] | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -212,10 +216,21 @@ class Sampler:
         return np.concatenate([p[0] for p in pairs]), np.concatenate([p[1] for p in pairs])
 
 
-def load_spec(source: str | Path | dict | None) -> dict[str, Any]:
-    """A sampler spec from a TOML file, a dict, or ``None`` (the problem's default)."""
-    if source is None:
+#: the default sampler files named by ``Problem.sampler_file``
+DATASETS = Path(__file__).resolve().parents[1] / "datasets"
+
+
+def default_spec(problem: Problem | None) -> dict[str, Any]:
+    """The problem's default sampler: its file under ``datasets/``, or the built-in sine default."""
+    if problem is None or problem.sampler_file is None:
         return {"reference": {"family": "sine"}}
+    return load_spec(DATASETS / problem.sampler_file)
+
+
+def load_spec(source: str | Path | dict | None, problem: Problem | None = None) -> dict[str, Any]:
+    """A sampler spec from a TOML file, a dict, or ``None`` (``problem``'s default)."""
+    if source is None:
+        return default_spec(problem)
     if isinstance(source, dict):
         return source
     try:
@@ -227,11 +242,12 @@ def load_spec(source: str | Path | dict | None) -> dict[str, Any]:
 
 
 def make_sampler(problem: Problem, spec: str | Path | dict | None = None, n_ref: int = 15) -> Sampler:
-    return Sampler(problem, load_spec(spec), n_ref)
+    return Sampler(problem, load_spec(spec, problem), n_ref)
 
 
-def parse_reference(text: str) -> tuple[Callable[[np.ndarray], np.ndarray], dict[str, float]]:
-    """``"sine:amplitude=1,period=5"`` -> ``(r(t), params)`` for closed-loop runs."""
+def parse_reference(text: str, n_r: int = 1) -> tuple[Callable[[np.ndarray], np.ndarray], dict[str, float]]:
+    """``"sine:amplitude=1,period=5"`` -> ``(r(t), params)`` for closed-loop runs; with
+    ``n_r > 1`` every reference component follows the same ``r(t)``, shape ``(T, n_r)``."""
     from harness.problems import parse_overrides
 
     family, _, rest = text.partition(":")
@@ -243,4 +259,6 @@ def parse_reference(text: str) -> tuple[Callable[[np.ndarray], np.ndarray], dict
     if unknown:
         raise SamplerError(f"reference {family!r} has no parameter(s) {', '.join(unknown)}")
     values = {k: _number(v, f"{family}.{k}") for k, v in params.items()}
-    return (lambda t: fn(np.asarray(t, dtype=float), **values)), values
+    if n_r == 1:
+        return (lambda t: fn(np.asarray(t, dtype=float), **values)), values
+    return (lambda t: np.repeat(fn(np.asarray(t, dtype=float), **values)[..., None], n_r, -1)), values

@@ -44,7 +44,8 @@ class Settings:
     initial_states: int = 50
     initial_states_file: str | Path | None = None
     seed: int = 1
-    reference: str = "sine:amplitude=1,period=5"
+    #: closed-loop r(t); None: the problem's ``closed_loop_reference``
+    reference: str | None = None
     steps: int = 200
     plants: tuple[str, ...] = ()
     mpc_solver: str = "ipopt"
@@ -174,7 +175,7 @@ def plan(
             missing = sorted(set(horizons) - set(data.horizons))
             if missing:
                 raise VerifyError(f"dataset has no horizon(s) {missing}; it holds {data.horizons}")
-        n_max = max(data.horizons) if data is not None else 15
+        n_max = max(data.horizons) if data is not None else problem.N_max
         cycles = _int_list(s.cycles, "--cycles") or list(range(1, n_max + 1))
         asked = max([*horizons, *cycles] if "closed_loop" in needs else horizons or cycles)
         if asked > pol.max_cycles:
@@ -187,7 +188,7 @@ def plan(
             x0 = read_initial_states(Path(s.initial_states_file), problem)
         else:
             x0, _ = make_sampler(problem, n_ref=1).sample(s.seed, range(s.initial_states))
-        reference, _ = parse_reference(s.reference)
+        reference, _ = parse_reference(s.reference or problem.closed_loop_reference, problem.n_r)
         plants = list(s.plants) or (default_plants(problem) if "plant" in names else [])
         for spec in plants:
             parse_plant(spec, problem)
@@ -259,7 +260,7 @@ def verify(
             "initial_states": int(ctx.x0.shape[0]),
             "initial_states_file": str(s.initial_states_file) if s.initial_states_file else None,
             "seed": s.seed,
-            "reference": s.reference,
+            "reference": s.reference or ctx.problem.closed_loop_reference,
             "steps": s.steps,
             "plants": ctx.plants,
             "mpc_solver": s.mpc_solver,

@@ -15,7 +15,6 @@ from typing import Any
 import casadi
 import numpy as np
 
-from harness.ops import numpy_ops
 from harness.problems import Problem
 from solvers.base import Solution, SolverError
 from solvers.options import parse_option_value
@@ -79,18 +78,20 @@ class CasadiSolver:
         self.name = plugin
         self.user_options = dict(options or {})
         self.options = plugin_options(plugin, self.user_options)
-        self._nlps: dict[int, tuple[casadi.Function, np.ndarray, np.ndarray]] = {}
+        self._nlps: dict[int, tuple[casadi.Function, dict[str, np.ndarray]]] = {}
         self._rollouts: dict[int, casadi.Function] = {}
         # Fail now, not mid-dataset, on a bad option (fatrop only checks them when called).
         self.solve(np.zeros(problem.n_x), np.zeros((1, problem.n_r)), 1)
 
-    def _nlp(self, horizon: int) -> tuple[casadi.Function, np.ndarray, np.ndarray]:
+    def _nlp(self, horizon: int) -> tuple[casadi.Function, dict[str, np.ndarray]]:
         if horizon in self._nlps:
             return self._nlps[horizon]
         pb = self.problem
-        nx, nu, nr = pb.n_x, pb.n_u, pb.n_r
+        nx, nu, nr, nh = pb.n_x, pb.n_u, pb.n_r, pb.n_h
         p = casadi.SX.sym("p", nx + horizon * nr)
-        x_k, cost, w, g, lbw, ubw = p[:nx], 0, [], [], [], []
+        x_k, cost, w, g = p[:nx], 0, [], []
+        bounds: dict[str, list[float]] = {"lbx": [], "ubx": [], "lbg": [], "ubg": []}
+        equality: list[bool] = []
         for k in range(horizon):
             u_k = casadi.SX.sym(f"u{k}", nu)
             x_next = pb.casadi_step(x_k, u_k)
@@ -98,22 +99,30 @@ class CasadiSolver:
             x_k = casadi.SX.sym(f"x{k + 1}", nx)
             w += [u_k, x_k]
             g.append(x_k - x_next)
-            lbw += [*pb.u_min, *[-np.inf] * nx]
-            ubw += [*pb.u_max, *[np.inf] * nx]
-        g = casadi.vertcat(*g)
+            bounds["lbg"] += [0.0] * nx
+            bounds["ubg"] += [0.0] * nx
+            equality += [True] * nx
+            if nh:  # h(x_{k+1}, u_k) <= 0 on the predicted state: stage k's variables alone
+                g.append(pb.casadi_constraints(x_next, u_k))
+                bounds["lbg"] += [-np.inf] * nh
+                bounds["ubg"] += [0.0] * nh
+                equality += [False] * nh
+            bounds["lbx"] += [*pb.u_min, *[-np.inf] * nx]
+            bounds["ubx"] += [*pb.u_max, *[np.inf] * nx]
+        cost += pb.casadi_terminal(x_k, p[nx + (horizon - 1) * nr :])
         opts = dict(self.options)
         if self.name == "fatrop":
-            opts["equality"] = [True] * g.shape[0]
+            opts["equality"] = equality
         try:
             fn = casadi.nlpsol(
                 f"{self.name}_N{horizon}",
                 self.name,
-                {"x": casadi.vertcat(*w), "p": p, "f": cost, "g": g},
+                {"x": casadi.vertcat(*w), "p": p, "f": cost, "g": casadi.vertcat(*g)},
                 opts,
             )
         except RuntimeError as err:
             raise SolverError(f"{self.name}: bad options {self.user_options}: {_last_line(err)}") from None
-        self._nlps[horizon] = (fn, np.array(lbw), np.array(ubw))
+        self._nlps[horizon] = (fn, {k: np.array(v) for k, v in bounds.items()})
         return self._nlps[horizon]
 
     def rollout(self, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -139,16 +148,13 @@ class CasadiSolver:
             raise SolverError(f"horizon must be an integer >= 1, got {horizon!r}")
         horizon = int(horizon)
         x0, ref = pb.check_point(x0, ref, horizon)
-        fn, lbw, ubw = self._nlp(horizon)
+        fn, bounds = self._nlp(horizon)
         u_guess = np.zeros((horizon, pb.n_u)) if warm is None else _fit(warm.u, horizon)
         w0 = self.initial_guess(x0, np.clip(u_guess, pb.u_min, pb.u_max))
         args = {
             "x0": w0,
             "p": np.concatenate([x0, ref[:horizon].reshape(-1)]),
-            "lbx": lbw,
-            "ubx": ubw,
-            "lbg": 0,
-            "ubg": 0,
+            **bounds,
         }
         try:
             if self.name == "bonmin":
@@ -174,7 +180,7 @@ class CasadiSolver:
         return Solution(
             u=u,
             x=x,
-            cost=float(pb.utility(x[1:], ref[:horizon], u, numpy_ops).sum()),
+            cost=float(np.sum(pb.trajectory_cost(x, u, ref[:horizon]))),
             status=str(stats.get("return_status", "unknown")),
             success=bool(stats.get("success", False)),
             iterations=int(stats.get("iter_count", -1) if iterations is None else iterations),

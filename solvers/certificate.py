@@ -1,21 +1,25 @@
 """Optimality certificates: the harness's own verdict on a solution, whatever the solver said.
 
-The N-step problem is ``min_u V(u) = sum_i l(x_i(u), r_i, u_{i-1})`` over the box
-``u_min <= u <= u_max``, with ``x_i(u)`` the model rollout (the multiple-shooting NLP the
-backends solve, with its dynamics eliminated). At a KKT point the dynamics multipliers are the
-adjoints of the rollout, so the Lagrangian's gradient in ``u`` is the reduced gradient
-``g = dV/du`` (one CasADi function per horizon, from the problem's single-source ``step`` and
-``utility``), and the bound multipliers are recovered from it exactly: ``nu = max(g, 0)`` at a
-lower bound, ``max(-g, 0)`` at an upper one (the solver's own multipliers are not needed, so
-every backend is judged alike). From the returned point:
+The N-step problem is ``min_u V(u) = sum_i l(x_i(u), r_i, u_{i-1}) + V_f(x_N, r_N)`` over the
+box ``u_min <= u <= u_max`` and the path constraints ``h(x_i(u), u_{i-1}) <= 0``, with
+``x_i(u)`` the model rollout (the multiple-shooting NLP the backends solve, with its dynamics
+eliminated). At a KKT point the dynamics multipliers are the adjoints of the rollout, so the
+Lagrangian's gradient in ``u`` is ``g + J' lambda + nu`` with the reduced gradient ``g = dV/du``
+and the path constraints' Jacobian ``J = dh/du`` (one CasADi function per horizon, from the
+problem's single-source ``step``, ``utility``, ``terminal_cost`` and ``constraints``). The
+multipliers of the active bounds and constraints are recovered from the point by nonnegative
+least squares (``scipy.optimize.nnls``; without active path constraints it has the closed
+form ``nu = max(g, 0)`` at a lower bound, ``max(-g, 0)`` at an upper one), so the solver's own
+multipliers are not needed and every backend is judged alike. In control units scaled by the
+range (``z = u / (u_max - u_min)``) and the cost by ``max(1, V)``, from the returned point:
 
-- ``primal_infeasibility``: how far the solver's raw iterate left the bounds, or its states
-  left the rollout of its controls (0 for a feasible point);
-- ``stationarity``: the largest projected-gradient component, scaled to be dimensionless:
-  ``|g_i| (u_max - u_min)_i / max(1, V)``, the relative cost a full-range move of control i
-  would gain to first order (a component counts as at its bound within ``ACTIVE`` of the range,
-  and only with the multiplier's sign that the bound allows);
-- ``complementarity``: the largest ``nu_i * distance to its bound``, scaled the same way.
+- ``primal_infeasibility``: how far the solver's raw iterate left the bounds, its states left
+  the rollout of its controls, or the rollout broke a path constraint (0 for a feasible point);
+- ``stationarity``: the largest component of the scaled Lagrangian gradient, the relative cost
+  a full-range move of control i would gain to first order (a bound counts as active within
+  ``ACTIVE`` of the range, a path constraint within ``ACTIVE_H`` of zero; multipliers have the
+  sign the constraint allows);
+- ``complementarity``: the largest multiplier times its constraint's distance from zero.
 
 Verdicts: ``optimal`` (every residual within its tolerance, whatever the status said),
 ``uncertified`` (the solver said success, the residuals disagree), ``infeasible`` (the solver
@@ -31,6 +35,7 @@ from typing import Any
 
 import casadi
 import numpy as np
+from scipy.optimize import nnls
 
 from solvers.buffered import Buffered
 
@@ -39,6 +44,8 @@ VERDICTS = ("optimal", "uncertified", "infeasible", "solver_failed")
 TOLERANCES = {"primal_infeasibility": 1e-7, "stationarity": 1e-6, "complementarity": 1e-6}
 #: a control within this share of its range from a bound counts as at the bound
 ACTIVE = 1e-7
+#: a path constraint with ``h >= -ACTIVE_H`` counts as active
+ACTIVE_H = 1e-6
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,16 +82,21 @@ class Certifier:
         self._grads: dict[int, Buffered] = {}
 
     def _grad(self, horizon: int) -> Buffered:
+        """``(V, dV/du, h, dh/du)`` of the controls; ``h`` stacks ``h(x_i, u_{i-1})`` step by step."""
         if horizon not in self._grads:
             pb = self.problem
             u = casadi.SX.sym("u", pb.n_u, horizon)
             x0 = casadi.SX.sym("x0", pb.n_x)
             ref = casadi.SX.sym("r", pb.n_r, horizon)
-            x, cost = x0, 0
+            x, cost, h = x0, 0, []
             for k in range(horizon):
                 x = pb.casadi_step(x, u[:, k])
                 cost += pb.casadi_utility(x, ref[:, k], u[:, k])
-            fn = casadi.Function("dV", [u, x0, ref], [cost, casadi.gradient(cost, u)])
+                h.append(pb.casadi_constraints(x, u[:, k]))
+            cost += pb.casadi_terminal(x, ref[:, horizon - 1])
+            h = casadi.vertcat(*h)
+            jac = casadi.densify(casadi.jacobian(h, casadi.vec(u)))
+            fn = casadi.Function("dV", [u, x0, ref], [cost, casadi.gradient(cost, u), h, jac.T])
             self._grads[horizon] = Buffered(fn)
         return self._grads[horizon]
 
@@ -98,23 +110,43 @@ class Certifier:
         """
         pb = self.problem
         horizon = u.shape[0]
-        out, grad = self._grad(horizon)(u, x0, np.asarray(ref)[:horizon])
+        out, grad, h, jac_t = self._grad(horizon)(u, x0, np.asarray(ref)[:horizon])
         value = float(out.item())
         g = np.reshape(grad, u.shape)  # (N, n_u): Buffered takes and gives the transposed layout
-        if not (np.isfinite(value) and np.all(np.isfinite(g))):  # an overflowing cost proves nothing
-            return dict.fromkeys(TOLERANCES, float("nan"))
+        if not (np.isfinite(value) and np.all(np.isfinite(g)) and np.all(np.isfinite(h))):
+            return dict.fromkeys(TOLERANCES, float("nan"))  # an overflowing cost proves nothing
         span = pb.u_max - pb.u_min
         scale = span / max(1.0, abs(value))
         at_lower = u - pb.u_min <= ACTIVE * span
         at_upper = pb.u_max - u <= ACTIVE * span
-        # projected gradient: at a bound only the direction that leaves the box is allowed
-        projected = np.where(at_lower, np.minimum(g, 0.0), np.where(at_upper, np.maximum(g, 0.0), g))
-        nu = np.where(at_lower, np.maximum(g, 0.0), 0.0) + np.where(at_upper, np.maximum(-g, 0.0), 0.0)
         distance = np.where(at_lower, u - pb.u_min, 0.0) + np.where(at_upper, pb.u_max - u, 0.0)
+        h = np.reshape(h, -1)
+        infeasible = float(max(raw_excess, defect, np.max(h, initial=0.0)))
+        active_h = np.flatnonzero(h >= -ACTIVE_H)
+        if not active_h.size:  # box only: the multipliers in closed form
+            projected = np.where(at_lower, np.minimum(g, 0.0), np.where(at_upper, np.maximum(g, 0.0), g))
+            nu = np.where(at_lower, np.maximum(g, 0.0), 0.0) + np.where(at_upper, np.maximum(-g, 0.0), 0.0)
+            return {
+                "primal_infeasibility": infeasible,
+                "stationarity": float(np.max(np.abs(projected) * scale)),
+                "complementarity": float(np.max(nu * np.abs(distance) * scale / span)),
+            }
+        # scaled gradient of V and of every active constraint in z = u / span (flat, step-major)
+        gs = (g * scale).reshape(-1)
+        box = np.flatnonzero(at_lower.reshape(-1) | at_upper.reshape(-1))
+        sign = np.where(at_lower.reshape(-1)[box], -1.0, 1.0)  # d(u_min - u)/du = -1, d(u - u_max)/du = 1
+        columns = np.zeros((gs.size, box.size))
+        columns[box, np.arange(box.size)] = sign
+        # dh/dz; its multipliers are in relative cost per unit of h
+        path = np.reshape(jac_t, (-1, gs.size)).T[:, active_h] * np.tile(span, horizon)[:, None]
+        a = np.hstack([columns, path])
+        lam, _ = nnls(a, -gs)
+        stationarity = float(np.max(np.abs(gs + a @ lam)))
+        gaps = np.concatenate([(distance / span).reshape(-1)[box], np.abs(h[active_h])])
         return {
-            "primal_infeasibility": float(max(raw_excess, defect)),
-            "stationarity": float(np.max(np.abs(projected) * scale)),
-            "complementarity": float(np.max(nu * np.abs(distance) * scale / span)),
+            "primal_infeasibility": infeasible,
+            "stationarity": stationarity,
+            "complementarity": float(np.max(lam * gaps)),
         }
 
     def certify(

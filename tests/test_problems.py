@@ -92,7 +92,7 @@ def test_parameter_overrides_and_errors():
     assert get_problem(plant.spec).params == plant.params
     with pytest.raises(ProblemError, match="unknown parameter"):
         get_problem("vehicle:weight=3")
-    with pytest.raises(ProblemError, match="available: lq, vehicle"):
+    with pytest.raises(ProblemError, match="available: .*lq, .*vehicle"):
         get_problem("boat")
     with pytest.raises(ProblemError, match="key=value"):
         get_problem("vehicle:mass")

@@ -49,10 +49,10 @@ def parse_duration(text: str | None) -> float | None:
 def settings_from_options(opts: dict[str, Any], seed: int) -> TrainSettings:
     pb = get_problem(opts["problem"])
     kind = opts["policy_kind"]
-    horizons = parse_int_list(opts["horizon"]) if opts["horizon"] else [15]
+    horizons = parse_int_list(opts["horizon"]) if opts["horizon"] else [pb.N_max]
     return TrainSettings(
         problem=pb.spec,
-        sampler=load_spec(opts["sampler"]),
+        sampler=load_spec(opts["sampler"], pb),
         kind=kind,
         arch=parse_arch(opts["arch"]),
         horizons=tuple(horizons),
@@ -95,7 +95,10 @@ def check_resume_options(ctx: click.Context, trainer: Trainer, opts: dict[str, A
     show_default=True,
     help="rmpc: the recurrent policy; mlp: the fixed-horizon baseline (one network per --horizon).",
 )
-@click.option("--horizon", help="rmpc: N_max (default 15); mlp: the horizons, e.g. 5,10,15.")
+@click.option(
+    "--horizon",
+    help="rmpc: N_max (default: the problem's, 15 for the vehicle); mlp: the horizons, e.g. 5,10,15.",
+)
 @click.option(
     "--arch",
     default="paper",

@@ -80,8 +80,7 @@ def echo_section(name: str, section: Section) -> None:
 @click.option(
     "--reference",
     default=DEFAULT.reference,
-    show_default=True,
-    help="Closed-loop reference r(t); x_i tracks r(i dt).",
+    help="Closed-loop reference r(t); x_i tracks r(i dt). Default: the problem's (harness problems).",
 )
 @click.option("--steps", type=int, default=DEFAULT.steps, show_default=True, help="Closed-loop steps.")
 @click.option(

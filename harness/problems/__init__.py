@@ -22,11 +22,16 @@ from collections.abc import Callable
 from importlib.metadata import entry_points
 from typing import Any
 
-from harness.problems.base import Params, Problem, ProblemError
+from harness.problems.base import ContinuousTimeProblem, Params, Problem, ProblemError
+from harness.problems.double_integrator import DoubleIntegrator
 from harness.problems.lq import LinearVehicle
 from harness.problems.vehicle import Vehicle, VehicleParams
 
-BUILTIN: dict[str, Callable[[], Problem]] = {"vehicle": Vehicle, "lq": LinearVehicle}
+BUILTIN: dict[str, Callable[[], Problem]] = {
+    "vehicle": Vehicle,
+    "lq": LinearVehicle,
+    "double_integrator": DoubleIntegrator,
+}
 
 
 def available_problems() -> dict[str, Callable[[], Problem]]:
@@ -178,6 +183,8 @@ def _same_params(problem: Problem, params: dict[str, float]) -> bool:
 
 
 __all__ = [
+    "ContinuousTimeProblem",
+    "DoubleIntegrator",
     "LinearVehicle",
     "Params",
     "Problem",

@@ -2,8 +2,16 @@
 
 A problem is a discrete-time system ``x_{i+1} = step(x_i, u_i)`` with a stage
 cost ``utility(x_i, r_i, u_{i-1})`` (the paper's ``l``), both written once
-against an :class:`~harness.ops.Ops` namespace. Everything else here (rollouts,
-costs, the CasADi functions) is derived from those two methods.
+against an :class:`~harness.ops.Ops` namespace; optionally path constraints
+``constraints(x_i, u_{i-1}) <= 0`` (i = 1..N, hard in every exact solver) and a terminal
+cost ``terminal_cost(x_N, r_N)``. A continuous-time model gives ``derivative(x, u)``
+instead of ``step`` (:class:`ContinuousTimeProblem`), and ``step`` is its integration
+over one sampling period. Everything else here (rollouts, costs, constraint values, the
+CasADi functions) is derived from those methods, so solvers, training, the simulator
+and the checks all use one definition.
+
+The N-step problem is ``min sum_{i=1..N} l(x_i, r_i, u_{i-1}) + V_f(x_N, r_N)`` subject
+to ``u_min <= u_i <= u_max`` and ``h(x_i, u_{i-1}) <= 0``.
 """
 
 from __future__ import annotations
@@ -50,13 +58,28 @@ class Params:
 
 
 class Problem(ABC):
-    """A finite-horizon tracking problem ``min sum_i l(x_i, r_i, u_{i-1})``."""
+    """A finite-horizon tracking problem ``min sum_i l(x_i, r_i, u_{i-1}) + V_f(x_N, r_N)``."""
 
     name: str
     n_x: int
     n_u: int
     n_r: int = 1
     state_names: tuple[str, ...]
+    #: physical units of the states, controls and references ("" for dimensionless)
+    state_units: tuple[str, ...] = ()
+    control_names: tuple[str, ...] = ()
+    control_units: tuple[str, ...] = ()
+    reference_names: tuple[str, ...] = ()
+    #: one name per path constraint ``h_j(x_i, u_{i-1}) <= 0`` (empty: no path constraints)
+    constraint_names: tuple[str, ...] = ()
+    #: default (and largest trained) horizon
+    N_max: int = 15
+    #: the default sampler file under ``datasets/`` (None: the built-in sine default)
+    sampler_file: str | None = None
+    #: the default closed-loop reference ``r(t)`` (``harness verify --reference``)
+    closed_loop_reference: str = "sine:amplitude=1,period=5"
+    #: where the definition comes from (paper, repository file, book)
+    source: str = ""
     #: Box the default sampler draws ``x0`` from; also used to normalise inputs.
     x0_low: np.ndarray
     x0_high: np.ndarray
@@ -76,6 +99,25 @@ class Problem(ABC):
     def utility(self, x_next: Any, r: Any, u: Any, ops: Ops) -> Any:
         """Stage cost ``l(x_i, r_i, u_{i-1})`` of reaching ``x_next`` with control ``u``."""
 
+    def constraints(self, x_next: Any, u: Any, ops: Ops) -> Any:
+        """Path constraints ``h(x_i, u_{i-1})``, ``len(constraint_names)`` values, feasible when <= 0.
+
+        Only called when :attr:`constraint_names` is not empty; return ``ops.join([...])``.
+        """
+        raise NotImplementedError(f"{self.name} declares constraints but does not define them")
+
+    def terminal_cost(self, x_last: Any, r_last: Any, ops: Ops) -> Any:
+        """Terminal cost ``V_f(x_N, r_N)``; problems that have none leave this alone."""
+        return None
+
+    @property
+    def n_h(self) -> int:
+        return len(self.constraint_names)
+
+    @property
+    def has_terminal_cost(self) -> bool:
+        return type(self).terminal_cost is not Problem.terminal_cost
+
     @property
     @abstractmethod
     def dt(self) -> float:
@@ -84,10 +126,11 @@ class Problem(ABC):
     @property
     @abstractmethod
     def u_max(self) -> np.ndarray:
-        """Upper control bound, shape ``(n_u,)``; the lower bound is ``-u_max``."""
+        """Upper control bound, shape ``(n_u,)``."""
 
     @property
     def u_min(self) -> np.ndarray:
+        """Lower control bound, shape ``(n_u,)``; ``-u_max`` unless a problem says otherwise."""
         return -self.u_max
 
     # -- derived ----------------------------------------------------------------------
@@ -115,8 +158,25 @@ class Problem(ABC):
         return self.utility(x[..., 1:, :], np.asarray(r)[..., : u.shape[-2], :], u, numpy_ops)
 
     def cost(self, x0: np.ndarray, u: np.ndarray, r: np.ndarray) -> np.ndarray:
-        """``V = sum_i l(x_i, r_i, u_{i-1})`` of a control sequence from ``x0``."""
-        return self.stage_costs(x0, u, r).sum(axis=-1)
+        """``V = sum_i l(x_i, r_i, u_{i-1}) + V_f(x_N, r_N)`` of a control sequence from ``x0``."""
+        return self.trajectory_cost(self.rollout(x0, u), u, r)
+
+    def trajectory_cost(self, x: np.ndarray, u: np.ndarray, r: np.ndarray) -> np.ndarray:
+        """``V`` of states ``x (..., N+1, n_x)`` already rolled out from ``u (..., N, n_u)``."""
+        n = u.shape[-2]
+        r = np.asarray(r)
+        total = self.utility(x[..., 1:, :], r[..., :n, :], u, numpy_ops).sum(axis=-1)
+        if self.has_terminal_cost:
+            total = total + self.terminal_cost(x[..., -1, :], r[..., n - 1, :], numpy_ops)
+        return total
+
+    def path_constraints(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """``h(x_i, u_{i-1})`` (numpy, batched) for states ``x (..., N+1, n_x)`` reached by
+        ``u (..., N, n_u)``, shape ``(..., N, n_h)``; ``(..., N, 0)`` without constraints."""
+        x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float)
+        if not self.n_h:
+            return np.zeros((*u.shape[:-1], 0))
+        return np.asarray(self.constraints(x[..., 1:, :], u, numpy_ops), dtype=float)
 
     @cached_property
     def casadi_step(self) -> casadi.Function:
@@ -134,6 +194,51 @@ class Problem(ABC):
         return casadi.Function(
             "l", [x, r, u], [self.utility(x, r, u, casadi_ops)], ["x_next", "r", "u"], ["l"]
         )
+
+    @cached_property
+    def casadi_constraints(self) -> casadi.Function:
+        """``h(x_next, u)`` as an SX CasADi Function, ``n_h`` outputs (0 rows without constraints)."""
+        x = casadi.SX.sym("x", self.n_x)
+        u = casadi.SX.sym("u", self.n_u)
+        h = self.constraints(x, u, casadi_ops) if self.n_h else casadi.SX(0, 1)
+        return casadi.Function("h", [x, u], [casadi.reshape(h, self.n_h, 1)], ["x_next", "u"], ["h"])
+
+    @cached_property
+    def casadi_terminal(self) -> casadi.Function:
+        """``V_f(x_N, r_N)`` as an SX CasADi Function (0 without a terminal cost)."""
+        x = casadi.SX.sym("x", self.n_x)
+        r = casadi.SX.sym("r", self.n_r)
+        v = self.terminal_cost(x, r, casadi_ops) if self.has_terminal_cost else casadi.SX(0)
+        return casadi.Function("V_f", [x, r], [v], ["x_last", "r_last"], ["V_f"])
+
+    def describe(self) -> dict[str, Any]:
+        """What ``harness problems`` lists: sizes, bounds, constraints, defaults and source."""
+        return {
+            "name": self.name,
+            "n_x": self.n_x,
+            "n_u": self.n_u,
+            "n_r": self.n_r,
+            "states": [
+                f"{n} [{u}]" if u else n
+                for n, u in zip(self.state_names, self.state_units or ("",) * self.n_x, strict=True)
+            ],
+            "controls": list(self.control_names or (f"u{i}" for i in range(self.n_u))),
+            "u_min": self.u_min.tolist(),
+            "u_max": self.u_max.tolist(),
+            "constraints": list(self.constraint_names),
+            "terminal_cost": self.has_terminal_cost,
+            "dt": self.dt,
+            "model": self.model_kind,
+            "N_max": self.N_max,
+            "sampler": self.sampler_file,
+            "reference": self.closed_loop_reference,
+            "source": self.source,
+        }
+
+    @property
+    def model_kind(self) -> str:
+        """How ``step`` is made: ``discrete`` here, the integrator for continuous-time models."""
+        return "discrete"
 
     def check_point(self, x0: Any, ref: Any, horizon: int) -> tuple[np.ndarray, np.ndarray]:
         """Validate one ``(x0, r)`` for an N-step problem; return them as float arrays.
@@ -179,3 +284,43 @@ class Problem(ABC):
         if not np.all(np.isfinite(ref)):
             raise ProblemError("reference values must be finite")
         return x0, ref
+
+
+INTEGRATORS = ("euler", "rk4")
+
+
+def integrate(derivative: Any, x: Any, u: Any, dt: float, method: str, substeps: int, ops: Ops) -> Any:
+    """``x(t + dt)`` of ``dx/dt = derivative(x, u, ops)`` with ``u`` held: ``substeps`` steps of
+    explicit Euler or classical RK4 (written with ``ops``: numpy, torch and CasADi alike)."""
+    if method not in INTEGRATORS:
+        raise ProblemError(f"unknown integrator {method!r}; known: {', '.join(INTEGRATORS)}")
+    h = dt / substeps
+    for _ in range(substeps):
+        k1 = derivative(x, u, ops)
+        if method == "euler":
+            x = x + h * k1
+            continue
+        k2 = derivative(x + 0.5 * h * k1, u, ops)
+        k3 = derivative(x + 0.5 * h * k2, u, ops)
+        k4 = derivative(x + h * k3, u, ops)
+        x = x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return x
+
+
+class ContinuousTimeProblem(Problem):
+    """A problem given by ``dx/dt = derivative(x, u)``; ``step`` integrates one sampling period
+    with :attr:`integrator` in :attr:`substeps` steps (zero-order hold on ``u``)."""
+
+    integrator: str = "rk4"
+    substeps: int = 1
+
+    @abstractmethod
+    def derivative(self, x: Any, u: Any, ops: Ops) -> Any:
+        """Continuous-time ``dx/dt``."""
+
+    def step(self, x: Any, u: Any, ops: Ops) -> Any:
+        return integrate(self.derivative, x, u, self.dt, self.integrator, self.substeps, ops)
+
+    @property
+    def model_kind(self) -> str:
+        return f"{self.integrator} x{self.substeps}"

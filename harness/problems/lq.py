@@ -22,6 +22,7 @@ class LinearVehicle(Vehicle):
     """The vehicle with small angles and linear tires; everything but the dynamics is inherited."""
 
     name = "lq"
+    source = "the vehicle linearised at the origin (small angles, linear tires); closed-form oracle"
 
     def __init__(self, params: VehicleParams | None = None) -> None:
         super().__init__(params or VehicleParams(u_max=10.0))

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from harness.ops import Ops
-from harness.problems.base import Params, Problem
+from harness.problems.base import ContinuousTimeProblem, Params
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,11 +52,17 @@ def fiala_force(alpha: Any, stiffness: float, mu_fz: float, ops: Ops) -> Any:
     return ops.where(ops.abs(alpha) <= alpha_slide, linear_region, -mu_fz * ops.sign(alpha))
 
 
-class Vehicle(Problem):
+class Vehicle(ContinuousTimeProblem):
     name = "vehicle"
     n_x = 4
     n_u = 1
     state_names = ("y", "phi", "v_y", "omega")
+    state_units = ("m", "rad", "m/s", "rad/s")
+    control_names = ("delta",)
+    control_units = ("rad",)
+    reference_names = ("y_ref",)
+    integrator = "euler"
+    source = "Recurrent Model Predictive Control (RMPC paper), the vehicle of its HIL experiment"
     x0_low = np.array([-1.5, -0.15, -0.5, -0.3])
     x0_high = np.array([1.5, 0.15, 0.5, 0.3])
 
@@ -86,7 +92,8 @@ class Vehicle(Problem):
         )
 
     def derivative(self, x: Any, u: Any, ops: Ops) -> Any:
-        """Continuous-time ``dx/dt`` (the finer plant integrates this with RK4)."""
+        """Continuous-time ``dx/dt``: one explicit Euler step per period makes ``step`` (the
+        paper's model); the finer plant integrates it with RK4."""
         p = self.params
         _, phi, vy, omega = ops.split(x)
         (delta,) = ops.split(u)
@@ -99,9 +106,6 @@ class Vehicle(Problem):
                 (p.a * f_yf * ops.cos(delta) - p.b * f_yr) / p.Iz,
             ]
         )
-
-    def step(self, x: Any, u: Any, ops: Ops) -> Any:
-        return x + self.dt * self.derivative(x, u, ops)
 
     def utility(self, x_next: Any, r: Any, u: Any, ops: Ops) -> Any:
         return tracking_utility(self.params, x_next, r, u, ops)

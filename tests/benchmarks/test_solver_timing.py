@@ -115,17 +115,14 @@ def certified_rate(solutions: list[Solution]) -> float:
 
 def solve_arguments(solver, rows, horizon: int, start: str) -> list[tuple[dict, np.ndarray]]:
     """``(nlpsol arguments, optimal controls)`` per point for one start (see the module doc)."""
-    _, lbw, ubw = solver._nlp(horizon)
+    _, bounds = solver._nlp(horizon)
     out = []
     for x1, ref1, shifted, u_opt in rows:
         u_guess = shifted if start == "warm" else np.zeros_like(shifted)
         args = {
             "x0": solver.initial_guess(x1, u_guess),
             "p": np.concatenate([x1, ref1.reshape(-1)]),
-            "lbx": lbw,
-            "ubx": ubw,
-            "lbg": 0,
-            "ubg": 0,
+            **bounds,
         }
         out.append((args, u_opt))
     return out
