@@ -7,12 +7,21 @@ from collections.abc import Mapping
 import numpy as np
 
 
-def control_range(u0_star: Mapping[int, np.ndarray]) -> np.ndarray:
-    """``u*_max - u*_min`` per control, over all samples and horizons (NaN rows skipped)."""
+def control_range(u0_star: Mapping[int, np.ndarray], bounds: np.ndarray | None = None) -> np.ndarray:
+    """``u*_max - u*_min`` per control, over all samples and horizons (NaN rows skipped).
+
+    The paper's normalisation, per input. An input whose optimal controls never vary (always
+    on one bound, say) has no such span: ``bounds`` (the problem's ``u_max - u_min``) is used
+    for it when given, else :class:`ValueError`.
+    """
     stacked = np.concatenate([np.asarray(u, dtype=float) for u in u0_star.values()], axis=0)
-    span = np.nanmax(stacked, axis=0) - np.nanmin(stacked, axis=0)
-    if not np.all(np.isfinite(span)) or np.any(span <= 0):
-        raise ValueError("optimal controls have no spread; e_N is undefined")
+    with np.errstate(invalid="ignore"):
+        span = np.nanmax(stacked, axis=0) - np.nanmin(stacked, axis=0) if len(stacked) else np.nan
+    degenerate = ~np.isfinite(span) | (span <= 0)
+    if np.any(degenerate):
+        if bounds is None:
+            raise ValueError("optimal controls have no spread; e_N is undefined")
+        span = np.where(degenerate, np.asarray(bounds, dtype=float), span)
     return span
 
 

@@ -7,13 +7,19 @@ model (and exact MPC) stays nominal. Spec syntax:
     the nominal model itself (``problem.step``).
 ``NAME:key=value,...``
     the same model with other parameters, e.g. ``vehicle:mass=1650,mu=0.8``; ``NAME`` must be the
-    model's problem name.
+    model's problem name (an import path ``pkg.mod:Class`` for a problem of your own).
 ``rk4[:substeps=K][,key=value,...]``
     a finer integration of the continuous-time model ``problem.derivative(x, u, ops)``: ``K``
     classical Runge-Kutta steps (default 10) per sampling period with a zero-order hold on ``u``;
     extra ``key=value`` pairs change parameters too (``rk4:substeps=20,mu=0.8``).
 
 Costs are always evaluated with the model's utility (the plant only moves the state).
+
+Without ``--plant`` the plant check uses :func:`default_plants`: the parameter perturbation a
+problem declares in its optional class attribute ``plant_perturbation`` (``{"mass": 1650, "mu":
+0.8}`` becomes ``NAME:mass=1650,mu=0.8``) and, for a continuous-time model, RK4 ten times finer
+than the model's own integration. A problem with neither gets no default plant, and the plant
+check is skipped with that reason in the report.
 """
 
 from __future__ import annotations
@@ -69,7 +75,11 @@ def _with_params(model: Problem, overrides: dict[str, str], spec: str) -> Proble
 
 def parse_plant(spec: str, model: Problem) -> Plant:
     """The plant a spec names for ``model`` (see the module docstring), or :class:`PlantError`."""
-    name, _, rest = spec.strip().partition(":")
+    spec = spec.strip()
+    if spec == model.name or spec.startswith(f"{model.name}:"):  # a problem's name may hold a colon
+        name, rest = model.name, spec[len(model.name) + 1 :]
+    else:
+        name, _, rest = spec.partition(":")
     try:
         overrides = parse_overrides(rest)
     except ProblemError as err:
@@ -94,11 +104,45 @@ def parse_plant(spec: str, model: Problem) -> Plant:
     )
 
 
+def declared_perturbation(model: Problem) -> dict[str, float]:
+    """The parameter changes of the problem's default mismatched plant (empty: it declares none)."""
+    declared = getattr(model, "plant_perturbation", None)
+    if declared is None:
+        return {}
+    if not isinstance(declared, dict) or not all(
+        isinstance(k, str) and isinstance(v, (int, float)) and not isinstance(v, bool)
+        for k, v in declared.items()
+    ):
+        raise PlantError(
+            f"problem {model.name!r}: plant_perturbation must map parameter names to numbers, "
+            f"got {declared!r}"
+        )
+    return {k: float(v) for k, v in declared.items()}
+
+
+def finer_substeps(model: Problem) -> int:
+    """RK4 steps per period of the default integration plant: ten times the model's own RK4 steps
+    (10 for an Euler model), so the plant is always finer than the model."""
+    own = getattr(model, "substeps", 1) if getattr(model, "integrator", None) == "rk4" else 1
+    return 10 * int(own)
+
+
 def default_plants(model: Problem) -> list[str]:
-    """The mismatched plants ``--checks plant`` uses without ``--plant``: perturbed and finer."""
+    """The mismatched plants ``--checks plant`` uses without ``--plant``: the declared parameter
+    perturbation, and a finer integration of a continuous-time model; empty when neither exists."""
     specs = []
-    if {"mass", "mu"} <= set(model.params.as_dict()):
-        specs.append(f"{model.name}:mass=1650,mu=0.8")
+    perturbation = declared_perturbation(model)
+    if perturbation:
+        values = ",".join(f"{k}={np.format_float_positional(v, trim='-')}" for k, v in perturbation.items())
+        specs.append(f"{model.name}:{values}")
     if hasattr(model, "derivative"):
-        specs.append("rk4:substeps=10")
+        specs.append(f"rk4:substeps={finer_substeps(model)}")
     return specs
+
+
+def no_default_plant_reason(model: Problem) -> str:
+    """Why :func:`default_plants` is empty for ``model``, in one line for the report."""
+    return (
+        f"no default mismatched plant for {model.name!r}: it has no continuous-time model (derivative) "
+        "and declares no plant_perturbation; give --plant SPEC to run this check"
+    )

@@ -58,7 +58,8 @@ def lane_change(
 
 
 def constant(t: np.ndarray, value: float = 0.0) -> np.ndarray:
-    return np.full_like(np.asarray(t, dtype=float), value)
+    # broadcast, not full_like: a batch draws one value per row, shape (n, 1) against t (1, n_ref)
+    return np.asarray(value, dtype=float) + np.zeros_like(np.asarray(t, dtype=float))
 
 
 #: family -> (time function, default parameter ranges for sampling)

@@ -80,8 +80,9 @@ class CasadiSolver:
         self.options = plugin_options(plugin, self.user_options)
         self._nlps: dict[int, tuple[casadi.Function, dict[str, np.ndarray]]] = {}
         self._rollouts: dict[int, casadi.Function] = {}
-        # Fail now, not mid-dataset, on a bad option (fatrop only checks them when called).
-        self.solve(np.zeros(problem.n_x), np.zeros((1, problem.n_r)), 1)
+        # Fail now, not mid-dataset, on a bad option (fatrop only checks them when called); at the
+        # middle of the x0 box, a state the problem declares valid (x = 0 can be singular: chain)
+        self.solve((problem.x0_low + problem.x0_high) / 2, np.zeros((1, problem.n_r)), 1)
 
     def _nlp(self, horizon: int) -> tuple[casadi.Function, dict[str, np.ndarray]]:
         if horizon in self._nlps:

@@ -42,10 +42,12 @@ from solvers.buffered import Buffered
 VERDICTS = ("optimal", "uncertified", "infeasible", "solver_failed")
 #: residual -> largest value a certified optimum may have
 TOLERANCES = {"primal_infeasibility": 1e-7, "stationarity": 1e-6, "complementarity": 1e-6}
-#: a control within this share of its range from a bound counts as at the bound
-ACTIVE = 1e-7
-#: a path constraint with ``h >= -ACTIVE_H`` counts as active
-ACTIVE_H = 1e-6
+#: a control within this share of its range from a bound counts as at the bound, and a path
+#: constraint with ``h >= -ACTIVE_H`` as active. Wide on purpose: an interior-point solver stops
+#: ``mu / multiplier`` short of a weakly active bound (1.7e-6 on the double integrator at
+#: ipopt's tol 1e-10); the complementarity residual (multiplier x distance) is what must be small.
+ACTIVE = 1e-5
+ACTIVE_H = 1e-5
 
 
 @dataclasses.dataclass(frozen=True)

@@ -8,7 +8,7 @@ import pytest
 
 from harness.sampling import make_sampler
 from solvers import get_solver
-from solvers.certificate import TOLERANCES, CertifiedSolver, Certifier, verdict
+from solvers.certificate import ACTIVE, TOLERANCES, CertifiedSolver, Certifier, verdict
 
 
 @pytest.fixture(scope="module")
@@ -70,6 +70,27 @@ def test_active_bounds_need_the_right_multiplier_sign(lq):
     pinned = interior.copy()
     pinned[0] = lq.u_max
     assert not cert.certify(x0, small, pinned, True, "Solve_Succeeded").certified
+
+
+def test_a_bound_approached_from_inside_is_judged_by_complementarity(lq):
+    """An optimum on a bound, moved inside it: within ACTIVE of the range (where an interior-point
+    solver stops, mu / multiplier short) the first-order cost gap, multiplier x distance, decides;
+    farther inside the pull toward the bound is a stationarity residual."""
+    cert = Certifier(lq)
+    x0, ref = np.zeros(4), np.full((6, 1), 1000.0)
+    sol = get_solver("ipopt", lq).solve(x0, ref, 6)
+    on_bound = np.isclose(np.abs(sol.u), lq.u_max)
+    span = lq.u_max - lq.u_min
+
+    def moved(share):
+        return sol.u - np.sign(sol.u) * share * span * on_bound
+
+    near = cert.residuals(x0, ref, moved(0.2 * ACTIVE))
+    assert 0 < near["complementarity"] <= TOLERANCES["complementarity"]
+    assert cert.certify(x0, ref, moved(0.2 * ACTIVE), True, "Solve_Succeeded").certified
+    far = cert.residuals(x0, ref, moved(50 * ACTIVE))
+    assert far["stationarity"] > TOLERANCES["stationarity"]
+    assert not cert.certify(x0, ref, moved(50 * ACTIVE), True, "Solve_Succeeded").certified
 
 
 def test_verdict_taxonomy():

@@ -53,7 +53,14 @@ def test_exact_lq_policy_passes_every_check(lq_data, tmp_path):
     assert "== policy_error: PASS ==" in result.output and "verify: PASS" in result.output
     report = json.loads((out / "report.json").read_text())
     assert report["passed"] and report["complete"] and report["schema"] == "harness.verify/1"
-    assert list(report["checks"]) == ["policy_error", "bellman", "closed_loop", "plant", "bounds"]
+    assert list(report["checks"]) == [
+        "policy_error",
+        "bellman",
+        "closed_loop",
+        "plant",
+        "constraints",
+        "bounds",
+    ]
     checks = report["checks"]
     assert {"N", "e", "ci_low", "ci_high", "passed"} <= set(checks["policy_error"]["horizons"][0])
     assert max(h["e"] for h in checks["policy_error"]["horizons"]) < 1e-9

@@ -36,7 +36,7 @@ def test_pretrained_rmpc_passes_every_check(held_out, tmp_path):
     result = CliRunner().invoke(main, args + small)
     report = json.loads((tmp_path / "report.json").read_text())
     checks = report["checks"]
-    assert list(checks) == ["policy_error", "bellman", "closed_loop", "plant", "bounds"]
+    assert list(checks) == ["policy_error", "bellman", "closed_loop", "plant", "constraints", "bounds"]
     assert checks["bounds"]["violations"] == 0 and checks["bounds"]["missing"] == 0
     worst_gap = max(h["cost_gap_mean"] for h in checks["bellman"]["horizons"])
     assert worst_gap < 0.05, "the recurrent policy's shrinking-horizon rollout is near-optimal"

@@ -20,6 +20,7 @@ BUILTIN: dict[str, str] = {
     "bellman": "harness.checks.bellman_policy:BellmanCheck",
     "closed_loop": "harness.checks.closed_loop:ClosedLoopCheck",
     "plant": "harness.checks.plant:PlantCheck",
+    "constraints": "harness.checks.constraints:ConstraintCheck",
     "bounds": "harness.checks.bounds:BoundsCheck",
     "anytime": "harness.checks.anytime:AnytimeCheck",
 }

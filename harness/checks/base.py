@@ -107,6 +107,12 @@ class Context:
     out: Path
     pool: Executor
     checks: list[str]
+    #: exact-MPC closed loops already run, ``(plant spec, c) -> (x (K, steps+1, n_x), u (K, steps, n_u),
+    #: failed solves (K,))`` from ``x0`` (float64): each is solved once per run, whichever check asks
+    #: first (:func:`harness.checks.closed_loop.mpc_loops`); a persistent cache can fill it too
+    mpc_closed_loops: dict[tuple[str, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = dataclasses.field(
+        default_factory=dict
+    )
 
     @property
     def progress(self) -> bool:

@@ -76,6 +76,25 @@ def mpc_runs(
     return x, u, failures
 
 
+def mpc_loops(
+    ctx: Context, plant_spec: str, r: np.ndarray, cycles: list[int]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`mpc_runs` from ``ctx.x0`` for the ``cycles`` not yet in ``ctx.mpc_closed_loops`` (which
+    keeps them), then every asked c from there: states, controls and failed solves, stacked over c."""
+    s, store = ctx.settings, ctx.mpc_closed_loops
+    todo = [c for c in cycles if (plant_spec, c) not in store]
+    if todo:
+        x0 = np.asarray(ctx.x0, dtype=float)
+        runs = mpc_runs(
+            ctx.problem, plant_spec, x0, r, s.steps, todo, s.mpc_solver, dict(s.mpc_options), ctx.pool,
+            ctx.progress,
+        )  # fmt: skip
+        for i, c in enumerate(todo):
+            store[plant_spec, c] = tuple(part[i] for part in runs)
+    x, u, failures = (np.stack([store[plant_spec, c][k] for c in cycles]) for k in range(3))
+    return x, u, failures
+
+
 def closed_loop_section(ctx: Context, plant_spec: str, name: str) -> Section:
     """L of policy and MPC per cycle count on one plant; passes when ``|L_policy/L_mpc - 1| <=
     max_cost_ratio`` (ratio of the means) for every c >= ``cost_from_cycles``.
@@ -91,9 +110,7 @@ def closed_loop_section(ctx: Context, plant_spec: str, name: str) -> Section:
     x_pol, u_pol = policy_runs(ctx.policy, plant, x0, r, steps, cycles, ctx.progress)
     policy_s = time.perf_counter() - start
     start = time.perf_counter()
-    x_mpc, u_mpc, failures = mpc_runs(
-        problem, plant_spec, x0, r, steps, cycles, s.mpc_solver, dict(s.mpc_options), ctx.pool, ctx.progress
-    )
+    x_mpc, u_mpc, failures = mpc_loops(ctx, plant_spec, r, cycles)
     mpc_s = time.perf_counter() - start
     rows = []
     for i, c in enumerate(cycles):

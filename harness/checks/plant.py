@@ -1,12 +1,14 @@
 """The closed-loop check on plants that differ from the model (MPC keeps the nominal model).
 
 The paper's HIL plant differs from the training model; ``--plant`` specs reproduce that gap
-(:mod:`harness.plants`). Without ``--plant`` the problem's default mismatched plants are used.
+(:mod:`harness.plants`). Without ``--plant`` the problem's default mismatched plants are used;
+when it has none (no continuous-time model, no declared perturbation) the check is skipped: it
+passes with the reason as its one row, and the rest of the run goes on.
 """
 
 from __future__ import annotations
 
-from harness.checks.base import Check, Context, Section, VerifyError
+from harness.checks.base import Check, Context, Section
 from harness.checks.closed_loop import (
     COST_FROM,
     MAX_COST_RATIO,
@@ -15,6 +17,7 @@ from harness.checks.closed_loop import (
     closed_loop_section,
     validate_closed_loop,
 )
+from harness.plants import no_default_plant_reason
 
 
 class PlantCheck(Check):
@@ -24,18 +27,24 @@ class PlantCheck(Check):
     in_all = True
 
     def validate(self, ctx: Context) -> None:
-        if not ctx.plants:
-            raise VerifyError(f"no default mismatched plant for {ctx.problem.name!r}; give --plant SPEC")
-        validate_closed_loop(ctx)
+        if ctx.plants:
+            validate_closed_loop(ctx)
 
     def run(self, ctx: Context) -> Section:
+        if not ctx.plants:
+            reason = no_default_plant_reason(ctx.problem)
+            return Section(
+                passed=True,
+                summary=[{"plant": "skipped", "reason": reason, "passed": True}],
+                details={"skipped": reason, "plants": {}},
+            )
         sections = {
             spec: closed_loop_section(ctx, spec, f"plant{k}") for k, spec in enumerate(ctx.plants, start=1)
         }
         return Section(
             passed=all(s.passed for s in sections.values()),
             summary=[{"plant": spec, **row} for spec, s in sections.items() for row in s.summary],
-            details={"plants": sections},
+            details={"skipped": None, "plants": sections},
         )
 
     def figures(self, section: Section, ctx: Context) -> list[str]:
@@ -47,6 +56,8 @@ class PlantCheck(Check):
         return figures
 
     def describe(self, section: Section, ctx: Context) -> str:
+        if section.details["skipped"]:
+            return f"Skipped (passes, nothing was run): {section.details['skipped']}."
         return (
             "Closed loop on plants that differ from the model: "
             + "; ".join(f"plant{k} = {spec!r}" for k, spec in enumerate(section.details["plants"], start=1))

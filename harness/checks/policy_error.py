@@ -30,7 +30,7 @@ class PolicyErrorCheck(Check):
         max_error, from_horizon = ctx.thresholds["max_error"], ctx.thresholds["error_from_horizon"]
         data, horizons = ctx.data, ctx.horizons
         u0_star = data.u0()
-        span = control_range(u0_star)
+        span = control_range(u0_star, ctx.problem.u_max - ctx.problem.u_min)
         u_policy = ctx.policy.controls(data.x0, data.ref[:, : max(horizons)])
         wanted = {n: u0_star[n] for n in horizons}
         errors = normalised_errors(wanted, u_policy, span)

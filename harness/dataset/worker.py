@@ -51,7 +51,9 @@ def solve_with_retry(
     first = _attempt(solver, x0, ref, n, None, pb)
     if first.certified:
         return first, False, first.solve_time_s
-    warm = previous if previous is not None else _guess(np.tile(0.5 * pb.u_max, (n, 1)))
+    # three quarters up the box (exactly 0.5 u_max for symmetric bounds)
+    guess = 0.5 * (pb.u_max + pb.u_min) + 0.25 * (pb.u_max - pb.u_min)
+    warm = previous if previous is not None else _guess(np.tile(guess, (n, 1)))
     second = _attempt(solver, x0, ref, n, warm, pb)
     return (second if second.certified else first), True, first.solve_time_s + second.solve_time_s
 

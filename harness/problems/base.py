@@ -80,6 +80,9 @@ class Problem(ABC):
     closed_loop_reference: str = "sine:amplitude=1,period=5"
     #: where the definition comes from (paper, repository file, book)
     source: str = ""
+    #: parameter changes of the default mismatched plant (``--checks plant``), e.g. a heavier
+    #: vehicle on a slipperier road; None: only a finer integration, if the model has one
+    plant_perturbation: dict[str, float] | None = None
     #: Box the default sampler draws ``x0`` from; also used to normalise inputs.
     x0_low: np.ndarray
     x0_high: np.ndarray

@@ -105,7 +105,8 @@ class DoubleIntegrator(Problem):
         from solvers.silence import captured_stdout  # qpOASES prints its banner on first use
 
         m = self.qp(horizon)
-        solver = _qpoases(horizon, m["H"].shape[0])
+        with captured_stdout():
+            solver = _qpoases(horizon, m["H"].shape[0])
         p = self.params
         out = []
         for z in np.hstack([x0, ref]):

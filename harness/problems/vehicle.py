@@ -62,6 +62,7 @@ class Vehicle(ContinuousTimeProblem):
     control_units = ("rad",)
     reference_names = ("y_ref",)
     integrator = "euler"
+    plant_perturbation = {"mass": 1650.0, "mu": 0.8}  # the paper's HIL gap: heavier, less grip
     source = "Recurrent Model Predictive Control (RMPC paper), the vehicle of its HIL experiment"
     x0_low = np.array([-1.5, -0.15, -0.5, -0.3])
     x0_high = np.array([1.5, 0.15, 0.5, 0.3])
