@@ -67,11 +67,18 @@ class PolicyController:
     def control(self, k: int, x: np.ndarray, ref: np.ndarray) -> np.ndarray:
         ok = np.all(np.isfinite(x), axis=-1) & np.all(np.isfinite(ref), axis=(-2, -1))
         if ok.all():
-            return self.policy.controls(x, ref)[:, ref.shape[1] - 1]
+            return self._last_column(x, ref)
         u = np.full((x.shape[0], self.policy.problem.n_u), np.nan)
         if ok.any():
-            u[ok] = self.policy.controls(x[ok], ref[ok])[:, ref.shape[1] - 1]
+            u[ok] = self._last_column(x[ok], ref[ok])
         return u
+
+    def _last_column(self, x: np.ndarray, ref: np.ndarray) -> np.ndarray:
+        """``pi^L``: a column-selective policy (exact MPC) is asked for that column only."""
+        c = ref.shape[1]
+        if getattr(self.policy, "column_selective", False):
+            return self.policy.controls(x, ref, cycles=[c])[:, c - 1]
+        return self.policy.controls(x, ref)[:, c - 1]
 
 
 class MPCController:

@@ -4,6 +4,11 @@
 ``(B, C, n_u)`` where column ``c-1`` approximates ``u0*^c(x0, r_1..r_c)``, the first
 optimal control of the c-step problem. A recurrent (anytime) policy fills every
 column in one pass; a fixed-horizon one may only answer for its own horizon.
+
+A policy whose columns cost work each (exact MPC, a bank of networks) may declare
+``column_selective = True`` and accept ``controls(x0, ref, cycles=[...])``: it then needs to
+fill only the listed cycle counts (the other columns may be NaN). Callers that use few columns
+(the closed loop uses one per step) go through :func:`checked_controls` with ``cycles``.
 """
 
 from __future__ import annotations
@@ -60,8 +65,13 @@ def to_bounds(policy: Policy, u: np.ndarray) -> np.ndarray:
     return np.clip(np.asarray(u, dtype=float), policy.problem.u_min, policy.problem.u_max)
 
 
-def checked_controls(policy: Policy, x0: np.ndarray, ref: np.ndarray) -> np.ndarray:
+def checked_controls(
+    policy: Policy, x0: np.ndarray, ref: np.ndarray, cycles: list[int] | None = None
+) -> np.ndarray:
     """``policy.controls`` held to the contract, for every backend in one place.
+
+    ``cycles``: the columns the caller will use (None: all); passed on to a
+    ``column_selective`` policy, which may leave the others NaN.
 
     The answer must be a real array of exactly ``(B, C, n_u)``; NaN is allowed (a missing
     answer), anything else is a :class:`PolicyError` naming the policy, and so is an exception
@@ -69,14 +79,17 @@ def checked_controls(policy: Policy, x0: np.ndarray, ref: np.ndarray) -> np.ndar
     """
     from harness.errors import HarnessError
 
-    batch, cycles = np.shape(x0)[0], np.shape(ref)[1]
+    batch, columns = np.shape(x0)[0], np.shape(ref)[1]
     try:
-        u = policy.controls(x0, ref)
+        if cycles is not None and getattr(policy, "column_selective", False):
+            u = policy.controls(x0, ref, cycles=cycles)
+        else:
+            u = policy.controls(x0, ref)
     except HarnessError:
         raise
     except Exception as err:  # a policy's own code: report it as the policy's failure
         raise PolicyError(f"policy {policy.name!r} raised {type(err).__name__}: {err}") from None
-    expected = (batch, cycles, policy.problem.n_u)
+    expected = (batch, columns, policy.problem.n_u)
     try:
         arr = np.asarray(u)
     except Exception:  # noqa: BLE001 - a ragged or odd object is not an array of controls

@@ -13,7 +13,10 @@ from solvers import SolverError, get_solver
 
 
 class SolverPolicy:
-    """Exact MPC as a policy: column c-1 is ``u0`` of the c-step solve."""
+    """Exact MPC as a policy: column c-1 is ``u0`` of the c-step solve (cold-started, so an
+    answer depends on its arguments only). Column-selective: every column is a solve."""
+
+    column_selective = True
 
     def __init__(self, problem: Problem, solver: str, options: dict | None = None) -> None:
         try:
@@ -24,11 +27,15 @@ class SolverPolicy:
         self.problem = problem
         self.max_cycles = 10**6
 
-    def controls(self, x0: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    def controls(self, x0: np.ndarray, ref: np.ndarray, cycles: list[int] | None = None) -> np.ndarray:
+        """Every column, or only ``cycles`` (the others NaN)."""
         x0, ref = check_inputs(self, x0, ref)
-        out = np.empty((x0.shape[0], ref.shape[1], self.problem.n_u))
+        wanted = range(1, ref.shape[1] + 1) if cycles is None else sorted(set(cycles))
+        if any(not 1 <= c <= ref.shape[1] for c in wanted):
+            raise PolicyError(f"cycles must be in 1..{ref.shape[1]}, got {list(wanted)}")
+        out = np.full((x0.shape[0], ref.shape[1], self.problem.n_u), np.nan)
         for b in range(x0.shape[0]):
-            for c in range(1, ref.shape[1] + 1):
+            for c in wanted:
                 out[b, c - 1] = self.solver.solve(x0[b], ref[b], c).u[0]
         return out
 

@@ -36,9 +36,14 @@ class BoundsMonitor:
         self.u_seen_min = np.full(policy.problem.n_u, np.inf)
         self.u_seen_max = np.full(policy.problem.n_u, -np.inf)
 
-    def controls(self, x0: np.ndarray, ref: np.ndarray) -> np.ndarray:
-        u = checked_controls(self.policy, x0, ref)
-        self.record(u)
+    #: forwards ``cycles`` to the policy; every column it answered is recorded (a column-selective
+    #: policy answers only those asked: its NaN columns are not missing answers)
+    column_selective = True
+
+    def controls(self, x0: np.ndarray, ref: np.ndarray, cycles: list[int] | None = None) -> np.ndarray:
+        u = checked_controls(self.policy, x0, ref, cycles)
+        selected = cycles is not None and getattr(self.policy, "column_selective", False)
+        self.record(u[:, [c - 1 for c in sorted(set(cycles))]] if selected else u)
         return u
 
     def record(self, u: np.ndarray) -> None:

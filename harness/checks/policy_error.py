@@ -31,7 +31,7 @@ class PolicyErrorCheck(Check):
         data, horizons = ctx.data, ctx.horizons
         u0_star = data.u0()
         span = control_range(u0_star, ctx.problem.u_max - ctx.problem.u_min)
-        u_policy = ctx.policy.controls(data.x0, data.ref[:, : max(horizons)])
+        u_policy = ctx.policy.controls(data.x0, data.ref[:, : max(horizons)], cycles=list(horizons))
         wanted = {n: u0_star[n] for n in horizons}
         errors = normalised_errors(wanted, u_policy, span)
         rows = []
