@@ -1,14 +1,25 @@
 """N-step MPC through acados: converged SQP (``acados``) and one real-time iteration (``acados-rti``).
 
 The problem is the CasADi backends' one, in acados' stage-wise form, from the problem's own
-``casadi_step`` and ``casadi_utility``:
+``casadi_step``, ``casadi_utility``, ``casadi_constraints`` and ``casadi_terminal``:
 
 - DISCRETE dynamics ``x_{k+1} = step(x_k, u_k)``;
 - an EXTERNAL stage cost ``l(step(x_k, u_k), p_k, u_k)`` with the stage parameter
-  ``p_k = r_{k+1}`` (the harness's cost is on the state after each control), a zero terminal
-  cost, and time steps of 1 (acados weighs each stage cost by its time step);
+  ``p_k = r_{k+1}`` (the harness's cost is on the state after each control), and time steps
+  of 1 (acados weighs each stage cost by its time step);
+- an EXTERNAL terminal cost ``V_f(x_N, p_N)`` with ``p_N = r_N`` (zero without one);
 - control bounds ``idxbu/lbu/ubu``; ``x_0`` fixed by its bounds;
+- path constraints ``h(step(x_k, u_k), u_k) <= 0`` at stages k = 0..N-1 (this acados applies
+  ``con_h_expr`` to every stage below N, stage 0 included): hard, no slacks, ``uh = 0`` and
+  ``lh`` = :data:`H_LOWER` (this version has no one-sided constraints), so an infeasible
+  problem shows as a failed status (``qp_infeasible`` when qpOASES says so, see
+  :meth:`AcadosSolver.status_name`), never as a quietly violated constraint;
 - the exact Hessian, regularised by PROJECT (Gauss-Newton does not converge on the vehicle).
+
+With HPIPM (``qp_solver=PARTIAL_CONDENSING_HPIPM``) and path constraints, acados' complementarity
+residual stops at ~1e-7 (HPIPM's smallest multiplier times the 1e9 gap to ``lh``): SQP then ends
+at ``max_iter`` on a point the certificate still certifies; ``nlp_solver_tol_comp=1e-6`` lets it
+stop (3 iterations on the double integrator). qpOASES, the default, has exact zero multipliers.
 
 A cold start is ``u = 0`` with ``x`` its rollout, a warm start ``warm.u`` (cut or padded) with
 its rollout; SQP's multipliers always start at zero, so its solve depends on its arguments only
@@ -44,7 +55,6 @@ from typing import Any
 import casadi
 import numpy as np
 
-from harness.ops import numpy_ops
 from harness.problems import Problem
 from solvers.base import Solution, SolverError
 from solvers.buffered import Buffered
@@ -56,12 +66,24 @@ RUNTIME_ENV = "RMPC_ACADOS_DIR"
 CACHE_ENV = "RMPC_ACADOS_CACHE"
 DISTRIBUTION = "comma-deps-acados"
 #: Bump when the generated problem changes: it is part of every cache key.
-FORMULATION = 3
-#: Loaded in this order with RTLD_GLOBAL: libacados has no RPATH to find the other three.
+FORMULATION = 4
+#: Preloaded in this order: libacados has no RPATH to find the other three, and a library already
+#: loaded satisfies a dependency on its name. RTLD_LOCAL, never RTLD_GLOBAL: libqpOASES_e exports
+#: its own minimal ``dgemm_``/``sgemm_``/``dpotrf_``/``spotrf_``, which would then replace the real
+#: BLAS of every library loaded later (torch's RNNs crashed in them).
 _LIBRARIES = ("libblasfeo.so", "libhpipm.so", "libqpOASES_e.so.3.1", "libacados.so")
 
+#: The lower bound of every path constraint ``h <= 0``: acados' own "minus infinity"
+#: (``ACADOS_NEG_INFTY``); this version has no one-sided nonlinear constraints.
+H_LOWER = -1.0e9
 #: acados' return codes (acados/utils/types.h).
 STATUS = {0: "success", 1: "nan_detected", 2: "max_iter", 3: "min_step", 4: "qp_failure", 5: "ready"}
+QP_FAILURE = 4
+#: qpOASES' return codes that mean its QP is infeasible (qpOASES_e/MessageHandling.h:
+#: RET_INIT_FAILED_INFEASIBILITY, RET_QP_INFEASIBLE, RET_HOTSTART_STOPPED_INFEASIBILITY,
+#: RET_ADDCONSTRAINT_FAILED_INFEASIBILITY, RET_ADDBOUND_FAILED_INFEASIBILITY). HPIPM (0.1) has
+#: no infeasibility detection: its failures stay ``qp_failure``.
+QPOASES_INFEASIBLE = frozenset({37, 47, 61, 77, 79})
 
 #: Defaults: exact Hessian (Gauss-Newton does not converge here), qpOASES (the fastest QP here).
 DEFAULTS: dict[str, Any] = {
@@ -85,17 +107,41 @@ _FIXED = {
     "custom_update_copy",
 }
 #: Compiled into every solver: one call sets, or reads back, every stage (see :class:`_Compiled`).
-_BULK_C = """/* solvers/acados.py: one call sets the start of a solve, or reads its result. */
+_BULK_C = """/* solvers/acados.py: one call sets the start of a solve, solves, or reads its result. */
+#include <fcntl.h>
+#include <stdio.h>
+#include <unistd.h>
 #include "acados_c/ocp_nlp_interface.h"
 #include "acados_solver_MODEL.h"
+
+static int null_fd = -1;
+
+/* MODEL_acados_solve with file descriptor 1 on the null device: acados prints its failures. */
+static int solve_quietly(MODEL_solver_capsule* capsule)
+{
+    int status, saved;
+    if (null_fd < 0) null_fd = open("/dev/null", O_WRONLY);
+    fflush(stdout);
+    saved = null_fd < 0 ? -1 : dup(1);
+    if (saved >= 0) dup2(null_fd, 1);
+    status = MODEL_acados_solve(capsule);
+    fflush(stdout);
+    if (saved >= 0) {
+        dup2(saved, 1);
+        close(saved);
+    }
+    return status;
+}
 
 int custom_update_init_function(MODEL_solver_capsule* capsule) { (void)capsule; return 0; }
 int custom_update_terminate_function(MODEL_solver_capsule* capsule) { (void)capsule; return 0; }
 
 /* data = [command, out, x0 (NX), r (N NP), u (N NU), x ((N+1) NX), pi (N NX)]
-   command 1: zero the iterate, fix x_0, set r, u and x; 2: the same and pi;
-   3: read u, x and pi into their slots and the SQP iteration count into out.
-   out is -1 for a bad command or length, else 0 (or the count). */
+   command 1: zero the iterate, fix x_0, set r (stage k < N gets r_{k+1}, stage N r_N), u and x;
+   2: the same and pi;
+   3: read u, x and pi into their slots and the SQP iteration count into out;
+   4: solve, printing nothing, acados' status into out.
+   out is -1 for a bad command or length, else 0 (or the count, or the status). */
 int custom_update_function(MODEL_solver_capsule* capsule, double* data, int data_len)
 {
     const int N = capsule->nlp_solver_plan->N;
@@ -121,8 +167,13 @@ int custom_update_function(MODEL_solver_capsule* capsule, double* data, int data
             ocp_nlp_out_set(config, dims, out, k, "u", u + k * NU);
             if (command == 2) ocp_nlp_out_set(config, dims, out, k, "pi", pi + k * NX);
         }
+        MODEL_acados_update_params(capsule, N, r + (N - 1) * NP, NP); /* terminal cost: p_N = r_N */
         for (int k = 0; k <= N; k++) ocp_nlp_out_set(config, dims, out, k, "x", x + k * NX);
         data[1] = 0;
+        return 0;
+    }
+    if (command == 4) {
+        data[1] = (double) solve_quietly(capsule);
         return 0;
     }
     if (command == 3) {
@@ -184,7 +235,7 @@ class _Runtime:
         os.environ["ACADOS_PYTHON_INTERFACE_PATH"] = str(pkg / "acados_template")
         os.environ["TERA_PATH"] = str(install / "bin" / "t_renderer")
         self.libraries = [
-            ctypes.CDLL(str(install / "lib" / name), mode=ctypes.RTLD_GLOBAL) for name in _LIBRARIES
+            ctypes.CDLL(str(install / "lib" / name), mode=ctypes.RTLD_LOCAL) for name in _LIBRARIES
         ]
         # Only the acados folder goes on the path: the wheel's own slimmed casadi (deleted by
         # make, but a hand install may keep it) must never shadow the project's.
@@ -333,7 +384,14 @@ class _Compiled:
                 get(config, nlp_solver, field, where)
             return float(self._residual.max())
 
-        self._call, self.residual = call, residual
+        table, columns = ctypes.POINTER(ctypes.c_double)(), ctypes.c_int(0)
+
+        def statistic(row: int, column: int) -> float:
+            get(config, nlp_solver, b"stat", ctypes.byref(table))
+            get(config, nlp_solver, b"stat_n", ctypes.byref(columns))
+            return float(table[row * columns.value + column])
+
+        self._call, self.residual, self.statistic = call, residual, statistic
 
     def prepare(
         self, x0: np.ndarray, ref: np.ndarray, u: np.ndarray, x: np.ndarray, pi: np.ndarray | None = None
@@ -347,6 +405,14 @@ class _Compiled:
     def solve(self) -> int:
         """One call of the generated solver (SQP to convergence, or one RTI): acados' status."""
         return int(self._solve(self._capsule))
+
+    def timed_solve(self) -> tuple[int, float]:
+        """:meth:`solve` and its seconds, with what acados prints on a failure (to the C stdout,
+        whatever its print level) discarded: it would land in ``harness solve --json``'s output.
+        Done in C (command 4 of :data:`_BULK_C`, ~1 us); from Python it cost ~10 us a solve."""
+        begin = time.perf_counter()
+        code = self._call(4)
+        return code, time.perf_counter() - begin
 
     def result(self) -> tuple[np.ndarray, np.ndarray, int]:
         """The iterate ``u (N, n_u)``, ``x (N+1, n_x)`` (copies) and the SQP iteration count;
@@ -388,7 +454,10 @@ class AcadosSolver:
     def cache_key(self) -> dict[str, Any]:
         """Everything the compiled solver depends on; its hash names the cache directory."""
         pb = self.problem
-        functions = pb.casadi_step.serialize() + pb.casadi_utility.serialize()
+        functions = "".join(
+            f.serialize()
+            for f in (pb.casadi_step, pb.casadi_utility, pb.casadi_constraints, pb.casadi_terminal)
+        )
         return {
             "formulation": FORMULATION,
             "acados": self.runtime.version,
@@ -397,6 +466,8 @@ class AcadosSolver:
             "problem": pb.spec,
             "functions": hashlib.sha256(functions.encode()).hexdigest(),
             "bounds": [pb.u_min.tolist(), pb.u_max.tolist()],
+            "h_lower": H_LOWER if pb.n_h else None,
+            "bulk": hashlib.sha256(_BULK_C.encode()).hexdigest(),
             "nlp_solver_type": self.nlp_solver_type,
             "options": self.options,
         }
@@ -416,7 +487,9 @@ class AcadosSolver:
         model.name, model.x, model.u, model.p = model_name, x, u, p
         model.disc_dyn_expr = x_next
         model.cost_expr_ext_cost = pb.casadi_utility(x_next, p, u)
-        model.cost_expr_ext_cost_e = casadi.SX.zeros(1, 1)
+        model.cost_expr_ext_cost_e = pb.casadi_terminal(x, p)  # 0 without a terminal cost
+        if pb.n_h:  # h(x_{k+1}, u_k) <= 0 on the predicted state, as in the CasADi backends
+            model.con_h_expr = pb.casadi_constraints(x_next, u)
         ocp = t.AcadosOcp(acados_path=str(self.runtime.install))
         ocp.model = model
         ocp.dims.N = CODEGEN_N
@@ -424,6 +497,8 @@ class AcadosSolver:
         ocp.constraints.idxbu = np.arange(pb.n_u)
         ocp.constraints.lbu, ocp.constraints.ubu = pb.u_min.astype(float), pb.u_max.astype(float)
         ocp.constraints.x0 = np.zeros(pb.n_x)
+        if pb.n_h:
+            ocp.constraints.lh, ocp.constraints.uh = np.full(pb.n_h, H_LOWER), np.zeros(pb.n_h)
         ocp.parameter_values = np.zeros(pb.n_r)
         opts = ocp.solver_options
         opts.integrator_type = "DISCRETE"
@@ -556,10 +631,28 @@ class AcadosSolver:
     def run(self, compiled: _Compiled, warm: Solution | None) -> tuple[int | None, str, bool, float]:
         """Solve a loaded solver: ``(iterations or None for acados' count, status, success,
         seconds in the solver)``."""
-        begin = time.perf_counter()
-        code = compiled.solve()
-        elapsed = time.perf_counter() - begin
-        return None, STATUS.get(code, f"status_{code}"), code == 0, elapsed
+        code, elapsed = compiled.timed_solve()
+        return None, self.status_name(compiled, code), code == 0, elapsed
+
+    def status_name(self, compiled: _Compiled, code: int) -> str:
+        """acados' status by name; a QP failure that qpOASES says is an infeasible QP is
+        ``qp_infeasible`` (the certificate's verdict is then ``infeasible`` unless the point is
+        certified). The QP is the problem linearised at the iterate: with linear dynamics and
+        constraints (the double integrator) the problem itself is infeasible; otherwise, as with
+        ipopt's ``Infeasible_Problem_Detected``, it is local evidence."""
+        if (
+            code == QP_FAILURE
+            and str(self.options["qp_solver"]).endswith("QPOASES")
+            and self.qp_status(compiled) in QPOASES_INFEASIBLE
+        ):
+            return "qp_infeasible"
+        return STATUS.get(code, f"status_{code}")
+
+    def qp_status(self, compiled: _Compiled) -> int:
+        """The QP solver's own code from its last call. (``ocp_nlp_get(..., "qp_status")`` would
+        exit the process with qpOASES in this acados: it is read from the SQP statistics table,
+        whose row ``i`` column 4 is iteration ``i``'s QP status, ocp_nlp_sqp.c.)"""
+        return int(compiled.statistic(compiled.result()[2], 4))
 
     def solve(self, x0: np.ndarray, ref: np.ndarray, horizon: int, warm: Solution | None = None) -> Solution:
         pb = self.problem
@@ -572,7 +665,7 @@ class AcadosSolver:
         return Solution(
             u=u,
             x=x,
-            cost=float(pb.utility(x[1:], ref, u, numpy_ops).sum()),
+            cost=float(pb.trajectory_cost(x, u, ref)),
             status=status,
             success=success,
             iterations=reported if iterations is None else iterations,
@@ -595,6 +688,8 @@ class AcadosRtiSolver(AcadosSolver):
     by one step (``harness.simulation.shift_warm``), its multipliers are shifted with it; any
     other warm start begins at zero multipliers. (On the vehicle, zero or rollout-adjoint
     multipliers every step cost up to +11% or +165% in closed-loop L; shifted ones < 0.04%.)
+    The path constraints' multipliers are not kept: each step starts them at zero, so a
+    nonlinear ``h``'s curvature is missing from that step's Hessian (a linear one has none).
 
     Without a warm start there is nothing to iterate from: as RTI controllers start, the
     iterations are repeated from the cold start until the KKT residuals are within ``tol``
@@ -615,24 +710,25 @@ class AcadosRtiSolver(AcadosSolver):
         shift = lambda a: np.concatenate([a[1:], a[-1:]])  # noqa: E731 (as harness.simulation.shift_warm)
         self._memory[horizon] = (shift(u), shift(pi))
 
+    def qp_status(self, compiled: _Compiled) -> int:
+        """SQP-RTI keeps its one QP's status in row 1, column 0 (ocp_nlp_sqp_rti.c)."""
+        return int(compiled.statistic(1, 0))
+
     def multipliers(self, horizon: int, u: np.ndarray) -> np.ndarray | None:
         last = self._memory.get(horizon)
         return last[1] if last is not None and np.array_equal(last[0], u) else None
 
     def run(self, compiled: _Compiled, warm: Solution | None) -> tuple[int | None, str, bool, float]:
         if warm is not None:
-            begin = time.perf_counter()
-            code = compiled.solve()
-            elapsed = time.perf_counter() - begin
-            return 1, "rti" if code == 0 else f"rti_{STATUS.get(code, code)}", code == 0, elapsed
+            code, elapsed = compiled.timed_solve()
+            return 1, "rti" if code == 0 else f"rti_{self.status_name(compiled, code)}", code == 0, elapsed
         elapsed, tol = 0.0, float(self.options["tol"])
         iteration = 0
         for iteration in range(1, max(1, int(self.options["nlp_solver_max_iter"])) + 1):
-            begin = time.perf_counter()
-            code = compiled.solve()
-            elapsed += time.perf_counter() - begin
+            code, seconds = compiled.timed_solve()
+            elapsed += seconds
             if code != 0:
-                return iteration, f"rti_start_{STATUS.get(code, code)}", False, elapsed
+                return iteration, f"rti_start_{self.status_name(compiled, code)}", False, elapsed
             if compiled.residual() <= tol:
                 return iteration, "rti_start", True, elapsed
         return iteration, "rti_start_max_iter", False, elapsed

@@ -1,5 +1,7 @@
 """acados: converged SQP against ipopt, bounds, warm starts, SQP-RTI in a closed loop, the
-compiled-solver cache across processes, and a missing runtime reported instead of crashing.
+compiled-solver cache across processes, and a missing runtime reported instead of crashing;
+path constraints against the double integrator's QP oracle, a terminal cost against ipopt, and
+an infeasible problem reported as a status.
 
 The solvers here use the default cache (``~/.cache/rmpc-harness/acados``): one compiled
 library per solver kind serves every horizon, so a cold cache costs two builds (a few seconds
@@ -20,7 +22,8 @@ import pytest
 from click.testing import CliRunner
 
 from harness.cli import main
-from harness.problems import ProblemError
+from harness.problems import ProblemError, get_problem
+from harness.problems.double_integrator import DoubleIntegrator
 from harness.sampling import make_sampler, parse_reference
 from harness.simulation import (
     MPCController,
@@ -275,3 +278,131 @@ def test_verify_closed_loop_against_rti_through_the_cli(tmp_path):
     row = report["checks"]["closed_loop"]["cycles"][0]
     assert report["options"]["mpc_solver"] == "acados-rti" and row["mpc_failed_solves"] == 0
     assert abs(row["ratio"] - 1) < 0.05, row  # the pretrained policy and RTI are both near exact MPC
+
+
+# -- path constraints, terminal costs, infeasibility (the double integrator) ----------------------
+@pytest.fixture(scope="module")
+def di():
+    return get_problem("double_integrator")
+
+
+@pytest.fixture(scope="module")
+def di_acados(di):
+    return get_solver("acados", di)
+
+
+class TerminalDoubleIntegrator(DoubleIntegrator):
+    """The double integrator with ``V_f = 10 (p_N - r_N)^2``. Named and parametrised like the
+    plain one, so only its compiled functions tell the two apart (the cache key must)."""
+
+    def terminal_cost(self, x_last, r_last, ops):
+        p, _ = ops.split(x_last)
+        (ref,) = ops.split(r_last)
+        return 10.0 * (p - ref) ** 2
+
+
+def test_path_constraints_match_the_qp_oracle_where_active(di, di_acados):
+    """|v_i| <= 1 is hard: where the oracle's optimum has it active, acados' controls are the
+    oracle's to 1e-7 (u0 included), certified, and its own states keep the limit."""
+    x0, ref = make_sampler(di).sample(0, range(24))
+    # v_1 = 0.95 + 0.1 u_0 <= 1 towards a far setpoint: stage 0's constraint (on x_1) binds u_0 = 0.5
+    x0, ref = np.vstack([x0, [[0.0, 0.95]]]), np.concatenate([ref, np.full((1, 15, 1), 3.0)])
+    active = 0
+    for n in (5, 15):
+        oracle = di.optimal_controls(x0, ref, n)
+        for i in range(x0.shape[0]):
+            if di.path_constraints(di.rollout(x0[i], oracle[i]), oracle[i]).max() < -1e-6:
+                continue  # not active at the optimum: the box alone, tested on the vehicle
+            active += 1
+            sol = di_acados.solve(x0[i], ref[i], n)
+            assert sol.status == "success" and sol.verdict == "optimal", (n, i, sol.status, sol.certificate)
+            assert abs(sol.u[0, 0] - oracle[i, 0, 0]) <= 1e-7, (n, i)
+            np.testing.assert_allclose(sol.u, oracle[i], atol=1e-7, rtol=0)
+            assert di.path_constraints(sol.x, sol.u).max() <= 1e-9
+            assert sol.cost == pytest.approx(float(di.cost(x0[i], oracle[i], ref[i])), rel=1e-9)
+    assert active >= 10, active  # a third of the sampled points drive v onto its limit
+    first = di_acados.solve(x0[-1], ref[-1], 15)
+    assert first.u[0, 0] == pytest.approx(0.5, abs=1e-9) and first.x[1, 1] == pytest.approx(1.0, abs=1e-9)
+
+
+def test_rti_closed_loop_keeps_the_velocity_limit(di):
+    """200 steps of SQP-RTI at N = 15 on the default sine reference, whose speed exceeds v_max.
+
+    Seen: the closed-loop states keep |v| <= 1 to 2e-12, L is ipopt's to 2e-6 (relative); the
+    plans are not always feasible: at one step of 200 qpOASES' QP solution leaves the bounds and
+    the velocity limit by 4.6e-5 (QP status success), so the clipped plan's rollout exceeds the
+    limit by 4.2e-5 (that solution is uncertified; one RTI step is not an optimum)."""
+    horizon, steps = 15, 200
+    reference, _ = parse_reference(di.closed_loop_reference)
+    r = reference_values(reference, di.dt, steps + horizon + 1)
+    x0 = make_sampler(di).sample(0, range(1))[0]
+    runs, solutions = {}, {}
+    for name in ("ipopt", "acados-rti"):
+        mpc = MPCController(get_solver(name, di))
+        runs[name] = simulate(mpc, model_step(di), x0, r, steps, horizon)
+        solutions[name] = mpc.solutions
+    rti = solutions["acados-rti"]
+    assert [s.status for s in rti] == ["rti_start"] + ["rti"] * (steps - 1) and all(s.success for s in rti)
+    v = runs["acados-rti"].x[0, :, 1]
+    assert np.sum(np.abs(v) >= 1 - 1e-6) >= 10  # the limit is active along the way
+    assert np.abs(v).max() <= 1 + 1e-9
+    planned = max(float(di.path_constraints(s.x, s.u).max()) for s in rti)
+    assert planned <= 1e-3, planned
+    cost = {name: float(closed_loop_cost(di, run.x, run.u, r)[0]) for name, run in runs.items()}
+    assert abs(cost["acados-rti"] / cost["ipopt"] - 1) < 1e-4, cost
+
+
+def test_terminal_cost_agrees_with_ipopt():
+    """V_f on x_N with p_N = r_N: acados' controls are ipopt's to 1e-7 for N = 1..15.
+
+    ipopt runs at tol 1e-12: at its default 1e-10 it is up to 2.9e-7 from this problem's exact
+    optimum (a hand-condensed QP with the terminal cost), acados 3e-11."""
+    pb, plain = TerminalDoubleIntegrator(), DoubleIntegrator()
+    solver, ipopt = get_solver("acados", pb), get_solver("ipopt", pb, {"tol": 1e-12})
+    without = get_solver("acados", plain)
+    assert pb.spec == plain.spec and solver.cache_dir() != without.cache_dir()
+    x0, ref = make_sampler(pb).sample(1, range(6))
+    changed = 0.0
+    for n in (1, 2, 5, 10, 15):
+        for i in range(x0.shape[0]):
+            sol, exact = solver.solve(x0[i], ref[i], n), ipopt.solve(x0[i], ref[i], n)
+            assert sol.verdict == "optimal" and exact.verdict == "optimal", (n, i, sol.status, exact.status)
+            np.testing.assert_allclose(sol.u, exact.u, atol=1e-7, rtol=0)
+            assert sol.cost == pytest.approx(exact.cost, rel=1e-9)
+            assert sol.cost == pytest.approx(float(pb.cost(x0[i], sol.u, ref[i])), rel=1e-12)  # V_f counted
+            changed = max(changed, float(np.abs(sol.u - without.solve(x0[i], ref[i], n).u).max()))
+    assert changed > 0.1  # the terminal cost changes the optimum: it is in the compiled problem
+
+
+def test_infeasible_problem_is_a_status_not_an_exception(capfd):
+    """|v| <= 0.1 with |u| <= 0.01 from v_0 = 0.5: v_1 >= 0.499, no control is feasible.
+
+    Both solvers, cold and warm, report qpOASES' infeasible QP as ``qp_infeasible`` (verdict
+    infeasible), keep their clipped start, and print nothing (acados' own failure message
+    would otherwise land on stdout, in ``harness solve --json``'s output)."""
+    bad = get_problem("double_integrator:u_max=0.01,v_max=0.1")
+    x0, ref = np.array([0.0, 0.5]), np.zeros((15, 1))
+    capfd.readouterr()
+    for name, status in (("acados", "qp_infeasible"), ("acados-rti", "rti_start_qp_infeasible")):
+        solver = get_solver(name, bad)
+        cold = solver.solve(x0, ref, 15)
+        warm = solver.solve(x0, ref, 15, warm=cold)  # RTI: the one-iteration path
+        warm_status = "rti_qp_infeasible" if name == "acados-rti" else status
+        for sol, expected in ((cold, status), (warm, warm_status)):
+            assert sol.status == expected and not sol.success, (name, sol.status)
+            assert sol.verdict == "infeasible", (name, sol.certificate)
+            assert sol.certificate.primal_infeasibility >= 0.3  # v_1 - v_max >= 0.399
+            assert np.all(np.abs(sol.u) <= 0.01) and np.isfinite(sol.cost)
+    assert capfd.readouterr().out == ""
+
+
+@pytest.mark.slow
+def test_infeasible_problem_with_hpipm_is_a_failure(capfd):
+    """HPIPM has no infeasibility detection: the same problem is a ``qp_failure``, solver_failed."""
+    bad = get_problem("double_integrator:u_max=0.01,v_max=0.1")
+    capfd.readouterr()
+    sol = get_solver("acados", bad, {"qp_solver": "PARTIAL_CONDENSING_HPIPM"}).solve(
+        np.array([0.0, 0.5]), np.zeros((15, 1)), 15
+    )
+    assert sol.status == "qp_failure" and not sol.success and sol.verdict == "solver_failed"
+    assert capfd.readouterr().out == ""
