@@ -17,7 +17,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from policies.base import Policy, PolicyError
+from policies.base import Policy, PolicyError, to_bounds
 
 
 @runtime_checkable
@@ -33,7 +33,7 @@ class RecurrentStepper(Protocol):
         """``h_c`` from ``h_{c-1}`` and the reference ``r_c (n_r,)``."""
 
     def output(self) -> np.ndarray:
-        """``pi^c = u_max tanh(head(h_c))`` for the current ``c``, shape ``(n_u,)``."""
+        """``pi^c = mid + half tanh(head(h_c))`` (in ``[u_min, u_max]``) for the current ``c``, ``(n_u,)``."""
 
 
 class CostEstimate:
@@ -181,6 +181,7 @@ class TorchStepper:
         import torch
 
         self.torch = torch
+        self.policy = policy
         self.net = policy.net
         self.max_cycles = policy.max_cycles
         self._x = None
@@ -200,4 +201,4 @@ class TorchStepper:
 
     def output(self) -> np.ndarray:
         with self.torch.no_grad():
-            return self.net.output(self._h[0, 0]).double().numpy()
+            return to_bounds(self.policy, self.net.output(self._h[0, 0]).double().numpy())

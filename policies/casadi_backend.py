@@ -55,7 +55,7 @@ import casadi
 import numpy as np
 
 from harness.problems import Problem
-from policies.base import PolicyError, check_inputs
+from policies.base import PolicyError, check_inputs, to_bounds
 from policies.export import pad_cycles, read_meta
 
 #: the spec suffix that opts in to native code: ``casadi:PATH,allow_native``
@@ -224,7 +224,8 @@ class CasadiPolicy:
         if batch not in self._maps:
             self._maps[batch] = self.function.map(batch)
         u = np.array(self._maps[batch](x0.T, full.T)).T
-        return u.reshape(batch, self.max_cycles, self.problem.n_u)[:, :cycles]
+        # float32 weights: mid + half tanh can round past a bound by an ulp, as in the torch backend
+        return to_bounds(self, u.reshape(batch, self.max_cycles, self.problem.n_u)[:, :cycles])
 
 
 def parse_spec(arg: str | Path) -> tuple[Path, bool]:

@@ -16,6 +16,12 @@ JSON config (problem, architecture, training settings, iteration, versions), and
 
 The config must be a JSON object; the loaders of each kind then check the fields they
 read (:func:`config_field`), so a malformed but sealed file is a :class:`CheckpointError`.
+
+Older files stay usable, explicitly: weights without the ``u_min`` buffer (written before
+asymmetric control bounds) get it from the problem when that is exactly ``-u_max``
+(:func:`policies.rmpc.fill_lower_bounds`, after the digest check), and training settings
+without ``constraint_penalty`` resume with 0, the objective they were trained on
+(:meth:`policies.training.TrainSettings.from_dict`).
 """
 
 from __future__ import annotations

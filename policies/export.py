@@ -140,6 +140,7 @@ def to_casadi_function(policy: RMPCPolicy, cycles: int, name: str = "rmpc_policy
     gates_x = casadi.mtimes(w_ih[:, : pb.n_x], xn) + w["gru.bias_ih_l0"]  # the same every cycle
     w_ir = w_ih[:, pb.n_x :]
     linears = sorted({int(k.split(".")[1]) for k in w if k.startswith("head.") and k.endswith("weight")})
+    mid, half = (w["u_max"] + w["u_min"]) / 2, (w["u_max"] - w["u_min"]) / 2  # as policies.rmpc.bounded
     h = casadi.MX.zeros(hidden)
     outputs = []
     for c in range(cycles):
@@ -155,7 +156,7 @@ def to_casadi_function(policy: RMPCPolicy, cycles: int, name: str = "rmpc_policy
             y = casadi.mtimes(w[f"head.{idx}.weight"], y) + w[f"head.{idx}.bias"]
             if i < len(linears) - 1:
                 y = _activation(net.arch.activation, y)
-        outputs.append(w["u_max"] * casadi.tanh(y))
+        outputs.append(mid + half * casadi.tanh(y))
     return casadi.Function(name, [x0, ref], [casadi.vertcat(*outputs)], ["x0", "ref"], ["u"])
 
 

@@ -21,6 +21,8 @@ from policies.rmpc import (
     Normaliser,
     TorchPolicy,
     arch_of,
+    bound_buffers,
+    bounded,
     box_of,
     default_box,
     mlp_head,
@@ -30,20 +32,29 @@ from policies.rmpc import (
 
 
 class MLPNet(nn.Module):
-    """``(x0, r_1..r_N) -> u_0..u_{N-1}`` for one horizon N, bounded by ``u_max tanh``."""
+    """``(x0, r_1..r_N) -> u_0..u_{N-1}`` for one horizon N, in ``[u_min, u_max]`` (:func:`bounded`)."""
 
-    def __init__(self, n_x: int, n_r: int, u_max: np.ndarray, horizon: int, arch: Arch, box: dict):
+    def __init__(
+        self,
+        n_x: int,
+        n_r: int,
+        u_max: np.ndarray,
+        horizon: int,
+        arch: Arch,
+        box: dict,
+        u_min: np.ndarray | None = None,
+    ) -> None:
         super().__init__()
         self.horizon, self.n_u = horizon, len(u_max)
         self.x_norm = Normaliser(box["x_low"], box["x_high"])
         self.r_norm = Normaliser(box["r_low"], box["r_high"])
         self.body = mlp_head(n_x + horizon * n_r, arch.head, arch.activation, horizon * self.n_u)
-        self.register_buffer("u_max", torch.tensor(np.asarray(u_max, dtype=np.float32)))
+        bound_buffers(self, u_min, u_max)
 
     def sequence(self, x0: Tensor, ref: Tensor) -> Tensor:
         """``(B, N, n_u)``: the open-loop controls the N-step objective rolls out."""
         inp = torch.cat([self.x_norm(x0), self.r_norm(ref[:, : self.horizon]).flatten(1)], dim=-1)
-        return self.u_max * torch.tanh(self.body(inp).view(-1, self.horizon, self.n_u))
+        return bounded(self.body(inp).view(-1, self.horizon, self.n_u), self.u_min, self.u_max)
 
 
 class MLPBank(nn.Module):
@@ -54,14 +65,14 @@ class MLPBank(nn.Module):
         self.arch, self.box, self.horizons = arch, box or default_box(problem), sorted(horizons)
         self.nets = nn.ModuleDict(
             {
-                str(n): MLPNet(problem.n_x, problem.n_r, problem.u_max, n, arch, self.box)
+                str(n): MLPNet(problem.n_x, problem.n_r, problem.u_max, n, arch, self.box, problem.u_min)
                 for n in self.horizons
             }
         )
 
     def forward(self, x0: Tensor, ref: Tensor) -> Tensor:
         cycles = ref.shape[1]
-        out = torch.full((x0.shape[0], cycles, len(self.nets[str(self.horizons[0])].u_max)), float("nan"))
+        out = torch.full((x0.shape[0], cycles, self.nets[str(self.horizons[0])].n_u), float("nan"))
         for n in self.horizons:
             if n <= cycles:
                 out[:, n - 1] = self.nets[str(n)].sequence(x0, ref)[:, 0]

@@ -8,10 +8,15 @@ with the sizes fixed at compile time, so ``cc -O3 -march=native`` vectorises eve
 matrix-vector product, and the weights are a float32 buffer read from the policy's
 own modules. It is called through ctypes with preallocated buffers, single-threaded.
 
+The output is ``mid + half tanh(y)`` for the problem's box ``[u_min, u_max]`` (asymmetric
+allowed), computed in double from float32 ``mid`` and ``half`` and then clamped to float32
+bounds rounded inward (:func:`output_block`), so a control is never outside the box.
+
 The kernel is generated per architecture, built once into a cache directory
 (``$RMPC_NATIVE_CACHE``, default ``~/.cache/rmpc-harness/native``), and every
 :class:`NativeRMPC` checks itself against the torch policy before it is used: a
-kernel that disagrees by more than ``1e-5`` raises :class:`NativeError`.
+kernel that disagrees by more than ``1e-5 max(1, (u_max - u_min) / 2)`` (float32 rounding
+grows with the size of the controls) raises :class:`NativeError`.
 """
 
 from __future__ import annotations
@@ -24,10 +29,15 @@ import shutil
 import subprocess
 import tempfile
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from policies.base import PolicyError, check_inputs
+
+if TYPE_CHECKING:
+    from harness.problems import Problem
+    from policies.rmpc import RMPCNet
 
 #: compiler flags; -ffast-math lets gcc call glibc's vector expf (libmvec); the kernel's
 #: NaN/inf check reads exponent bits, which fast-math cannot optimise away; 512-bit vectors
@@ -59,7 +69,7 @@ def _layout(sizes: dict[str, int], head: list[tuple[int, int]]) -> dict[str, int
     blocks += [("BI", g), ("WH", sizes["H"] * g), ("BH", g)]
     for i, (n_in, n_out) in enumerate(head):
         blocks += [(f"L{i}W", n_in * n_out), (f"L{i}B", n_out)]
-    blocks += [("UMAX", nu), ("TOTAL", 0)]
+    blocks += [("UMID", nu), ("UHALF", nu), ("ULO", nu), ("UHI", nu), ("TOTAL", 0)]
     offsets, at = {}, 0
     for name, size in blocks:
         offsets[name] = at
@@ -79,8 +89,32 @@ def _net_shape(net) -> tuple[dict[str, int], list[tuple[int, int]], str]:
     return sizes, head, net.arch.activation
 
 
-def pack_parameters(net, u_max: np.ndarray) -> np.ndarray:
-    """The network's parameters in the kernel's layout; matrices transposed to ``(in, out)``."""
+def _inward(value: np.ndarray, toward: np.ndarray | float) -> np.ndarray:
+    """``value`` in float32, moved one ulp toward ``toward`` where rounding moved it away."""
+    v = np.asarray(value, dtype=float)
+    f = v.astype(np.float32)
+    away = np.abs(f.astype(float) - toward) > np.abs(v - toward)
+    return np.where(away, np.nextafter(f, np.float32(toward)), f).astype(np.float32)
+
+
+def output_block(u_min: np.ndarray, u_max: np.ndarray) -> np.ndarray:
+    """``[mid, half, lo, hi]`` in float32 for the output ``clamp(mid + half tanh(y), lo, hi)``.
+
+    ``lo``/``hi`` are the float32 bounds nearest to the problem's from inside, so the clamp
+    keeps every control in ``[u_min, u_max]``. ``half`` is rounded toward zero, so for
+    ``u_min = -u_max`` (``mid = 0``) the output is the older kernel's ``u_max_f tanh(y)`` exactly
+    (the float32 bound below ``u_max``) and the clamp never acts.
+    """
+    u_min, u_max = np.asarray(u_min, dtype=float), np.asarray(u_max, dtype=float)
+    mid = ((u_max + u_min) / 2).astype(np.float32)
+    return np.concatenate(
+        [mid, _inward((u_max - u_min) / 2, 0.0), _inward(u_min, u_max), _inward(u_max, u_min)]
+    )
+
+
+def pack_parameters(net: RMPCNet, problem: Problem) -> np.ndarray:
+    """The network's parameters in the kernel's layout; matrices transposed to ``(in, out)``, and
+    the output block for ``problem``'s control box (:func:`output_block`)."""
     sizes, head, _ = _net_shape(net)
     nx = sizes["NX"]
     g = net.gru
@@ -96,10 +130,7 @@ def pack_parameters(net, u_max: np.ndarray) -> np.ndarray:
     parts += [g.weight_hh_l0.detach().double().numpy().T.ravel(), g.bias_hh_l0.detach().double().numpy()]
     for m in (m for m in net.head if hasattr(m, "weight")):
         parts += [m.weight.detach().double().numpy().T.ravel(), m.bias.detach().double().numpy()]
-    # the float32 bound nearest to the problem's u_max from below: u_max_f * tanh(.) never exceeds it
-    u_max = np.asarray(u_max, dtype=float)
-    u_max_f = u_max.astype(np.float32)
-    parts.append(np.where(u_max_f > u_max, np.nextafter(u_max_f, np.float32(0)), u_max_f))
+    parts.append(output_block(problem.u_min, problem.u_max))
     packed = np.ascontiguousarray(np.concatenate(parts), dtype=np.float32)
     assert packed.size == _layout(sizes, head)["TOTAL"]
     return packed
@@ -127,7 +158,8 @@ def kernel_source(sizes: dict[str, int], head: list[tuple[int, int]], activation
     for (int k = 0; k < {n_out}; ++k) {{ float v = b[k]; a[k] = {act}; }}"""
         )
     head_code = "\n".join(layers)
-    return f"""/* RMPC recurrence: h_c = GRU([x0, r_c], h_(c-1)), u = u_max tanh(head(h_c)). Generated. */
+    return f"""/* RMPC recurrence: h_c = GRU([x0, r_c], h_(c-1)),
+   u = clamp(mid + half tanh(head(h_c)), lo, hi). Generated. */
 #include <math.h>
 #include <stdint.h>
 #include <string.h>
@@ -182,7 +214,11 @@ void rmpc_output(const float *P, const float *W, double *u) {{
     float a[MAXW], b[MAXW];
     for (int k = 0; k < H; ++k) a[k] = W[WS_H + k];
 {head_code}
-    for (int i = 0; i < NU; ++i) u[i] = (double)P[OFF_UMAX + i] * tanh((double)a[i]);
+    for (int i = 0; i < NU; ++i) {{
+        const double v = (double)P[OFF_UMID + i] + (double)P[OFF_UHALF + i] * tanh((double)a[i]);
+        const double lo = P[OFF_ULO + i], hi = P[OFF_UHI + i];
+        u[i] = v < lo ? lo : (v > hi ? hi : v);
+    }}
 }}
 
 /* pi^c for one state; 1 if an input is not finite (nothing computed). */
@@ -272,7 +308,7 @@ class NativeRMPC:
         self.name = f"native:{policy.name}"
         self.problem = policy.problem
         self.max_cycles = policy.max_cycles
-        self.params = pack_parameters(net, policy.problem.u_max)
+        self.params = pack_parameters(net, policy.problem)
         if self.lib.rmpc_parameter_count() != self.params.size:
             raise NativeError("kernel and parameter layout disagree")
         self.work = np.zeros(self.lib.rmpc_workspace_size(), dtype=np.float32)
@@ -289,9 +325,10 @@ class NativeRMPC:
         pb, rng = self.problem, np.random.default_rng(0)
         x0 = rng.uniform(pb.x0_low, pb.x0_high, size=(points, pb.n_x))
         ref = rng.uniform(pb.ref_low, pb.ref_high, size=(points, self.max_cycles, pb.n_r))
-        gap = float(np.max(np.abs(self.controls(x0, ref) - self.policy.controls(x0, ref))))
+        scale = np.maximum(1.0, (pb.u_max - pb.u_min) / 2)  # float32 errors grow with the controls
+        gap = float(np.max(np.abs(self.controls(x0, ref) - self.policy.controls(x0, ref)) / scale))
         if not gap <= AGREEMENT_TOL:
-            raise NativeError(f"native kernel disagrees with {self.policy.name} by {gap:.2e}")
+            raise NativeError(f"native kernel disagrees with {self.policy.name} by {gap:.2e} (relative)")
 
     # -- Policy ---------------------------------------------------------------------
     def controls(self, x0: np.ndarray, ref: np.ndarray) -> np.ndarray:

@@ -1,10 +1,15 @@
 """The recurrent RMPC policy: one GRU cycle per horizon step, every horizon in one pass.
 
-``h_0 = 0``, ``h_c = GRU([x0, r_c], h_{c-1})``, ``u^c = u_max tanh(head(h_c))``: column
-``c-1`` approximates the first optimal control of the c-step problem, and because the
-recurrence is causal, the first c columns of a C-cycle call equal a c-cycle call (the
-anytime property). Inputs are normalised to [-1, 1] by the sampling box the policy was
-trained on, which is stored with the weights.
+``h_0 = 0``, ``h_c = GRU([x0, r_c], h_{c-1})``, ``u^c = mid + half tanh(head(h_c))`` with
+``mid = (u_max + u_min) / 2`` and ``half = (u_max - u_min) / 2`` (:func:`bounded`, any box,
+asymmetric ones too): column ``c-1`` approximates the first optimal control of the c-step
+problem, and because the recurrence is causal, the first c columns of a C-cycle call equal a
+c-cycle call (the anytime property). Inputs are normalised to [-1, 1] by the sampling box the
+policy was trained on, which is stored with the weights, as are both control bounds.
+
+Checkpoints written before asymmetric bounds store only the ``u_max`` buffer (their output
+was ``u_max tanh``); :func:`restore` fills the missing ``u_min`` from the problem's bounds
+(see :func:`fill_lower_bounds`), which gives bit-identical controls.
 """
 
 from __future__ import annotations
@@ -110,17 +115,46 @@ class Normaliser(nn.Module):
         return (v - self.mid) * self.inv_half
 
 
+def bounded(y: Tensor, u_min: Tensor, u_max: Tensor) -> Tensor:
+    """``mid + half tanh(y)``: a pre-activation mapped into ``[u_min, u_max]`` (asymmetric allowed).
+
+    For ``u_min = -u_max`` this is bit for bit the older ``u_max tanh(y)`` in float32: ``mid`` is
+    exactly 0 and ``half`` exactly ``u_max``, and ``0 + v = v``.
+    """
+    return (u_max + u_min) / 2 + (u_max - u_min) / 2 * torch.tanh(y)
+
+
+def bound_buffers(module: nn.Module, u_min: np.ndarray | None, u_max: np.ndarray) -> None:
+    """Register the control box as float32 buffers ``u_min``, ``u_max`` (``u_min`` default ``-u_max``)."""
+    u_max = np.asarray(u_max, dtype=np.float32)
+    u_min = -u_max if u_min is None else np.asarray(u_min, dtype=np.float32)
+    if u_min.shape != u_max.shape or not (np.all(np.isfinite(u_min + u_max)) and np.all(u_min < u_max)):
+        raise PolicyError(
+            f"a learned policy needs finite bounds u_min < u_max, got {u_min.tolist()} and {u_max.tolist()}"
+        )
+    module.register_buffer("u_min", torch.tensor(u_min))
+    module.register_buffer("u_max", torch.tensor(u_max))
+
+
 class RMPCNet(nn.Module):
     """``(x0 (B, n_x), ref (B, C, n_r)) -> (B, C, n_u)``; column c-1 answers the c-step problem."""
 
-    def __init__(self, n_x: int, n_r: int, u_max: np.ndarray, arch: Arch, box: dict[str, list[float]]):
+    def __init__(
+        self,
+        n_x: int,
+        n_r: int,
+        u_max: np.ndarray,
+        arch: Arch,
+        box: dict[str, list[float]],
+        u_min: np.ndarray | None = None,
+    ) -> None:
         super().__init__()
         self.arch, self.box = arch, box
         self.x_norm = Normaliser(box["x_low"], box["x_high"])
         self.r_norm = Normaliser(box["r_low"], box["r_high"])
         self.gru = nn.GRU(n_x + n_r, arch.hidden, batch_first=True)
         self.head = mlp_head(arch.hidden, arch.head, arch.activation, len(u_max))
-        self.register_buffer("u_max", torch.tensor(np.asarray(u_max, dtype=np.float32)))
+        bound_buffers(self, u_min, u_max)
 
     def hidden_states(self, x0: Tensor, ref: Tensor) -> Tensor:
         """``h_1..h_C``, shape ``(B, C, hidden)``."""
@@ -129,7 +163,7 @@ class RMPCNet(nn.Module):
         return out
 
     def output(self, h: Tensor) -> Tensor:
-        return self.u_max * torch.tanh(self.head(h))
+        return bounded(self.head(h), self.u_min, self.u_max)
 
     def forward(self, x0: Tensor, ref: Tensor) -> Tensor:
         return self.output(self.hidden_states(x0, ref))
@@ -140,7 +174,7 @@ class RMPCNet(nn.Module):
 
 
 def build_net(problem: Problem, arch: Arch, box: dict[str, list[float]] | None = None) -> RMPCNet:
-    return RMPCNet(problem.n_x, problem.n_r, problem.u_max, arch, box or default_box(problem))
+    return RMPCNet(problem.n_x, problem.n_r, problem.u_max, arch, box or default_box(problem), problem.u_min)
 
 
 class TorchPolicy:
@@ -216,11 +250,36 @@ def horizon_of(config: dict[str, Any], key: str, path: Path) -> int:
     return value
 
 
+def fill_lower_bounds(net: nn.Module, weights: dict[str, Tensor], path: Path) -> dict[str, Tensor]:
+    """``weights`` with every ``u_min`` buffer an older checkpoint lacks taken from ``net``.
+
+    ``net`` was built from the problem, so the fill is the problem's lower bound. Such a
+    checkpoint was trained as ``u_max tanh``, i.e. for ``[-u_max, u_max]``: the fill is accepted
+    only when the problem's ``u_min`` is exactly ``-u_max`` (then the controls are bit-identical),
+    and refused otherwise, since the weights were never trained for that box.
+    """
+    own, filled = net.state_dict(), dict(weights)
+    for key, lower in own.items():
+        if key.rpartition(".")[2] != "u_min" or key in weights:
+            continue
+        upper = weights.get(key[: -len("u_min")] + "u_max")
+        if upper is None or upper.shape != lower.shape:
+            continue  # the strict load names what is missing or mismatched
+        if not torch.equal(lower, -upper.to(lower.dtype)):
+            raise CheckpointError(
+                f"{path} predates asymmetric control bounds: it was trained for [-u_max, u_max] with "
+                f"u_max = {upper.tolist()}, but the problem's u_min is {lower.tolist()}; retrain it"
+            )
+        filled[key] = lower.clone()
+    return filled
+
+
 def restore(build: Callable[[], nn.Module], ckpt: Checkpoint, path: Path) -> nn.Module:
-    """Build the network a checkpoint's config describes and load its weights (shapes must match)."""
+    """Build the network a checkpoint's config describes and load its weights (shapes must match;
+    an older checkpoint's missing ``u_min`` comes from the problem, see :func:`fill_lower_bounds`)."""
     try:
         net = build()
-        net.load_state_dict(ckpt.weights, strict=True)
+        net.load_state_dict(fill_lower_bounds(net, ckpt.weights, path), strict=True)
     except (KeyError, TypeError, ValueError, RuntimeError) as err:
         raise CheckpointError(
             f"{path}: weights do not match the stored architecture: {err}".splitlines()[0]

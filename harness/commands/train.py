@@ -13,7 +13,7 @@ from harness.ranges import parse_int_list
 from harness.sampling import load_spec
 from policies.rmpc import parse_arch
 from policies.runs import run_paths, train_runs
-from policies.training import OBJECTIVES, Trainer, TrainSettings
+from policies.training import CONSTRAINT_PENALTY, OBJECTIVES, Trainer, TrainSettings
 
 #: options a resumed run takes from its checkpoint; giving a different value is an error
 FIXED_ON_RESUME = (
@@ -27,6 +27,7 @@ FIXED_ON_RESUME = (
     "lr",
     "batch",
     "seed",
+    "constraint_penalty",
 )
 #: option name -> TrainSettings field where they differ
 SETTING_OF = {"policy_kind": "kind", "horizon": "horizons", "imitation_dataset": "dataset"}
@@ -62,6 +63,7 @@ def settings_from_options(opts: dict[str, Any], seed: int) -> TrainSettings:
         batch=opts["batch"],
         seed=seed,
         dataset=str(opts["imitation_dataset"]) if opts["imitation_dataset"] else None,
+        constraint_penalty=opts["constraint_penalty"],
     )
 
 
@@ -124,6 +126,14 @@ def check_resume_options(ctx: click.Context, trainer: Trainer, opts: dict[str, A
     default=0.5,
     show_default=True,
     help="Share of each batch that restarts (balanced objective).",
+)
+@click.option(
+    "--constraint-penalty",
+    type=click.FloatRange(0, max_open=True, max=float("inf")),
+    default=CONSTRAINT_PENALTY,
+    show_default=True,
+    help="rho of the path-constraint penalty rho * sum_i sum_j max(0, h_j(x_i, u_{i-1}))^2 added to "
+    "the loss (violations shrink like 1/rho; 0: train on the cost alone). No effect without constraints.",
 )
 @click.option("--lr", type=float, default=2e-4, show_default=True, help="Adam learning rate.")
 @click.option(
