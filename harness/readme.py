@@ -1,7 +1,8 @@
-"""Keep the README's CLI reference equal to ``harness --help`` of every subcommand.
+"""Keep the README's generated blocks equal to their source: the CLI reference (``harness --help``
+of every subcommand) and the problem suite table (``harness problems``).
 
-``python -m harness.readme`` rewrites the block between the markers; a test fails
-when the README is stale, so the reference can never drift from the code.
+``python -m harness.readme`` rewrites the blocks between their markers; a test fails
+when the README is stale, so neither can drift from the code.
 """
 
 from __future__ import annotations
@@ -11,8 +12,6 @@ from pathlib import Path
 
 import click
 from click.testing import CliRunner
-
-START, END = "<!-- cli-reference:start -->", "<!-- cli-reference:end -->"
 
 
 def _help(args: list[str]) -> str:
@@ -37,12 +36,27 @@ def cli_reference() -> str:
     return "\n\n".join(f"### `{title}`\n\n```text\n{text}\n```" for title, text in blocks)
 
 
+def problem_table() -> str:
+    """``harness problems``' table of the built-in problems."""
+    from harness.commands.problems import markdown_table, problem_rows
+    from harness.problems import BUILTIN
+
+    return markdown_table(problem_rows(list(BUILTIN)))
+
+
+#: marker name -> the function that generates its block
+BLOCKS = {"cli-reference": cli_reference, "problems": problem_table}
+
+
 def render(readme: str) -> str:
-    head, sep, rest = readme.partition(START)
-    _, sep2, tail = rest.partition(END)
-    if not sep or not sep2:
-        raise ValueError(f"README needs the markers {START} and {END}")
-    return f"{head}{START}\n{cli_reference()}\n{END}{tail}"
+    for name, generate in BLOCKS.items():
+        start, end = f"<!-- {name}:start -->", f"<!-- {name}:end -->"
+        head, sep, rest = readme.partition(start)
+        _, sep2, tail = rest.partition(end)
+        if not sep or not sep2:
+            raise ValueError(f"README needs the markers {start} and {end}")
+        readme = f"{head}{start}\n{generate()}\n{end}{tail}"
+    return readme
 
 
 def main(path: str = "README.md") -> None:

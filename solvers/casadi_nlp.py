@@ -77,7 +77,8 @@ class CasadiSolver:
         self.problem = problem
         self.name = plugin
         self.user_options = dict(options or {})
-        self.options = plugin_options(plugin, self.user_options)
+        # the problem's own defaults (Problem.solver_options) first, the user's options win
+        self.options = plugin_options(plugin, {**problem.solver_options.get(plugin, {}), **self.user_options})
         self._nlps: dict[int, tuple[casadi.Function, dict[str, np.ndarray]]] = {}
         self._rollouts: dict[int, casadi.Function] = {}
         # Fail now, not mid-dataset, on a bad option (fatrop only checks them when called); at the
@@ -171,7 +172,13 @@ class CasadiSolver:
                 iterations = None
         except RuntimeError as err:
             raise SolverError(f"{self.name}: {_last_line(err)}") from None
-        stats = fn.stats()
+        try:
+            stats = fn.stats()
+        except RuntimeError:  # sqpmethod leaves a null status when its convexification fails
+            raise SolverError(
+                f"{self.name} stopped without a status (sqpmethod does when its Hessian convexification "
+                "fails: try convexify_strategy=none or a larger max_iter_eig)"
+            ) from None
         w = np.asarray(out["x"]).reshape(horizon, pb.n_u + pb.n_x)
         u_raw = w[:, : pb.n_u]
         u = np.clip(u_raw, pb.u_min, pb.u_max)

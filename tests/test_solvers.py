@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from harness.problems import get_problem
 from solvers import SolverError, get_solver
 from tests.conftest import sample_points
 
@@ -115,3 +116,11 @@ def test_solver_rollout_is_the_problems(problem, request):
         sol = solver.solve(x0[i], ref[i], 15)
         np.testing.assert_allclose(sol.x, pb.rollout(x0[i], sol.u), atol=1e-12, rtol=0)
         assert sol.cost == pytest.approx(float(pb.cost(x0[i], sol.u, ref[i])), rel=1e-12)
+
+
+def test_a_problems_solver_defaults_apply_and_the_users_options_win():
+    chain = get_problem("chain")
+    assert get_solver("sqpmethod", chain).options["convexify_strategy"] == "none"
+    mine = get_solver("sqpmethod", chain, {"convexify_strategy": "regularize"})
+    assert mine.options["convexify_strategy"] == "regularize"
+    assert get_solver("sqpmethod", get_problem("vehicle")).options["convexify_strategy"] == "eigen-reflect"

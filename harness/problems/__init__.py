@@ -23,14 +23,22 @@ from importlib.metadata import entry_points
 from typing import Any
 
 from harness.problems.base import ContinuousTimeProblem, Params, Problem, ProblemError
+from harness.problems.cartpole import CartPole
+from harness.problems.chain import Chain, ChainParams
+from harness.problems.cstr import CSTR
 from harness.problems.double_integrator import DoubleIntegrator
 from harness.problems.lq import LinearVehicle
+from harness.problems.quadrotor import Quadrotor, QuadrotorParams
 from harness.problems.vehicle import Vehicle, VehicleParams
 
 BUILTIN: dict[str, Callable[[], Problem]] = {
     "vehicle": Vehicle,
     "lq": LinearVehicle,
     "double_integrator": DoubleIntegrator,
+    "cartpole": CartPole,
+    "cstr": CSTR,
+    "chain": Chain,
+    "quadrotor": Quadrotor,
 }
 
 
@@ -183,12 +191,18 @@ def _same_params(problem: Problem, params: dict[str, float]) -> bool:
 
 
 __all__ = [
+    "CSTR",
+    "CartPole",
+    "Chain",
+    "ChainParams",
     "ContinuousTimeProblem",
     "DoubleIntegrator",
     "LinearVehicle",
     "Params",
     "Problem",
     "ProblemError",
+    "Quadrotor",
+    "QuadrotorParams",
     "Vehicle",
     "VehicleParams",
     "available_problems",

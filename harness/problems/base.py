@@ -83,6 +83,9 @@ class Problem(ABC):
     #: parameter changes of the default mismatched plant (``--checks plant``), e.g. a heavier
     #: vehicle on a slipperier road; None: only a finer integration, if the model has one
     plant_perturbation: dict[str, float] | None = None
+    #: solver options this problem needs by default, per solver name (the user's options win);
+    #: e.g. sqpmethod without Hessian convexification where CasADi's eigen-reflect fails
+    solver_options: dict[str, dict[str, Any]] = {}
     #: Box the default sampler draws ``x0`` from; also used to normalise inputs.
     x0_low: np.ndarray
     x0_high: np.ndarray
