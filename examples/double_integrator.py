@@ -37,12 +37,7 @@ class DoubleIntegrator(Problem):
     x0_low = np.array([-1.0, -0.5])
     x0_high = np.array([1.0, 0.5])
 
-    def __init__(self, params: DoubleIntegratorParams | None = None) -> None:
-        super().__init__(params or DoubleIntegratorParams())
-
-    @property
-    def dt(self) -> float:
-        return self.params.dt
+    params_type = DoubleIntegratorParams
 
     @property
     def u_max(self) -> np.ndarray:

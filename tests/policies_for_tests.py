@@ -53,12 +53,7 @@ class Pendulum(Problem):
     N_max = 4
     closed_loop_reference = "constant:value=0.2"
 
-    def __init__(self, params: PendulumParams | None = None) -> None:
-        super().__init__(params or PendulumParams())
-
-    @property
-    def dt(self) -> float:
-        return self.params.dt
+    params_type = PendulumParams
 
     @property
     def u_max(self) -> np.ndarray:
@@ -96,12 +91,7 @@ class DragCart(ContinuousTimeProblem):
     integrator = "rk4"
     substeps = 2
 
-    def __init__(self, params: CartParams | None = None) -> None:
-        super().__init__(params or CartParams())
-
-    @property
-    def dt(self) -> float:
-        return self.params.dt
+    params_type = CartParams
 
     @property
     def u_max(self) -> np.ndarray:

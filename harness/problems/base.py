@@ -93,8 +93,11 @@ class Problem(ABC):
     ref_low: float = -2.0
     ref_high: float = 2.0
 
-    def __init__(self, params: Params) -> None:
-        self.params = params
+    #: the parameter dataclass: ``Problem()`` is the problem at its defaults
+    params_type: type[Params] = Params
+
+    def __init__(self, params: Params | None = None) -> None:
+        self.params = params if params is not None else self.params_type()
 
     # -- the single source of truth -------------------------------------------------
     @abstractmethod
@@ -125,9 +128,9 @@ class Problem(ABC):
         return type(self).terminal_cost is not Problem.terminal_cost
 
     @property
-    @abstractmethod
     def dt(self) -> float:
-        """Sampling period in seconds."""
+        """Sampling period in seconds: the ``dt`` parameter, unless a problem says otherwise."""
+        return self.params.dt
 
     @property
     @abstractmethod

@@ -71,12 +71,7 @@ class CartPole(ContinuousTimeProblem):
     ref_low = -1.0
     ref_high = 1.0
 
-    def __init__(self, params: CartPoleParams | None = None) -> None:
-        super().__init__(params or CartPoleParams())
-
-    @property
-    def dt(self) -> float:
-        return self.params.dt
+    params_type = CartPoleParams
 
     @property
     def u_max(self) -> np.ndarray:

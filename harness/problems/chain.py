@@ -116,10 +116,6 @@ class Chain(ContinuousTimeProblem):
         return ("m",) * (3 * self.n_free + 3) + ("m/s",) * (3 * self.n_free)
 
     @property
-    def dt(self) -> float:
-        return self.params.dt
-
-    @property
     def u_max(self) -> np.ndarray:
         return np.full(3, self.params.u_max)
 

@@ -123,8 +123,10 @@ class CSTR(ContinuousTimeProblem):
     ref_low = 0.5
     ref_high = 0.9
 
+    params_type = CSTRParams
+
     def __init__(self, params: CSTRParams | None = None) -> None:
-        super().__init__(params or CSTRParams())
+        super().__init__(params)
         p = self.params
         self.constraint_names = tuple(
             name

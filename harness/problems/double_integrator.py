@@ -48,12 +48,7 @@ class DoubleIntegrator(Problem):
     sampler_file = "double_integrator.toml"
     source = "textbook double integrator with a velocity limit (exact ZOH discretisation)"
 
-    def __init__(self, params: DoubleIntegratorParams | None = None) -> None:
-        super().__init__(params or DoubleIntegratorParams())
-
-    @property
-    def dt(self) -> float:
-        return self.params.dt
+    params_type = DoubleIntegratorParams
 
     @property
     def u_max(self) -> np.ndarray:

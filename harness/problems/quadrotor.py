@@ -97,10 +97,6 @@ class Quadrotor(ContinuousTimeProblem):
         super().__init__(params)
 
     @property
-    def dt(self) -> float:
-        return self.params.dt
-
-    @property
     def u_max(self) -> np.ndarray:
         p = self.params
         return np.array([p.thrust_max / p.g, p.rate_xy_max, p.rate_xy_max, p.rate_z_max])

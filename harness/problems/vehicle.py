@@ -67,12 +67,7 @@ class Vehicle(ContinuousTimeProblem):
     x0_low = np.array([-1.5, -0.15, -0.5, -0.3])
     x0_high = np.array([1.5, 0.15, 0.5, 0.3])
 
-    def __init__(self, params: VehicleParams | None = None) -> None:
-        super().__init__(params or VehicleParams())
-
-    @property
-    def dt(self) -> float:
-        return self.params.dt
+    params_type = VehicleParams
 
     @property
     def u_max(self) -> np.ndarray:
