@@ -109,3 +109,22 @@ def test_a_terminal_cost_enters_the_cost_the_solvers_and_the_certificate():
     assert sols[0].cost == pytest.approx(pb.cost(x0, sols[0].u, ref), rel=1e-12)
     no_terminal = get_solver("ipopt", get_problem("double_integrator")).solve(x0, ref, 5)
     assert abs(no_terminal.u[-1, 0] - sols[0].u[-1, 0]) > 1e-3  # the terminal cost changed the plan
+
+
+def test_an_infeasible_exact_problem_is_a_verdict_and_counted(tmp_path):
+    """Too fast for the velocity limit with too little thrust: ipopt says infeasible, the
+    certificate agrees (the point breaks the constraint), and the dataset counts it."""
+    from harness.dataset import build_dataset
+
+    spec = "double_integrator:u_max=0.01,v_max=0.1"
+    sol = get_solver("ipopt", get_problem(spec)).solve(np.array([0.0, 0.5]), np.zeros((3, 1)), 3)
+    assert sol.verdict == "infeasible" and sol.certificate.primal_infeasibility > 0.1
+    points = tmp_path / "points.jsonl"
+    points.write_text('{"x0": [0, 0.5], "ref": [0, 0, 0]}\n{"x0": [0, 0.05], "ref": [0, 0, 0]}\n')
+    summary = build_dataset(
+        tmp_path / "d", problem=spec, points=points, horizons=[3], workers=1, progress=False
+    )
+    assert summary["rows"] == 2
+    assert [(k, n) for k, n in summary["failures"]["ipopt"].items()] == [
+        ("infeasible (Infeasible_Problem_Detected)", 1)
+    ], summary["failures"]
