@@ -44,8 +44,44 @@ def problem_table() -> str:
     return markdown_table(problem_rows(list(BUILTIN)))
 
 
+#: the committed worst-case run of the pretrained policy (``worst-case`` block)
+WORST_CASE = Path(__file__).resolve().parents[1] / "reports" / "worst-case-pretrained" / "report.json"
+
+
+def worst_case_table(path: Path = WORST_CASE) -> str:
+    """The pretrained policy's mean, tail and searched worst-case errors and its certificates, per N,
+    from the committed report (the command that made it is in the text)."""
+    from harness.io import read_json
+
+    report = read_json(path)
+    checks, head, opts = report["checks"], report["header"], report["options"]
+    g = opts["guarantee"]
+    falsify = {row["N"]: row for row in checks["falsify"]["summary"]}
+    lines = [
+        f"`harness verify --policy {head['policy']} --dataset D --checks policy_error,falsify "
+        f"--guarantee eps={g['eps']:g},mu={g['mu']:g},delta={g['delta']:g} --steps {opts['steps']}` on "
+        f"{head['samples']} held-out points (dataset {head['dataset_hash'][:16]}, {head['dataset_solver']}; "
+        f"`harness build-dataset --problem vehicle --samples 400 --seed 7`), {head['date'][:10]}; the "
+        "errors are `|pi^N - u0*^N|` over the control range; falsify used "
+        f"{checks['falsify']['budget']} exact solves per N, and so did the random baseline "
+        f"(report: `{path.parent.relative_to(path.parents[2])}/report.md`):",
+        "",
+        "| N | e_N | p99 | max (400 samples) | falsify worst | random worst | share > eps (95% bound) | "
+        "P(err > eps) <= mu? |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for row in checks["policy_error"]["summary"]:
+        f = falsify.get(row["N"], {})
+        lines.append(
+            f"| {row['N']} | {row['e']:.4f} | {row['e_p99']:.4f} | {row['e_max']:.4f} | "
+            f"{f.get('worst_found', float('nan')):.4f} | {f.get('worst_random', float('nan')):.4f} | "
+            f"{row[next(k for k in row if k.startswith('P(e>'))]} | {row['guarantee']} |"
+        )
+    return "\n".join(lines)
+
+
 #: marker name -> the function that generates its block
-BLOCKS = {"cli-reference": cli_reference, "problems": problem_table}
+BLOCKS = {"cli-reference": cli_reference, "problems": problem_table, "worst-case": worst_case_table}
 
 
 def render(readme: str) -> str:

@@ -56,6 +56,9 @@ class Settings:
     budget_profiles: tuple[str, ...] | None = None
     threads: int = 1
     progress: bool = True
+    #: a requested certificate P(error > eps) <= mu at confidence 1 - delta (:class:`harness.stats.Guarantee`,
+    #: or its text ``eps=...,mu=...,delta=...``): each section that applies says whether its samples suffice
+    guarantee: Any = None
 
 
 @dataclasses.dataclass
@@ -129,6 +132,19 @@ def _load_data(dataset: Any, settings: Settings) -> Any:
 
         dataset = load_dataset(dataset, settings.solver, problem=settings.problem)
     return _subset(dataset, settings.samples)
+
+
+def _guarantee(value: Any) -> Any:
+    """``Settings.guarantee`` as a validated :class:`~harness.stats.Guarantee` (None stays None)."""
+    from harness.stats import Guarantee
+
+    if value is None or isinstance(value, Guarantee):
+        return value
+    if isinstance(value, str):
+        return Guarantee.parse(value)
+    if isinstance(value, Mapping):
+        return Guarantee.parse(",".join(f"{k}={v}" for k, v in value.items()))
+    raise VerifyError(f"guarantee must be 'eps=...,mu=...,delta=...', got {value!r}")
 
 
 def _int_list(value: Any, what: str) -> list[int] | None:
@@ -239,6 +255,7 @@ def verify(
             f"verify got unknown setting(s) {', '.join(unknown)}; known: {', '.join(sorted(fields))}"
         )
     s = Settings(**settings)
+    s = dataclasses.replace(s, guarantee=_guarantee(s.guarantee))
     ctx, wanted = plan(policy, dataset, checks, Path(out), thresholds, s)
     if "torch" in sys.modules:  # small torch batches thrash with more threads next to MPC workers
         sys.modules["torch"].set_num_threads(s.threads)
@@ -265,6 +282,7 @@ def verify(
             "plants": ctx.plants,
             "mpc_solver": s.mpc_solver,
             "mpc_options": dict(s.mpc_options),
+            "guarantee": dataclasses.asdict(s.guarantee) if s.guarantee is not None else None,
         },
         thresholds=ctx.thresholds,
         planned=ctx.checks,

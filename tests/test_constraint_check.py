@@ -2,13 +2,13 @@
 
 import numpy as np
 import pytest
-from scipy import stats
 
 import harness.checks.closed_loop as closed_loop_module
 from harness import verify
 from harness.checks import VerifyError
-from harness.checks.constraints import NO_CONSTRAINTS, clopper_pearson_upper, tally
+from harness.checks.constraints import NO_CONSTRAINTS, tally
 from harness.dataset import build_dataset, load_dataset
+from harness.stats import Guarantee, clopper_pearson_upper
 
 FULL_THROTTLE = "tests.policies_for_tests:full_throttle"
 HORIZONS, CYCLES, STEPS, STATES = range(1, 7), [2, 6], 20, 3
@@ -91,35 +91,22 @@ def test_exact_mpc_policy_passes_on_the_active_limit(di_data, tmp_path, mpc_call
     assert section.details["closed_loop"]["mpc_source"] == "solved by this check"
 
 
-@pytest.mark.parametrize("k, n", [(0, 10), (3, 50), (12, 200), (49, 50), (7, 7)])
-def test_clopper_pearson_bound_is_scipys_exact_one_sided_bound(k, n):
-    expected = stats.binomtest(k, n, alternative="less").proportion_ci(0.95, method="exact").high
-    assert clopper_pearson_upper(k, n) == pytest.approx(expected, rel=1e-12)
-
-
-def test_clopper_pearson_bound_closed_forms_and_bad_counts():
-    assert clopper_pearson_upper(0, 50) == pytest.approx(1 - 0.05 ** (1 / 50), rel=1e-12)  # rule of three
-    assert clopper_pearson_upper(5, 5) == 1.0 and np.isnan(clopper_pearson_upper(0, 0))
-    with pytest.raises(ValueError, match="0 <= k <= n"):
-        clopper_pearson_upper(6, 5)
-
-
-@pytest.mark.parametrize("p, n", [(0.05, 50), (0.1, 50), (0.3, 40)])
-def test_clopper_pearson_bound_covers_p_in_95_percent_of_trials(p, n):
-    """At p = 0.05, n = 50 even k = 0 gives a bound above p; at p = 0.1 the k = 0 and 1 trials miss it."""
-    trials = 2000
-    k = np.random.default_rng(3).binomial(n, p, size=trials)
-    bounds = np.array([clopper_pearson_upper(int(kk), n) for kk in k])
-    assert np.mean(bounds >= p) >= 0.95 - 3 * np.sqrt(0.95 * 0.05 / trials)
-    assert np.mean(bounds) < p + 0.15  # a bound that always says 1 would cover too: it must be informative
-
-
 def test_tally_counts_tolerance_and_nonfinite_steps():
     h = np.array([[1e-6, -1.0], [2e-6, -1.0], [np.nan, -1.0], [-0.5, -0.2]])
     t = tally(h, ("a", "b"), 1e-6)
     assert (t["steps"], t["violating"], t["nonfinite"]) == (4, 2, 1)  # h = tol is within tolerance
     assert t["share"] == 0.5 and t["share_ucb95"] == clopper_pearson_upper(2, 4)
     assert t["max_h"] == {"a": 2e-6, "b": -0.2}  # over the finite steps
+    assert t["guarantee"] is None and t["share_upper"] == clopper_pearson_upper(2, 4, 0.95)
+
+
+def test_tally_bound_at_guarantee_delta_and_the_guarantee_use_the_constraint_tolerance():
+    h = np.array([[0.5e-6], [2e-6]] + [[-1.0]] * 98)  # one violation beyond tol = 1e-6 in 100 steps
+    t = tally(h, ("a",), 1e-6, delta=0.1, guarantee=Guarantee(eps=1.0, mu=0.05, delta=0.05))
+    assert t["confidence"] == 0.9 and t["share_upper"] == clopper_pearson_upper(1, 100, 0.9)
+    g = t["guarantee"]
+    assert (g["eps"], g["n"], g["k"]) == (1e-6, 100, 1)  # the guarantee's own eps = 1 would count 0
+    assert g["certified"] == (clopper_pearson_upper(1, 100, 0.95) <= 0.05)
 
 
 def test_bad_gates_are_refused_before_anything_runs(di_data, tmp_path):

@@ -21,6 +21,7 @@ BUILTIN: dict[str, str] = {
     "closed_loop": "harness.checks.closed_loop:ClosedLoopCheck",
     "plant": "harness.checks.plant:PlantCheck",
     "constraints": "harness.checks.constraints:ConstraintCheck",
+    "falsify": "harness.checks.falsify:FalsifyCheck",
     "bounds": "harness.checks.bounds:BoundsCheck",
     "anytime": "harness.checks.anytime:AnytimeCheck",
 }

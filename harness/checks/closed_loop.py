@@ -5,10 +5,16 @@ holds the conventions: at step k it sees ``r_{k+1..k+c}``, ``r_i = r(i dt)``). T
 model's ``L = sum_{i=1..steps} l(x_i, r_i, u_{i-1})``. The policy runs vectorised over initial
 states; MPC at ``N = c`` (warm-started, on the nominal model) runs one task per (initial state,
 c) on the run's executor. :mod:`harness.checks.plant` runs the same on mismatched plants.
+
+L is positive and skewed: its intervals are bootstrap BCa (:func:`harness.stats.bootstrap_ci`, a
+lognormal fallback below 10 states), never a Student-t interval that can cross zero, and the ratio
+of the means has a paired bootstrap interval. Per initial state ``|L_policy/L_mpc - 1| > cost_eps``
+is counted, with its Clopper-Pearson upper bound (reported, not gated).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import time
 from concurrent.futures import Executor, as_completed
@@ -21,11 +27,23 @@ from harness.checks.base import Check, Context, Section, Threshold, VerifyError
 from harness.io import write_atomic
 from harness.plants import Plant, parse_plant
 from harness.problems import Problem
-from harness.report import mean_ci, plot_series, plot_tracking
+from harness.report import plot_series, plot_tracking
 from harness.simulation import PolicyController, closed_loop_cost, mpc_closed_loop, reference_values, simulate
+from harness.stats import (
+    GUARANTEE_DELTA,
+    bootstrap_ci,
+    certificate_text,
+    certify,
+    exceedance,
+    guarantee_description,
+    interval_text,
+    ratio_ci,
+    validate_certificate,
+)
 
 MAX_COST_RATIO = Threshold("max_cost_ratio", 0.05, "Largest |L_policy/L_mpc - 1| in closed loop.")
 COST_FROM = Threshold("cost_from_cycles", 7, "L is gated for c >= this.", type=int, aliases=("--cost-from",))
+COST_EPS = Threshold("cost_eps", 0.05, "Certificate tolerance on |L_policy/L_mpc - 1| per initial state.")
 #: cycle counts shown in the tracking figure (the paper's c = 5, 7, ..., 15), when present
 TRACKING_CYCLES = (5, 7, 9, 11, 13, 15)
 
@@ -103,6 +121,7 @@ def closed_loop_section(ctx: Context, plant_spec: str, name: str) -> Section:
     """
     problem, cycles, steps, s = ctx.problem, ctx.cycles, ctx.settings.steps, ctx.settings
     max_ratio, from_cycles = ctx.thresholds["max_cost_ratio"], ctx.thresholds["cost_from_cycles"]
+    eps, delta, guarantee = ctx.thresholds["cost_eps"], ctx.thresholds["guarantee_delta"], s.guarantee
     plant = parse_plant(plant_spec, problem)
     r = reference_values(ctx.reference, problem.dt, steps + max(cycles) + 1)
     x0 = np.asarray(ctx.x0, dtype=float)
@@ -116,19 +135,25 @@ def closed_loop_section(ctx: Context, plant_spec: str, name: str) -> Section:
     for i, c in enumerate(cycles):
         lp = closed_loop_cost(problem, x_pol[i], u_pol[i], r)
         lm = closed_loop_cost(problem, x_mpc[i], u_mpc[i], r)
-        p_mean, p_lo, p_hi = mean_ci(lp)
-        m_mean, m_lo, m_hi = mean_ci(lm)
+        p_ci, m_ci = bootstrap_ci(lp, seed=s.seed), bootstrap_ci(lm, seed=s.seed)
+        p_mean, m_mean = p_ci["estimate"], m_ci["estimate"]
         ratio = p_mean / m_mean if m_mean > 0 else float("nan")
+        per_state = np.abs(lp / np.where(lm > 0, lm, np.nan) - 1.0)  # NaN (L_mpc <= 0) counts as exceeding
         gated = c >= from_cycles
         ok = bool(np.all(np.isfinite(lp))) and (not gated or abs(ratio - 1.0) <= max_ratio)
         rows.append(
             {
                 "c": c,
                 "L_policy_mean": p_mean,
-                "L_policy_ci": [p_lo, p_hi],
+                "L_policy_ci": [p_ci["low"], p_ci["high"]],
                 "L_mpc_mean": m_mean,
-                "L_mpc_ci": [m_lo, m_hi],
+                "L_mpc_ci": [m_ci["low"], m_ci["high"]],
+                "ci_method": {"policy": p_ci["method"], "mpc": m_ci["method"]},
+                "n": int(lp.size),
                 "ratio": ratio,
+                "ratio_ci": ratio_ci(lp, lm, seed=s.seed),
+                "cost_exceedance": exceedance(per_state, eps, delta),
+                "guarantee": certify(per_state, guarantee) if guarantee is not None else None,
                 "L_policy_median": float(np.median(lp)),
                 "L_mpc_median": float(np.median(lm)),
                 "L_policy_max_rel_diff": float(np.max(np.abs(lp - lm) / np.maximum(lm, 1e-300))),
@@ -148,20 +173,7 @@ def closed_loop_section(ctx: Context, plant_spec: str, name: str) -> Section:
     write_atomic(ctx.out / trajectories, buffer.getvalue())
     return Section(
         passed=all(row["passed"] for row in rows),
-        summary=[
-            {
-                "c": row["c"],
-                "L_policy": row["L_policy_mean"],
-                "L_policy_95ci": f"[{row['L_policy_ci'][0]:.4g}, {row['L_policy_ci'][1]:.4g}]",
-                "L_mpc": row["L_mpc_mean"],
-                "L_mpc_95ci": f"[{row['L_mpc_ci'][0]:.4g}, {row['L_mpc_ci'][1]:.4g}]",
-                "ratio": row["ratio"],
-                "median_ratio": row["L_policy_median"] / row["L_mpc_median"],
-                "mpc_failed": row["mpc_failed_solves"],
-                "passed": row["passed"],
-            }
-            for row in rows
-        ],
+        summary=[closed_loop_row(row) for row in rows],
         details={
             "plant": plant_spec,
             "steps": steps,
@@ -169,11 +181,39 @@ def closed_loop_section(ctx: Context, plant_spec: str, name: str) -> Section:
             "mpc_solver": s.mpc_solver,
             "max_cost_ratio": max_ratio,
             "from_cycles": from_cycles,
+            "cost_eps": eps,
+            "guarantee_delta": delta,
+            "guarantee": dataclasses.asdict(guarantee) if guarantee is not None else None,
             "wall_time_s": {"policy": policy_s, "mpc": mpc_s},
             "trajectories": trajectories,
             "cycles": rows,
         },
     )
+
+
+def closed_loop_row(row: dict[str, Any]) -> dict[str, Any]:
+    """One table row per c: the means, their intervals with n, the ratio's, the certificate."""
+
+    def ci(who: str) -> str:
+        low, high = row[f"L_{who}_ci"]
+        return interval_text({"low": low, "high": high, "n": row["n"], "method": row["ci_method"][who]})
+
+    ex = row["cost_exceedance"]
+    out = {
+        "c": row["c"],
+        "L_policy": row["L_policy_mean"],
+        "L_policy_95ci": ci("policy"),
+        "L_mpc": row["L_mpc_mean"],
+        "L_mpc_95ci": ci("mpc"),
+        "ratio": row["ratio"],
+        "ratio_95ci": interval_text(row["ratio_ci"]),
+        "median_ratio": row["L_policy_median"] / row["L_mpc_median"],
+        f"P(|L/L*-1|>{ex['eps']:g})": f"{ex['share']:.3g} (ub {ex['upper']:.3g}, n={ex['n']})",
+        "mpc_failed": row["mpc_failed_solves"],
+    }
+    if row["guarantee"] is not None:
+        out["guarantee"] = certificate_text(row["guarantee"])
+    return {**out, "passed": row["passed"]}
 
 
 def closed_loop_figures(section: Section, ctx: Context, name: str) -> list[str]:
@@ -186,8 +226,8 @@ def closed_loop_figures(section: Section, ctx: Context, name: str) -> list[str]:
         return {
             "label": label,
             "y": [row[f"L_{who}_mean"] for row in rows],
-            "lo": [row[f"L_{who}_ci"][0] for row in rows],
-            "hi": [row[f"L_{who}_ci"][1] for row in rows],
+            "lo": np.array([row[f"L_{who}_ci"][0] for row in rows], dtype=float),  # None -> NaN
+            "hi": np.array([row[f"L_{who}_ci"][1] for row in rows], dtype=float),
         }
 
     shown = [c for c in cycles if c in TRACKING_CYCLES] or [max(cycles)]
@@ -204,7 +244,7 @@ def closed_loop_figures(section: Section, ctx: Context, name: str) -> list[str]:
             ctx.out / f"{name}_cost.png", cycles,
             [band(f"policy {ctx.policy.name}", "policy"), band(f"MPC {d['mpc_solver']}, N = c", "mpc")],
             "cycles c (MPC horizon N = c)", f"L over {d['steps']} steps",
-            f"Closed-loop cost, plant {d['plant']}\nmean and 95% CI over {len(d['initial_states'])} states",
+            f"Closed-loop cost, plant {d['plant']}\nmean, 95% BCa CI, n = {len(d['initial_states'])}",
         ),
         plot_tracking(ctx.out / f"{name}_tracking.png", saved["t"], saved["r"][:, 0], tracking),
     ]  # fmt: skip
@@ -216,9 +256,13 @@ def closed_loop_description(section: Section) -> str:
         f"{len(d['initial_states'])} initial states, {d['steps']} steps, plant {d['plant']!r}, MPC "
         f"{d['mpc_solver']} on the nominal model (warm-started). Passes when |mean L_policy / mean L_mpc "
         f"- 1| <= {d['max_cost_ratio']:g} for c >= {d['from_cycles']} (median_ratio is reported, not "
-        "gated: one lost initial state dominates a mean). Wall time: policy "
+        "gated: one lost initial state dominates a mean). Intervals: BCa bootstrap of the mean over the n "
+        "initial states (below 10 states Cox's lognormal interval, named in the cell), ratio_95ci a paired "
+        f"bootstrap of the ratio of means (n/a below 10 states). P(|L/L*-1|>{d['cost_eps']:g}): share of "
+        "initial states whose own ratio is off by more than cost_eps, and its one-sided Clopper-Pearson "
+        f"upper bound at confidence {1 - d['guarantee_delta']:g}; reported, not gated. Wall time: policy "
         f"{d['wall_time_s']['policy']:.1f} s, MPC {d['wall_time_s']['mpc']:.1f} s. Tracking figure: "
-        "first initial state."
+        "first initial state." + guarantee_description(d["guarantee"])
     )
 
 
@@ -235,10 +279,11 @@ def validate_closed_loop(ctx: Context) -> None:
 class ClosedLoopCheck(Check):
     name = "closed_loop"
     needs = frozenset({"closed_loop", "solver"})
-    thresholds = (MAX_COST_RATIO, COST_FROM)
+    thresholds = (MAX_COST_RATIO, COST_FROM, COST_EPS, GUARANTEE_DELTA)
     in_all = True
 
     def validate(self, ctx: Context) -> None:
+        validate_certificate(ctx, COST_EPS.name)
         validate_closed_loop(ctx)
 
     def run(self, ctx: Context) -> Section:

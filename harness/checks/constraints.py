@@ -18,10 +18,10 @@ it, not gated. Control bounds are the bounds check's job.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import numpy as np
-from scipy import stats
 from tqdm import tqdm
 
 from harness.checks.base import Check, Context, Section, Threshold, VerifyError
@@ -29,6 +29,16 @@ from harness.checks.closed_loop import mpc_loops, policy_runs, validate_closed_l
 from harness.plants import parse_plant
 from harness.report import plot_series
 from harness.simulation import reference_values, shrinking_horizon_rollout
+from harness.stats import (
+    GUARANTEE_DELTA,
+    Guarantee,
+    certificate_text,
+    certify,
+    clopper_pearson_upper,
+    exceedance,
+    guarantee_description,
+    validate_certificate,
+)
 
 CONSTRAINT_TOL = Threshold("constraint_tol", 1e-6, "A step violates a path constraint when max_j h_j > this.")
 MAX_VIOLATION_SHARE = Threshold(
@@ -39,28 +49,36 @@ LEVEL = 0.95
 NO_CONSTRAINTS = "no path constraints: the problem declares none, nothing to check"
 
 
-def clopper_pearson_upper(k: int, n: int, level: float = LEVEL) -> float:
-    """Exact one-sided upper confidence bound on a binomial probability after ``k`` of ``n`` trials
-    (1 when k = n, NaN when n = 0): the largest p that ``k`` or fewer successes still allow."""
-    if not 0 <= k <= n:
-        raise ValueError(f"need 0 <= k <= n, got k = {k}, n = {n}")
-    if n == 0:
-        return float("nan")
-    return 1.0 if k == n else float(stats.beta.ppf(level, k + 1, n - k))
+def worst_h(h: np.ndarray, n_h: int) -> np.ndarray:
+    """``max_j h_j`` per step of ``h (..., n_h)``, flattened; a non-finite row is +inf (a violation)."""
+    rows = np.asarray(h, dtype=float).reshape(-1, n_h)
+    return np.where(np.all(np.isfinite(rows), axis=1), np.max(rows, axis=1, initial=-np.inf), np.inf)
 
 
-def tally(h: np.ndarray, names: tuple[str, ...], tol: float) -> dict[str, Any]:
+def tally(
+    h: np.ndarray,
+    names: tuple[str, ...],
+    tol: float,
+    delta: float = 1 - LEVEL,
+    guarantee: Guarantee | None = None,
+) -> dict[str, Any]:
     """Counts of constraint values ``h (..., n_h)`` (one row a step): steps, violating steps (max_j h_j
-    > tol, or a non-finite h), their share and its upper bound, and the largest h_j per name."""
+    > tol, or a non-finite h), their share and its 95% upper bound, the upper bound at 1 - ``delta``,
+    the ``guarantee`` verdict on violations (its eps is not used: a violation is max_j h_j > tol), and
+    the largest h_j per name."""
     rows = np.asarray(h, dtype=float).reshape(-1, len(names))
     finite = np.all(np.isfinite(rows), axis=1)
-    violating = ~finite | (np.max(rows, axis=1, initial=-np.inf) > tol)
-    n, k = rows.shape[0], int(violating.sum())
+    worst = worst_h(rows, len(names))
+    ex = exceedance(worst, tol, delta)
+    n, k = ex["n"], ex["k"]
     return {
         "steps": n,
         "violating": k,
-        "share": k / n if n else float("nan"),
-        "share_ucb95": clopper_pearson_upper(k, n),
+        "share": ex["share"],
+        "share_ucb95": clopper_pearson_upper(k, n, LEVEL),
+        "share_upper": ex["upper"],
+        "confidence": ex["confidence"],
+        "guarantee": certify(worst, guarantee, eps=tol) if guarantee is not None else None,
         "nonfinite": int(np.sum(~finite)),
         "max_h": {
             name: float(np.max(rows[finite, j])) if finite.any() else float("nan")
@@ -81,7 +99,7 @@ def max_h_per_step(h: np.ndarray) -> list[float]:
 class ConstraintCheck(Check):
     name = "constraints"
     needs = frozenset({"dataset", "closed_loop", "solver"})
-    thresholds = (CONSTRAINT_TOL, MAX_VIOLATION_SHARE)
+    thresholds = (CONSTRAINT_TOL, MAX_VIOLATION_SHARE, GUARANTEE_DELTA)
     in_all = True
 
     def validate(self, ctx: Context) -> None:
@@ -90,6 +108,7 @@ class ConstraintCheck(Check):
             raise VerifyError(f"threshold constraint_tol must be >= 0, got {tol}")
         if not 0 <= share <= 1:
             raise VerifyError(f"threshold max_violation_share must be in [0, 1], got {share}")
+        validate_certificate(ctx, None)
         if ctx.problem.n_h:
             validate_closed_loop(ctx)
 
@@ -114,6 +133,8 @@ class ConstraintCheck(Check):
                         "mode": mode,
                         "controller": ctx.policy.name if who == "policy" else f"MPC {runs['mpc_solver']}",
                         **{k: t[k] for k in ("steps", "violating", "share", "share_ucb95", "nonfinite")},
+                        f"share_ub{t['confidence']:.3g}": f"{t['share_upper']:.3g} (n={t['steps']})",
+                        **({"guarantee": certificate_text(t["guarantee"])} if t["guarantee"] else {}),
                         "mpc_failed": runs["mpc_failed"] if who == "mpc" else None,
                         **{f"max h[{name}]": v for name, v in t["max_h"].items()},
                         "passed": ok,
@@ -128,6 +149,8 @@ class ConstraintCheck(Check):
                 "constraint_tol": tol,
                 "max_violation_share": gate,
                 "level": LEVEL,
+                "guarantee_delta": ctx.thresholds[GUARANTEE_DELTA.name],
+                "guarantee": ctx.settings.guarantee and dataclasses.asdict(ctx.settings.guarantee),
                 "open_loop": open_loop,
                 "closed_loop": closed_loop,
             },
@@ -137,6 +160,7 @@ class ConstraintCheck(Check):
     def _open_loop(ctx: Context, tol: float) -> dict[str, Any]:
         """Every N: the policy's shrinking-horizon rollout and the stored optima, on the model."""
         pb, data, names = ctx.problem, ctx.data, ctx.problem.constraint_names
+        delta = ctx.thresholds[GUARANTEE_DELTA.name]
         h_policy, h_mpc, per_horizon = [], [], []
         for n in tqdm(ctx.horizons, desc="constraints (open loop)", unit="N", disable=not ctx.progress):
             u = shrinking_horizon_rollout(ctx.policy, data.x0, data.ref, n)
@@ -149,15 +173,15 @@ class ConstraintCheck(Check):
             per_horizon.append(
                 {
                     "N": n,
-                    "policy": tally(hp, names, tol),
-                    "mpc": tally(hm, names, tol),
+                    "policy": tally(hp, names, tol, delta, ctx.settings.guarantee),
+                    "mpc": tally(hm, names, tol, delta, ctx.settings.guarantee),
                     "mpc_failed": int(np.sum(~solved)),
                 }
             )
         return {
             "mpc_solver": data.solver,
-            "policy": tally(np.concatenate(h_policy), names, tol),
-            "mpc": tally(np.concatenate(h_mpc), names, tol),
+            "policy": tally(np.concatenate(h_policy), names, tol, delta, ctx.settings.guarantee),
+            "mpc": tally(np.concatenate(h_mpc), names, tol, delta, ctx.settings.guarantee),
             "mpc_failed": sum(row["mpc_failed"] for row in per_horizon),
             "horizons": per_horizon,
         }
@@ -166,6 +190,7 @@ class ConstraintCheck(Check):
     def _closed_loop(ctx: Context, tol: float) -> dict[str, Any]:
         """The closed_loop check's runs on the model (MPC reused from the run when it has them)."""
         pb, steps, cycles, names = ctx.problem, ctx.settings.steps, ctx.cycles, ctx.problem.constraint_names
+        delta = ctx.thresholds[GUARANTEE_DELTA.name]
         r = reference_values(ctx.reference, pb.dt, steps + max(cycles) + 1)
         reused = all(("model", c) in ctx.mpc_closed_loops for c in cycles)
         x0 = np.asarray(ctx.x0, dtype=float)
@@ -176,14 +201,14 @@ class ConstraintCheck(Check):
             "mpc_solver": ctx.settings.mpc_solver,
             "mpc_source": "reused from this run's closed_loop" if reused else "solved by this check",
             "steps_per_run": steps,
-            "policy": tally(hp, names, tol),
-            "mpc": tally(hm, names, tol),
+            "policy": tally(hp, names, tol, delta, ctx.settings.guarantee),
+            "mpc": tally(hm, names, tol, delta, ctx.settings.guarantee),
             "mpc_failed": int(failures.sum()),
             "cycles": [
                 {
                     "c": c,
-                    "policy": tally(hp[i], names, tol),
-                    "mpc": tally(hm[i], names, tol),
+                    "policy": tally(hp[i], names, tol, delta),
+                    "mpc": tally(hm[i], names, tol, delta),
                     "mpc_failed": int(failures[i].sum()),
                 }
                 for i, c in enumerate(cycles)
@@ -227,5 +252,7 @@ class ConstraintCheck(Check):
             f"Passes when each of the policy's shares <= {d['max_violation_share']:g}; MPC's rows are shown "
             "for comparison, not gated (mpc_failed: open loop, samples without a certified optimum, not "
             "checked; closed loop, uncertified solves, applied and checked). max h[...] is the largest "
-            "h_j seen (> 0: violated by that much)."
+            "h_j seen (> 0: violated by that much). share_ub<1 - guarantee_delta> is the same bound at "
+            "confidence 1 - guarantee_delta, with its n."
+            + guarantee_description(d["guarantee"] and {**d["guarantee"], "eps": d["constraint_tol"]})
         )

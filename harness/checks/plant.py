@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from harness.checks.base import Check, Context, Section
 from harness.checks.closed_loop import (
+    COST_EPS,
     COST_FROM,
     MAX_COST_RATIO,
     closed_loop_description,
@@ -18,15 +19,17 @@ from harness.checks.closed_loop import (
     validate_closed_loop,
 )
 from harness.plants import no_default_plant_reason
+from harness.stats import GUARANTEE_DELTA, validate_certificate
 
 
 class PlantCheck(Check):
     name = "plant"
     needs = frozenset({"closed_loop", "solver"})
-    thresholds = (MAX_COST_RATIO, COST_FROM)
+    thresholds = (MAX_COST_RATIO, COST_FROM, COST_EPS, GUARANTEE_DELTA)
     in_all = True
 
     def validate(self, ctx: Context) -> None:
+        validate_certificate(ctx, COST_EPS.name)
         if ctx.plants:
             validate_closed_loop(ctx)
 
@@ -61,5 +64,5 @@ class PlantCheck(Check):
         return (
             "Closed loop on plants that differ from the model: "
             + "; ".join(f"plant{k} = {spec!r}" for k, spec in enumerate(section.details["plants"], start=1))
-            + ". Same thresholds as closed_loop."
+            + ". Same thresholds, intervals (with their n) and certificates as closed_loop."
         )

@@ -14,6 +14,7 @@ import click
 from harness.checks import Section, Threshold, all_thresholds, registered
 from harness.cliutil import MAX_PROCESSES, BadInput, parse_key_values, problem_option
 from harness.report import format_table
+from harness.stats import Guarantee
 from harness.verification import Settings
 from harness.verification import verify as run_verify
 
@@ -124,6 +125,11 @@ def echo_section(name: str, section: Section) -> None:
     multiple=True,
     help="anytime: constant, random[:low=..,high=..,seed=..] or trace:FILE (repeatable).",
 )
+@click.option(
+    "--guarantee",
+    metavar="eps=E,mu=M,delta=D",
+    help="Certificate: do the samples show P(error > E) <= M at confidence 1 - D? If not, how many would.",
+)
 @click.option("--bellman", is_flag=True, help="Without --policy: the dataset's own Bellman check.")
 @click.option("--tol", type=float, default=1e-6, show_default=True, help="--bellman: deviation threshold.")
 @click.pass_context
@@ -160,6 +166,8 @@ def verify(ctx: click.Context, policy_spec, dataset, checks, out, bellman, tol, 
     options["plants"] = tuple(options["plants"])
     options["budget_profiles"] = tuple(options["budget_profiles"]) or None
     options["mpc_options"] = parse_key_values(options["mpc_options"], "--mpc-option")
+    if options["guarantee"] is not None:
+        options["guarantee"] = Guarantee.parse(options["guarantee"])
     report = run_verify(
         policy_spec,
         dataset,
