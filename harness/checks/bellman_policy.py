@@ -10,12 +10,15 @@ the same map, so both gaps grow away from its own horizon.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from tqdm import tqdm
 
 from harness.checks.base import Check, Context, Section, Threshold
-from harness.report import mean_ci, plot_series
+from harness.report import plot_series
 from harness.simulation import shrinking_horizon_rollout
+from harness.stats import bootstrap_ci, interval_text
 
 MAX_COST_GAP = Threshold("max_cost_gap", 0.05, "Largest mean V/V* - 1.")
 
@@ -41,7 +44,8 @@ class BellmanCheck(Check):
             finite = np.all(np.isfinite(u), axis=(1, 2)) & np.isfinite(v)
             gap = v[usable] / v_star[usable] - 1.0
             seq = np.abs(u - data.u[n]).max(axis=(1, 2))[usable]
-            mean, lo, hi = mean_ci(gap)
+            ci = bootstrap_ci(gap)
+            mean, lo, hi = ci["estimate"], *(math.nan if b is None else b for b in (ci["low"], ci["high"]))
             ok = bool(gap.size and np.all(finite[usable]) and mean <= max_cost_gap)
             rows.append(
                 {
@@ -49,6 +53,7 @@ class BellmanCheck(Check):
                     "cost_gap_mean": mean,
                     "cost_gap_ci_low": lo,
                     "cost_gap_ci_high": hi,
+                    "cost_gap_95ci": interval_text(ci),
                     "cost_gap_max": _stat(gap, np.max),
                     "cost_gap_min": _stat(gap, np.min),
                     "sequence_error_max": _stat(seq, np.max),
@@ -59,7 +64,8 @@ class BellmanCheck(Check):
                     "passed": ok,
                 }
             )
-        keys = ("N", "cost_gap_mean", "cost_gap_max", "sequence_error_max", "samples", "passed")
+        keys = ("N", "cost_gap_mean", "cost_gap_95ci", "cost_gap_max", "sequence_error_max", "samples")
+        keys = (*keys, "passed")
         return Section(
             passed=all(r["passed"] for r in rows),
             summary=[{k: r[k] for k in keys} for r in rows],
