@@ -49,6 +49,7 @@ BASE = {
     "export": ["export", "--policy", "rmpc:ckpt.pt", "--format", "onnx", "--out", "outputs/p.onnx"],
     "bench": ["bench", "--out", "outputs/b"],
     "reproduce": ["reproduce", "--out", "outputs/r"],
+    "problems": ["problems"],
 }  # fmt: skip
 #: appended last, so no random option can turn these commands into minutes of real work
 LAST = {"bench": ["--from-json", "bench.json"], "reproduce": ["--profile", "nonesuch"]}
@@ -75,8 +76,11 @@ paths = st.sampled_from([*FILES, "ds", "ds/dataset.json", "ds/parts", "outputs",
 
 #: values a user would plausibly give, so that examples get past parsing into the real work
 PLAUSIBLE = {
-    "--problem": ["lq", "vehicle"], "--horizons": ["1-2", "2", "1,3"], "--horizon": ["1-2", "2"],
-    "--cycles": ["1", "1,2"], "--checks": ["policy_error", "bellman", "bounds", "closed_loop", "all"],
+    "--problem": ["lq", "vehicle", "double_integrator"], "--horizons": ["1-2", "2", "1,3"],
+    "--horizon": ["1-2", "2"], "--cycles": ["1", "1,2"],
+    "--checks": ["policy_error", "bellman", "bounds", "closed_loop", "constraints", "falsify", "all"],
+    "--guarantee": ["eps=0.01,mu=0.05,delta=0.05", "eps=0,mu=1,delta=0", "mu=0.1", "eps=x"],
+    "--falsify-budget": ["2", "3"],
     "--policy": ["zero", "closed-form", "solver:ipopt", "rmpc:ckpt.pt", "rmpc:" + str(PRETRAINED)],
     "--solver": ["ipopt", "fatrop", "sqpmethod"], "--mpc-solver": ["ipopt"], "--dataset": ["ds"],
     "--x0": ["0.1,0,0,0", "0,0,0,0"], "--ref": ["0.1,0.2", "0"], "--input": ["points.jsonl"],
