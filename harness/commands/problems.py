@@ -8,11 +8,26 @@ from typing import Any
 import click
 
 from harness.problems import available_problems, get_problem
+from harness.sampling import default_spec
 
 
 def problem_rows(names: list[str] | None = None) -> list[dict[str, Any]]:
-    """``Problem.describe()`` of every registered problem (or of ``names``, which may be specs)."""
-    return [get_problem(name).describe() for name in (names or sorted(available_problems()))]
+    """``Problem.describe()`` of every registered problem (or of ``names``, which may be specs), with
+    the default sampler's x0 box and reference table (what a first ``--x0``/``--ref`` should look like)."""
+    rows = []
+    for name in names or sorted(available_problems()):
+        pb = get_problem(name)
+        spec = default_spec(pb)
+        box = spec.get("x0", {})
+        rows.append(
+            {
+                **pb.describe(),
+                "x0_low": list(box.get("low", pb.x0_low.tolist())),
+                "x0_high": list(box.get("high", pb.x0_high.tolist())),
+                "sampler_reference": spec.get("reference", {}),
+            }
+        )
+    return rows
 
 
 def markdown_table(rows: list[dict[str, Any]]) -> str:

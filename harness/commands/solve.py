@@ -51,7 +51,8 @@ def print_table(records: list[dict[str, Any]]) -> None:
     probe = any("multistart" in r for r in records)
     click.echo(f"{head} {'iter':>5} {'time [ms]':>10}" + (f" {'multistart gap':>14}" if probe else ""))
     for r in records:
-        u0 = "-" if r["u"][0] is None else f"{r['u'][0]:.6f}"
+        first = r["u"][: len(r["u"]) // r["horizon"]]  # u_0: every input (``u`` is flat, step-major)
+        u0 = "-" if first[0] is None else ",".join(f"{v:.6f}" for v in first)
         cost = "-" if r["cost"] is None else f"{r['cost']:.6f}"
         stat = "-" if r.get("stationarity") is None else f"{r['stationarity']:.1e}"
         click.echo(

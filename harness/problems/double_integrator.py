@@ -46,6 +46,8 @@ class DoubleIntegrator(Problem):
     ref_low = -3.0
     ref_high = 3.0
     sampler_file = "double_integrator.toml"
+    #: peak speed 2 * 2 pi / 8 = 1.57 > v_max: the velocity limit binds in closed loop too
+    closed_loop_reference = "sine:amplitude=2,period=8"
     source = "textbook double integrator with a velocity limit (exact ZOH discretisation)"
 
     params_type = DoubleIntegratorParams
