@@ -19,6 +19,7 @@ it, not gated. Control bounds are the bounds check's job.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any
 
 import numpy as np
@@ -133,7 +134,12 @@ class ConstraintCheck(Check):
                         "mode": mode,
                         "controller": ctx.policy.name if who == "policy" else f"MPC {runs['mpc_solver']}",
                         **{k: t[k] for k in ("steps", "violating", "share", "share_ucb95", "nonfinite")},
-                        f"share_ub{t['confidence']:.3g}": f"{t['share_upper']:.3g} (n={t['steps']})",
+                        # the bound at 1 - guarantee_delta, unless that is share_ucb95 again
+                        **(
+                            {f"share_ub{t['confidence']:.3g}": f"{t['share_upper']:.3g} (n={t['steps']})"}
+                            if not math.isclose(t["confidence"], LEVEL)
+                            else {}
+                        ),
                         **({"guarantee": certificate_text(t["guarantee"])} if t["guarantee"] else {}),
                         "mpc_failed": runs["mpc_failed"] if who == "mpc" else None,
                         **{f"max h[{name}]": v for name, v in t["max_h"].items()},
