@@ -20,6 +20,7 @@ import numpy as np
 
 from harness.ops import Ops
 from harness.problems.base import Params, Problem, ProblemError
+from harness.problems.condensing import prediction_matrices
 
 
 @dataclasses.dataclass(frozen=True)
@@ -79,12 +80,7 @@ class DoubleIntegrator(Problem):
         p, n = self.params, horizon
         a = np.array([[1.0, p.dt], [0.0, 1.0]])
         b = np.array([[0.5 * p.dt**2], [p.dt]])
-        powers = [np.linalg.matrix_power(a, i) for i in range(n + 1)]
-        phi = np.vstack(powers[1:])  # (2N, 2)
-        gamma = np.zeros((2 * n, n))
-        for i in range(1, n + 1):
-            for j in range(i):
-                gamma[2 * (i - 1) : 2 * i, j : j + 1] = powers[i - 1 - j] @ b
+        phi, gamma = prediction_matrices(a, b, n)  # (2N, 2), (2N, N)
         q_bar = np.kron(np.eye(n), np.diag([1.0, p.w_v]))
         e_p = np.kron(np.eye(n), np.array([[1.0], [0.0]]))  # (2N, N): p_i - r_i
         # cost = (Phi x0 + Gamma U)' Q (.) - 2 r' E_p' (.) + r'r + w_u U'U

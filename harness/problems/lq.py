@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from harness.ops import Ops
+from harness.problems.condensing import prediction_matrices
 from harness.problems.vehicle import Vehicle, VehicleParams
 
 
@@ -68,12 +69,7 @@ class LinearVehicle(Vehicle):
         p, n = self.params, horizon
         x0 = np.atleast_2d(np.asarray(x0, dtype=float))
         ref = np.asarray(ref, dtype=float).reshape(x0.shape[0], -1)[:, :n]
-        powers = [np.linalg.matrix_power(a, i) for i in range(n + 1)]
-        phi = np.vstack(powers[1:])  # (4N, 4)
-        gamma = np.zeros((4 * n, n))
-        for i in range(1, n + 1):
-            for j in range(i):
-                gamma[4 * (i - 1) : 4 * i, j : j + 1] = powers[i - 1 - j] @ b
+        phi, gamma = prediction_matrices(a, b, n)  # (4N, 4), (4N, N)
         q = np.diag([1.0, 0.0, 0.0, p.w_omega])
         q_bar = np.kron(np.eye(n), q)
         e_y = np.kron(np.eye(n), np.array([[1.0], [0.0], [0.0], [0.0]]))  # (4N, N)
