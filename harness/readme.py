@@ -61,7 +61,8 @@ def worst_case_table(path: Path = WORST_CASE) -> str:
         f"`harness verify --policy {head['policy']} --dataset D --checks policy_error,falsify "
         f"--guarantee eps={g['eps']:g},mu={g['mu']:g},delta={g['delta']:g} --steps {opts['steps']}` on "
         f"{head['samples']} held-out points (dataset {head['dataset_hash'][:16]}, {head['dataset_solver']}; "
-        f"`harness build-dataset --problem vehicle --samples 400 --seed 7`), {head['date'][:10]}; the "
+        f"`harness build-dataset --problem vehicle --samples {head['samples']} --seed 7`), "
+        f"{head['date'][:10]}; the "
         "errors are `|pi^N - u0*^N|` over the control range; falsify used "
         f"{checks['falsify']['budget']} exact solves per N, and so did the random baseline "
         f"(report: `{path.parent.relative_to(path.parents[2])}/report.md`):",
