@@ -234,7 +234,6 @@ class Problem(ABC):
             "controls": list(self.control_names or (f"u{i}" for i in range(self.n_u))),
             "u_min": self.u_min.tolist(),
             "u_max": self.u_max.tolist(),
-
             "constraints": list(self.constraint_names),
             "terminal_cost": self.has_terminal_cost,
             "dt": self.dt,
