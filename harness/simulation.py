@@ -22,6 +22,7 @@ from harness.ops import numpy_ops
 from harness.parallel import cached_solver
 from harness.plants import Plant, parse_plant
 from harness.problems import Problem, get_problem
+from policies.base import ask
 from solvers import Solution, Solver
 
 Step = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -76,9 +77,7 @@ class PolicyController:
     def _last_column(self, x: np.ndarray, ref: np.ndarray) -> np.ndarray:
         """``pi^L``: a column-selective policy (exact MPC) is asked for that column only."""
         c = ref.shape[1]
-        if getattr(self.policy, "column_selective", False):
-            return self.policy.controls(x, ref, cycles=[c])[:, c - 1]
-        return self.policy.controls(x, ref)[:, c - 1]
+        return ask(self.policy, x, ref, [c])[:, c - 1]
 
 
 class MPCController:

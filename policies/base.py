@@ -65,6 +65,14 @@ def to_bounds(policy: Policy, u: np.ndarray) -> np.ndarray:
     return np.clip(np.asarray(u, dtype=float), policy.problem.u_min, policy.problem.u_max)
 
 
+def ask(policy: Policy, x0: np.ndarray, ref: np.ndarray, cycles: list[int] | None = None) -> np.ndarray:
+    """``policy.controls``, with ``cycles`` passed on when the policy is column-selective (the
+    one place that decides; unchecked: see :func:`checked_controls`)."""
+    if cycles is not None and getattr(policy, "column_selective", False):
+        return policy.controls(x0, ref, cycles=cycles)
+    return policy.controls(x0, ref)
+
+
 def checked_controls(
     policy: Policy, x0: np.ndarray, ref: np.ndarray, cycles: list[int] | None = None
 ) -> np.ndarray:
@@ -81,10 +89,7 @@ def checked_controls(
 
     batch, columns = np.shape(x0)[0], np.shape(ref)[1]
     try:
-        if cycles is not None and getattr(policy, "column_selective", False):
-            u = policy.controls(x0, ref, cycles=cycles)
-        else:
-            u = policy.controls(x0, ref)
+        u = ask(policy, x0, ref, cycles)
     except HarnessError:
         raise
     except Exception as err:  # a policy's own code: report it as the policy's failure
