@@ -12,9 +12,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import time
 from collections.abc import Callable
 from functools import lru_cache
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 
@@ -169,6 +170,17 @@ def _cached_plant(problem_spec: str, plant_spec: str) -> Plant:
     return parse_plant(plant_spec, get_problem(json.loads(problem_spec)))
 
 
+class MPCRun(NamedTuple):
+    """One exact-MPC closed loop: states ``(steps+1, n_x)``, controls ``(steps, n_u)``, the steps
+    not certified optimal, and each step's certificate verdict."""
+
+    x: np.ndarray
+    u: np.ndarray
+    failures: int
+    verdicts: list[str]
+    seconds: float
+
+
 def mpc_closed_loop(
     problem_spec: dict[str, Any],
     plant_spec: str,
@@ -178,9 +190,11 @@ def mpc_closed_loop(
     r: np.ndarray,
     steps: int,
     horizon: int,
-) -> tuple[np.ndarray, np.ndarray, int]:
-    """Exact MPC at ``N = horizon`` from one state (a task for a worker): states, controls, failures."""
+) -> MPCRun:
+    """Exact MPC at ``N = horizon`` from one state (a task for a worker)."""
+    start = time.perf_counter()
     plant = _cached_plant(json.dumps(problem_spec, sort_keys=True), plant_spec)
     mpc = MPCController(cached_solver(problem_spec, solver, options))
     run = simulate(mpc, plant.step, x0, r, steps, horizon)
-    return run.x[0], run.u[0], mpc.failures
+    verdicts = [s.certificate.verdict if s.certificate is not None else "uncertified" for s in mpc.solutions]
+    return MPCRun(run.x[0], run.u[0], mpc.failures, verdicts, time.perf_counter() - start)

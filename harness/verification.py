@@ -19,6 +19,7 @@ import numpy as np
 
 from harness.checks import Check, Context, Section, VerifyError, all_thresholds, resolve_checks
 from harness.checks.bounds import BOUND_TOL, BoundsMonitor
+from harness.dataset.closed_loops import ClosedLoopCache, default_root
 from harness.errors import HarnessError
 from harness.io import writable_dir
 from harness.parallel import InlineExecutor, executor
@@ -50,6 +51,10 @@ class Settings:
     plants: tuple[str, ...] = ()
     mpc_solver: str = "ipopt"
     mpc_options: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    #: where exact-MPC closed loops are kept and reused (:mod:`harness.dataset.closed_loops`):
+    #: True the default root (``$RMPC_HARNESS_CACHE`` or ``~/.cache/rmpc-harness``), a path, or
+    #: False to solve every closed loop and keep none
+    mpc_cache: bool | str | Path = True
     workers: int | None = None
     scheduler: str | None = None
     budget_ms: float | None = None
@@ -213,6 +218,7 @@ def plan(
     except HarnessError as err:
         raise VerifyError(str(err)) from None
     monitor = BoundsMonitor(pol, limits[BOUND_TOL.name])
+    cache_root = default_root() if s.mpc_cache is True else (Path(s.mpc_cache) if s.mpc_cache else None)
     ctx = Context(
         monitor,
         problem,
@@ -227,6 +233,8 @@ def plan(
         Path(out),
         InlineExecutor(),
         names,
+        mpc_cache=ClosedLoopCache(cache_root),
+        reference_text=s.reference or problem.closed_loop_reference,
     )
     for check in wanted:
         check.validate(ctx)
@@ -282,6 +290,7 @@ def verify(
             "plants": ctx.plants,
             "mpc_solver": s.mpc_solver,
             "mpc_options": dict(s.mpc_options),
+            "mpc_cache": str(ctx.mpc_cache.root) if ctx.mpc_cache.root is not None else None,
             "guarantee": dataclasses.asdict(s.guarantee) if s.guarantee is not None else None,
         },
         thresholds=ctx.thresholds,

@@ -256,6 +256,14 @@ def _distribution_version(root: Path) -> str | None:
     return None
 
 
+def runtime_version() -> str:
+    """The installed runtime's version without loading it (``absent`` when there is none)."""
+    if runtime_status() is not None:
+        return "absent"
+    root = runtime_dir()
+    return _distribution_version(root) or _file_hash(root / "acados" / "install" / "lib" / "libacados.so")
+
+
 def _file_hash(path: Path) -> str:
     return "sha256:" + hashlib.sha256(path.read_bytes()).hexdigest()
 

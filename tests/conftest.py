@@ -20,3 +20,10 @@ def sample_points(problem, n, horizon=15, seed=0):
     x0 = rng.uniform(problem.x0_low, problem.x0_high, size=(n, problem.n_x))
     ref = rng.uniform(-1.5, 1.5, size=(n, horizon, problem.n_r))
     return x0, ref
+
+
+@pytest.fixture(autouse=True)
+def _own_mpc_cache(tmp_path_factory, monkeypatch):
+    """Every test gets its own empty exact-MPC closed-loop cache: no test reuses another's (or the
+    user's ~/.cache) closed loops, so each solves what it claims to solve."""
+    monkeypatch.setenv("RMPC_HARNESS_CACHE", str(tmp_path_factory.mktemp("mpc-cache")))

@@ -72,7 +72,7 @@ def test_full_throttle_fails_exact_mpc_beside_it_passes(di_data, tmp_path, mpc_c
     assert d["open_loop"]["policy"]["steps"] == len(x0) * sum(HORIZONS)
     # exact MPC was solved once per c (by closed_loop) and reused here
     assert sorted(c for call in mpc_calls for c in call) == CYCLES
-    assert d["closed_loop"]["mpc_source"] == "reused from this run's closed_loop"
+    assert d["closed_loop"]["mpc_source"] == {"reused from an earlier check": CYCLES}
     assert section.figures == ["constraints_closed_loop.png"] and (tmp_path / section.figures[0]).is_file()
     assert "## constraints: FAIL" in (tmp_path / "report.md").read_text()
 
@@ -88,7 +88,7 @@ def test_exact_mpc_policy_passes_on_the_active_limit(di_data, tmp_path, mpc_call
         mpc = rows_by_mode(section)[mode, True]
         assert max(v for k, v in mpc.items() if k.startswith("max h")) > -1e-6
     assert mpc_calls == [[4]]  # no closed_loop in this run: the check solved MPC itself
-    assert section.details["closed_loop"]["mpc_source"] == "solved by this check"
+    assert section.details["closed_loop"]["mpc_source"] == {"solved": [4]}
 
 
 def test_tally_counts_tolerance_and_nonfinite_steps():

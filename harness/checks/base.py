@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
+from harness.dataset.closed_loops import ClosedLoopCache, Runs
 from harness.errors import HarnessError
 
 if TYPE_CHECKING:
@@ -107,12 +108,14 @@ class Context:
     out: Path
     pool: Executor
     checks: list[str]
-    #: exact-MPC closed loops already run, ``(plant spec, c) -> (x (K, steps+1, n_x), u (K, steps, n_u),
-    #: failed solves (K,))`` from ``x0`` (float64): each is solved once per run, whichever check asks
-    #: first (:func:`harness.checks.closed_loop.mpc_loops`); a persistent cache can fill it too
-    mpc_closed_loops: dict[tuple[str, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = dataclasses.field(
-        default_factory=dict
-    )
+    #: exact-MPC closed loops of this run from ``x0``, ``(plant spec, c) -> Runs``: each is solved (or
+    #: loaded from :attr:`mpc_cache`) once per run, whichever check asks first
+    #: (:func:`harness.checks.closed_loop.mpc_loops`)
+    mpc_closed_loops: dict[tuple[str, int], Runs] = dataclasses.field(default_factory=dict)
+    #: the persistent store of exact-MPC closed loops (a root of None keeps nothing)
+    mpc_cache: ClosedLoopCache = dataclasses.field(default_factory=lambda: ClosedLoopCache(None))
+    #: the closed-loop reference as text (part of the cache key)
+    reference_text: str = ""
 
     @property
     def progress(self) -> bool:

@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import io
 import time
+from collections.abc import Callable
 from concurrent.futures import Executor, as_completed
 from typing import Any
 
@@ -24,11 +25,19 @@ import numpy as np
 from tqdm import tqdm
 
 from harness.checks.base import Check, Context, Section, Threshold, VerifyError
+from harness.dataset.closed_loops import Runs, closed_loop_spec
 from harness.io import write_atomic
 from harness.plants import Plant, parse_plant
 from harness.problems import Problem
 from harness.report import plot_series, plot_tracking
-from harness.simulation import PolicyController, closed_loop_cost, mpc_closed_loop, reference_values, simulate
+from harness.simulation import (
+    MPCRun,
+    PolicyController,
+    closed_loop_cost,
+    mpc_closed_loop,
+    reference_values,
+    simulate,
+)
 from harness.stats import (
     GUARANTEE_DELTA,
     bootstrap_ci,
@@ -70,15 +79,15 @@ def mpc_runs(
     options: dict[str, Any],
     pool: Executor,
     progress: bool,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Exact MPC at N = c from every state: states, controls and failed solves ``(C, K)``."""
+    on_cycle: Callable[[int, Runs], None] = lambda c, runs: None,
+) -> dict[int, Runs]:
+    """Exact MPC at N = c from every state, per c; each c goes to ``on_cycle`` as soon as its last
+    state is done (so a cache keeps what a killed run finished)."""
     k_states = x0.shape[0]
-    x = np.empty((len(cycles), k_states, steps + 1, problem.n_x))
-    u = np.empty((len(cycles), k_states, steps, problem.n_u))
-    failures = np.zeros((len(cycles), k_states), dtype=int)
+    done: dict[int, list[MPCRun | None]] = {c: [None] * k_states for c in cycles}
     futures = {
-        pool.submit(mpc_closed_loop, problem.spec, plant_spec, solver, options, x0[j], r, steps, c): (i, j)
-        for i, c in reversed(list(enumerate(cycles)))  # longest horizons first: less idle tail
+        pool.submit(mpc_closed_loop, problem.spec, plant_spec, solver, options, x0[j], r, steps, c): (c, j)
+        for c in sorted(cycles, reverse=True)  # longest horizons first: less idle tail
         for j in range(k_states)
     }
     bar = tqdm(
@@ -88,29 +97,73 @@ def mpc_runs(
         unit="run",
         disable=not progress,
     )
+    out = {}
     for future in bar:
-        i, j = futures[future]
-        x[i, j], u[i, j], failures[i, j] = future.result()
-    return x, u, failures
+        c, j = futures[future]
+        done[c][j] = future.result()
+        if all(run is not None for run in done[c]):
+            out[c] = stack_runs(problem, done.pop(c), r)
+            on_cycle(c, out[c])
+    return out
+
+
+def stack_runs(problem: Problem, runs: list[MPCRun], r: np.ndarray) -> Runs:
+    """One c's closed loops from every state, with L on the nominal model (as the checks compute it)."""
+    x, u = np.stack([m.x for m in runs]), np.stack([m.u for m in runs])
+    return Runs(
+        x, u, closed_loop_cost(problem, x, u, r), np.array([m.failures for m in runs]),
+        [m.verdicts for m in runs], seconds=float(sum(m.seconds for m in runs)),
+    )  # fmt: skip
 
 
 def mpc_loops(
     ctx: Context, plant_spec: str, r: np.ndarray, cycles: list[int]
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`mpc_runs` from ``ctx.x0`` for the ``cycles`` not yet in ``ctx.mpc_closed_loops`` (which
-    keeps them), then every asked c from there: states, controls and failed solves, stacked over c."""
-    s, store = ctx.settings, ctx.mpc_closed_loops
-    todo = [c for c in cycles if (plant_spec, c) not in store]
+    """Exact MPC from ``ctx.x0`` at every asked c: states, controls and failed solves, stacked over c.
+
+    Each (plant, c) is taken from this run's :attr:`~Context.mpc_closed_loops` if a check already
+    has it, else from the persistent cache (:mod:`harness.dataset.closed_loops`) if an identical
+    closed loop was stored, else solved (by :func:`mpc_runs`) and stored in both.
+    """
+    s, store, cache, pb = ctx.settings, ctx.mpc_closed_loops, ctx.mpc_cache, ctx.problem
+    x0 = np.asarray(ctx.x0, dtype=float)
+    options = dict(s.mpc_options)
+    spec = closed_loop_spec(pb.spec, plant_spec, x0, ctx.reference_text, s.steps, s.mpc_solver, options)
+
+    def window(c: int) -> np.ndarray:
+        return r[: s.steps + c]  # what MPC at N = c sees over the run
+
+    todo = []
+    for c in (c for c in cycles if (plant_spec, c) not in store):
+        runs = cache.load(spec, c, window(c), pb.n_x, pb.n_u)
+        if runs is None:
+            todo.append(c)
+        else:
+            store[plant_spec, c] = dataclasses.replace(runs, source=f"cache {cache.entry(spec)}")
+
+    def keep(c: int, runs: Runs) -> None:
+        store[plant_spec, c] = runs
+        cache.save(spec, c, window(c), runs)
+
     if todo:
-        x0 = np.asarray(ctx.x0, dtype=float)
-        runs = mpc_runs(
-            ctx.problem, plant_spec, x0, r, s.steps, todo, s.mpc_solver, dict(s.mpc_options), ctx.pool,
-            ctx.progress,
-        )  # fmt: skip
-        for i, c in enumerate(todo):
-            store[plant_spec, c] = tuple(part[i] for part in runs)
-    x, u, failures = (np.stack([store[plant_spec, c][k] for c in cycles]) for k in range(3))
-    return x, u, failures
+        mpc_runs(pb, plant_spec, x0, r, s.steps, todo, s.mpc_solver, options, ctx.pool, ctx.progress, keep)
+    picked = [store[plant_spec, c] for c in cycles]
+    return tuple(np.stack([getattr(p, part) for p in picked]) for part in ("x", "u", "failures"))
+
+
+def mpc_sources(
+    ctx: Context, plant_spec: str, cycles: list[int], earlier: dict[int, bool] | None = None
+) -> dict[str, list[int]]:
+    """Where each c's MPC loops came from: solved, the cache, or (``earlier[c]``) an earlier check."""
+    found: dict[str, list[int]] = {}
+    for c in cycles:
+        source = ctx.mpc_closed_loops[plant_spec, c].source
+        found.setdefault("reused from an earlier check" if (earlier or {}).get(c) else source, []).append(c)
+    return found
+
+
+def sources_text(sources: dict[str, list[int]]) -> str:
+    return "; ".join(f"{source} (c = {', '.join(map(str, cs))})" for source, cs in sources.items())
 
 
 def closed_loop_section(ctx: Context, plant_spec: str, name: str) -> Section:
@@ -185,6 +238,7 @@ def closed_loop_section(ctx: Context, plant_spec: str, name: str) -> Section:
             "guarantee_delta": delta,
             "guarantee": dataclasses.asdict(guarantee) if guarantee is not None else None,
             "wall_time_s": {"policy": policy_s, "mpc": mpc_s},
+            "mpc_source": mpc_sources(ctx, plant_spec, cycles),
             "trajectories": trajectories,
             "cycles": rows,
         },

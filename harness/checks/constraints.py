@@ -26,7 +26,7 @@ import numpy as np
 from tqdm import tqdm
 
 from harness.checks.base import Check, Context, Section, Threshold, VerifyError
-from harness.checks.closed_loop import mpc_loops, policy_runs, validate_closed_loop
+from harness.checks.closed_loop import mpc_loops, mpc_sources, policy_runs, sources_text, validate_closed_loop
 from harness.plants import parse_plant
 from harness.report import plot_series
 from harness.simulation import reference_values, shrinking_horizon_rollout
@@ -198,14 +198,14 @@ class ConstraintCheck(Check):
         pb, steps, cycles, names = ctx.problem, ctx.settings.steps, ctx.cycles, ctx.problem.constraint_names
         delta = ctx.thresholds[GUARANTEE_DELTA.name]
         r = reference_values(ctx.reference, pb.dt, steps + max(cycles) + 1)
-        reused = all(("model", c) in ctx.mpc_closed_loops for c in cycles)
+        before = {c: ("model", c) in ctx.mpc_closed_loops for c in cycles}
         x0 = np.asarray(ctx.x0, dtype=float)
         x_pol, u_pol = policy_runs(ctx.policy, parse_plant("model", pb), x0, r, steps, cycles, ctx.progress)
         x_mpc, u_mpc, failures = mpc_loops(ctx, "model", r, cycles)
         hp, hm = pb.path_constraints(x_pol, u_pol), pb.path_constraints(x_mpc, u_mpc)
         return {
             "mpc_solver": ctx.settings.mpc_solver,
-            "mpc_source": "reused from this run's closed_loop" if reused else "solved by this check",
+            "mpc_source": mpc_sources(ctx, "model", cycles, before),
             "steps_per_run": steps,
             "policy": tally(hp, names, tol, delta, ctx.settings.guarantee),
             "mpc": tally(hm, names, tol, delta, ctx.settings.guarantee),
@@ -251,8 +251,9 @@ class ConstraintCheck(Check):
             "the model: open loop = the policy's shrinking-horizon rollouts and the dataset's optimal "
             f"sequences from its x0 for N = {', '.join(map(str, ctx.horizons))}; closed loop = the "
             f"closed_loop runs ({len(ctx.x0)} initial states x {ctx.settings.steps} steps x c = "
-            f"{', '.join(map(str, ctx.cycles))}; MPC {d['closed_loop']['mpc_source']}). A step violates "
-            f"when max_j h_j > {d['constraint_tol']:g} (non-finite h counts as a violation). share_ucb95 is "
+            f"{', '.join(map(str, ctx.cycles))}; MPC {sources_text(d['closed_loop']['mpc_source'])}). "
+            f"A step violates when max_j h_j > {d['constraint_tol']:g} (non-finite h counts as a "
+            "violation). share_ucb95 is "
             "the one-sided 95% Clopper-Pearson upper bound on the violation probability, treating steps "
             "as independent trials (steps of one trajectory are correlated: read it as indicative). "
             f"Passes when each of the policy's shares <= {d['max_violation_share']:g}; MPC's rows are shown "

@@ -310,13 +310,13 @@ def closed_loop_search(ctx: Context, loops: int, seed: int) -> dict[str, Any]:
         futures = [ctx.pool.submit(mpc_closed_loop, pb.spec, "model", s.mpc_solver, dict(s.mpc_options),
                                    x, r, steps, c) for x in x0]  # fmt: skip
         runs = [f.result() for f in futures]
-        lm = closed_loop_cost(pb, np.stack([x for x, _, _ in runs]), np.stack([u for _, u, _ in runs]), r)
+        lm = closed_loop_cost(pb, np.stack([m.x for m in runs]), np.stack([m.u for m in runs]), r)
         run = simulate(PolicyController(ctx.policy), model_step(pb), x0, r, steps, c)
         lp = closed_loop_cost(pb, run.x, run.u, r)
         ratio = np.where(lm > 0, lp / np.maximum(lm, 1e-300), np.nan)
         ratio[~np.isfinite(lp)] = math.inf
         for key, value in (("x0", x0.tolist()), ("ratio", ratio.tolist()), ("L_policy", lp.tolist()),
-                           ("L_mpc", lm.tolist()), ("mpc_failed", [f for _, _, f in runs])):  # fmt: skip
+                           ("L_mpc", lm.tolist()), ("mpc_failed", [m.failures for m in runs])):  # fmt: skip
             into[key] += value
         return ratio
 

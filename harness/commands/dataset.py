@@ -8,7 +8,7 @@ from pathlib import Path
 import click
 
 from harness.cliutil import MAX_PROCESSES, parse_key_values, problem_option
-from harness.dataset import build_dataset, check_dataset, describe, format_summary
+from harness.dataset import build_dataset, check_dataset, closed_loops, describe, format_summary
 from harness.io import strict_json
 from harness.ranges import parse_int_list
 
@@ -109,7 +109,7 @@ def build_dataset_cmd(
 
 @click.group("dataset")
 def dataset() -> None:
-    """Inspect built datasets."""
+    """Inspect built datasets and the exact-MPC closed-loop cache."""
 
 
 NAMED = "Problem the dataset was built for, when it is loaded by import path (package.module:Class)."
@@ -123,10 +123,16 @@ def info(path: Path, problem: str | None, as_json: bool) -> None:
     """Rows, failures by verdict (and status), retries and median solve time per horizon.
 
     Every part is re-hashed on the way: missing and damaged parts are named (the counts
-    cover the intact ones). Exit codes: 0 summary printed (also for an incomplete or damaged
-    dataset: the summary says so; `harness dataset check` exits 1 then), 2 PATH is not a
-    dataset (no or a malformed dataset.json).
+    cover the intact ones). PATH may also be a closed-loop cache entry (`harness dataset
+    cache list` prints their paths): its spec and, per c, states, failed solves and mean L.
+    Exit codes: 0 summary printed (also for an incomplete or damaged dataset: the summary
+    says so; `harness dataset check` exits 1 then), 2 PATH is not a dataset (no or a
+    malformed dataset.json).
     """
+    if closed_loops.is_entry(path):
+        summary = closed_loops.describe_entry(path)
+        click.echo(strict_json(summary) if as_json else closed_loops.format_entry(summary))
+        return
     summary = describe(path, problem=problem)
     click.echo(strict_json(summary) if as_json else format_summary(summary))
 
@@ -142,9 +148,13 @@ def check(path: Path, problem: str | None) -> None:
 
     Exit codes: 0 intact and usable, 1 a part is missing or corrupt, the build is incomplete,
     or the problem cannot be loaded (not registered here, or an import path not named with
-    --problem), 2 PATH is not a dataset (no or a malformed dataset.json).
+    --problem), 2 PATH is not a dataset (no or a malformed dataset.json). A closed-loop
+    cache entry is re-hashed the same way.
     """
-    problems = check_dataset(path, problem=problem)
+    if closed_loops.is_entry(path):
+        problems = closed_loops.check_entry(path, problem=problem)
+    else:
+        problems = check_dataset(path, problem=problem)
     for line in problems:
         click.echo(f"FAIL {line}")
     if problems:
@@ -152,3 +162,50 @@ def check(path: Path, problem: str | None) -> None:
     else:
         click.echo("OK: every part matches its hash and the problem loads")
     sys.exit(1 if problems else 0)
+
+
+CACHE_DIR = click.option(
+    "--dir",
+    "root",
+    type=click.Path(path_type=Path),
+    help="Cache root (default: $RMPC_HARNESS_CACHE or ~/.cache/rmpc-harness, as verify's --mpc-cache).",
+)
+
+
+@dataset.group()
+def cache() -> None:
+    """The exact-MPC closed loops verify keeps and reuses (one entry per identical setting)."""
+
+
+@cache.command("list")
+@CACHE_DIR
+@click.option("--json", "as_json", is_flag=True, help="Print the entries as JSON.")
+def cache_list(root: Path | None, as_json: bool) -> None:
+    """Every entry: key, problem, plant, solver, initial states, steps, cycle counts and size.
+
+    `harness dataset info ENTRY` shows one in full, `harness dataset check ENTRY` re-hashes it.
+    """
+    root = root or closed_loops.default_root()
+    found = [closed_loops.describe_entry(p) for p in closed_loops.entries(root)]
+    if as_json:
+        click.echo(strict_json(found))
+        return
+    if not found:
+        click.echo(f"no closed loops cached under {closed_loops.closed_loops_dir(root)}")
+    for entry in found:
+        spec, cycles = entry["spec"], [p["cycles"] for p in entry["cycles"]]
+        click.echo(
+            f"{entry['key'][:16]}  {spec['problem']['name']} plant={spec['plant']} {spec['solver']} "
+            f"K={spec['initial_states']} steps={spec['steps']} c={','.join(map(str, cycles))} "
+            f"{entry['bytes'] / 1e6:.2f} MB  {entry['path']}"
+        )
+
+
+@cache.command("clear")
+@CACHE_DIR
+@click.argument("keys", nargs=-1)
+def cache_clear(root: Path | None, keys: tuple[str, ...]) -> None:
+    """Delete every entry, or those whose key starts with one of KEYS; verify then solves again."""
+    root = root or closed_loops.default_root()
+    gone = closed_loops.clear(root, list(keys) or None)
+    click.echo(f"deleted {len(gone)} closed-loop cache entr{'y' if len(gone) == 1 else 'ies'}")

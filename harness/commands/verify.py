@@ -98,6 +98,15 @@ def echo_section(name: str, section: Section) -> None:
 )
 @click.option("--mpc-option", "mpc_options", multiple=True, metavar="KEY=VALUE", help="MPC solver option.")
 @click.option(
+    "--mpc-cache",
+    metavar="DIR",
+    help="Keep exact-MPC closed loops here and reuse identical ones (default: $RMPC_HARNESS_CACHE "
+    "or ~/.cache/rmpc-harness; `harness dataset cache` lists and clears it).",
+)
+@click.option(
+    "--no-mpc-cache", is_flag=True, help="Solve every exact-MPC closed loop again and store none."
+)
+@click.option(
     "--workers",
     type=click.IntRange(1, MAX_PROCESSES),
     help="Processes for closed-loop MPC (default: all cores).",
@@ -166,6 +175,12 @@ def verify(ctx: click.Context, policy_spec, dataset, checks, out, bellman, tol, 
     options["plants"] = tuple(options["plants"])
     options["budget_profiles"] = tuple(options["budget_profiles"]) or None
     options["mpc_options"] = parse_key_values(options["mpc_options"], "--mpc-option")
+    if options.pop("no_mpc_cache"):
+        if options["mpc_cache"]:
+            raise BadInput("--mpc-cache and --no-mpc-cache contradict each other; give one")
+        options["mpc_cache"] = False
+    else:
+        options["mpc_cache"] = options["mpc_cache"] or True
     if options["guarantee"] is not None:
         options["guarantee"] = Guarantee.parse(options["guarantee"])
     report = run_verify(

@@ -1,0 +1,408 @@
+"""Exact-MPC closed loops stored once, content-addressed, and reused by every later verify.
+
+The exact-MPC closed loop a policy is compared with does not depend on the policy, and it is
+most of a verify run's time. :class:`ClosedLoopCache` keeps each one on disk under a key that
+hashes everything it depends on: the problem spec, the plant, the initial states' bytes, the
+reference, the steps, the solver and its options, the simulator's revision and the package
+versions. An entry is a directory ``ROOT/KEY/`` with ``closed-loops.json`` and one Parquet part
+per cycle count ``c`` (``parts/c-00007.parquet``), one row per initial state:
+
+=============  ==========================  =============================================
+column         type                        meaning
+=============  ==========================  =============================================
+state          int64                       row of the initial states
+x              list<double> (steps+1)*n_x  the closed-loop states x_0..x_steps
+u              list<double> steps*n_u      the applied controls u_0..u_{steps-1}
+cost           double                      L on the nominal model (as the checks compute it)
+failures       int64                       steps whose solve was not certified optimal
+verdicts       list<string> (steps)        each step's certificate verdict
+=============  ==========================  =============================================
+
+Parts are written atomically and listed in the manifest only once in place (under a lock, so
+two verifies may share a cache); a part whose hash, columns or shapes do not match is not used
+but solved again (with a warning), so a damaged or edited cache costs time, never a wrong
+result. The reference window each part used is hashed into its manifest entry and compared on
+load. ``harness dataset info|check`` read an entry; ``harness dataset cache`` lists and clears.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import fcntl
+import hashlib
+import json
+import logging
+import os
+import re
+import shutil
+from collections.abc import Iterator
+from contextlib import contextmanager
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from harness.dataset.schema import DatasetError
+from harness.dataset.store import read_part
+from harness.io import InputError, package_versions, read_json, write_atomic
+from harness.problems import ProblemError, parse_stored_spec, problem_from_stored
+
+log = logging.getLogger(__name__)
+
+MANIFEST = "closed-loops.json"
+FORMAT = "rmpc-harness-closed-loops/1"
+#: bump when the closed loop's semantics change (warm start, conventions, what a failure is)
+SIMULATOR = 1
+#: packages whose version can change an exact-MPC result
+SOLVER_PACKAGES = ("rmpc-harness", "numpy", "scipy", "casadi")
+#: the cache's location unless ``--mpc-cache`` names one
+ENV = "RMPC_HARNESS_CACHE"
+_PART = re.compile(r"parts/c-(\d{5})\.parquet")
+_KEY = re.compile(r"[0-9a-f]{64}")
+
+SCHEMA = pa.schema(
+    [
+        ("state", pa.int64()),
+        ("x", pa.list_(pa.float64())),
+        ("u", pa.list_(pa.float64())),
+        ("cost", pa.float64()),
+        ("failures", pa.int64()),
+        ("verdicts", pa.list_(pa.string())),
+    ]
+)
+
+
+def default_root() -> Path:
+    """``$RMPC_HARNESS_CACHE``, else ``~/.cache/rmpc-harness`` (where acados' generated code goes too)."""
+    env = os.environ.get(ENV)
+    return Path(env).expanduser() if env else Path.home() / ".cache" / "rmpc-harness"
+
+
+def closed_loops_dir(root: Path) -> Path:
+    return Path(root) / "closed-loops"
+
+
+def array_sha256(a: np.ndarray) -> str:
+    """The hash of an array's float64 bytes and shape (C order)."""
+    a = np.ascontiguousarray(a, dtype=np.float64)
+    return hashlib.sha256(json.dumps(a.shape).encode() + a.tobytes()).hexdigest()
+
+
+@dataclasses.dataclass
+class Runs:
+    """One cycle count's closed loops from every initial state."""
+
+    x: np.ndarray  # (K, steps+1, n_x)
+    u: np.ndarray  # (K, steps, n_u)
+    cost: np.ndarray  # (K,)
+    failures: np.ndarray  # (K,)
+    verdicts: list[list[str]]  # K lists of steps verdicts
+    #: time inside the closed loops, summed over the states
+    seconds: float = 0.0
+    #: "solved" in this run, or "cache PATH"
+    source: str = "solved"
+
+
+def closed_loop_spec(
+    problem_spec: dict[str, Any],
+    plant: str,
+    x0: np.ndarray,
+    reference: str,
+    steps: int,
+    solver: str,
+    options: dict[str, Any],
+) -> dict[str, Any]:
+    """Everything an exact-MPC closed loop depends on but the cycle count (the entry's identity)."""
+    return {
+        "problem": problem_spec,
+        "plant": plant,
+        "x0_sha256": array_sha256(x0),
+        "initial_states": int(x0.shape[0]),
+        "reference": reference,
+        "steps": int(steps),
+        "solver": solver,
+        "options": options,
+        "simulator": SIMULATOR,
+        "versions": solver_versions(solver),
+    }
+
+
+def solver_versions(solver: str) -> dict[str, str]:
+    """The package versions an exact-MPC result depends on (acados' runtime for its solvers)."""
+    found = package_versions(SOLVER_PACKAGES)
+    if solver.startswith("acados"):
+        from solvers.acados import runtime_version
+
+        found["acados"] = runtime_version()
+    return found
+
+
+def spec_key(spec: dict[str, Any]) -> str:
+    return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()
+
+
+def part_name(c: int) -> str:
+    return f"parts/c-{c:05d}.parquet"
+
+
+def validate_manifest(m: Any, file: Path) -> dict[str, Any]:
+    """``m`` if it has the shape this module writes, else :class:`DatasetError` naming ``file``."""
+    why = _manifest_problem(m)
+    if why:
+        raise DatasetError(f"{file} is not a valid closed-loop manifest: {why}")
+    return m
+
+
+def _manifest_problem(m: Any) -> str | None:
+    if not isinstance(m, dict) or m.get("format") != FORMAT:
+        return f"format must be {json.dumps(FORMAT)}"
+    spec = m.get("spec")
+    if not isinstance(spec, dict) or not isinstance(m.get("key"), str) or not _KEY.fullmatch(m["key"]):
+        return "spec (an object) and key (a sha256) are required"
+    if spec_key(spec) != m["key"]:
+        return "key is not the hash of spec"
+    try:
+        parse_stored_spec(spec.get("problem"), "spec.problem")
+    except ProblemError as err:
+        return str(err)
+    for name in ("plant", "reference", "solver", "x0_sha256"):
+        if not isinstance(spec.get(name), str):
+            return f"spec.{name} must be a string"
+    if not isinstance(spec.get("options"), dict):
+        return "spec.options must be an object"
+    for name in ("initial_states", "steps"):
+        if not isinstance(spec.get(name), int) or isinstance(spec.get(name), bool) or spec[name] < 1:
+            return f"spec.{name} must be an integer >= 1"
+    parts = m.get("parts")
+    if not isinstance(parts, dict):
+        return "parts must be an object"
+    for name, info in parts.items():
+        match = _PART.fullmatch(name)
+        if not match or not isinstance(info, dict) or info.get("cycles") != int(match[1]):
+            return f"parts lists {json.dumps(name)}, not parts/c-NNNNN.parquet with its cycles"
+        if not isinstance(info.get("sha256"), str) or not _KEY.fullmatch(info["sha256"]):
+            return f"parts[{json.dumps(name)}].sha256 must be a sha256"
+        if not isinstance(info.get("reference_sha256"), str):
+            return f"parts[{json.dumps(name)}].reference_sha256 is required"
+    return None
+
+
+def read_manifest(path: Path) -> dict[str, Any]:
+    """An entry's validated ``closed-loops.json``; :class:`DatasetError` when missing or malformed."""
+    file = Path(path) / MANIFEST
+    if not file.exists():
+        raise DatasetError(f"{path} is not a closed-loop cache entry (no {MANIFEST})")
+    try:
+        return validate_manifest(read_json(file), file)
+    except InputError as err:
+        raise DatasetError(str(err)) from None
+
+
+def is_entry(path: Path) -> bool:
+    return (Path(path) / MANIFEST).is_file()
+
+
+@contextmanager
+def _locked(entry: Path) -> Iterator[None]:
+    """Serialise manifest updates of one entry between processes (the kernel drops it on death)."""
+    fd = os.open(entry, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)
+
+
+def _decode(data: bytes, k_states: int, steps: int, n_x: int, n_u: int) -> Runs | str:
+    """A part's runs, or why they cannot be used (columns, rows, lengths)."""
+    try:
+        table = pq.read_table(pa.BufferReader(data))
+    except (OSError, pa.ArrowException) as err:
+        return f"not a readable Parquet file ({str(err).splitlines()[0]})"
+    if not table.schema.remove_metadata().equals(SCHEMA) or table.num_rows != k_states:
+        return "columns or row count do not match"
+    if table["state"].to_pylist() != list(range(k_states)):
+        return "states are not 0..K-1 in order"
+    try:
+        x = np.asarray(table["x"].to_pylist(), dtype=float).reshape(k_states, steps + 1, n_x)
+        u = np.asarray(table["u"].to_pylist(), dtype=float).reshape(k_states, steps, n_u)
+    except ValueError:
+        return "x or u does not have the entry's shape"
+    verdicts = table["verdicts"].to_pylist()
+    failures = table["failures"].to_numpy()
+    if any(v is None or len(v) != steps for v in verdicts) or np.any((failures < 0) | (failures > steps)):
+        return "verdicts or failures do not fit the steps"
+    return Runs(x, u, table["cost"].to_numpy(), failures, verdicts)
+
+
+class ClosedLoopCache:
+    """Closed loops under ``root`` (see the module docstring); ``root=None`` stores nothing."""
+
+    def __init__(self, root: str | Path | None) -> None:
+        self.root = None if root is None else closed_loops_dir(Path(root))
+        self._warned = False
+
+    def entry(self, spec: dict[str, Any]) -> Path | None:
+        return None if self.root is None else self.root / spec_key(spec)
+
+    def load(self, spec: dict[str, Any], c: int, r: np.ndarray, n_x: int, n_u: int) -> Runs | None:
+        """The stored runs at ``c`` if present and intact for this reference window, else None."""
+        entry = self.entry(spec)
+        if entry is None or not is_entry(entry):
+            return None
+        try:
+            manifest = read_manifest(entry)
+        except DatasetError as err:
+            log.warning("ignoring the cached closed loops in %s: %s", entry, err)
+            return None
+        if manifest["spec"] != spec or part_name(c) not in manifest["parts"]:
+            return None
+        info = manifest["parts"][part_name(c)]
+        if info["reference_sha256"] != array_sha256(r):
+            return None
+        data, why = read_part(entry, part_name(c), info)
+        runs = why or _decode(data, spec["initial_states"], spec["steps"], n_x, n_u)
+        if isinstance(runs, str):
+            log.warning("%s: %s; solving those closed loops again", entry / part_name(c), runs)
+            return None
+        return dataclasses.replace(runs, seconds=float(info.get("seconds", 0.0)))
+
+    def save(self, spec: dict[str, Any], c: int, r: np.ndarray, runs: Runs) -> None:
+        """Store one cycle count's runs; a cache that cannot be written warns once and is skipped."""
+        entry = self.entry(spec)
+        if entry is None:
+            return
+        k_states = runs.x.shape[0]
+        table = pa.table(
+            {
+                "state": np.arange(k_states, dtype=np.int64),
+                "x": [row.ravel().tolist() for row in runs.x],
+                "u": [row.ravel().tolist() for row in runs.u],
+                "cost": np.asarray(runs.cost, dtype=float),
+                "failures": np.asarray(runs.failures, dtype=np.int64),
+                "verdicts": runs.verdicts,
+            },
+            schema=SCHEMA,
+        )
+        sink = pa.BufferOutputStream()
+        pq.write_table(table, sink, compression="zstd")
+        data = sink.getvalue().to_pybytes()
+        try:
+            (entry / "parts").mkdir(parents=True, exist_ok=True)
+            with _locked(entry):
+                write_atomic(entry / part_name(c), data)
+                manifest = self._manifest(entry, spec)
+                manifest["parts"][part_name(c)] = {
+                    "cycles": c,
+                    "sha256": hashlib.sha256(data).hexdigest(),
+                    "reference_sha256": array_sha256(r),
+                    "rows": k_states,
+                    "failures": int(np.sum(runs.failures)),
+                    "mean_cost": float(np.mean(runs.cost)),
+                    "seconds": runs.seconds,
+                }
+                manifest["updated"] = _now()
+                text = json.dumps(manifest, indent=1, sort_keys=True) + "\n"
+                write_atomic(entry / MANIFEST, text.encode())
+        except OSError as err:
+            if not self._warned:
+                log.warning("cannot write the closed-loop cache %s (%s); going on without it", entry, err)
+                self._warned = True
+
+    @staticmethod
+    def _manifest(entry: Path, spec: dict[str, Any]) -> dict[str, Any]:
+        """The entry's manifest to extend (a fresh one when missing or unusable)."""
+        if is_entry(entry):
+            try:
+                manifest = read_manifest(entry)
+                if manifest["spec"] == spec:
+                    return manifest
+            except DatasetError as err:
+                log.warning("replacing the unusable manifest of %s: %s", entry, err)
+        return {"format": FORMAT, "key": spec_key(spec), "spec": spec, "created": _now(), "parts": {}}
+
+
+def _now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="seconds")
+
+
+def describe_entry(path: str | Path) -> dict[str, Any]:
+    """JSON-able summary of one entry: its spec and per c the states, failures, mean L, seconds;
+    every part re-hashed (``damaged_parts`` names the ones that would be solved again)."""
+    path = Path(path)
+    manifest = read_manifest(path)
+    damaged = {}
+    for name, info in manifest["parts"].items():
+        _, why = read_part(path, name, info)
+        if why is not None:
+            damaged[name] = why
+    parts = sorted(manifest["parts"].values(), key=lambda p: p["cycles"])
+    return {
+        "path": str(path),
+        "kind": "closed-loops",
+        "key": manifest["key"],
+        "spec": manifest["spec"],
+        "created": manifest.get("created"),
+        "updated": manifest.get("updated"),
+        "cycles": [
+            {k: p.get(k) for k in ("cycles", "rows", "failures", "mean_cost", "seconds")} for p in parts
+        ],
+        "damaged_parts": damaged,
+        "bytes": sum(f.stat().st_size for f in path.rglob("*") if f.is_file()),
+    }
+
+
+def format_entry(summary: dict[str, Any]) -> str:
+    """The text ``harness dataset info`` prints for a closed-loop entry."""
+    spec = summary["spec"]
+    lines = [
+        f"closed loops {summary['key'][:16]}  ({summary['path']}, {summary['bytes'] / 1e6:.2f} MB)",
+        f"  problem {json.dumps(spec['problem'])}",
+        f"  plant {spec['plant']}  solver {spec['solver']} {json.dumps(spec['options'])}",
+        f"  {spec['initial_states']} initial states (sha256 {spec['x0_sha256'][:12]}...), "
+        f"{spec['steps']} steps, reference {spec['reference']}",
+        "  c   states  failed solves  mean L          solve s",
+    ]
+    for p in summary["cycles"]:
+        row = f"  {p['cycles']:<3} {p['rows']:<7} {p['failures']:<14} {p['mean_cost']:<15.6g}"
+        lines.append(f"{row} {p['seconds']:.1f}")
+    for name, why in summary["damaged_parts"].items():
+        lines.append(f"  DAMAGED {name}: {why} (it will be solved again)")
+    return "\n".join(lines)
+
+
+def check_entry(path: str | Path, problem: Any = None) -> list[str]:
+    """One message per missing or damaged part and for a problem that cannot be loaded (empty:
+    intact and usable); :class:`DatasetError` if ``path`` is not an entry."""
+    path = Path(path)
+    manifest = read_manifest(path)
+    problems = []
+    try:
+        problem_from_stored(manifest["spec"]["problem"], problem, source=str(path))
+    except ProblemError as err:
+        problems.append(f"problem: {err}")
+    for name, info in manifest["parts"].items():
+        _, why = read_part(path, name, info)
+        if why is not None:
+            problems.append(f"{name}: {why}")
+    return problems
+
+
+def entries(root: str | Path) -> list[Path]:
+    """The entries under a cache root, oldest first."""
+    base = closed_loops_dir(Path(root))
+    found = [p for p in base.iterdir() if is_entry(p)] if base.is_dir() else []
+    return sorted(found, key=lambda p: p.stat().st_mtime)
+
+
+def clear(root: str | Path, keys: list[str] | None = None) -> list[Path]:
+    """Delete every entry (or those whose key starts with one of ``keys``); returns what went."""
+    gone = []
+    for entry in entries(root):
+        if keys is None or any(entry.name.startswith(k) for k in keys):
+            shutil.rmtree(entry)
+            gone.append(entry)
+    return gone
