@@ -1,19 +1,30 @@
 """Resumable multi-stage runs: each stage is one ``harness`` command, recorded in ``run.json``.
 
 Running stages as commands (not function calls) means ``run.json`` holds the exact
-commands a user can rerun by hand, a stage that crashes cannot corrupt the others,
-and a finished stage whose outputs still exist is skipped when the run is restarted.
+commands a user can rerun by hand, and a stage that crashes cannot corrupt the others.
+
+A finished stage is reused only when nothing it depends on changed: its record holds a key
+hashing its command, the content of its inputs (datasets, checkpoints, sampler files, earlier
+stages' outputs), the package versions and the harness's own source, and the key must match.
+It must also have been made here: each output directory has an untracked ``.run-origin`` id,
+so a ``run.json`` committed from another machine (or another checkout) is shown as a
+committed reference run and rerun, unless the caller asks to reuse it.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
 import shlex
+import shutil
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
+import uuid
+from dataclasses import dataclass, field
 from datetime import datetime, timezone
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -60,10 +71,71 @@ class Stage:
     outputs: list[Path]
     #: exit codes that still count as done (verify exits 1 when a check fails: a result, not a crash)
     ok_codes: tuple[int, ...] = (0,)
+    #: files and directories whose content the result depends on (part of the stage's key)
+    inputs: list[Path] = field(default_factory=list)
+    #: files and directories the stage writes and nothing else does: removed before it reruns, so a
+    #: resumable command (build-dataset) computes afresh instead of resuming a stale result
+    owned: list[Path] = field(default_factory=list)
 
     @property
     def command(self) -> list[str]:
         return [sys.executable, "-m", "harness", *self.args]
+
+
+#: files that change on every write without changing a result (temporary names, origins)
+_SKIPPED = (".tmp", ".run-origin")
+
+
+def content_digest(path: Path) -> str:
+    """sha256 of a file's bytes, or of a directory's files (relative names and contents, sorted);
+    ``missing`` when there is nothing at ``path``."""
+    path = Path(path)
+    if path.is_file():
+        return hashlib.sha256(path.read_bytes()).hexdigest()
+    if not path.is_dir():
+        return "missing"
+    h = hashlib.sha256()
+    for file in sorted(p for p in path.rglob("*") if p.is_file() and not p.name.endswith(_SKIPPED)):
+        h.update(f"{file.relative_to(path)}\0{hashlib.sha256(file.read_bytes()).hexdigest()}\n".encode())
+    return h.hexdigest()
+
+
+@lru_cache(maxsize=1)
+def code_digest() -> str:
+    """sha256 of the harness's own Python source (harness, policies, solvers): a result made by
+    other code is another result, whatever the version number says."""
+    root = Path(__file__).resolve().parent.parent
+    h = hashlib.sha256()
+    for package in ("harness", "policies", "solvers"):
+        for file in sorted((root / package).rglob("*.py")):
+            h.update(f"{file.relative_to(root)}\0".encode() + file.read_bytes())
+    return h.hexdigest()
+
+
+def stage_key(stage: Stage, inputs: dict[str, str]) -> str:
+    """What a stage's result depends on, hashed: command, input contents, versions, code."""
+    parts = {
+        "command": shlex.join(stage.args),
+        "inputs": inputs,
+        "versions": versions(),
+        "code": code_digest(),
+    }
+    return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()
+
+
+def origin_id(out: Path) -> str:
+    """This output directory's own id (``OUT/.run-origin``, untracked): records carrying another
+    id were made elsewhere."""
+    file = out / ".run-origin"
+    try:
+        text = file.read_text().strip()
+        if text:
+            return text
+    except OSError:
+        pass
+    text = uuid.uuid4().hex
+    write_text_atomic(file, text + "\n")
+    return text
 
 
 class Run:
@@ -72,14 +144,18 @@ class Run:
     Raises :class:`RunError` when ``out`` cannot be written or its ``run.json`` is not a run record.
     """
 
-    def __init__(self, out: Path, meta: dict[str, Any]) -> None:
+    def __init__(self, out: Path, meta: dict[str, Any], reuse_committed: bool = False) -> None:
         self.out = out
+        self.reuse_committed = reuse_committed
         self.path = out / "run.json"
         writable_dir(out)
         if self.path.is_dir():
             raise RunError(f"{self.path} is a directory")
         previous = _previous_record(self.path)
         out.mkdir(parents=True, exist_ok=True)
+        self.origin = origin_id(out)
+        #: per stage of this invocation: "ran", or "reused" (the record says when it finished)
+        self.outcome: dict[str, str] = {}
         self.record: dict[str, Any] = {
             **meta,
             "versions": versions(),
@@ -93,25 +169,63 @@ class Run:
     def save(self) -> None:
         write_text_atomic(self.path, strict_json(self.record, indent=2))
 
-    def done(self, stage: Stage) -> bool:
+    def inputs(self, stage: Stage) -> dict[str, str]:
+        return {str(p): content_digest(p) for p in stage.inputs}
+
+    def why_rerun(self, stage: Stage, key: str) -> str | None:
+        """None when the recorded result can be reused, else why the stage runs (for the log)."""
         rec = self.record["stages"].get(stage.name)
-        return bool(
-            rec
-            and rec.get("finished")
-            and rec.get("command") == shlex.join(stage.args)
-            and all(p.exists() for p in stage.outputs)
-        )
+        if not rec or not rec.get("finished"):
+            return "not run yet" if not rec else "did not finish"
+        if rec.get("command") != shlex.join(stage.args):
+            return "its command changed"
+        if "key" not in rec:
+            return "recorded without an input key (by an older harness)"
+        if rec.get("key") != key:
+            old = rec.get("inputs") or {}
+            changed = [p for p, d in self.inputs(stage).items() if old.get(p) != d]
+            what = f"inputs changed: {', '.join(changed)}" if changed else "code or package versions changed"
+            return f"{what} since {rec['finished']}"
+        missing = [str(p) for p in stage.outputs if not p.exists()]
+        if missing:
+            return f"output missing: {', '.join(missing)}"
+        if rec.get("origin") != self.origin and not self.reuse_committed:
+            return (
+                f"the recorded result ({rec['finished']}) is a committed reference run made elsewhere; "
+                "rerunning it here (--reuse-committed keeps it)"
+            )
+        return None
+
+    def done(self, stage: Stage) -> bool:
+        return self.why_rerun(stage, stage_key(stage, self.inputs(stage))) is None
 
     def run(self, stage: Stage, echo=print) -> dict[str, Any]:
-        if self.done(stage):
-            echo(f"[{stage.name}] reused (finished {self.record['stages'][stage.name]['finished']})")
-            return self.record["stages"][stage.name]
+        inputs = self.inputs(stage)
+        key = stage_key(stage, inputs)
+        why = self.why_rerun(stage, key)
+        if why is None:
+            rec = self.record["stages"][stage.name]
+            where = "here" if rec.get("origin") == self.origin else "elsewhere: a committed reference run"
+            echo(f"[{stage.name}] reused: inputs unchanged (finished {rec['finished']}, {where})")
+            self.outcome[stage.name] = "reused" if rec.get("origin") == self.origin else "reused committed"
+            return rec
+        self.outcome[stage.name] = "ran"
+        if stage.name in self.record["stages"]:
+            echo(f"[{stage.name}] rerun: {why}")
+        for path in stage.owned:
+            if path.is_dir() and not path.is_symlink():
+                shutil.rmtree(path)
+            elif path.exists() or path.is_symlink():
+                path.unlink()
         echo(f"[{stage.name}] harness {shlex.join(stage.args)}")
         start = time.monotonic()
         started = datetime.now(timezone.utc).isoformat(timespec="seconds")
         self.record["stages"][stage.name] = {
             "command": shlex.join(stage.args),
             "started": started,
+            "inputs": inputs,
+            "key": key,
+            "origin": self.origin,
         }
         self.save()
         code = subprocess.call(stage.command)

@@ -23,7 +23,9 @@ from harness.checks.closed_loop import MAX_COST_RATIO
 from harness.checks.policy_error import ERROR_FROM, MAX_ERROR
 from harness.io import strict_json, write_text_atomic
 from harness.pipeline import Run, RunError, Stage
+from harness.problems import get_problem
 from harness.report import format_table, mean_ci, pyplot
+from harness.sampling import DATASETS
 
 PRETRAINED = Path(__file__).resolve().parent.parent / "policies" / "pretrained" / "vehicle-rmpc.pt"
 
@@ -105,7 +107,9 @@ def stages(p: Profile, out: Path, workers: int | None) -> list[Stage]:
     for s in p.solvers:
         build += ["--solver", s]
     build += ["--seed", "1000", "--out", str(data), *wk]
-    result = [Stage("dataset", build, [data / "dataset.json"], ok_codes=(0, 1))]
+    declared = get_problem("vehicle").sampler_file  # None: the sampler is code (in every stage's key)
+    sampler = [DATASETS / declared] if declared else []
+    result = [Stage("dataset", build, [data / "dataset.json"], (0, 1), inputs=sampler, owned=[data])]
     for objective in ("paper", "balanced"):
         ckpt = out / "train" / f"rmpc-{objective}.pt"
         # one thread per run and the runs side by side: both cores, without thread contention
@@ -124,7 +128,10 @@ def stages(p: Profile, out: Path, workers: int | None) -> list[Stage]:
             args += ["--lr", "1e-3"]
         if p.time_limit:
             args += ["--time-limit", p.time_limit]
-        result.append(Stage(f"train-{objective}", args, [ckpt.with_suffix(".jsonl")]))
+        owned = [ckpt.with_suffix(".jsonl"), *(_run_path(ckpt, p.runs, r) for r in range(p.runs))]
+        result.append(
+            Stage(f"train-{objective}", args, [ckpt.with_suffix(".jsonl")], inputs=[data], owned=owned)
+        )
     policy = (
         _short(PRETRAINED) if p.verify_pretrained else _run_path(out / "train" / "rmpc-paper.pt", p.runs, 0)
     )
@@ -133,9 +140,18 @@ def stages(p: Profile, out: Path, workers: int | None) -> list[Stage]:
     verify += ["--plant", "vehicle:mass=1650,mu=0.8", "--plant", "rk4:substeps=10"]
     verify += ["--budget-profile", "constant", "--budget-profile", "random:low=0.05,high=0.5,seed=0"]
     verify += ["--out", str(out / "verify"), *wk]
-    result.append(Stage("verify", verify, [out / "verify" / "report.json"], ok_codes=(0, 1)))
+    result.append(
+        Stage(
+            "verify",
+            verify,
+            [out / "verify" / "report.json"],
+            (0, 1),
+            inputs=[policy, data],
+            owned=[out / "verify"],
+        )
+    )
     bench = ["bench", "--report", "--name", "reproduce", "--out", str(out / "bench"), *p.bench]
-    result.append(Stage("bench", bench, [out / "bench" / "timing.md"]))
+    result.append(Stage("bench", bench, [out / "bench" / "timing.md"], owned=[out / "bench"]))
     return result
 
 
@@ -444,6 +460,8 @@ def write_report(p: Profile, out: Path, run: Run) -> Path:
             [
                 {
                     "stage": k,
+                    "this run": run.outcome.get(k, "not run"),
+                    "finished": v.get("finished"),
                     "seconds": v.get("seconds"),
                     "exit": v.get("returncode"),
                     "command": f"`harness {v['command']}`",

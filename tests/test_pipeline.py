@@ -49,3 +49,61 @@ def test_failed_stage_is_recorded_and_raises(tmp_path):
         )
     rec = json.loads((tmp_path / "run.json").read_text())["stages"]["bad"]
     assert rec["returncode"] == 2 and "finished" not in rec
+
+
+def _chain(tmp_path):
+    """Two stages: a dataset built from a points file, then a check that reads that dataset."""
+    points, data = tmp_path / "points.jsonl", tmp_path / "out" / "data"
+    if not points.exists():
+        points.write_text('{"x0": [0.1, 0, 0, 0], "ref": [[0.5]]}\n')
+    build = ["build-dataset", "--problem", "lq", "--points", str(points), "--horizons", "1", "--workers", "1"]
+    first = Stage("data", [*build, "--out", str(data)], [data / "dataset.json"], inputs=[points], owned=[data])
+    second = Stage("check", ["dataset", "check", str(data)], [data / "dataset.json"], inputs=[data])
+    return points, data, [first, second]
+
+
+def _run_all(out, stages, **kwargs):
+    said = []
+    run = Run(out, {"profile": "test"}, **kwargs)
+    for stage in stages:
+        run.run(stage, echo=said.append)
+    return run, said
+
+
+def test_changing_one_input_byte_reruns_that_stage_and_every_stage_after_it(tmp_path):
+    points, data, stages = _chain(tmp_path)
+    out = tmp_path / "out"
+    run, _ = _run_all(out, stages)
+    assert run.outcome == {"data": "ran", "check": "ran"}
+    run, _ = _run_all(out, stages)
+    assert run.outcome == {"data": "reused", "check": "reused"}
+    built = (data / "dataset.json").read_text()
+    points.write_text(points.read_text().replace("0.1", "0.2"))  # one byte
+    run, said = _run_all(out, stages)
+    assert run.outcome == {"data": "ran", "check": "ran"}
+    assert any("inputs changed: " + str(points) in line for line in said)
+    assert (data / "dataset.json").read_text() != built  # built afresh, not resumed from the old parts
+
+
+def test_a_run_record_made_elsewhere_is_rerun_unless_reuse_is_asked(tmp_path):
+    _, _, stages = _chain(tmp_path)
+    out = tmp_path / "out"
+    _run_all(out, stages)
+    (out / ".run-origin").unlink()  # a fresh clone: run.json committed, its origin file is not
+    run, said = _run_all(out, stages, reuse_committed=True)
+    assert run.outcome == {"data": "reused committed", "check": "reused committed"}
+    assert "committed reference run" in said[0]
+    run, said = _run_all(out, stages)
+    assert run.outcome == {"data": "ran", "check": "ran"}
+    assert "committed reference run made elsewhere" in said[0]
+
+
+def test_other_code_is_another_result(tmp_path, monkeypatch):
+    _, _, stages = _chain(tmp_path)
+    out = tmp_path / "out"
+    _run_all(out, stages)
+    import harness.pipeline as pipeline
+
+    monkeypatch.setattr(pipeline, "code_digest", lambda: "edited")
+    run, said = _run_all(out, stages)
+    assert run.outcome["data"] == "ran" and "code or package versions changed" in " ".join(said)

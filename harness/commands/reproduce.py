@@ -29,18 +29,35 @@ from harness.reproduce import PROFILES, check_readme, readme_results, stages, wr
     type=click.Path(exists=True, dir_okay=False, path_type=Path),
     help="Also rewrite this README's results section (claims table and figures).",
 )
+@click.option(
+    "--reuse-committed",
+    is_flag=True,
+    help="Reuse finished stages recorded by another machine or checkout (a committed run.json) when "
+    "their inputs, code and versions match; by default they are rerun here.",
+)
 @click.pass_context
-def reproduce(ctx: click.Context, profile: str, out: Path, workers: int | None, readme: Path | None) -> None:
+def reproduce(
+    ctx: click.Context,
+    profile: str,
+    out: Path,
+    workers: int | None,
+    readme: Path | None,
+    reuse_committed: bool,
+) -> None:
     """Reproduce the paper end to end and write OUT/report.md, opening with the claims table.
 
     Each stage is a plain `harness` command recorded in OUT/run.json (command, seconds, exit
-    code, versions). Rerunning the same command reuses every finished stage, so an
-    interrupted `paper` run continues where it stopped.
+    code, versions, and a key over its inputs' content, the code and the versions). Rerunning
+    the same command reuses a finished stage only when that key matches and it was made here,
+    so an interrupted `paper` run continues where it stopped, and a stage whose dataset,
+    checkpoint or sampler file changed runs again, as does everything after it.
     """
     p = PROFILES[profile]
     if readme is not None:
         check_readme(readme)  # before the run: a README without the markers would fail at the end
-    run = Run(out, {"profile": p.name, "workers": workers})  # checks OUT and its run.json first
+    run = Run(
+        out, {"profile": p.name, "workers": workers}, reuse_committed=reuse_committed
+    )  # checks OUT and its run.json first
     click.echo(f"harness reproduce --profile {p.name}: expect {p.expected}; results in {out}/report.md")
     start = time.monotonic()
     try:
