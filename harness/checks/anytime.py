@@ -38,10 +38,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
 from harness.checks.base import Check, Context, Section, VerifyError
 from harness.problems import Problem, parse_overrides
+from harness.progress import bar
 from harness.report import pyplot, save_figure
 from harness.simulation import (
     closed_loop_cost,
@@ -335,7 +335,7 @@ def anytime_section(
         )
     results: dict[str, dict[str, Any]] = {}
     rows = []
-    for spec in tqdm(specs, desc="anytime profiles", disable=not progress):
+    for spec in bar(specs, desc="anytime profiles", progress=progress):
         with collector_paused(), single_threaded_torch():
             runs = [run_profile(stepper, problem, s, r, budgets[spec], worst) for s in starts]
         res = runs[0]

@@ -13,9 +13,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from tqdm import tqdm
 
 from harness.checks.base import Check, Context, Section, Threshold
+from harness.progress import bar
 from harness.report import plot_series
 from harness.simulation import shrinking_horizon_rollout
 from harness.stats import bootstrap_ci, interval_text
@@ -36,7 +36,7 @@ class BellmanCheck(Check):
     def run(self, ctx: Context) -> Section:
         """Cost gap ``V/V* - 1`` and sequence error per N; passes when every mean gap <= the gate."""
         max_cost_gap, data, problem, rows = ctx.thresholds["max_cost_gap"], ctx.data, ctx.problem, []
-        for n in tqdm(ctx.horizons, desc="bellman (policy rollouts)", unit="N", disable=not ctx.progress):
+        for n in bar(ctx.horizons, desc="bellman (policy rollouts)", unit="N", progress=ctx.progress):
             u = shrinking_horizon_rollout(ctx.policy, data.x0, data.ref, n)
             v = problem.cost(data.x0, u, data.ref[:, :n])
             v_star = data.cost[n]

@@ -22,13 +22,13 @@ from concurrent.futures import Executor, as_completed
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
 from harness.checks.base import Check, Context, Section, Threshold, VerifyError
 from harness.dataset.closed_loops import Runs, closed_loop_spec
 from harness.io import write_atomic
 from harness.plants import Plant, parse_plant
 from harness.problems import Problem
+from harness.progress import bar
 from harness.report import plot_series, plot_tracking
 from harness.simulation import (
     MPCRun,
@@ -63,7 +63,7 @@ def policy_runs(
     """The policy at every c: states ``(C, K, steps+1, n_x)`` and controls ``(C, K, steps, n_u)``."""
     runs = [
         simulate(PolicyController(policy), plant.step, x0, r, steps, c)
-        for c in tqdm(cycles, desc=f"policy closed loop ({plant.spec})", unit="c", disable=not progress)
+        for c in bar(cycles, desc=f"policy closed loop ({plant.spec})", unit="c", progress=progress)
     ]
     return np.stack([run.x for run in runs]), np.stack([run.u for run in runs])
 
@@ -90,15 +90,15 @@ def mpc_runs(
         for c in sorted(cycles, reverse=True)  # longest horizons first: less idle tail
         for j in range(k_states)
     }
-    bar = tqdm(
+    shown = bar(
         as_completed(futures),
         total=len(futures),
         desc=f"MPC closed loop ({plant_spec})",
         unit="run",
-        disable=not progress,
+        progress=progress,
     )
     out = {}
-    for future in bar:
+    for future in shown:
         c, j = futures[future]
         done[c][j] = future.result()
         if all(run is not None for run in done[c]):

@@ -23,11 +23,11 @@ import math
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
 from harness.checks.base import Check, Context, Section, Threshold, VerifyError
 from harness.checks.closed_loop import mpc_loops, mpc_sources, policy_runs, sources_text, validate_closed_loop
 from harness.plants import parse_plant
+from harness.progress import bar
 from harness.report import plot_series
 from harness.simulation import reference_values, shrinking_horizon_rollout
 from harness.stats import (
@@ -168,7 +168,7 @@ class ConstraintCheck(Check):
         pb, data, names = ctx.problem, ctx.data, ctx.problem.constraint_names
         delta = ctx.thresholds[GUARANTEE_DELTA.name]
         h_policy, h_mpc, per_horizon = [], [], []
-        for n in tqdm(ctx.horizons, desc="constraints (open loop)", unit="N", disable=not ctx.progress):
+        for n in bar(ctx.horizons, desc="constraints (open loop)", unit="N", progress=ctx.progress):
             u = shrinking_horizon_rollout(ctx.policy, data.x0, data.ref, n)
             solved = data.success[n]
             u_star = data.u[n][solved]

@@ -13,12 +13,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
 from harness.checks.base import VerifyError
 from harness.dataset import DatasetArrays, load_dataset, read_manifest
 from harness.parallel import cached_solver, executor, run_tasks
 from harness.problems import get_problem
+from harness.progress import bar
 from solvers import SolverError
 
 #: samples per task sent to a worker
@@ -122,11 +122,11 @@ def check_dataset_bellman(
     total = sum(item["horizon"] - 1 for item in items)
     with (
         executor(workers, scheduler) as ex,
-        tqdm(total=total, unit="tail", desc="bellman", disable=not progress) as bar,
+        bar(total=total, unit="tail", desc="bellman", progress=progress) as shown,
     ):
         for _, part in run_tasks(ex, check_tails, tasks):
             records += part
-            bar.update(len(part))
+            shown.update(len(part))
     horizons = []
     for n in data.horizons:
         mine = [r for r in records if r["horizon"] == n]
