@@ -9,7 +9,8 @@ ratios are conservative; RTI steps (kind ``rti``), the Python calls around a cor
 (``wrapper``) and the whole certified solve (``wall``) are shown beside them but never count
 as a reference. Also: the overhead split (core / Python / certificate / wall) at
 :data:`TARGET_N`, the closed loop at N = c = 15 (time per step and ``L / L_ipopt``), the RTI
-claim (:func:`rti_claim`), and a loud warning when the machine was busy at the start.
+claim (:func:`rti_claim`), and a loud warning when the machine was busy at the start. Issue 15's
+targets table and the scaling sweeps (section and figures) come from :mod:`harness.bench_targets`.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from harness import bench_targets
 from harness.checks.closed_loop import MAX_COST_RATIO
 from harness.errors import HarnessError
 from harness.io import read_json, write_text_atomic
@@ -87,6 +89,7 @@ def load_run(path: Path) -> tuple[dict[str, Any], list[Timing]]:
         raise BenchReportError(f"{path} is not a pytest-benchmark JSON file (no 'benchmarks' list)")
     try:
         timings = _timings(data["benchmarks"])
+        bench_targets.validate(timings)
     except (TypeError, ValueError, KeyError, AttributeError) as err:
         raise BenchReportError(
             f"{path}: a benchmark entry is malformed ({type(err).__name__}: {err})"
@@ -329,8 +332,19 @@ def _load(values: Any) -> str:
     return ", ".join(f"{v:.2f}" for v in values) if values else "?"
 
 
-def markdown(meta: dict[str, Any], timings: list[Timing], json_name: str, figure: str | None) -> str:
-    """The whole ``timing.md``."""
+#: kinds with a section of their own (issue 15's targets, the scaling sweeps), not "Other benchmarks"
+SECTION_KINDS = tuple(bench_targets.REQUIRED)
+
+
+def markdown(
+    meta: dict[str, Any],
+    timings: list[Timing],
+    json_name: str,
+    figure: str | None,
+    extra_figures: dict[str, Any] | None = None,
+) -> str:
+    """The whole ``timing.md``; ``extra_figures``: ``{"scaling": [(title, file)], "accuracy": file}``."""
+    extra_figures = extra_figures or {}
     lines = ["# Timing: exact solvers and RMPC policy backends", ""]
     warning = load_warning(meta)
     if warning:
@@ -361,6 +375,7 @@ def markdown(meta: dict[str, Any], timings: list[Timing], json_name: str, figure
         "largest distance of its controls from ipopt's optimum.",
         "",
     ]
+    lines += bench_targets.targets_lines(timings, warning is not None, extra_figures.get("accuracy"))
     verdict = target_verdict(timings)
     if verdict:
         lines += [f"## Target: one control at c = {TARGET_N} through the native path", ""]
@@ -411,7 +426,8 @@ def markdown(meta: dict[str, Any], timings: list[Timing], json_name: str, figure
         lines.append("")
         lines.append("A control here is all of pi^1..pi^C for one state.")
         lines.append("")
-    others = [t for t in timings if t.kind not in (*PER_N_KINDS, "throughput", "closed_loop")]
+    lines += bench_targets.scaling_lines(timings, extra_figures.get("scaling", []))
+    others = [t for t in timings if t.kind not in (*PER_N_KINDS, *SECTION_KINDS, "throughput", "closed_loop")]
     if others:
         lines += [
             "## Other benchmarks",
@@ -523,21 +539,27 @@ def figure(timings: list[Timing], path: Path) -> Path:
     ax.set_ylabel("computation time per control [ms]")
     ax.set_title("Exact MPC solvers vs RMPC policy backends (median, IQR)")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
+    if series:  # a run of other benchmarks only (e.g. the scaling sweeps) has no time-against-N line
+        ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
     fig.tight_layout()
     save_figure(fig, path, 130)
     return path
 
 
 def write_report(json_path: Path, out_dir: Path) -> tuple[Path, Path, dict[str, Any] | None]:
-    """Write ``out_dir/timing.md`` and ``out_dir/timing.png``; returns them and the target verdict."""
+    """Write ``out_dir/timing.md``, ``out_dir/timing.png`` and the scaling and time-to-accuracy
+    figures beside them; returns the first two and the target verdict."""
     meta, timings = load_run(json_path)
     out_dir.mkdir(parents=True, exist_ok=True)
     png = figure(timings, out_dir / "timing.png")
+    extra = {
+        "scaling": bench_targets.scaling_figures(timings, out_dir),
+        "accuracy": bench_targets.accuracy_figure(timings, out_dir / "time-to-accuracy.png"),
+    }
     try:
         json_name = str(Path(json_path).resolve().relative_to(out_dir.resolve()))
     except ValueError:
         json_name = str(json_path)
     md = out_dir / "timing.md"
-    write_text_atomic(md, markdown(meta, timings, json_name, png.name))
+    write_text_atomic(md, markdown(meta, timings, json_name, png.name, extra))
     return md, png, target_verdict(timings)

@@ -1,5 +1,6 @@
 """Keep the README's generated blocks equal to their source: the CLI reference (``harness --help``
-of every subcommand) and the problem suite table (``harness problems``).
+of every subcommand), the problem suite table (``harness problems``), the committed worst-case
+report and the scaling slopes of the newest committed benchmark JSON.
 
 ``python -m harness.readme`` rewrites the blocks between their markers; a test fails
 when the README is stale, so neither can drift from the code.
@@ -81,8 +82,45 @@ def worst_case_table(path: Path = WORST_CASE) -> str:
     return "\n".join(lines)
 
 
+#: the committed ``harness bench`` runs (``scaling`` block: the newest)
+BENCHMARKS = Path(__file__).resolve().parents[1] / "reports" / "benchmarks"
+
+
+def scaling_block(directory: Path = BENCHMARKS) -> str:
+    """How cost grows with work: each sweep's log-log slope from the newest benchmark JSON (the last
+    by name: ``harness bench`` names them by date and time), as ``timing.md`` states them."""
+    from harness.bench_report import load_run, load_warning
+    from harness.bench_targets import SWEEPS, scaling_sweeps, slope_table
+
+    runs = sorted(directory.glob("*.json"))
+    if not runs:
+        return f"No benchmark run under `{directory.name}/` yet: `make bench` writes one."
+    meta, timings = load_run(runs[-1])
+    where = runs[-1].relative_to(directory.parents[1])
+    load = ", ".join(f"{v:.2f}" for v in meta.get("load_average") or []) or "?"
+    lines = [
+        f"How cost grows with work, from `{where}` ({str(meta.get('datetime', '?'))[:10]}, "
+        f"{meta.get('cpu_count', '?')} cores, load average at start {load}): the least-squares slope of "
+        "log(time) against log(size), 1 = linear in the work, below 1 = a fixed cost still dominates at "
+        "these sizes (figures and issue 15's targets: `reports/timing.md`, `make bench`).",
+        "",
+    ]
+    warning = load_warning(meta)
+    lines += [warning, ""] if warning else []
+    lines += slope_table(timings)
+    absent = [name for name in SWEEPS if name not in {s.name for s in scaling_sweeps(timings)}]
+    if absent:
+        lines += ["", f"Not in this run: {', '.join(absent)} (`tests/benchmarks/test_scaling.py`)."]
+    return "\n".join(lines)
+
+
 #: marker name -> the function that generates its block
-BLOCKS = {"cli-reference": cli_reference, "problems": problem_table, "worst-case": worst_case_table}
+BLOCKS = {
+    "cli-reference": cli_reference,
+    "problems": problem_table,
+    "worst-case": worst_case_table,
+    "scaling": scaling_block,
+}
 
 
 def render(readme: str) -> str:

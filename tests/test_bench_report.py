@@ -261,3 +261,164 @@ def test_reproduce_reads_the_same_numbers_from_the_bench_json(tmp_path):
     assert numbers["rti"]["held"] and numbers["rti"]["speed_ratio"] == pytest.approx(15.0)
     rows = {r["claim"]: r for r in claims({}, {}, numbers["vs_ipopt"], numbers)}
     assert rows[RTI_CLAIM]["verdict"] == "held"
+
+
+# -- issue 15: the targets table and the scaling sweeps ---------------------------------------
+def entry(name, wall=1.0, **info):
+    """A benchmark of one round (a sweep, a training run) with ``extra_info`` = ``info``."""
+    stats = {"median": wall, "q1": wall, "q3": wall, "min": wall, "max": wall, "rounds": 1}
+    return {"name": name, "extra_info": info, "stats": stats}
+
+
+def scaling(sweep, sizes, seconds):
+    return entry(f"test_{sweep}", sum(seconds), kind="scaling", sweep=sweep, sizes=sizes, seconds=seconds,
+                 load_average=[0.5, 0.5, 0.5])  # fmt: skip
+
+
+def issue15(**changes):
+    """Every issue 15 kind; targets 1, 3a and 4b met, 2 (results differ), 3b and 4a (share) missed."""
+    sweeps = [
+        scaling("dataset_samples", [4, 8, 16], [0.5, 1.0, 2.0]),  # slope 1
+        scaling("verify_states", [1, 2, 4], [2.0, 2.0 * 2**0.5, 4.0]),  # slope 0.5
+        scaling("train_batch", [64, 256, 1024], [0.164, 0.356, 1.124]),  # 0.1 s + 1 ms per row: slope 0.69
+        scaling("train_width", [32, 64, 128], [0.1, 0.1, 0.1]),  # slope 0
+    ]
+    policies = [record("policy", "native", c, 2.0 * c, policy="rmpc:test") for c in (1, 3, 15)]  # slope 1
+    curve = [[10.0, 5.0], [80.0, 0.9], [400.0, 0.6]]
+    benchmarks = {
+        "accuracy": [
+            entry("tta[recommended]", 400, kind="time_to_accuracy", variant="recommended",
+                  command="harness train X",
+                  time_to_1pct_s=80.0, time_to_half_pct_s=None, budget_s=400.0, curve=curve,
+                  final_max_eN_percent=0.6, it_per_s=9.5, threads=1, batch=256,
+                  levers={"torch.compile": "no gain (0.97x)", "batch 512": "1.3x it/s, worse accuracy"}),
+            entry("tta[baseline]", 400, kind="time_to_accuracy", variant="baseline",
+                  command="harness train Y",
+                  time_to_1pct_s=None, time_to_half_pct_s=None, budget_s=400.0, curve=curve[:2],
+                  final_max_eN_percent=1.1, it_per_s=5.0, threads=2, batch=256),
+        ],
+        "dataset": [
+            entry("ds[1]", kind="dataset_throughput", workers=1, solver_share=0.93, solve_call_share=0.97,
+                  rows_per_s=200.0),
+            entry("ds[2]", kind="dataset_throughput", workers=2, solver_share=0.88, speedup_vs_1_worker=1.9,
+                  solves_per_s_per_core=190.0, rows_per_s=380.0),
+        ],
+        "cache": [
+            entry("cache", kind="verify_cache", first_s=60.0, second_s=6.0, speedup=10.0, target_speedup=5,
+                  initial_states=5, steps=200, cycles=[1, 15], identical=True),
+        ],
+        "solver_policy": [
+            entry("solver", kind="solver_policy_verify", column_selective_s=100.0, all_columns_s=300.0,
+                  target_s=120, initial_states=5, baseline_initial_states=1, baseline_steps=50,
+                  baseline_column_selective_s=30.0,
+                  identical=False),
+        ],
+    }  # fmt: skip
+    benchmarks.update(changes)
+    return {
+        "datetime": "2026-01-01T00:00:00",
+        "machine_info": {"cpu_count": 2, "load_average": [0.2, 0.2, 0.2]},
+        "benchmarks": [*sweeps, *policies, *(b for group in benchmarks.values() for b in group)],
+    }
+
+
+def test_loglog_fit_recovers_a_power_law():
+    from harness.bench_targets import loglog_fit
+
+    slope, intercept = loglog_fit([1, 2, 4, 8], [3 * n**0.7 for n in (1, 2, 4, 8)])
+    assert slope == pytest.approx(0.7) and np.exp(intercept) == pytest.approx(3.0)
+    assert loglog_fit([4], [1.0]) is None and loglog_fit([4, 4], [1.0, 2.0]) is None
+    with pytest.raises(ValueError, match="same length"):
+        loglog_fit([1, 2], [1.0])
+    with pytest.raises(ValueError, match="positive"):
+        loglog_fit([1, 2], [1.0, 0.0])
+
+
+def test_issue_targets_missed_rows_first_with_their_reasons(tmp_path):
+    from harness.bench_targets import issue_targets
+
+    _, timings = load_run(_write(tmp_path / "i.json", issue15()))
+    rows = issue_targets(timings)
+    status = {r["number"]: r["status"] for r in rows}
+    assert status == {"1": "met", "2": "MISSED", "3a": "met", "3b": "MISSED", "4a": "MISSED", "4b": "met",
+                      "5": "met"}  # fmt: skip
+    assert [r["status"] for r in rows] == ["MISSED"] * 3 + ["met"] * 4
+    by = {r["number"]: r for r in rows}
+    assert by["2"]["reason"] == "results not identical to solving every column"
+    assert by["2"]["baseline"] == "all columns 300.00 s vs one column 30.00 s (on 1 initial states, 50 steps)"
+    assert (
+        by["3a"]["measured"] == "80.00 s"
+        and by["3a"]["baseline"] == "not reached in 400.00 s (final max e_N 1.10%)"
+    )
+    assert by["3b"]["reason"] == "not reached in 400.00 s (final max e_N 0.60%)"
+    assert (
+        by["4a"]["reason"] == "0.880 < 0.9 with 2 worker(s)"
+        and "Solver.solve calls 0.970" in by["4a"]["baseline"]
+    )
+    assert (
+        by["4b"]["measured"] == "1.90x; 190.0 solves/s per core"
+        and by["4b"]["baseline"] == "1 worker 200.0 rows/s"
+    )
+    assert by["1"]["measured"] == "6.00 s (10.00x)" and by["1"]["baseline"] == "first verify 60.00 s"
+    assert by["5"]["measured"] == (
+        "slopes: dataset_samples 1.00, verify_states 0.50, train_batch 0.69, train_width 0.00, "
+        "policy native 1.00"
+    )
+    # the same run with a slower cache and a faster 2-worker build: those verdicts flip
+    slow = entry("cache", kind="verify_cache", first_s=60.0, second_s=20.0, speedup=3.0, identical=True)
+    _, timings = load_run(_write(tmp_path / "s.json", issue15(cache=[slow])))
+    (row,) = [r for r in issue_targets(timings) if r["number"] == "1"]
+    assert row["status"] == "MISSED" and row["reason"] == "speed-up 3.00x < 5x"
+
+
+def test_timing_md_has_the_targets_levers_scaling_and_figures(tmp_path):
+    md_path, _, _ = write_report(_write(tmp_path / "i.json", issue15()), tmp_path / "out")
+    md = md_path.read_text()
+    assert "## Issue 15 targets" in md and "Warning" not in md
+    assert md.index("**MISSED**: 0.880 < 0.9") < md.index("| 1 | exact-MPC closed-loop cache")
+    assert "| 3a | time to max e_N <= 1% (N = 1..15, held-out vehicle points) | 80.00 s |" in md
+    assert "- **torch.compile**: no gain (0.97x)" in md
+    assert "- time to accuracy, baseline: `harness train Y`; it per s 5; threads 2; batch 256" in md
+    assert "| dataset build wall time against samples | 4, 8, 16 | 500.00 ms, 1.00 s, 2.00 s | " in md
+    assert "| policy latency (native) against c | 1, 3, 15 | 2.00 us, 6.00 us, 30.00 us | 1.00 |" in md
+    assert (
+        "| training time per iteration against batch size | 64, 256, 1024 | 164.00 ms, 356.00 ms, 1.12 s "
+        "| 0.69 | 100.00 ms + 1.00 ms per batch row | 0.50 |" in md
+    )
+    for name in ("dataset_samples", "verify_states", "train_batch", "train_width", "policy_cycles"):
+        assert (
+            f"(scaling-{name}.png)" in md and (tmp_path / "out" / f"scaling-{name}.png").stat().st_size > 1000
+        )
+    assert "(time-to-accuracy.png)" in md and (tmp_path / "out" / "time-to-accuracy.png").exists()
+    assert "## Other benchmarks" not in md  # every issue 15 kind has its own section
+
+
+def test_absent_kinds_are_not_measured_and_a_busy_run_is_flagged(tmp_path):
+    run_ = synthetic(load=(1.5, 0.5, 0.5))  # solvers and one policy timing only
+    meta, timings = load_run(_write(tmp_path / "b.json", run_))
+    md = markdown(meta, timings, "b.json", None)
+    assert md.count("not measured in this run (no kind=") == 6
+    assert "**Measured on a busy machine" in md
+    # one policy timing: the policy sweep has a single c, so target 5 is missed for that reason too
+    assert (
+        "**MISSED**: not measured: dataset_samples, verify_states, train_batch, train_width; "
+        "one size only (no slope): policy_cycles" in md
+    )
+    assert "Sweeps dataset_samples, verify_states, train_batch, train_width: not measured in this run." in md
+
+
+def test_a_malformed_issue15_entry_is_exit_2(tmp_path):
+    bad = issue15(cache=[entry("cache", kind="verify_cache", first_s=1.0, speedup=2.0, identical=True)])
+    result = run("--from-json", str(_write(tmp_path / "bad.json", bad)), "--out", str(tmp_path))
+    assert result.exit_code == 2 and "cache (kind verify_cache) lacks second_s" in result.output
+    bad = issue15()
+    bad["benchmarks"][0]["extra_info"]["seconds"] = [1.0]
+    result = run("--from-json", str(_write(tmp_path / "bad2.json", bad)), "--out", str(tmp_path))
+    assert result.exit_code == 2 and "must be lists of the same length" in result.output
+    assert len(result.output.strip().splitlines()) == 1
+    bad = issue15()
+    next(b for b in bad["benchmarks"] if b["name"] == "tta[recommended]")["extra_info"]["curve"] = [
+        [1.0, 2, 3]
+    ]
+    result = run("--from-json", str(_write(tmp_path / "bad3.json", bad)), "--out", str(tmp_path))
+    assert result.exit_code == 2 and "tta[recommended]: curve must be" in result.output
