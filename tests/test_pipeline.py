@@ -57,7 +57,8 @@ def _chain(tmp_path):
     if not points.exists():
         points.write_text('{"x0": [0.1, 0, 0, 0], "ref": [[0.5]]}\n')
     build = ["build-dataset", "--problem", "lq", "--points", str(points), "--horizons", "1", "--workers", "1"]
-    first = Stage("data", [*build, "--out", str(data)], [data / "dataset.json"], inputs=[points], owned=[data])
+    build += ["--out", str(data)]
+    first = Stage("data", build, [data / "dataset.json"], inputs=[points], owned=[data])
     second = Stage("check", ["dataset", "check", str(data)], [data / "dataset.json"], inputs=[data])
     return points, data, [first, second]
 
