@@ -25,9 +25,10 @@ from harness.io import strict_json, write_text_atomic
 from harness.pipeline import Run, RunError, Stage
 from harness.problems import get_problem
 from harness.report import format_table, mean_ci, pyplot
-from harness.sampling import DATASETS
+from harness.sampling import SAMPLERS
+from policies.loaders import PRETRAINED as SHIPPED_POLICIES
 
-PRETRAINED = Path(__file__).resolve().parent.parent / "policies" / "pretrained" / "vehicle-rmpc.pt"
+PRETRAINED = SHIPPED_POLICIES / "vehicle-rmpc.pt"
 
 
 @dataclass(frozen=True)
@@ -108,7 +109,7 @@ def stages(p: Profile, out: Path, workers: int | None) -> list[Stage]:
         build += ["--solver", s]
     build += ["--seed", "1000", "--out", str(data), *wk]
     declared = get_problem("vehicle").sampler_file  # None: the sampler is code (in every stage's key)
-    sampler = [DATASETS / declared] if declared else []
+    sampler = [SAMPLERS / declared] if declared else []
     result = [Stage("dataset", build, [data / "dataset.json"], (0, 1), inputs=sampler, owned=[data])]
     for objective in ("paper", "balanced"):
         ckpt = out / "train" / f"rmpc-{objective}.pt"

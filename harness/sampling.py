@@ -6,7 +6,7 @@ A reference *family* is a time function with parameters (``sine``: ``A sin(2 pi 
 trajectory for closed-loop runs uses the same functions with fixed parameters
 (``sine:amplitude=1,period=5``). Sample ``i`` depends only on ``(seed, i)``.
 
-Spec (a dict, or a TOML file as in ``datasets/vehicle.toml``)::
+Spec (a dict, or a TOML file as the shipped ``harness/samplers/vehicle.toml``)::
 
     [x0]                       # uniform box; defaults to the problem's
     low = [-1.5, -0.15, -0.5, -0.3]
@@ -217,25 +217,40 @@ class Sampler:
         return np.concatenate([p[0] for p in pairs]), np.concatenate([p[1] for p in pairs])
 
 
-#: the default sampler files named by ``Problem.sampler_file``
-DATASETS = Path(__file__).resolve().parents[1] / "datasets"
+#: the sampler files shipped with the package (``Problem.sampler_file`` names one; ``--sampler NAME``)
+SAMPLERS = Path(__file__).resolve().parent / "samplers"
+
+
+def shipped_samplers() -> list[str]:
+    return sorted(p.stem for p in SAMPLERS.glob("*.toml"))
+
+
+def sampler_path(source: str | Path) -> Path:
+    """``source`` as a file: a path that exists, else a shipped sampler's name (``vehicle-lane-change``
+    or ``vehicle-lane-change.toml``), else the path as given (reading it then names the problem)."""
+    path = Path(source)
+    if path.exists() or path.parent != Path("."):
+        return path
+    shipped = SAMPLERS / (path.name if path.suffix == ".toml" else f"{path.name}.toml")
+    return shipped if shipped.is_file() else path
 
 
 def default_spec(problem: Problem | None) -> dict[str, Any]:
-    """The problem's default sampler: its file under ``datasets/``, or the built-in sine default."""
+    """The problem's default sampler: its shipped file, or the built-in sine default."""
     if problem is None or problem.sampler_file is None:
         return {"reference": {"family": "sine"}}
-    return load_spec(DATASETS / problem.sampler_file)
+    return load_spec(SAMPLERS / problem.sampler_file)
 
 
 def load_spec(source: str | Path | dict | None, problem: Problem | None = None) -> dict[str, Any]:
-    """A sampler spec from a TOML file, a dict, or ``None`` (``problem``'s default)."""
+    """A sampler spec from a TOML file or a shipped sampler's name, a dict, or ``None``
+    (``problem``'s default)."""
     if source is None:
         return default_spec(problem)
     if isinstance(source, dict):
         return source
     try:
-        return tomllib.loads(read_text(Path(source)))
+        return tomllib.loads(read_text(sampler_path(source)))
     except InputError as err:
         raise SamplerError(f"cannot read sampler spec {source}: {str(err).rpartition(': ')[2]}") from None
     except (tomllib.TOMLDecodeError, RecursionError) as err:

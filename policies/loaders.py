@@ -8,6 +8,7 @@ that fails they raise a :class:`PolicyError` naming the package.
 from __future__ import annotations
 
 import importlib
+from pathlib import Path
 
 from harness.problems import Problem, parse_overrides
 from policies.base import Policy, PolicyError
@@ -40,7 +41,7 @@ def zero(arg: str, problem: Problem | None) -> Policy:
 
 
 def rmpc(arg: str, problem: Problem | None) -> Policy:
-    """``rmpc:PATH``: a checkpoint from ``harness train`` (torch)."""
+    """``rmpc:PATH`` (a checkpoint from ``harness train``, torch) or ``rmpc:pretrained/NAME``."""
     from policies.rmpc import load_rmpc
 
     return load_rmpc(_need_path("rmpc", arg), problem)
@@ -69,10 +70,31 @@ def casadi(arg: str, problem: Problem | None) -> Policy:
     return load_casadi(_need_path("casadi", arg), problem)
 
 
+#: policies shipped with the package, addressable as ``KIND:pretrained/NAME``
+PRETRAINED = Path(__file__).resolve().parent / "pretrained"
+#: the file a ``KIND:pretrained/NAME`` spec names: ``NAME-KIND.EXT``
+_SUFFIX = {"rmpc": ".pt", "mlp": ".pt", "onnx": ".onnx", "casadi": ".casadi"}
+
+
+def shipped(kind: str) -> list[str]:
+    """The ``pretrained/NAME`` specs of ``kind`` the package ships."""
+    tail = f"-{kind}{_SUFFIX.get(kind, '')}"
+    return sorted(f"pretrained/{p.name[: -len(tail)]}" for p in PRETRAINED.glob(f"*{tail}"))
+
+
 def _need_path(kind: str, arg: str) -> str:
+    """A file path, or ``pretrained/NAME`` for a shipped policy (a file of that path, if there is
+    one, wins: a user's own ``pretrained/`` folder is not shadowed)."""
     if not arg:
-        raise PolicyError(f"policy kind {kind!r} needs a file: {kind}:PATH")
-    return arg
+        raise PolicyError(f"policy kind {kind!r} needs a file: {kind}:PATH or {kind}:pretrained/NAME")
+    if Path(arg).exists() or not arg.startswith("pretrained/"):
+        return arg
+    name = arg.removeprefix("pretrained/")
+    for candidate in (PRETRAINED / f"{name}-{kind}{_SUFFIX.get(kind, '')}", PRETRAINED / name):
+        if candidate.is_file() and candidate.parent == PRETRAINED:
+            return str(candidate)
+    known = ", ".join(shipped(kind)) or "none"
+    raise PolicyError(f"no shipped {kind} policy {arg!r} (shipped: {known}) and no such file")
 
 
 def _require(kind: str, package: str) -> None:

@@ -105,7 +105,7 @@ def test_bellman_check_of_vehicle_default_passes_at_1e6(tmp_path):
     build_dataset(
         path,
         problem="vehicle",
-        sampler="datasets/vehicle.toml",
+        sampler="vehicle",
         samples=4,
         horizons=range(1, 16),
         workers=1,

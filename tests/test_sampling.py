@@ -12,14 +12,14 @@ from harness.sampling import SamplerError, make_sampler, parse_reference
 
 
 def test_shipped_vehicle_spec_is_the_default(vehicle):
-    shipped = make_sampler(vehicle, "datasets/vehicle.toml").sample(3, range(20))
+    shipped = make_sampler(vehicle, "vehicle").sample(3, range(20))
     default = make_sampler(vehicle).sample(3, range(20))
     np.testing.assert_array_equal(shipped[0], default[0])
     np.testing.assert_array_equal(shipped[1], default[1])
 
 
 def test_vehicle_default_ranges(vehicle):
-    x0, ref = make_sampler(vehicle, "datasets/vehicle.toml").sample(0, range(2000))
+    x0, ref = make_sampler(vehicle, "vehicle").sample(0, range(2000))
     assert x0.shape == (2000, 4) and ref.shape == (2000, 15, 1)
     low, high = np.array([-1.5, -0.15, -0.5, -0.3]), np.array([1.5, 0.15, 0.5, 0.3])
     assert np.all(x0 >= low) and np.all(x0 <= high)
@@ -59,7 +59,7 @@ def test_seeds_differ(vehicle):
 
 
 def test_other_families(vehicle, tmp_path):
-    lane = make_sampler(vehicle, "datasets/vehicle-lane-change.toml", n_ref=40).sample(0, range(50))[1]
+    lane = make_sampler(vehicle, "vehicle-lane-change", n_ref=40).sample(0, range(50))[1]
     assert np.abs(lane).max() <= 1.5 + 1e-12 and np.abs(lane).max() > 0.5
     iid = make_sampler(vehicle, {"reference": {"family": "uniform", "low": -1, "high": 1}}).sample(
         0, range(50)

@@ -40,7 +40,8 @@ from harness.ranges import parse_int_list
 @click.option(
     "--sampler",
     type=click.Path(path_type=Path),
-    help="Sampler spec (TOML, e.g. datasets/vehicle.toml); default: the problem's own box and sines.",
+    help="Sampler spec: a TOML file, or a shipped one by name (vehicle, vehicle-lane-change, cstr, ...); "
+    "default: the problem's own.",
 )
 @click.option(
     "--points",

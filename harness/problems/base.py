@@ -74,7 +74,7 @@ class Problem(ABC):
     constraint_names: tuple[str, ...] = ()
     #: default (and largest trained) horizon
     N_max: int = 15
-    #: the default sampler file under ``datasets/`` (None: the built-in sine default)
+    #: the default sampler file in ``harness/samplers/`` (None: the built-in sine default)
     sampler_file: str | None = None
     #: the default closed-loop reference ``r(t)`` (``harness verify --reference``)
     closed_loop_reference: str = "sine:amplitude=1,period=5"

@@ -80,7 +80,7 @@ class Quadrotor(ContinuousTimeProblem):
         "uzh-rpg/rpg_mpc model/quadrotor_model_thrustrates.cpp and include/rpg_mpc/mpc_params.h "
         "(Falanga et al., PAMPC, IROS 2018)"
     )
-    #: the default x0 box (as datasets/quadrotor.toml): positions [m], q_w = 1 with small q_x,
+    #: the default x0 box (as harness/samplers/quadrotor.toml): positions [m], q_w = 1 with small q_x,
     #: q_y, q_z (tilts up to ~20 deg; q is read as q/|q|), velocities [m/s]
     x0_low = np.array([-1.0, -1.0, -1.0, 1.0, -0.1, -0.1, -0.1, -1.0, -1.0, -1.0])
     x0_high = np.array([1.0, 1.0, 1.0, 1.0, 0.1, 0.1, 0.1, 1.0, 1.0, 1.0])
