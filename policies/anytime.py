@@ -4,8 +4,18 @@ The paper's adaptivity: with a budget ``T`` per step, run cycle after cycle and 
 ``pi^k`` for the largest ``k`` whose cycles fit. Cycle and output costs are not known in
 advance (the machine is shared, caches are cold or warm), so they are estimated online
 from the cycles just run; a cycle starts only if it and the output are expected to fit.
-A cycle that takes longer than expected is the only way to overrun, so the overrun is
-at most one cycle (plus the output).
+
+The guarantee, exactly: a step whose last cycle was started because it was expected to fit
+overruns its budget by at most that cycle's duration plus the output's, whatever the
+costs, the budget or the estimates (less the two estimates that decision used, both >= 0).
+Before the output has been timed once (no :meth:`AnytimeController.warm_up`), or when the
+output takes longer than its estimate, the output part is real: a 40 us output can exceed
+the longest cycle. A budget too small for even the first ``min_cycles`` cycles gives a
+*forced* step: those cycles and the output run anyway (a control is always returned), so
+it ends ``start + min_cycles cycles + output`` after it began, and it runs nothing beyond
+them (a 2 us budget with 10 us cycles overruns by more than a cycle). ``tests/test_anytime.py``
+checks both on a fake clock: any costs from 0 to 1 ms (the rule is scale-free), budgets from
+0 to inf, outputs longer than cycles, any ``min_cycles``, with and without warm-up.
 """
 
 from __future__ import annotations
@@ -45,10 +55,17 @@ class CostEstimate:
     ``spike_cap`` times the current estimate first: on a shared machine a cycle that
     was preempted takes a scheduler time slice (milliseconds), which says nothing
     about the next cycle and would otherwise starve the following steps. A lasting
-    slow-down is still followed (the estimate can grow by ``spike_cap`` per sample).
+    slow-down is still followed (the estimate can grow by ``spike_cap`` per sample). While the
+    estimate is 0 (a clock too coarse to see a cycle) nothing is capped, or it would stay 0.
     """
 
     def __init__(self, initial_s: float | None = None, gain: float = 0.125, spike_cap: float = 2.0) -> None:
+        if initial_s is not None and not initial_s >= 0:
+            raise PolicyError(f"initial cost estimate must be >= 0 seconds, got {initial_s}")
+        if not 0 < gain <= 1 or not spike_cap >= 1:
+            raise PolicyError(
+                f"cost estimate needs 0 < gain <= 1 and spike_cap >= 1, got {gain}, {spike_cap}"
+            )
         self.mean = initial_s
         self.deviation = 0.0 if initial_s is None else initial_s / 2
         self.gain = gain
@@ -60,7 +77,8 @@ class CostEstimate:
         if self.mean is None:
             self.mean, self.deviation = seconds, seconds / 2
         else:
-            seconds = min(seconds, self.spike_cap * self.value)
+            if self.value > 0:
+                seconds = min(seconds, self.spike_cap * self.value)
             self.deviation += self.gain * (abs(seconds - self.mean) - self.deviation)
             self.mean += self.gain * (seconds - self.mean)
         self.value = self.mean + 4 * self.deviation
@@ -74,8 +92,11 @@ class StepRecord:
     elapsed_s: float
     budget_s: float
     longest_cycle_s: float
-    #: ran only the ``min_cycles`` it must although they were not expected to fit
+    #: the last cycle ran only because ``min_cycles`` requires it, not expected to fit (no guarantee)
     forced: bool = False
+    #: the durations :attr:`bound_s` is made of
+    last_cycle_s: float = 0.0
+    output_s: float = 0.0
 
     @property
     def missed(self) -> bool:
@@ -86,13 +107,18 @@ class StepRecord:
     def overrun_s(self) -> float:
         return max(0.0, self.elapsed_s - self.budget_s)
 
+    @property
+    def bound_s(self) -> float | None:
+        """The guaranteed bound on :attr:`overrun_s`: the last cycle plus the output (None if forced)."""
+        return None if self.forced else self.last_cycle_s + self.output_s
+
 
 class AnytimeController:
     """Runs a :class:`RecurrentStepper` for as many cycles as fit a budget and applies ``pi^k``.
 
     ``clock`` is a monotonic clock in seconds (injectable for deterministic tests). At
     least ``min_cycles`` cycles always run: a control is always returned, possibly late
-    (the step is then marked ``forced``, and the one-cycle guarantee does not apply to it).
+    (the step is then marked ``forced``; the module doc states what is guaranteed).
     """
 
     def __init__(
@@ -121,20 +147,26 @@ class AnytimeController:
             self.control(x0, ref, budget_s=np.inf)
 
     def control(self, x0: np.ndarray, ref: np.ndarray, budget_s: float) -> tuple[np.ndarray, StepRecord]:
-        """``pi^k(x0, r_1..r_k)`` with the largest ``k <= len(ref)`` that fits ``budget_s``."""
+        """``pi^k(x0, r_1..r_k)`` with the largest ``k <= len(ref)`` that fits ``budget_s`` (inf: all)."""
         ref = np.asarray(ref, dtype=float)
+        if ref.ndim != 2 or ref.shape[0] < self.min_cycles:
+            raise PolicyError(
+                f"ref must be (C, n_r) with C >= min_cycles = {self.min_cycles}, got {ref.shape}"
+            )
+        if not budget_s >= 0:
+            raise PolicyError(f"budget_s must be >= 0 seconds (inf: no budget), got {budget_s}")
         limit = min(self.stepper.max_cycles, ref.shape[0])
         clock, step = self.clock, self.stepper
         t0 = clock()
         step.start(x0)
-        k, longest, forced = 0, 0.0, False
+        k, longest, took, forced = 0, 0.0, 0.0, False
         cycle_cost, reserve = self.cycle_cost, self.output_cost.value
         now = clock()
         while k < limit:  # every clock interval is charged to a cycle, or to the output
-            if now - t0 + cycle_cost.value + reserve > budget_s:
-                if k >= self.min_cycles:
-                    break
-                forced = True
+            late = now - t0 + cycle_cost.value + reserve > budget_s
+            if late and k >= self.min_cycles:
+                break
+            forced = late  # of the cycle about to run: the last one's decides what is guaranteed
             step.cycle(ref[k])
             k += 1
             after = clock()
@@ -146,7 +178,7 @@ class AnytimeController:
         u = step.output()
         end = clock()
         self.output_cost.update(end - now)
-        return u, StepRecord(k, end - t0, budget_s, longest, forced)
+        return u, StepRecord(k, end - t0, budget_s, longest, forced, took, end - now)
 
 
 def recurrent_stepper(policy: Policy, backend: str = "auto") -> RecurrentStepper:

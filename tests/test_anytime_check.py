@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
 
-from harness.checks.anytime import AnytimeError, anytime_section, budget_profile, plot_cycles
+from harness.checks.anytime import PASS_SHARE, AnytimeError, anytime_section, budget_profile, plot_cycles
 from harness.sampling import parse_reference
 from policies.rmpc import RMPCPolicy, build_net, parse_arch
 
@@ -57,20 +59,37 @@ def test_bad_trace_contents(tmp_path):
 def test_check_section(tiny, vehicle, tmp_path):
     reference, _ = parse_reference("sine:amplitude=1,period=5")
     x0 = np.array([[0.5, 0.02, -0.1, 0.05], [0.1, 0.0, 0.0, 0.0]])
-    result = anytime_section(tiny, vehicle, x0, reference, 25, 0.05, ["constant", "random"])
+    result = anytime_section(
+        tiny, vehicle, x0, reference, 25, 0.05, ["constant", "random"], max_initial_states=2
+    )
     section = {
         **result.as_dict(),
         "figures": [plot_cycles(tmp_path / "cycles.png", result.details["profiles"])],
     }
-    assert isinstance(section["passed"], bool)
     assert [row["profile"] for row in section["summary"]] == ["constant", "random"]
     assert (tmp_path / section["figures"][0]).stat().st_size > 1000
-    for res in section["profiles"].values():
-        a, f, m = res["anytime"], res["fixed"], res["mpc"]
-        assert len(a["k"]) == 25 and all(1 <= k <= 6 for k in a["k"])
-        assert 1 <= f["c"] <= 6 and m["N"] == 6
-        assert m["timeouts"] <= m["not_converged"] <= 25
-        assert np.isfinite([a["L"], f["L"], m["L"]]).all()
+    json.dumps(section, allow_nan=False)  # what report.json will hold (no NaN, no cycle)
+    verdicts = ("overrun <= cycle+output", "overrun <= 1 cycle", "k >= fixed c")
+    assert section["passed"] is all(row[v] for row in section["summary"] for v in verdicts)
+    for row, res in zip(section["summary"], section["profiles"].values(), strict=True):
+        runs = [run["anytime"] for run in res["initial_states"]]
+        assert len(runs) == 2 and runs[0] == res["anytime"]
+        for a, f, m in ((run["anytime"], run["fixed"], run["mpc"]) for run in res["initial_states"]):
+            assert len(a["k"]) == 25 and all(1 <= k <= 6 for k in a["k"])
+            assert 1 <= f["c"] <= 6 and m["N"] == 6
+            assert m["timeouts"] <= m["not_converged"] <= 25
+            assert np.isfinite([a["L"], f["L"], m["L"]]).all()
+            # the controller's exact guarantee holds on the real clock too, whatever the machine's load
+            assert a["over_cycle_and_output"] == 0
+        # each verdict is its count, summed over both initial states, against the 99% share
+        unforced = 2 * 25 - sum(a["forced"] for a in runs)
+        over = sum(a["over_one_cycle"] for a in runs)
+        reached = sum(a["steps_k_at_least_fixed"] for a in runs)
+        assert row["steps over cycle+output"] == f"0/{unforced}" and row["overrun <= cycle+output"] is True
+        assert row["steps over 1 cycle"] == f"{over}/{unforced}"
+        assert row["overrun <= 1 cycle"] is (over <= (1 - PASS_SHARE) * unforced)
+        assert row["steps k >= fixed c"] == f"{reached}/50"
+        assert row["k >= fixed c"] is (reached >= PASS_SHARE * 50)
 
 
 def test_bad_budget_refused(tiny, vehicle, tmp_path):

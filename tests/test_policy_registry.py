@@ -24,30 +24,46 @@ TINY = Arch(hidden=6, head=(6,), activation="relu")
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory):
-    """An lq RMPC checkpoint and an mlp bank for horizons 2 and 4."""
-    root = tmp_path_factory.mktemp("registry")
+def trainers():
+    """An lq RMPC trainer and an mlp bank for horizons 2 and 4, two iterations each."""
     rmpc = Trainer(TrainSettings(problem={"name": "lq"}, arch=TINY, horizons=(4,), batch=8))
     rmpc.run(2, quiet=True)
-    save_checkpoint(root / "rmpc.pt", rmpc.checkpoint())
     mlp = Trainer(TrainSettings(problem={"name": "lq"}, kind="mlp", arch=TINY, horizons=(2, 4), batch=8))
     mlp.run(2, quiet=True)
-    save_checkpoint(root / "mlp.pt", mlp.checkpoint())
+    return {"rmpc": rmpc, "mlp": mlp}
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory, trainers):
+    """Their checkpoints, ``rmpc.pt`` and ``mlp.pt``."""
+    root = tmp_path_factory.mktemp("registry")
+    for kind, trainer in trainers.items():
+        save_checkpoint(root / f"{kind}.pt", trainer.checkpoint())
     return root
 
 
-def test_rmpc_spec_loads_the_same_controls_as_the_trainer_had(trained, lq):
+def test_rmpc_spec_loads_the_same_controls_as_the_trainer_had(trained, trainers, lq):
     policy = harness.load_policy(f"rmpc:{trained / 'rmpc.pt'}")
     assert isinstance(policy, RMPCPolicy) and isinstance(policy, Policy)
     assert policy.max_cycles == 4 and policy.problem.spec == lq.spec
-    assert load_policy(f"rmpc:{trained / 'rmpc.pt'}", "lq").max_cycles == 4
+    x0, ref = sample_points(lq, 16, horizon=4)
+    in_memory = trainers["rmpc"].policy().controls(x0, ref)
+    np.testing.assert_array_equal(policy.controls(x0, ref), in_memory)
+    np.testing.assert_array_equal(
+        load_policy(f"rmpc:{trained / 'rmpc.pt'}", "lq").controls(x0, ref), in_memory
+    )
+    # the comparison can tell networks apart: an untrained one of the same shape answers otherwise
+    torch.manual_seed(0)
+    fresh = Trainer(TrainSettings(problem={"name": "lq"}, arch=TINY, horizons=(4,), batch=8)).policy()
+    assert np.abs(fresh.controls(x0, ref) - in_memory).max() > 1e-4
 
 
-def test_mlp_answers_only_for_its_own_horizons(trained, lq):
+def test_mlp_answers_only_for_its_own_horizons(trained, trainers, lq):
     policy = load_policy(f"mlp:{trained / 'mlp.pt'}")
     assert isinstance(policy, MLPPolicy) and policy.max_cycles == 4
     x0, ref = sample_points(lq, 5, horizon=4)
     u = policy.controls(x0, ref)
+    np.testing.assert_array_equal(u, trainers["mlp"].policy().controls(x0, ref))
     assert np.all(np.isnan(u[:, [0, 2]])) and np.all(np.isfinite(u[:, [1, 3]]))
     assert np.all(np.abs(u[:, [1, 3]]) <= lq.u_max)
     np.testing.assert_array_equal(policy.controls(x0, ref[:, :2])[:, 1], u[:, 1])

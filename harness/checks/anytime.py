@@ -16,15 +16,17 @@ three controllers drive the nominal model with the same reference:
   iterate's first control (clipped to the bounds) is applied; how far that is from the
   converged control is measured with an untimed solve.
 
-Passed when, in every profile, (1) in at least 99% of the steps that could hold one
-cycle, the anytime controller overran its budget by no more than its longest cycle (the
-controller's guarantee; the rest is the platform: in a VM, time the hypervisor takes
-looks like CPU time to the guest, so it cannot be told apart; steps the guest OS
-preempted outside a cycle, wall time more than 10 us beyond the thread's CPU time, are
-counted apart as ``over_one_cycle_preempted``; steps whose budget cannot hold even one
-cycle are *forced* to run one and counted apart), and (2) in at least 99% of the steps
-it ran at least the fixed policy's ``c`` cycles. 99% is the standard the fixed policy's
-worst case is measured to; the raw counts are in the summary.
+Passed when, in every profile, (1) the controller's guarantee held in every step that was
+not *forced* (a forced step's budget could not hold even the first cycle, which then runs
+anyway; they are counted apart): the overrun was at most the step's last cycle plus its
+output (``policies.anytime``; a step beyond that is a controller bug, not the platform);
+(2) in at least 99% of those steps it was at most the longest cycle, the stricter "one
+cycle": it holds when the output took no longer than its estimate (the reserve). The rest
+is the platform: in a VM, time the hypervisor takes looks like CPU time to the guest, so it
+cannot be told apart; steps the guest OS preempted outside a cycle, wall time more than
+10 us beyond the thread's CPU time, are counted apart as ``over_one_cycle_preempted``; and
+(3) in at least 99% of the steps it ran at least the fixed policy's ``c`` cycles. 99% is
+the standard the fixed policy's worst case is measured to; the raw counts are in the summary.
 """
 
 from __future__ import annotations
@@ -65,6 +67,8 @@ WORST_CASE_QUANTILE = 0.99
 PREEMPTION_S = 10e-6
 #: the share of steps each criterion must hold for: the same 99% as the fixed policy's worst case
 PASS_SHARE = 0.99
+#: float rounding of perf_counter differences (ulps at hours of uptime), allowed on the exact bound
+CLOCK_ROUNDING_S = 1e-9
 
 
 class AnytimeError(PolicyError):
@@ -214,6 +218,7 @@ def run_profile(
     overrun = np.array([r.overrun_s for r in records])
     longest = np.array([r.longest_cycle_s for r in records])
     forced = np.array([r.forced for r in records])
+    bound = np.array([np.inf if r.bound_s is None else r.bound_s for r in records])
     # wall time well beyond this thread's CPU time: the OS ran something else meanwhile
     preempted = any_run.elapsed_s - np.array(cpu) > PREEMPTION_S
     broken = (overrun > longest) & ~forced
@@ -263,6 +268,7 @@ def run_profile(
             "max_overrun_us": float(overrun.max() * 1e6),
             "over_one_cycle": int(np.sum(broken & ~preempted)),
             "over_one_cycle_preempted": int(np.sum(broken & preempted)),
+            "over_cycle_and_output": int(np.sum(overrun > bound + CLOCK_ROUNDING_S)),
             "forced": int(forced.sum()),
             "preempted": int(preempted.sum()),
         },
@@ -338,14 +344,14 @@ def anytime_section(
     for spec in bar(specs, desc="anytime profiles", progress=progress):
         with collector_paused(), single_threaded_torch():
             runs = [run_profile(stepper, problem, s, r, budgets[spec], worst) for s in starts]
-        res = runs[0]
-        if len(runs) > 1:
-            res["initial_states"] = runs
+        # the first state's run, with every state's beside it (a copy: runs[0] must not hold itself)
+        res = {**runs[0], "initial_states": runs} if len(runs) > 1 else runs[0]
         results[spec] = res
         a, f, m = res["anytime"], res["fixed"], res["mpc"]
         total = steps * len(runs)
         unforced = total - sum(run["anytime"]["forced"] for run in runs)
         over = sum(run["anytime"]["over_one_cycle"] for run in runs)
+        beyond = sum(run["anytime"]["over_cycle_and_output"] for run in runs)
         reached = sum(run["anytime"]["steps_k_at_least_fixed"] for run in runs)
         rows.append(
             {
@@ -360,14 +366,19 @@ def anytime_section(
                 "ipopt timeouts": m["timeouts"],
                 "forced": sum(run["anytime"]["forced"] for run in runs),
                 "preempted": sum(run["anytime"]["preempted"] for run in runs),
+                "steps over cycle+output": f"{beyond}/{unforced}",
                 "steps over 1 cycle": f"{over}/{unforced}",
                 "steps k >= fixed c": f"{reached}/{total}",
+                "overrun <= cycle+output": beyond == 0,
                 "overrun <= 1 cycle": over <= (1 - PASS_SHARE) * unforced,
                 "k >= fixed c": reached >= PASS_SHARE * total,
             }
         )
     return Section(
-        passed=all(row["overrun <= 1 cycle"] and row["k >= fixed c"] for row in rows),
+        passed=all(
+            row["overrun <= cycle+output"] and row["overrun <= 1 cycle"] and row["k >= fixed c"]
+            for row in rows
+        ),
         summary=rows,
         details={
             "backend": type(stepper).__name__,
@@ -415,6 +426,7 @@ class AnytimeCheck(Check):
         return (
             f"Budget {section.details['budget_ms']:g} ms per step: the anytime controller, the fixed cycle "
             "count whose 99% worst case fits the smallest budget, and ipopt with max_cpu_time = the budget. "
-            f"Passes when, in {PASS_SHARE:.0%} of the steps, the overrun is at most one cycle and k >= the "
-            "fixed c."
+            "Passes when no unforced step overran by more than its last cycle plus its output (the "
+            f"controller's guarantee), in {PASS_SHARE:.0%} of them by at most one cycle, and in "
+            f"{PASS_SHARE:.0%} of the steps k >= the fixed c."
         )

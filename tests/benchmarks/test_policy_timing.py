@@ -6,7 +6,9 @@ tensor type, prepared outside the timed call) in, the controls out. ``torch``,
 ``pi^1..pi^c`` (that is what their exported forms return); ``native`` computes only
 ``pi^c``, which is all a controller applies. Batch-1 latency is single-threaded
 (``torch.set_num_threads(1)``, ONNX Runtime with one intra-op thread); so is the
-batched throughput, so the numbers compare backends, not thread pools.
+batched throughput, so the numbers compare backends, not thread pools. Before it is timed,
+each backend's controls must match (1e-5) another implementation's: a fast wrong answer is
+not a timing, and no backend is checked against itself (:func:`reference_controls`).
 
 The policy is the shipped pretrained one (``policies/pretrained/vehicle-rmpc.pt``) when
 it exists, otherwise a randomly initialised network of the ``small`` architecture
@@ -131,6 +133,17 @@ def backends(bench_policy, native_policy, paper_sized_policy, tmp_path_factory, 
     return make
 
 
+def reference_controls(policy: RMPCPolicy, backend: str, x0: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """Every column ``(B, c, n_u)`` from an implementation other than ``backend``'s own: the CasADi
+    graph rebuilt from the weights (double precision, no torch), or torch for the CasADi backends."""
+    if backend.startswith("casadi"):
+        return policy.controls(x0, ref)
+    batch, cycles = ref.shape[:2]
+    fn = to_casadi_function(policy, cycles).map(batch)
+    u = fn(x0.T, ref.reshape(batch, -1).T).full()
+    return u.T.reshape(batch, cycles, policy.problem.n_u)
+
+
 def inputs_for(name: str, x0: np.ndarray, ref: np.ndarray):
     """The backend's input type, converted outside the timed call."""
     if name == "torchscript":
@@ -148,7 +161,7 @@ def test_one_control(benchmark, backends, bench_policy, paper_sized_policy, benc
     x0, ref = x0[:1], ref[:1, :cycles]
     call = backends(backend, cycles)
     args = inputs_for(backend, x0, ref)
-    expected = policy.controls(x0, ref)[0, -1]
+    expected = reference_controls(policy, backend, x0, ref)[0, -1]
     got = np.ravel(call(*args))[-policy.problem.n_u :]
     np.testing.assert_allclose(got, expected, atol=1e-5)  # a fast wrong answer is not a timing
     benchmark.group = f"N={cycles}"
@@ -168,7 +181,8 @@ def test_batched_throughput(benchmark, backends, native_policy, bench_policy, be
     ref = rng.uniform(-1, 1, size=(BATCH, cycles, bench_problem.n_r))
     call = native_policy.controls if backend == "native" else backends(backend, cycles)
     args = inputs_for(backend, x0, ref)
-    np.testing.assert_allclose(np.asarray(call(*args)), bench_policy.controls(x0, ref), atol=1e-5)
+    expected = reference_controls(bench_policy, backend, x0, ref)
+    np.testing.assert_allclose(np.asarray(call(*args)), expected, atol=1e-5)
     benchmark.group = "throughput"
     benchmark.extra_info.update(
         kind="throughput", backend=backend, N=cycles, batch=BATCH, policy=bench_policy.name
