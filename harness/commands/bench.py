@@ -11,7 +11,7 @@ from pathlib import Path
 
 import click
 
-from harness.bench_report import tail_stats, write_report
+from harness.bench_report import load_run, load_warning, tail_stats, write_report
 from harness.cliutil import BadInput
 from harness.io import strict_json, writable_dir, write_text_atomic
 
@@ -101,6 +101,9 @@ def bench(ctx, report, quick, name, select, from_json, out_dir) -> None:
             raise BadInput(f"--out {out_dir}: {json_path} is a directory")
         json_path.parent.mkdir(parents=True, exist_ok=True)
         load_before = list(os.getloadavg())
+        busy = load_warning({"cpu_count": os.cpu_count(), "load_average_before": load_before})
+        if busy:
+            click.echo(busy.strip("*"), err=True)
         done = subprocess.run(pytest_command(json_path.resolve(), quick, select, quiet), cwd=ROOT)
         if done.returncode == 5:
             raise BadInput(f"no benchmark matches -k {select!r}" if select else "no benchmarks collected")
@@ -111,8 +114,13 @@ def bench(ctx, report, quick, name, select, from_json, out_dir) -> None:
             sys.exit(1 if failed else 2)
         drop_raw_timings(json_path, load_before)
         click.echo(f"wrote {json_path}")
+        if busy:
+            click.echo(busy.strip("*"), err=True)
     else:
         json_path = from_json
+        busy = load_warning(load_run(json_path)[0])
+        if busy:
+            click.echo(busy.strip("*"), err=True)
     if report or from_json is not None:
         md, png, verdict = write_report(json_path, out_dir)
         click.echo(f"wrote {md} and {png}")
