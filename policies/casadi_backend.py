@@ -181,6 +181,9 @@ def scan_casadi(data: bytes) -> str | None:
 
 
 class CasadiPolicy:
+    #: exported from a squashed network: ``mid + half tanh(y)`` is in the function
+    squashed = True
+
     def __init__(self, path: Path, problem: Problem | None = None, allow_native: bool = False) -> None:
         meta, self.problem = read_meta(path, problem)
         if not allow_native:

@@ -18,6 +18,9 @@ from policies.export import read_meta
 
 
 class OnnxPolicy:
+    #: exported from a squashed network: ``mid + half tanh(y)`` is in the graph
+    squashed = True
+
     def __init__(self, path: Path, problem: Problem | None = None, threads: int = 1) -> None:
         import onnxruntime
 

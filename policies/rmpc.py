@@ -184,6 +184,9 @@ class TorchPolicy:
     problem: Problem
     max_cycles: int
     net: nn.Module
+    #: the output is ``mid + half tanh(y)`` inside the network (the bounds check reports how hard
+    #: it saturates, since the bounds themselves hold by construction)
+    squashed = True
 
     def controls(self, x0: np.ndarray, ref: np.ndarray) -> np.ndarray:
         x0, ref = check_inputs(self, x0, ref)
