@@ -108,6 +108,57 @@ def format_table(rows: Sequence[dict[str, Any]], markdown: bool = False) -> str:
     )
 
 
+#: summary columns that name a row: its plant or budget profile, then its c or N
+_GROUP_KEYS, _AT_KEYS = ("plant", "profile"), ("c", "N")
+
+
+def check_verdicts(report: dict[str, Any]) -> list[dict[str, Any]]:
+    """Every check of a verify report (its ``report.json`` as a dict) with its verdict, failures
+    first and otherwise in run order, and what failed: a report that lists only what held hides the
+    run's failures."""
+    rows = []
+    for name, section in report["checks"].items():
+        summary = section.get("summary") or []
+        failed = [row for row in summary if any(value is False for value in row.values())]
+        rows.append(
+            {
+                "check": name,
+                "verdict": bool(section["passed"]),
+                "failing rows": f"{len(failed)} of {len(summary)}",
+                "what failed": failures_text(failed) or "-",
+            }
+        )
+    return sorted(rows, key=lambda row: row["verdict"])  # a stable sort: run order within each verdict
+
+
+def failures_text(rows: Sequence[dict[str, Any]]) -> str:
+    """Failing summary rows in one line: per plant or profile, each c or N (with the signed
+    ``L_policy/L_mpc - 1`` when the row has a ratio) and each false gate with the columns that count
+    it (anytime's ``steps k >= fixed c``); a row without naming columns is shown whole."""
+    groups: dict[str, list[str]] = {}
+    for row in rows:
+        group = next((f"{k} {row[k]}" for k in _GROUP_KEYS if k in row), "")
+        at = next((f"{k} = {row[k]}" for k in _AT_KEYS if k in row), "")
+        items = groups.setdefault(group, [])
+        gates = []
+        for gate in (k for k, v in row.items() if v is False and k != "passed"):
+            counts = [f"{k} {row[k]}" for k in row if gate in k and k != gate]
+            gates.append(f"{gate} false" + (f" ({', '.join(counts)})" if counts else ""))
+        if isinstance(row.get("ratio"), float):
+            first = not any("L_policy/L_mpc - 1" in item for item in items)
+            value = f"{'L_policy/L_mpc - 1 = ' if first else ''}{row['ratio'] - 1:+.2%}"
+            at = f"{value} at {at}" if at else value
+        elif at and not gates:  # the row's first measured number (e_N, a cost gap...)
+            measured = next(((k, v) for k, v in row.items() if isinstance(v, float)), None)
+            at += f" ({measured[0]} {measured[1]:.4g})" if measured else ""
+        if not group and not at and not gates:
+            at = ", ".join(f"{k} {_cell(v)}" for k, v in row.items() if k != "passed")
+        items.append(" ".join(part for part in (at, ", ".join(gates)) if part))
+    return "; ".join(
+        f"{group}: {', '.join(items)}" if group else ", ".join(items) for group, items in groups.items()
+    )
+
+
 def plot_series(
     path: Path,
     x: Sequence[float],

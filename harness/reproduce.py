@@ -3,7 +3,9 @@
 The stages are ordinary ``harness`` commands (see :mod:`harness.pipeline`): build the
 dataset, train RMPC with the paper's objective and the balanced one, verify a policy,
 benchmark, then this module reads their outputs and writes one ``report.md`` that
-opens with the paper's claims, the numbers this run measured, and held / not held.
+opens with the paper's claims, the numbers this run measured, and held / not held, then every
+check of the verify stage with its verdict, failures first. ``harness reproduce --report-only``
+rewrites the report (and the README's results section) from a finished run's files alone.
 """
 
 from __future__ import annotations
@@ -19,12 +21,12 @@ from typing import Any
 
 import numpy as np
 
-from harness.checks.closed_loop import MAX_COST_RATIO
+from harness.checks.closed_loop import MAX_COST_RATIO, within_gate
 from harness.checks.policy_error import ERROR_FROM, MAX_ERROR
 from harness.io import strict_json, write_text_atomic
-from harness.pipeline import Run, RunError, Stage
+from harness.pipeline import RunError, Stage, _previous_record
 from harness.problems import get_problem
-from harness.report import format_table, mean_ci, pyplot
+from harness.report import check_verdicts, format_table, mean_ci, pyplot
 from harness.sampling import SAMPLERS
 from policies.loaders import PRETRAINED as SHIPPED_POLICIES
 
@@ -307,17 +309,8 @@ def claims(
     cl = verify.get("checks", {}).get("closed_loop")
     if cl:
         cyc = cl["cycles"]
-        ratios = {c["c"]: c["L_policy_mean"] / c["L_mpc_mean"] - 1 for c in cyc}
-        worse_c = max(ratios, key=lambda c: ratios[c])
-        apart_c = max(ratios, key=lambda c: abs(ratios[c]))
         rows.append(
-            {
-                "claim": "the learned policy performs as well as ipopt for every horizon (closed-loop L)",
-                "measured": f"worst excess L_policy/L_ipopt - 1 = {ratios[worse_c]:+.2%} at c={worse_c}; "
-                f"largest difference either way {ratios[apart_c]:+.2%} at c={apart_c} "
-                f"(c = {min(ratios)}..{max(ratios)})",
-                "verdict": _verdict(all(r <= max_ratio for r in ratios.values())),
-            }
+            as_well_as_ipopt({c["c"]: c["L_policy_mean"] / c["L_mpc_mean"] - 1 for c in cyc}, max_ratio)
         )
         from scipy.stats import spearmanr
 
@@ -352,6 +345,31 @@ def claims(
     if bench is not None:
         rows.append(rti_row(bench.get("rti")))
     return rows
+
+
+AS_WELL_AS_IPOPT = "the learned policy performs as well as ipopt for every horizon (closed-loop L)"
+
+
+def as_well_as_ipopt(deviations: dict[int, float], max_ratio: float) -> dict[str, Any]:
+    """The "as well as ipopt" claim from ``L_policy/L_mpc - 1`` per c, judged two-sided at every c:
+    a policy far cheaper than exact c-step MPC does not approximate it either (whatever direction
+    the verify run's ``cost_gate`` took)."""
+    apart = max(deviations, key=lambda c: abs(deviations[c]))
+    worse = max(deviations, key=lambda c: deviations[c])
+    outside = [c for c, d in deviations.items() if not within_gate(d, max_ratio, "two-sided")]
+    where = (
+        "outside at " + ", ".join(f"c={c} ({deviations[c]:+.2%})" for c in outside)
+        if outside
+        else "inside at every c"
+    )
+    return {
+        "claim": AS_WELL_AS_IPOPT,
+        "measured": f"L_policy/L_ipopt - 1 (signed, c = {min(deviations)}..{max(deviations)}): largest "
+        f"deviation {deviations[apart]:+.2%} at c={apart} (policy "
+        f"{'cheaper' if deviations[apart] < 0 else 'costlier'}), largest excess {deviations[worse]:+.2%} at "
+        f"c={worse}; two-sided band +-{max_ratio:.0%}: {where}",
+        "verdict": _verdict(not outside),
+    }
 
 
 RTI_CLAIM = "RMPC (native) against acados SQP-RTI at c = N = 15"
@@ -418,18 +436,76 @@ large for ipopt and RMPC alike, and the relative error e_N at small N is measure
 close to zero. The paper's claims start at N >= 5 for this reason."""
 
 
-def write_report(p: Profile, out: Path, run: Run) -> Path:
-    """Gather the stages' outputs into ``out/report.md`` (claims first) and ``out/figures``."""
-    figures = out / "figures"
-    figures.mkdir(parents=True, exist_ok=True)
+def verify_checks(verify: dict[str, Any], record: dict[str, Any]) -> list[str]:
+    """Every check of the verify stage with its verdict, failures first, and the stage's exit code
+    (verify exits 1 when a check fails): Markdown lines."""
+    code = record.get("stages", {}).get("verify", {}).get("returncode")
+    if not verify.get("checks"):
+        return ["No verify report in this run."]
+    failed = [row["check"] for row in check_verdicts(verify) if not row["verdict"]]
+    said = (
+        f"{len(failed)} of {len(verify['checks'])} checks failed ({', '.join(failed)})"
+        if failed
+        else f"all {len(verify['checks'])} checks passed"
+    )
+    return [
+        f"`harness verify` exited {code if code is not None else '?'}: {said}. "
+        "Details and thresholds: [the verification report](verify/report.md).",
+        "",
+        format_table(check_verdicts(verify), markdown=True),
+    ]
+
+
+#: around the part of report.md the README's results section repeats (claims and checks)
+SUMMARY_START, SUMMARY_END = "<!-- summary:start -->", "<!-- summary:end -->"
+
+
+@dataclass(frozen=True)
+class RunFiles:
+    """What a run's report is made of, read from its directory: training curves of both objectives,
+    the verify report, the bench numbers and the claims they give."""
+
+    paper: dict[str, Any]
+    balanced: dict[str, Any]
+    verify: dict[str, Any]
+    bench: dict[str, Any] | None
+    claims: list[dict[str, Any]]
+
+
+def read_run(out: Path) -> RunFiles:
+    """The stages' outputs under ``out`` (a missing one is empty: its claims are not there)."""
     paper = training_curves(read_training_log(out / "train" / "rmpc-paper.jsonl"))
     balanced = training_curves(read_training_log(out / "train" / "rmpc-balanced.jsonl"))
     verify_path = out / "verify" / "report.json"
     verify = json.loads(verify_path.read_text()) if verify_path.exists() else {}
     bench_jsons = sorted((out / "bench" / "benchmarks").glob("*.json"))
     bench = bench_numbers(bench_jsons[-1]) if bench_jsons else None
-    policy = verify.get("header", {}).get("policy", "?")
     rows = claims(paper, verify, bench["vs_ipopt"] if bench else None, bench)
+    return RunFiles(paper, balanced, verify, bench, rows)
+
+
+def summary_lines(files: RunFiles, record: dict[str, Any]) -> list[str]:
+    """The part of report.md the README repeats: the claims table, then every verify check."""
+    return [
+        "## The paper's claims against this run",
+        "",
+        format_table(files.claims, markdown=True),
+        "",
+        "## Every check of the verify stage (failures first)",
+        "",
+        *verify_checks(files.verify, record),
+    ]
+
+
+def write_report(p: Profile, out: Path, record: dict[str, Any], outcome: dict[str, str]) -> Path:
+    """Gather the stages' outputs into ``out/report.md`` (claims first, then every verify check) and
+    ``out/figures``, from files only: ``record`` is the run's ``run.json``, ``outcome`` what this
+    invocation did per stage ("ran", "reused"; a stage not in it is shown as not run)."""
+    figures = out / "figures"
+    figures.mkdir(parents=True, exist_ok=True)
+    files = read_run(out)
+    paper, balanced, verify, rows = files.paper, files.balanced, files.verify, files.claims
+    policy = verify.get("header", {}).get("policy", "?")
 
     made: list[tuple[str, str]] = []
     for title, make in _figure_plan(paper, balanced, figures):
@@ -438,13 +514,13 @@ def write_report(p: Profile, out: Path, run: Run) -> Path:
             made.append((title, f"figures/{fig}"))
     made += [(title, src.relative_to(out).as_posix()) for src, title in _stage_figures(out, verify)]
 
-    stages_rec = run.record["stages"]
+    machine = record.get("machine", {})
     lines = [
         f"# Reproducing *Recurrent Model Predictive Control* ({p.name} profile)",
         "",
-        "## The paper's claims against this run",
-        "",
-        format_table(rows, markdown=True),
+        SUMMARY_START,
+        *summary_lines(files, record),
+        SUMMARY_END,
         "",
         f"Verified policy: `{policy}`"
         + (
@@ -461,19 +537,19 @@ def write_report(p: Profile, out: Path, run: Run) -> Path:
             [
                 {
                     "stage": k,
-                    "this run": run.outcome.get(k, "not run"),
+                    "this run": outcome.get(k, "not run"),
                     "finished": v.get("finished"),
                     "seconds": v.get("seconds"),
                     "exit": v.get("returncode"),
                     "command": f"`harness {v['command']}`",
                 }
-                for k, v in stages_rec.items()
+                for k, v in record["stages"].items()
             ],
             markdown=True,
         ),
         "",
-        f"Versions: {', '.join(f'{k} {v}' for k, v in run.record['versions'].items())}; "
-        f"CPU: {run.record['machine']['cpu']} x {run.record['machine']['cores']}.",
+        f"Versions: {', '.join(f'{k} {v}' for k, v in record.get('versions', {}).items())}; "
+        f"CPU: {machine.get('cpu', '?')} x {machine.get('cores', '?')}.",
         "Detailed reports: [verification](verify/report.md), [timing](bench/timing.md).",
         "",
         "## Figures",
@@ -485,6 +561,22 @@ def write_report(p: Profile, out: Path, run: Run) -> Path:
     write_text_atomic(report, "\n".join(lines))
     write_text_atomic(out / "claims.json", strict_json(rows, indent=2))
     return report
+
+
+def report_only(out: Path, profile: str | None = None) -> Path:
+    """Rewrite ``out/report.md`` from a finished run's files (``run.json``, the training logs, the
+    verify report, the bench JSON) without running or recording anything; :class:`RunError` when
+    ``out`` holds no run or ``profile`` is not the run's."""
+    path = out / "run.json"
+    record = _previous_record(path)  # RunError when it is not a run record
+    if not record:
+        raise RunError(f"{path} not found: --report-only needs a finished run's directory")
+    if record.get("profile") not in PROFILES:
+        raise RunError(f"{path} is a run of an unknown profile {record.get('profile')!r}")
+    if profile is not None and profile != record["profile"]:
+        raise RunError(f"{path} is a {record['profile']!r} run, not {profile!r}")
+    outcome = {name: "not run (--report-only)" for name in record["stages"]}
+    return write_report(PROFILES[record["profile"]], out, record, outcome)
 
 
 def _figure_plan(
@@ -544,24 +636,40 @@ def check_readme(readme: Path) -> str:
     return text
 
 
+def results_block(report: Path, readme: Path) -> str:
+    """The README's results section from ``report`` (its report.md): the claims and the checks of
+    the verify stage, then its figures, links made relative to the README."""
+    base = Path(os.path.relpath(report.parent, readme.parent)).as_posix()
+    text = report.read_text(encoding="utf-8")
+    head, sep, rest = text.partition(SUMMARY_START)
+    summary, sep2, _ = rest.partition(SUMMARY_END)
+    if not sep or not sep2:
+        raise RunError(f"{report} has no {SUMMARY_START} ... {SUMMARY_END} part: rerun with --report-only")
+    link = re.compile(r"\]\(([^)#:]+)\)")  # relative links only (none with a scheme or an anchor)
+    summary_lines = [link.sub(rf"]({base}/\1)", line) for line in summary.strip().splitlines()]
+    summary_lines = [
+        line.replace("## ", "### ", 1) if line.startswith("## ") else line for line in summary_lines
+    ]
+    figures = [link.sub(rf"]({base}/\1)", line) for line in text.splitlines() if line.startswith("![")]
+    return "\n".join(
+        [
+            "## Results (the quick profile: `make run` regenerates this section and its figures; "
+            f"`harness reproduce --report-only --out {base} --readme README.md` rewrites it from the "
+            "run's files)",
+            "",
+            *summary_lines,
+            "",
+            f"Full report: [{base}/report.md]({base}/report.md).",
+            "",
+            *figures,
+        ]
+    )
+
+
 def readme_results(report: Path, readme: Path) -> None:
-    """Put the claims table and the figures of ``report`` between the README's results markers."""
+    """Put :func:`results_block` of ``report`` between the README's results markers."""
     text = check_readme(readme)
     head, _, rest = text.partition(RESULTS_START)
     _, _, tail = rest.partition(RESULTS_END)
-    base = Path(os.path.relpath(report.parent, readme.parent))
-    lines = report.read_text().splitlines()
-    table = lines[lines.index("| claim | measured | verdict |") :]
-    table = table[: table.index("")]
-    link = re.compile(r"\]\(([^)]+)\)")
-    figures = [link.sub(rf"]({base.as_posix()}/\1)", line) for line in lines if line.startswith("![")]
-    block = [
-        "## Results (the quick profile: `make run` regenerates this section and its figures)",
-        "",
-        *table,
-        "",
-        f"Full report: [{base.as_posix()}/report.md]({base.as_posix()}/report.md).",
-        "",
-        *figures,
-    ]
-    write_text_atomic(readme, f"{head}{RESULTS_START}\n" + "\n".join(block) + f"\n{RESULTS_END}{tail}")
+    block = results_block(report, readme)
+    write_text_atomic(readme, f"{head}{RESULTS_START}\n{block}\n{RESULTS_END}{tail}")

@@ -1,10 +1,14 @@
-"""The README tells the truth: the two commands first, and a CLI reference equal to --help."""
+"""The READMEs tell the truth: the two commands first, a CLI reference equal to --help, and every
+summary of a committed report or log generated from that file."""
 
+import json
 from pathlib import Path
 
-from harness.readme import render
+from harness.readme import PRETRAINED_BLOCKS, render
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+PRETRAINED_README = ROOT / "policies" / "pretrained" / "README.md"
 
 
 def test_readme_opens_with_the_two_commands():
@@ -49,3 +53,54 @@ def test_scaling_block_reads_the_newest_benchmark_run(tmp_path):
     assert verify.startswith("| verify wall time against initial states | 1, 2, 4 |")
     assert verify.endswith("| 0.50 | 1.41 s + 655.11 ms per initial state | 0.50 |")
     assert "Not in this run" not in block and "Warning" not in block
+
+
+def test_pretrained_readme_is_generated_from_the_committed_logs():
+    text = PRETRAINED_README.read_text()
+    assert render(text, PRETRAINED_BLOCKS) == text, "stale: run `python -m harness.readme`"
+    assert "<!-- objectives:start -->" in text and "<!-- training:start -->" in text
+
+
+def test_results_section_is_regenerated_from_the_committed_run():
+    """The claims and the verify checks in reports/reproduce/report.md follow from the run's committed
+    files (training logs, verify report, bench JSON, run.json), and the README repeats them."""
+    from harness.io import read_json
+    from harness.reproduce import (
+        RESULTS_END,
+        RESULTS_START,
+        SUMMARY_END,
+        SUMMARY_START,
+        read_run,
+        results_block,
+        summary_lines,
+    )
+
+    out = ROOT / "reports" / "reproduce"
+    again = "stale: run `harness reproduce --report-only --out reports/reproduce --readme README.md`"
+    committed = (out / "report.md").read_text().partition(SUMMARY_START)[2].partition(SUMMARY_END)[0]
+    assert committed.strip() == "\n".join(summary_lines(read_run(out), read_json(out / "run.json"))), again
+    block = README.read_text().partition(RESULTS_START)[2].partition(RESULTS_END)[0]
+    assert block.strip() == results_block(out / "report.md", README), again
+
+
+def test_verify_pretrained_block_shows_failures_first_with_signed_deviations(tmp_path):
+    """A plant row that fails far on the cheap side is listed first, in bold, with its sign."""
+    from harness.readme import VERIFY_PRETRAINED, verify_pretrained_block
+
+    report = json.loads(VERIFY_PRETRAINED.read_text())
+    report["checks"]["closed_loop"]["passed"] = False  # one more failure, from a model row at c = 9
+    row = next(r for r in report["checks"]["closed_loop"]["cycles"] if r["c"] == 9)
+    row.update(ratio=0.5, passed=False)
+    summary = next(r for r in report["checks"]["closed_loop"]["summary"] if r["c"] == 9)
+    summary.update(ratio=0.5, passed=False)
+    path = tmp_path / "reports" / "verify-pretrained" / "report.json"
+    path.parent.mkdir(parents=True)
+    path.write_text(json.dumps(report))
+    block = verify_pretrained_block(path)
+    checks = [line.split(" | ")[0].strip("| ") for line in block.splitlines() if line.endswith("|")]
+    order = checks[2 : 2 + len(report["checks"])]
+    passed = {name: s["passed"] for name, s in report["checks"].items()}
+    assert sorted(order, key=lambda name: passed[name]) == order and not passed[order[0]]
+    assert "L_policy/L_mpc - 1 = -50.00% at c = 9" in block
+    (model,) = [line for line in block.splitlines() if line.startswith("| `model` | means |")]
+    assert "**-50.00%**" in model

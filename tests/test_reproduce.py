@@ -25,8 +25,10 @@ def tiny_run(tmp_path_factory):
 def test_report_opens_with_the_claims_table(tiny_run):
     out, _, _ = tiny_run
     lines = (out / "report.md").read_text().splitlines()
-    assert lines[0].startswith("# Reproducing") and lines[2] == "## The paper's claims against this run"
-    assert lines[4] == "| claim | measured | verdict |"
+    assert lines[0].startswith("# Reproducing") and lines[2] == "<!-- summary:start -->"
+    assert (
+        lines[3] == "## The paper's claims against this run" and lines[5] == "| claim | measured | verdict |"
+    )
     rows = json.loads((out / "claims.json").read_text())
     claims_made = " ".join(r["claim"] for r in rows)
     words_in_claims = (
@@ -73,7 +75,7 @@ def test_run_json_records_commands_and_rerun_reuses_stages(tiny_run):
         cmd[:3] + ["reproduce", "--profile", "tiny", "--out", str(out)], capture_output=True, text=True
     )
     assert again.returncode == 0
-    assert again.stdout.count("reused") == 5
+    assert again.stdout.count("reused") == 5, again.stdout
 
 
 def test_training_curves_band_over_runs():
@@ -104,14 +106,21 @@ def test_claims_verdicts_follow_the_numbers():
     assert rows["more recurrent cycles reduce the closed-loop cost L"]["verdict"] == "held"
     assert rows["RMPC over 5x faster than ipopt at N = c = 15"]["verdict"] == "not held"
     as_good = "the learned policy performs as well as ipopt for every horizon (closed-loop L)"
-    assert rows[as_good]["verdict"] == "held"
-    # better than ipopt at one c still holds "as good as"; 6% worse at one c does not
+    assert rows[as_good]["verdict"] == "held" and "inside at every c" in rows[as_good]["measured"]
+    # judged two-sided: 80% cheaper than 1-step MPC is not approximating it, nor is 6% costlier
     cycles = verify["checks"]["closed_loop"]["cycles"]
     cycles[0]["L_policy_mean"] = 0.2 * cycles[0]["L_mpc_mean"]
-    assert {r["claim"]: r for r in claims({}, verify, None)}[as_good]["verdict"] == "held"
+    better = {r["claim"]: r for r in claims({}, verify, None)}[as_good]
+    assert better["verdict"] == "not held"
+    assert "largest deviation -80.00% at c=1 (policy cheaper)" in better["measured"]
+    assert "outside at c=1 (-80.00%)" in better["measured"]
+    cycles[0]["L_policy_mean"] = cycles[0]["L_mpc_mean"]
     cycles[9]["L_policy_mean"] = 1.06 * cycles[9]["L_mpc_mean"]
     worse = {r["claim"]: r for r in claims({}, verify, None)}[as_good]
-    assert worse["verdict"] == "not held" and "+6.00% at c=10" in worse["measured"]
+    assert worse["verdict"] == "not held" and "largest excess +6.00% at c=10" in worse["measured"]
+    assert "(policy costlier)" in worse["measured"]
+    cycles[9]["L_policy_mean"] = 0.96 * cycles[9]["L_mpc_mean"]  # inside the band: 4% either way
+    assert {r["claim"]: r for r in claims({}, verify, None)}[as_good]["verdict"] == "held"
 
 
 def test_rti_and_fastest_exact_claims_follow_the_numbers():
@@ -153,5 +162,34 @@ def test_readme_results_section_is_rewritten_between_markers(tiny_run, tmp_path)
     text = readme.read_text()
     assert "stale" not in text and text.endswith("## Next\n")
     assert "| claim | measured | verdict |" in text and "verify/closed_loop_cost.png" in text
+    assert "| check | verdict | failing rows | what failed |" in text  # every verify check, not only claims
     readme_results(out / "report.md", readme)  # idempotent
     assert readme.read_text() == text
+
+
+def test_report_only_rewrites_the_report_from_the_files_alone(tiny_run, tmp_path):
+    """--report-only runs no stage and writes no run.json: the same claims and checks from the files."""
+    out, cmd, _ = tiny_run
+    run_json = (out / "run.json").read_text()
+    before = (out / "report.md").read_text()
+    (out / "report.md").unlink()
+    readme = tmp_path / "README.md"
+    readme.write_text("<!-- results:start -->\n<!-- results:end -->\n")
+    again = subprocess.run(
+        cmd[:3] + ["reproduce", "--report-only", "--out", str(out), "--readme", str(readme)],
+        capture_output=True,
+        text=True,
+    )
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert "nothing was run" in again.stdout and "reused" not in again.stdout
+    assert (out / "run.json").read_text() == run_json
+    after = (out / "report.md").read_text()
+    summary = before.partition("<!-- summary:start -->")[2].partition("<!-- summary:end -->")[0]
+    assert summary and summary in after and "not run (--report-only)" in after
+    assert "## Every check of the verify stage (failures first)" in readme.read_text()
+    wrong = subprocess.run(
+        cmd[:3] + ["reproduce", "--report-only", "--profile", "paper", "--out", str(out)],
+        capture_output=True,
+        text=True,
+    )
+    assert wrong.returncode == 2 and "is a 'tiny' run, not 'paper'" in wrong.stderr

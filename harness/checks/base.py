@@ -38,17 +38,25 @@ class Threshold:
     """A gate of a check: one name everywhere (``--max-error``, ``thresholds.max_error``)."""
 
     name: str
-    default: float | int
+    default: float | int | str
     help: str
     type: type = float
     #: older CLI spellings that still work
     aliases: tuple[str, ...] = ()
+    #: a gate that is a named choice (``cost_gate``) rather than a number: the allowed values
+    choices: tuple[str, ...] = ()
 
     @property
     def flag(self) -> str:
         return "--" + self.name.replace("_", "-")
 
-    def parse(self, value: Any) -> float | int:
+    def parse(self, value: Any) -> float | int | str:
+        if self.choices:
+            if value not in self.choices:
+                raise VerifyError(
+                    f"threshold {self.name} must be one of {', '.join(self.choices)}, got {value!r}"
+                )
+            return value
         try:
             parsed = self.type(value)
             finite = math.isfinite(parsed) and abs(parsed) < 1e300  # an int of 20 digits is no gate

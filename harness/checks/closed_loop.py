@@ -10,26 +10,33 @@ L is positive and skewed: its intervals are bootstrap BCa (:func:`harness.stats.
 lognormal fallback below 10 states), never a Student-t interval that can cross zero, and the ratio
 of the means has a paired bootstrap interval. Per initial state ``|L_policy/L_mpc - 1| > cost_eps``
 is counted, with its Clopper-Pearson upper bound (reported, not gated).
+
+The gate's direction is a threshold of its own, ``cost_gate``: ``two-sided`` (the default) fails a
+policy far *cheaper* than exact MPC as well as one far costlier, since neither approximates MPC;
+``worse-only`` fails only a costlier one. ``python -m harness.checks.closed_loop DIR...`` redraws
+the cost figures of finished reports from their ``report.json`` alone.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import io
+import sys
 import time
 from collections.abc import Callable
 from concurrent.futures import Executor, as_completed
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from harness.checks.base import Check, Context, Section, Threshold, VerifyError
 from harness.dataset.closed_loops import Runs, closed_loop_spec
-from harness.io import write_atomic
+from harness.io import read_json, write_atomic
 from harness.plants import Plant, parse_plant
 from harness.problems import Problem
 from harness.progress import bar
-from harness.report import plot_series, plot_tracking
+from harness.report import plot_tracking, pyplot, save_figure
 from harness.simulation import (
     MPCRun,
     PolicyController,
@@ -53,6 +60,15 @@ from harness.stats import (
 MAX_COST_RATIO = Threshold("max_cost_ratio", 0.05, "Largest |L_policy/L_mpc - 1| in closed loop.")
 COST_FROM = Threshold("cost_from_cycles", 7, "L is gated for c >= this.", type=int, aliases=("--cost-from",))
 COST_EPS = Threshold("cost_eps", 0.05, "Certificate tolerance on |L_policy/L_mpc - 1| per initial state.")
+COST_GATES = ("two-sided", "worse-only")
+COST_GATE = Threshold(
+    "cost_gate",
+    "two-sided",
+    "Direction of the L gate: two-sided (|L_policy/L_mpc - 1| <= max_cost_ratio; a policy far cheaper "
+    "than MPC fails too) or worse-only (L_policy/L_mpc - 1 <= max_cost_ratio).",
+    type=str,
+    choices=COST_GATES,
+)
 #: cycle counts shown in the tracking figure (the paper's c = 5, 7, ..., 15), when present
 TRACKING_CYCLES = (5, 7, 9, 11, 13, 15)
 
@@ -166,14 +182,24 @@ def sources_text(sources: dict[str, list[int]]) -> str:
     return "; ".join(f"{source} (c = {', '.join(map(str, cs))})" for source, cs in sources.items())
 
 
+def within_gate(deviation: float, limit: float, gate: str) -> bool:
+    """The L gate on ``L_policy/L_mpc - 1`` (NaN never passes): both directions, or only a costlier
+    policy (``worse-only``)."""
+    if gate not in COST_GATES:
+        raise ValueError(f"cost_gate must be one of {', '.join(COST_GATES)}, got {gate!r}")
+    return abs(deviation) <= limit if gate == "two-sided" else deviation <= limit
+
+
 def closed_loop_section(ctx: Context, plant_spec: str, name: str) -> Section:
-    """L of policy and MPC per cycle count on one plant; passes when ``|L_policy/L_mpc - 1| <=
-    max_cost_ratio`` (ratio of the means) for every c >= ``cost_from_cycles``.
+    """L of policy and MPC per cycle count on one plant; passes when ``L_policy/L_mpc - 1`` (ratio of
+    the means) is within ``max_cost_ratio`` in the ``cost_gate`` direction for every c >=
+    ``cost_from_cycles``.
 
     Trajectories go to ``OUT/{name}_trajectories.npz``; ``figures`` reads them back from the section.
     """
     problem, cycles, steps, s = ctx.problem, ctx.cycles, ctx.settings.steps, ctx.settings
     max_ratio, from_cycles = ctx.thresholds["max_cost_ratio"], ctx.thresholds["cost_from_cycles"]
+    gate = ctx.thresholds[COST_GATE.name]
     eps, delta, guarantee = ctx.thresholds["cost_eps"], ctx.thresholds["guarantee_delta"], s.guarantee
     plant = parse_plant(plant_spec, problem)
     r = reference_values(ctx.reference, problem.dt, steps + max(cycles) + 1)
@@ -193,7 +219,7 @@ def closed_loop_section(ctx: Context, plant_spec: str, name: str) -> Section:
         ratio = p_mean / m_mean if m_mean > 0 else float("nan")
         per_state = np.abs(lp / np.where(lm > 0, lm, np.nan) - 1.0)  # NaN (L_mpc <= 0) counts as exceeding
         gated = c >= from_cycles
-        ok = bool(np.all(np.isfinite(lp))) and (not gated or abs(ratio - 1.0) <= max_ratio)
+        ok = bool(np.all(np.isfinite(lp))) and (not gated or within_gate(ratio - 1.0, max_ratio, gate))
         rows.append(
             {
                 "c": c,
@@ -234,6 +260,7 @@ def closed_loop_section(ctx: Context, plant_spec: str, name: str) -> Section:
             "mpc_solver": s.mpc_solver,
             "max_cost_ratio": max_ratio,
             "from_cycles": from_cycles,
+            "cost_gate": gate,
             "cost_eps": eps,
             "guarantee_delta": delta,
             "guarantee": dataclasses.asdict(guarantee) if guarantee is not None else None,
@@ -271,19 +298,10 @@ def closed_loop_row(row: dict[str, Any]) -> dict[str, Any]:
 
 
 def closed_loop_figures(section: Section, ctx: Context, name: str) -> list[str]:
-    """L against c (policy and MPC with CI bands) and tracking of the first initial state."""
+    """L and L_policy/L_mpc against c (:func:`cost_figure`) and tracking of the first initial state."""
     d = section.details
-    rows, cycles = d["cycles"], [row["c"] for row in d["cycles"]]
+    cycles = [row["c"] for row in d["cycles"]]
     saved = np.load(ctx.out / d["trajectories"])
-
-    def band(label: str, who: str) -> dict[str, Any]:
-        return {
-            "label": label,
-            "y": [row[f"L_{who}_mean"] for row in rows],
-            "lo": np.array([row[f"L_{who}_ci"][0] for row in rows], dtype=float),  # None -> NaN
-            "hi": np.array([row[f"L_{who}_ci"][1] for row in rows], dtype=float),
-        }
-
     shown = [c for c in cycles if c in TRACKING_CYCLES] or [max(cycles)]
     tracking = {
         c: {
@@ -294,29 +312,105 @@ def closed_loop_figures(section: Section, ctx: Context, name: str) -> list[str]:
         for c in shown
     }
     return [
-        plot_series(
-            ctx.out / f"{name}_cost.png", cycles,
-            [band(f"policy {ctx.policy.name}", "policy"), band(f"MPC {d['mpc_solver']}, N = c", "mpc")],
-            "cycles c (MPC horizon N = c)", f"L over {d['steps']} steps",
-            f"Closed-loop cost, plant {d['plant']}\nmean, 95% BCa CI, n = {len(d['initial_states'])}",
-        ),
+        cost_figure(ctx.out / f"{name}_cost.png", d, f"policy {ctx.policy.name}"),
         plot_tracking(ctx.out / f"{name}_tracking.png", saved["t"], saved["r"][:, 0], tracking),
-    ]  # fmt: skip
+    ]
+
+
+def _floats(values: list[Any]) -> np.ndarray:
+    return np.array([np.nan if v is None else v for v in values], dtype=float)
+
+
+def cost_figure(path: Path, d: dict[str, Any], policy_label: str) -> str:
+    """Two panels from a section's rows alone: L of policy and MPC per c on a log axis (L spans orders
+    of magnitude over c, a linear axis flattens every c where the two must be compared), and
+    L_policy/L_mpc per c with its paired interval and the gate. An interval the rows lack (an older
+    report) is not drawn, nor a lower edge <= 0 (a Student-t interval of an older report)."""
+    rows, cycles = d["cycles"], [row["c"] for row in d["cycles"]]
+    plt = pyplot()
+    fig, (top, bottom) = plt.subplots(
+        2, 1, figsize=(6, 5.6), sharex=True, gridspec_kw={"height_ratios": [3, 2]}
+    )
+    for label, who in ((policy_label, "policy"), (f"MPC {d['mpc_solver']}, N = c", "mpc")):
+        (line,) = top.plot(
+            cycles, _floats([row[f"L_{who}_mean"] for row in rows]), marker="o", ms=3, label=label
+        )
+        lo = _floats([row[f"L_{who}_ci"][0] for row in rows])
+        hi = _floats([row[f"L_{who}_ci"][1] for row in rows])
+        top.fill_between(cycles, np.where(lo > 0, lo, np.nan), hi, color=line.get_color(), alpha=0.25, lw=0)
+    methods = sorted({m for row in rows for m in (row.get("ci_method") or {}).values()})
+    top.set_yscale("log")
+    top.set(
+        ylabel=f"L over {d['steps']} steps",
+        title=f"Closed-loop cost, plant {d['plant']}\nmean, 95% interval "
+        f"({', '.join(methods) or 'as recorded'}), n = {len(d['initial_states'])}",
+    )
+    ratio = _floats([row["ratio"] for row in rows])
+    ci = [row.get("ratio_ci") or {} for row in rows]
+    lo, hi = _floats([c.get("low") for c in ci]), _floats([c.get("high") for c in ci])
+    shown = "paired 95% interval" if np.any(np.isfinite(lo)) else "no interval in this report"
+    (line,) = bottom.plot(cycles, ratio, marker="o", ms=3, color="k", label=f"ratio of the means ({shown})")
+    bottom.fill_between(cycles, np.where(lo > 0, lo, np.nan), hi, color="k", alpha=0.2, lw=0)
+    bottom.axhline(1.0, color="k", lw=0.8)
+    gated = [c for c in cycles if c >= d["from_cycles"]]
+    m, gate = d["max_cost_ratio"], d.get("cost_gate", "two-sided")  # older reports: gated two-sided
+    if gated:
+        span = (min(gated) - 0.5, max(gated) + 0.5)
+        label = f"gate {gate}, c >= {d['from_cycles']}"
+        if gate == "two-sided":
+            bottom.fill_between(span, 1 - m, 1 + m, color="tab:green", alpha=0.2, lw=0, label=label)
+        else:
+            bottom.hlines(1 + m, *span, color="tab:green", ls="--", label=label)
+    bottom.set_yscale("log")
+    from matplotlib import ticker  # ratios within a decade: plain 0.5, 1, 2 ticks, not 5 x 10^-1
+
+    bottom.yaxis.set_major_locator(ticker.LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
+    bottom.yaxis.set_major_formatter(ticker.FuncFormatter(lambda v, _: f"{v:g}"))
+    bottom.yaxis.set_minor_formatter(ticker.NullFormatter())
+    bottom.set(xlabel="cycles c (MPC horizon N = c)", ylabel="L_policy / L_mpc")
+    for ax in (top, bottom):
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    return save_figure(fig, path, 110)
+
+
+def redraw_cost_figures(report_dir: Path) -> list[Path]:
+    """The cost figures of a finished verify report (closed_loop and each plant), from its
+    ``report.json`` alone: the trajectories are not needed, so a committed report can be redrawn."""
+    report = read_json(Path(report_dir) / "report.json")
+    label, checks = f"policy {report['header']['policy']}", report["checks"]
+    sections = [("closed_loop", checks["closed_loop"])] if "closed_loop" in checks else []
+    plants = (checks.get("plant") or {}).get("plants") or {}
+    sections += [(f"plant{k}", sub) for k, sub in enumerate(plants.values(), start=1)]
+    return [
+        Path(report_dir) / cost_figure(Path(report_dir) / f"{name}_cost.png", d, label)
+        for name, d in sections
+    ]
 
 
 def closed_loop_description(section: Section) -> str:
     d = section.details
+    if d["cost_gate"] == "two-sided":
+        gate = (
+            f"|mean L_policy / mean L_mpc - 1| <= {d['max_cost_ratio']:g} for c >= {d['from_cycles']} "
+            "(cost_gate two-sided: a policy far cheaper than MPC does not approximate it and fails too)"
+        )
+    else:
+        gate = (
+            f"mean L_policy / mean L_mpc - 1 <= {d['max_cost_ratio']:g} for c >= {d['from_cycles']} "
+            "(cost_gate worse-only: a policy cheaper than MPC passes however far below it is)"
+        )
     return (
         f"{len(d['initial_states'])} initial states, {d['steps']} steps, plant {d['plant']!r}, MPC "
-        f"{d['mpc_solver']} on the nominal model (warm-started). Passes when |mean L_policy / mean L_mpc "
-        f"- 1| <= {d['max_cost_ratio']:g} for c >= {d['from_cycles']} (median_ratio is reported, not "
-        "gated: one lost initial state dominates a mean). Intervals: BCa bootstrap of the mean over the n "
-        "initial states (below 10 states Cox's lognormal interval, named in the cell), ratio_95ci a paired "
-        f"bootstrap of the ratio of means (n/a below 10 states). P(|L/L*-1|>{d['cost_eps']:g}): share of "
-        "initial states whose own ratio is off by more than cost_eps, and its one-sided Clopper-Pearson "
-        f"upper bound at confidence {1 - d['guarantee_delta']:g}; reported, not gated. Wall time: policy "
-        f"{d['wall_time_s']['policy']:.1f} s, MPC {d['wall_time_s']['mpc']:.1f} s. Tracking figure: "
-        "first initial state." + guarantee_description(d["guarantee"])
+        f"{d['mpc_solver']} on the nominal model (warm-started). Passes when {gate}; median_ratio is "
+        "reported, not gated: one lost initial state dominates a mean. Intervals: BCa bootstrap of the mean "
+        "over the n initial states (below 10 states Cox's lognormal interval, named in the cell), ratio_95ci "
+        f"a paired bootstrap of the ratio of means (n/a below 10 states). P(|L/L*-1|>{d['cost_eps']:g}): "
+        "share of initial states whose own ratio is off by more than cost_eps, and its one-sided "
+        f"Clopper-Pearson upper bound at confidence {1 - d['guarantee_delta']:g}; reported, not gated. Wall "
+        f"time: policy {d['wall_time_s']['policy']:.1f} s, MPC {d['wall_time_s']['mpc']:.1f} s. Tracking "
+        "figure: first initial state." + guarantee_description(d["guarantee"])
     )
 
 
@@ -333,7 +427,7 @@ def validate_closed_loop(ctx: Context) -> None:
 class ClosedLoopCheck(Check):
     name = "closed_loop"
     needs = frozenset({"closed_loop", "solver"})
-    thresholds = (MAX_COST_RATIO, COST_FROM, COST_EPS, GUARANTEE_DELTA)
+    thresholds = (MAX_COST_RATIO, COST_FROM, COST_GATE, COST_EPS, GUARANTEE_DELTA)
     in_all = True
 
     def validate(self, ctx: Context) -> None:
@@ -348,3 +442,9 @@ class ClosedLoopCheck(Check):
 
     def describe(self, section: Section, ctx: Context) -> str:
         return closed_loop_description(section)
+
+
+if __name__ == "__main__":  # python -m harness.checks.closed_loop REPORT_DIR...
+    for directory in sys.argv[1:]:
+        for figure in redraw_cost_figures(Path(directory)):
+            print(figure)

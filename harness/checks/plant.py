@@ -12,6 +12,7 @@ from harness.checks.base import Check, Context, Section
 from harness.checks.closed_loop import (
     COST_EPS,
     COST_FROM,
+    COST_GATE,
     MAX_COST_RATIO,
     closed_loop_description,
     closed_loop_figures,
@@ -25,7 +26,7 @@ from harness.stats import GUARANTEE_DELTA, validate_certificate
 class PlantCheck(Check):
     name = "plant"
     needs = frozenset({"closed_loop", "solver"})
-    thresholds = (MAX_COST_RATIO, COST_FROM, COST_EPS, GUARANTEE_DELTA)
+    thresholds = (MAX_COST_RATIO, COST_FROM, COST_GATE, COST_EPS, GUARANTEE_DELTA)
     in_all = True
 
     def validate(self, ctx: Context) -> None:

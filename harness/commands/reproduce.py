@@ -9,7 +9,7 @@ import click
 
 from harness.cliutil import MAX_PROCESSES
 from harness.pipeline import Run, StageFailed
-from harness.reproduce import PROFILES, check_readme, readme_results, stages, write_report
+from harness.reproduce import PROFILES, check_readme, readme_results, report_only, stages, write_report
 
 
 @click.command()
@@ -35,6 +35,13 @@ from harness.reproduce import PROFILES, check_readme, readme_results, stages, wr
     help="Reuse finished stages recorded by another machine or checkout (a committed run.json) when "
     "their inputs, code and versions match; by default they are rerun here.",
 )
+@click.option(
+    "--report-only",
+    "report_only_",
+    is_flag=True,
+    help="Run nothing: rewrite OUT/report.md (and --readme's section) from OUT's files as they are "
+    "(run.json, training logs, verify report, bench JSON).",
+)
 @click.pass_context
 def reproduce(
     ctx: click.Context,
@@ -43,6 +50,7 @@ def reproduce(
     workers: int | None,
     readme: Path | None,
     reuse_committed: bool,
+    report_only_: bool,
 ) -> None:
     """Reproduce the paper end to end and write OUT/report.md, opening with the claims table.
 
@@ -55,6 +63,13 @@ def reproduce(
     p = PROFILES[profile]
     if readme is not None:
         check_readme(readme)  # before the run: a README without the markers would fail at the end
+    if report_only_:
+        given = ctx.get_parameter_source("profile") is not click.core.ParameterSource.DEFAULT
+        report = report_only(out, profile if given else None)  # a RunError: one line, exit 2
+        if readme is not None:
+            readme_results(report, readme)
+        click.echo(f"report: {report} (from the files of {out}; nothing was run)")
+        return
     run = Run(
         out, {"profile": p.name, "workers": workers}, reuse_committed=reuse_committed
     )  # checks OUT and its run.json first
@@ -67,7 +82,7 @@ def reproduce(
         raise click.ClickException(
             f"{err} (finished stages are kept in {run.path}; rerun to continue)"
         ) from None
-    report = write_report(p, out, run)
+    report = write_report(p, out, run.record, run.outcome)
     if readme is not None:
         readme_results(report, readme)
     run.record["total_seconds"] = round(time.monotonic() - start, 1)
