@@ -2,7 +2,7 @@
 
 Read from a benchmark run's ``extra_info`` (:class:`harness.bench_report.Timing` ``.info``):
 
-- ``kind="scaling"`` (``tests/benchmarks/test_scaling.py``): ``sweep`` (a key of :data:`SWEEPS`),
+- ``kind="scaling"`` (``harness/benchmarks/test_scaling.py``): ``sweep`` (a key of :data:`SWEEPS`),
   ``sizes`` and ``seconds`` (same length), ``load_average``; the slope is refitted here by
   :func:`loglog_fit`, the same fit the benchmark stores;
 - ``kind="policy"`` (``test_policy_timing.py``): the batch-1 median per backend against c, the

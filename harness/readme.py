@@ -114,7 +114,7 @@ def scaling_block(directory: Path = BENCHMARKS) -> str:
         lines += ["", ratio]
     absent = [name for name in SWEEPS if name not in {s.name for s in scaling_sweeps(timings)}]
     if absent:
-        lines += ["", f"Not in this run: {', '.join(absent)} (`tests/benchmarks/test_scaling.py`)."]
+        lines += ["", f"Not in this run: {', '.join(absent)} (`harness/benchmarks/test_scaling.py`)."]
     return "\n".join(lines)
 
 

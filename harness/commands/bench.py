@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import subprocess
@@ -15,8 +16,10 @@ from harness.bench_report import load_run, load_warning, tail_stats, write_repor
 from harness.cliutil import BadInput
 from harness.io import strict_json, writable_dir, write_text_atomic
 
-ROOT = Path(__file__).resolve().parents[2]
-SUITE = ROOT / "tests" / "benchmarks"
+#: the timing suite, shipped in the package (so `harness bench` works from a wheel)
+SUITE = Path(__file__).resolve().parents[1] / "benchmarks"
+#: a source checkout's root: its pyproject.toml holds the pytest settings the suite runs with there
+ROOT = SUITE.parents[1]
 
 
 def pytest_command(json_path: Path, quick: bool, select: str | None, quiet: bool) -> list[str]:
@@ -71,13 +74,15 @@ def drop_raw_timings(json_path: Path, load_before: list[float] | None = None) ->
 def bench(ctx, report, quick, name, select, from_json, out_dir) -> None:
     """Time exact solvers and RMPC policy backends with pytest-benchmark.
 
-    Runs tests/benchmarks (every solver, cold and warm, at N = 1, 3, 5, 7, 10, 15: the core
-    call, the Python wrapper and the wall time with the certificate; acados SQP-RTI; every
-    policy backend at the same cycle counts; closed loops at N = c = 15; batched throughput)
-    and saves the JSON with machine info (CPU, load at the start, versions) under
-    OUT/benchmarks/. --report turns it into OUT/timing.md (per N: median, p99, worst, IQR,
-    certified share, speed-ups against ipopt and the fastest exact solver; the overhead split;
-    the closed-loop table) and OUT/timing.png (time against N, log scale).
+    Runs the suite shipped in harness/benchmarks (pip install 'rmpc-harness[bench]': every
+    solver, cold and warm, at N = 1, 3, 5, 7, 10, 15: the core call, the Python wrapper and the
+    wall time with the certificate; acados SQP-RTI; every policy backend at the same cycle
+    counts; closed loops at N = c = 15; batched throughput; verify with the closed-loop cache
+    and solver policies; training time to accuracy; scaling sweeps) and saves the JSON with
+    machine info (CPU, load at the start, versions) under OUT/benchmarks/. --report turns it
+    into OUT/timing.md (per N: median, p99, worst, IQR, certified share, speed-ups against
+    ipopt and the fastest exact solver; the overhead split; the closed-loop table; scaling and
+    the issue-15 targets) and OUT/timing.png (time against N, log scale).
 
     Timings are only as good as the machine is quiet: check `uptime` first.
     Exit codes: 0 done, 1 a benchmark failed (the JSON and report are still written), 2 bad input.
@@ -91,8 +96,9 @@ def bench(ctx, report, quick, name, select, from_json, out_dir) -> None:
             if (out_dir / made).is_dir():
                 raise BadInput(f"--out {out_dir}: {out_dir / made} is a directory")
     if from_json is None:
-        if not SUITE.is_dir():
-            raise BadInput(f"benchmark suite not found at {SUITE} (run from a source checkout)")
+        missing = [m for m in ("pytest", "pytest_benchmark") if importlib.util.find_spec(m) is None]
+        if missing:
+            raise BadInput(f"harness bench needs {' and '.join(missing)}: pip install 'rmpc-harness[bench]'")
         if name is not None and (not name or "/" in name or name in (".", "..")):
             raise BadInput(f"--name must be a plain file name, got {name!r}")
         json_path = out_dir / "benchmarks" / f"{name or time.strftime('%Y%m%d-%H%M%S')}.json"
@@ -104,7 +110,10 @@ def bench(ctx, report, quick, name, select, from_json, out_dir) -> None:
         busy = load_warning({"cpu_count": os.cpu_count(), "load_average_before": load_before})
         if busy:
             click.echo(busy.strip("*"), err=True)
-        done = subprocess.run(pytest_command(json_path.resolve(), quick, select, quiet), cwd=ROOT)
+        checkout = (ROOT / "pyproject.toml").is_file()
+        done = subprocess.run(
+            pytest_command(json_path.resolve(), quick, select, quiet), cwd=ROOT if checkout else SUITE
+        )
         if done.returncode == 5:
             raise BadInput(f"no benchmark matches -k {select!r}" if select else "no benchmarks collected")
         failed = done.returncode != 0

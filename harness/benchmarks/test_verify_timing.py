@@ -30,8 +30,9 @@ import torch
 from harness import build_dataset, verify
 from policies import load_policy
 from policies.checkpoint import load_checkpoint, save_checkpoint
+from policies.loaders import PRETRAINED
 
-SHIPPED = Path(__file__).resolve().parents[2] / "policies" / "pretrained" / "vehicle-rmpc.pt"
+SHIPPED = PRETRAINED / "vehicle-rmpc.pt"
 #: closed-loop settings of the cache benchmark (full run, and under --benchmark-disable)
 CACHE_RUN = {"initial_states": 8, "steps": 100, "cycles": [1, 5, 10, 15]}
 CACHE_RUN_DISABLED = {"initial_states": 2, "steps": 8, "cycles": [3]}

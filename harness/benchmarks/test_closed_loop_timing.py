@@ -29,7 +29,6 @@ benchmark's own statistics are of the whole run (one round).
 from __future__ import annotations
 
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -44,6 +43,7 @@ from harness.simulation import (
     reference_values,
     simulate,
 )
+from policies.loaders import PRETRAINED
 from solvers import get_solver, solver_status
 from solvers.certificate import Certifier
 
@@ -52,7 +52,7 @@ REFERENCE = "sine:amplitude=1,period=5"
 STATES = 3
 STEPS = 200
 DISABLED_STEPS = 20
-SHIPPED = Path(__file__).resolve().parents[2] / "policies" / "pretrained" / "vehicle-rmpc.pt"
+SHIPPED = PRETRAINED / "vehicle-rmpc.pt"
 CONTROLLERS = ("ipopt", "acados", "acados-rti", "rmpc native", "rmpc torch")
 #: acados SQP converges to ipopt's optimum every step: its L must match ipopt's this closely
 SAME_OPTIMUM_L = 1e-4

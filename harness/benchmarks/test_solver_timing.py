@@ -48,8 +48,8 @@ import time
 import numpy as np
 import pytest
 
+from harness.benchmarks.conftest import HORIZONS, POINTS
 from solvers import Solution, get_solver, solver_status
-from tests.benchmarks.conftest import HORIZONS, POINTS
 
 SOLVERS = ("ipopt", "bonmin", "fatrop", "sqpmethod")
 STARTS = ("cold", "warm")

@@ -40,7 +40,6 @@ import itertools
 import os
 import time
 from collections.abc import Callable, Sequence
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -51,12 +50,13 @@ from harness.bench_targets import loglog_fit
 from harness.dataset import build_dataset
 from harness.parallel import executor
 from harness.problems import get_problem
+from policies.loaders import PRETRAINED
 from policies.rmpc import Arch
 from policies.training import Trainer, TrainSettings
 
 DATASET_SAMPLES, DATASET_HORIZONS, DATASET_REPEATS = (4, 8, 16), range(1, 16), 3
 VERIFY_STATES, VERIFY_STEPS, VERIFY_REPEATS, DISABLED_VERIFY_STEPS = (1, 2, 4), 20, 3, 5
-SHIPPED = Path(__file__).resolve().parents[2] / "policies" / "pretrained" / "vehicle-rmpc.pt"
+SHIPPED = PRETRAINED / "vehicle-rmpc.pt"
 BATCHES, WIDTHS, WIDTH_BATCH = (64, 256, 1024), (32, 64, 128), 256
 TRAIN_WARMUP, TRAIN_ITERATIONS = 2, 8
 #: the "fast, accurate" training settings (``harness train --arch small --objective balanced --lr 1e-3``)

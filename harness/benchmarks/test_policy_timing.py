@@ -18,19 +18,18 @@ for a randomly initialised network of the paper's size (GRU 128, head 4 x 128).
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
 
+from harness.benchmarks.conftest import HORIZONS
 from policies.anytime import AnytimeController
 from policies.export import EXPORTERS, to_casadi_function
+from policies.loaders import PRETRAINED
 from policies.native import CompiledCasadi, NativeRMPC
 from policies.rmpc import PRESETS, RMPCPolicy, build_net, load_rmpc
-from tests.benchmarks.conftest import HORIZONS
 
-SHIPPED = Path(__file__).resolve().parents[2] / "policies" / "pretrained" / "vehicle-rmpc.pt"
+SHIPPED = PRETRAINED / "vehicle-rmpc.pt"
 BACKENDS = ("torch", "torchscript", "onnx", "casadi", "casadi-c", "native", "native paper")
 BATCH = 1024
 
