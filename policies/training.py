@@ -44,11 +44,11 @@ from typing import Any
 import numpy as np
 import torch
 from torch import Tensor
-from tqdm import tqdm
 
 from harness.metrics import control_range, policy_error
 from harness.ops import torch_ops
 from harness.problems import Problem, get_problem, problem_from_stored
+from harness.progress import bar as progress_bar
 from harness.sampling import Sampler, make_sampler
 from policies.base import Policy, PolicyError
 from policies.checkpoint import Checkpoint, CheckpointError, load_checkpoint, save_checkpoint, versions
@@ -425,7 +425,9 @@ class Trainer:
         start_it, session_t0 = self.iteration, time.perf_counter()
         losses: list[float] = []
         last_eval, stopped = None, "done"
-        bar = tqdm(total=iterations, initial=self.iteration, disable=quiet, desc=label or "train", unit="it")
+        bar = progress_bar(
+            total=iterations, initial=self.iteration, progress=not quiet, desc=label or "train", unit="it"
+        )
 
         def record() -> None:
             nonlocal last_eval

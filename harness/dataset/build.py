@@ -19,7 +19,6 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
-from tqdm import tqdm
 
 from harness.dataset import store
 from harness.dataset.load import describe
@@ -30,6 +29,7 @@ from harness.dataset.worker import solve_part
 from harness.io import write_atomic
 from harness.parallel import cached_solver, executor, run_tasks
 from harness.problems import Problem, get_problem
+from harness.progress import bar as progress_bar
 from harness.sampling import make_sampler
 from solvers.options import parse_option_value
 
@@ -121,7 +121,9 @@ def build_dataset(
             }
             part_schema = schema(with_point_id=points is not None)
             total = sum(expected[k][2] for k in todo)
-            with tqdm(total=total, unit="row", desc="build-dataset", disable=not progress or not todo) as bar:
+            with progress_bar(
+                total=total, unit="row", desc="build-dataset", progress=progress and bool(todo)
+            ) as bar:
                 for k, rows in run_tasks(ex, solve_part, todo):
                     table = pa.Table.from_pylist(rows, schema=part_schema)
                     _save_part(out, manifest, k, table, expected[k][:2])
