@@ -9,6 +9,7 @@ and the command line turns it into its own error.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -180,7 +181,13 @@ def package_versions(names: Iterable[str]) -> dict[str, str]:
 
 def versions() -> dict[str, str]:
     """Python and :data:`VERSIONED`: what a result (dataset, checkpoint, run) was made with."""
-    return {"python": platform.python_version(), **package_versions(VERSIONED)}
+    return dict(_versions())
+
+
+@functools.cache
+def _versions() -> tuple[tuple[str, str], ...]:
+    """Looked up once per process (the loaded packages do not change; each build paid 20-70 ms)."""
+    return tuple({"python": platform.python_version(), **package_versions(VERSIONED)}.items())
 
 
 def _finite_or_none(obj: Any) -> Any:

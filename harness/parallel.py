@@ -19,7 +19,7 @@ from contextlib import contextmanager
 from typing import Any
 
 from harness.errors import HarnessError
-from harness.problems import get_problem
+from harness.problems import Problem, get_problem
 from solvers import Solver, get_solver
 
 
@@ -89,13 +89,25 @@ def exit_with_parent(parent: int, every_s: float = 0.5) -> None:
 
 
 _SOLVERS: dict[str, Solver] = {}
+_PROBLEMS: dict[str, Problem] = {}
+
+
+def cached_problem(problem_spec: str | dict[str, Any] | Problem) -> Problem:
+    """:func:`~harness.problems.get_problem` once per spec and process: it scans the installed
+    entry points on every call (10-40 ms, as long as a few solves). A Problem is returned as is."""
+    if isinstance(problem_spec, Problem):
+        return problem_spec
+    key = json.dumps(problem_spec, sort_keys=True)
+    if key not in _PROBLEMS:
+        _PROBLEMS[key] = get_problem(problem_spec)
+    return _PROBLEMS[key]
 
 
 def cached_solver(problem_spec: dict[str, Any], solver: str, options: dict[str, Any] | None = None) -> Solver:
     """The solver for ``(problem, solver, options)`` built once per process (NLPs are costly)."""
     key = json.dumps([problem_spec, solver, options or {}], sort_keys=True)
     if key not in _SOLVERS:
-        _SOLVERS[key] = get_solver(solver, get_problem(problem_spec), options)
+        _SOLVERS[key] = get_solver(solver, cached_problem(problem_spec), options)
     return _SOLVERS[key]
 
 

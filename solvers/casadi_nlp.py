@@ -17,6 +17,7 @@ import numpy as np
 
 from harness.problems import Problem
 from solvers.base import Solution, SolverError
+from solvers.buffered import Buffered
 from solvers.options import parse_option_value
 from solvers.silence import captured_stdout
 
@@ -54,6 +55,26 @@ PLUGIN_DEFAULTS: dict[str, dict[str, Any]] = {
 _GENERIC_OPTIONS = {"print_time", "expand", "error_on_fail", "verbose", "bound_consistency"}
 
 
+class BufferedNLP(Buffered):
+    """An ``nlpsol`` evaluated in place: a dataset solve spends ~10% of its call converting to DM.
+
+    The statistics of a call are the buffer's own (``fn.stats()`` describes ``fn``'s calls only).
+    """
+
+    def __init__(self, fn: casadi.Function) -> None:
+        super().__init__(fn)
+        self.names = fn.name_in()
+        # the multiplier guesses keep nlpsol's defaults (0), as a call without them does
+        self.defaults = [np.full(arr.shape, fn.default_in(i)) for i, arr in enumerate(self.args)]
+
+    def solve(self, **values: np.ndarray) -> np.ndarray:
+        """The primal solution ``x`` for the inputs named as ``nlpsol`` names them."""
+        return self(*(values.get(name, d) for name, d in zip(self.names, self.defaults, strict=True)))[0]
+
+    def stats(self) -> dict[str, Any]:
+        return self._buffer.stats()
+
+
 def plugin_options(plugin: str, overrides: dict[str, Any]) -> dict[str, Any]:
     """Defaults merged with user options; bare keys go to the plugin (``tol`` -> ``ipopt.tol``)."""
     opts: dict[str, Any] = {"print_time": False, **PLUGIN_DEFAULTS[plugin]}
@@ -80,7 +101,8 @@ class CasadiSolver:
         # the problem's own defaults (Problem.solver_options) first, the user's options win
         self.options = plugin_options(plugin, {**problem.solver_options.get(plugin, {}), **self.user_options})
         self._nlps: dict[int, tuple[casadi.Function, dict[str, np.ndarray]]] = {}
-        self._rollouts: dict[int, casadi.Function] = {}
+        self._buffered: dict[int, BufferedNLP] = {}
+        self._rollouts: dict[int, Buffered] = {}
         # Fail now, not mid-dataset, on a bad option (fatrop only checks them when called); at the
         # middle of the x0 box, a state the problem declares valid (x = 0 can be singular: chain)
         self.solve((problem.x0_low + problem.x0_high) / 2, np.zeros((1, problem.n_r)), 1)
@@ -125,24 +147,25 @@ class CasadiSolver:
         except RuntimeError as err:
             raise SolverError(f"{self.name}: bad options {self.user_options}: {_last_line(err)}") from None
         self._nlps[horizon] = (fn, {k: np.array(v) for k, v in bounds.items()})
+        self._buffered[horizon] = BufferedNLP(fn)
         return self._nlps[horizon]
 
     def rollout(self, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
         """States ``x_0..x_N`` of ``u`` from ``x0``: the problem's step, evaluated by CasADi.
 
         The same single-source ``step`` as ``Problem.rollout`` (they agree to 1e-12), but one
-        compiled call instead of N numpy steps: dataset builds spend their time in the solver.
+        compiled call evaluated in place instead of N numpy steps: dataset builds spend their
+        time in the solver.
         """
         horizon = u.shape[0]
         if horizon not in self._rollouts:
-            self._rollouts[horizon] = self.problem.casadi_step.mapaccum("rollout", horizon)
-        x = np.asarray(self._rollouts[horizon](x0, u.T)).T
+            self._rollouts[horizon] = Buffered(self.problem.casadi_step.mapaccum("rollout", horizon))
+        (x,) = self._rollouts[horizon](x0, u)
         return np.vstack([x0[None, :], x])
 
     def initial_guess(self, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Stack controls and their model rollout into ``w`` (a feasible start)."""
-        x = self.rollout(x0, u)
-        return np.concatenate([np.concatenate([u[k], x[k + 1]]) for k in range(u.shape[0])])
+        return np.hstack([u, self.rollout(x0, u)[1:]]).reshape(-1)
 
     def solve(self, x0: np.ndarray, ref: np.ndarray, horizon: int, warm: Solution | None = None) -> Solution:
         pb = self.problem
@@ -150,7 +173,8 @@ class CasadiSolver:
             raise SolverError(f"horizon must be an integer >= 1, got {horizon!r}")
         horizon = int(horizon)
         x0, ref = pb.check_point(x0, ref, horizon)
-        fn, bounds = self._nlp(horizon)
+        _, bounds = self._nlp(horizon)
+        fn = self._buffered[horizon]
         u_guess = np.zeros((horizon, pb.n_u)) if warm is None else _fit(warm.u, horizon)
         w0 = self.initial_guess(x0, np.clip(u_guess, pb.u_min, pb.u_max))
         args = {
@@ -162,12 +186,12 @@ class CasadiSolver:
             if self.name == "bonmin":
                 with captured_stdout() as printed:
                     start = time.perf_counter()
-                    out = fn(**args)
+                    w = fn.solve(**args)
                     elapsed = time.perf_counter() - start
                 iterations = _bonmin_iterations(printed[0])
             else:
                 start = time.perf_counter()
-                out = fn(**args)
+                w = fn.solve(**args)
                 elapsed = time.perf_counter() - start
                 iterations = None
         except RuntimeError as err:
@@ -179,7 +203,7 @@ class CasadiSolver:
                 f"{self.name} stopped without a status (sqpmethod does when its Hessian convexification "
                 "fails: try convexify_strategy=none or a larger max_iter_eig)"
             ) from None
-        w = np.asarray(out["x"]).reshape(horizon, pb.n_u + pb.n_x)
+        w = w.reshape(horizon, pb.n_u + pb.n_x)
         u_raw = w[:, : pb.n_u]
         u = np.clip(u_raw, pb.u_min, pb.u_max)
         violation = float(np.max(np.abs(u_raw - u)))

@@ -117,11 +117,13 @@ class Certifier:
         g = np.reshape(grad, u.shape)  # (N, n_u): Buffered takes and gives the transposed layout
         if not (np.isfinite(value) and np.all(np.isfinite(g)) and np.all(np.isfinite(h))):
             return dict.fromkeys(TOLERANCES, float("nan"))  # an overflowing cost proves nothing
-        span = pb.u_max - pb.u_min
+        u_min, u_max = pb.u_min, pb.u_max  # properties: each read builds its arrays again
+        span = u_max - u_min
         scale = span / max(1.0, abs(value))
-        at_lower = u - pb.u_min <= ACTIVE * span
-        at_upper = pb.u_max - u <= ACTIVE * span
-        distance = np.where(at_lower, u - pb.u_min, 0.0) + np.where(at_upper, pb.u_max - u, 0.0)
+        above, below = u - u_min, u_max - u
+        at_lower = above <= ACTIVE * span
+        at_upper = below <= ACTIVE * span
+        distance = np.where(at_lower, above, 0.0) + np.where(at_upper, below, 0.0)
         h = np.reshape(h, -1)
         infeasible = float(max(raw_excess, defect, np.max(h, initial=0.0)))
         active_h = np.flatnonzero(h >= -ACTIVE_H)

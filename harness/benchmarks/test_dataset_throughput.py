@@ -1,32 +1,80 @@
-"""Dataset throughput: rows per second for 1 and 2 workers, and how much of it is solving.
+"""Dataset throughput: rows per second for 1 and 2 workers, and how much of the wall time is solving.
 
-The timed build (8 vehicle samples x horizons 1-15, parts of 2 samples) runs on a pool
-that is already up and has built its solvers (a warm-up build first), which is the steady
-state of a long build; ``cold_wall_s`` is the warm-up build, start-up included.
+The timed build (:data:`SAMPLES` vehicle samples x horizons 1-15, ipopt, parts of :data:`PART`
+samples) runs :data:`ROUNDS` times on a pool that is already up and whose every worker has
+built its solvers (a first build, then :func:`warm_every_worker`), which is the steady state
+of a long build; ``cold_wall_s`` is the first build, start-up included. Under
+``--benchmark-disable`` (``make test``) one round of :data:`DISABLED_SAMPLES` samples runs.
+The round with the median wall time is reported. On a 2-core machine shared with other jobs
+the 2-worker case competes with them for the second core: read it with ``load_average``.
 
-``solver_share`` is the time inside the NLP solves (``solve_time_s``, both attempts) over
-``wall x workers``; with one worker ``solve_call_share`` is the same for the whole
-``Solver.solve`` call (including the problem's numpy rollouts around the NLP), i.e. the
-part of the wall time that is not the dataset builder's own work.
+``extra_info`` (``kind="dataset_throughput"``, one entry per worker count):
+
+- ``workers``, ``rows``, ``solves`` (solver calls: rows plus retries), ``rounds``;
+- ``wall_s``: the median round's wall time, ``rounds_wall_s`` every round's;
+- ``rows_per_s``: rows / ``wall_s``; ``solves_per_s_per_core``: solves / (``wall_s`` x workers);
+- ``solver_share``: time inside the NLP solves (``solve_time_s`` of the rows, both attempts)
+  over ``wall_s x workers``;
+- ``solve_call_share`` (1 worker only: the workers of a pool cannot be timed from here): the
+  whole ``CasadiSolver.solve`` calls (the NLP and the problem's rollouts around it) over ``wall_s``;
+- ``speedup_vs_1_worker`` (2 workers, when the 1-worker case ran earlier in the same session):
+  ``rows_per_s`` over the 1-worker case's;
+- ``cold_wall_s``; ``load_average``: ``os.getloadavg()`` after the timed rounds; ``note``.
 """
 
 from __future__ import annotations
 
 import itertools
+import multiprocessing
+import os
 import time
 
+import numpy as np
 import pytest
 
 from harness.dataset import build_dataset
-from harness.parallel import executor
+from harness.parallel import InlineExecutor, cached_solver, executor
+from harness.problems import get_problem
 from solvers.casadi_nlp import CasadiSolver
 
-SAMPLES, HORIZONS, PART = 8, range(1, 16), 2
+SAMPLES, DISABLED_SAMPLES, HORIZONS, PART, ROUNDS = 8, 4, range(1, 16), 2, 5
+PROBLEM, SOLVER = "vehicle", "ipopt"
+#: rows per second of the 1-worker case in this session (the 2-worker case's baseline)
+_ROWS_PER_S: dict[int, float] = {}
 _runs = itertools.count()
+
+
+def build_solvers(problem_spec: dict) -> None:
+    """This process's cached solver, with its NLP built for every horizon (one solve each)."""
+    pb = get_problem(problem_spec)
+    solver = cached_solver(problem_spec, SOLVER, {})
+    x0 = (pb.x0_low + pb.x0_high) / 2
+    for n in HORIZONS:
+        solver.solve(x0, np.zeros((n, pb.n_r)), n)
+
+
+def warm_up(barrier, problem_spec: dict) -> int:
+    """In a worker: :func:`build_solvers`, then wait for the others (so each worker runs one)."""
+    build_solvers(problem_spec)
+    barrier.wait(timeout=120)
+    return os.getpid()
+
+
+def warm_every_worker(pool, workers: int) -> None:
+    """Every worker of ``pool`` has built its solvers (a warm-up build may miss a late-started one)."""
+    spec = get_problem(PROBLEM).spec
+    if isinstance(pool, InlineExecutor):
+        build_solvers(spec)
+        return
+    with multiprocessing.get_context("spawn").Manager() as manager:
+        barrier = manager.Barrier(workers)
+        futures = [pool.submit(warm_up, barrier, spec) for _ in range(workers)]
+        assert len({f.result() for f in futures}) == workers
 
 
 @pytest.mark.parametrize("workers", [1, 2])
 def test_dataset_throughput(benchmark, tmp_path, monkeypatch, workers):
+    samples = DISABLED_SAMPLES if benchmark.disabled else SAMPLES
     timed = {"calls": 0.0}
     if workers == 1:  # in-process: the whole Solver.solve call can be timed too
         original = CasadiSolver.solve
@@ -39,31 +87,44 @@ def test_dataset_throughput(benchmark, tmp_path, monkeypatch, workers):
                 timed["calls"] += time.perf_counter() - start
 
         monkeypatch.setattr(CasadiSolver, "solve", timed_solve)
-    spec = {"problem": "vehicle", "horizons": HORIZONS, "part_size": PART, "progress": False}
+    spec = {"problem": PROBLEM, "horizons": HORIZONS, "part_size": PART, "progress": False}
     results = []
     with executor(workers) as pool:
         start = time.perf_counter()
         build_dataset(tmp_path / "warm-up", samples=workers * PART, pool=pool, **spec)
         cold = time.perf_counter() - start
+        warm_every_worker(pool, workers)
 
         def build():
             timed["calls"] = 0.0
             start = time.perf_counter()
-            summary = build_dataset(tmp_path / f"run{next(_runs)}", samples=SAMPLES, pool=pool, **spec)
-            results.append((summary, time.perf_counter() - start, timed["calls"]))
+            summary = build_dataset(tmp_path / f"run{next(_runs)}", samples=samples, pool=pool, **spec)
+            results.append((time.perf_counter() - start, summary, timed["calls"]))
 
-        benchmark.pedantic(build, rounds=1, iterations=1)
-    summary, wall, calls = results[-1]
-    assert summary["rows"] == SAMPLES * len(HORIZONS) and summary["complete"]
-    benchmark.extra_info.update(
-        {
-            "workers": workers,
-            "rows": summary["rows"],
-            "wall_s": wall,
-            "rows_per_s": summary["rows"] / wall,
-            "solver_share": summary["solve_time_s"] / (wall * workers),
-            **({"solve_call_share": calls / wall} if workers == 1 else {}),
-            "cold_wall_s": cold,
-            "note": "shared machine; one round on a warm pool",
-        }
-    )
+        benchmark.pedantic(build, rounds=1 if benchmark.disabled else ROUNDS, iterations=1)
+    load = list(os.getloadavg())
+    wall, summary, calls = sorted(results, key=lambda r: r[0])[(len(results) - 1) // 2]  # the median
+    assert summary["rows"] == samples * len(HORIZONS) and summary["complete"]
+    solves = summary["rows"] + summary["retried"]
+    rows_per_s = summary["rows"] / wall
+    info = {
+        "kind": "dataset_throughput",
+        "workers": workers,
+        "rows": summary["rows"],
+        "solves": solves,
+        "rounds": len(results),
+        "wall_s": wall,
+        "rounds_wall_s": [r[0] for r in results],
+        "rows_per_s": rows_per_s,
+        "solves_per_s_per_core": solves / (wall * workers),
+        "solver_share": summary["solve_time_s"] / (wall * workers),
+        "cold_wall_s": cold,
+        "load_average": load,
+        "note": "shared machine: the 2-worker case competes with other jobs for the second core",
+    }
+    if workers == 1:
+        info["solve_call_share"] = calls / wall
+        _ROWS_PER_S[1] = rows_per_s
+    elif 1 in _ROWS_PER_S:
+        info["speedup_vs_1_worker"] = rows_per_s / _ROWS_PER_S[1]
+    benchmark.extra_info.update(info)

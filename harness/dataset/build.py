@@ -27,8 +27,8 @@ from harness.dataset.schema import DatasetError, schema
 from harness.dataset.store import part_name, part_summary, sha256_file
 from harness.dataset.worker import solve_part
 from harness.io import write_atomic
-from harness.parallel import cached_solver, executor, run_tasks
-from harness.problems import Problem, get_problem
+from harness.parallel import cached_problem, cached_solver, executor, run_tasks
+from harness.problems import Problem
 from harness.progress import bar as progress_bar
 from harness.sampling import make_sampler
 from solvers.options import parse_option_value
@@ -63,7 +63,7 @@ def build_dataset(
     Raises :class:`DatasetError`, ``ProblemError`` or ``SolverError`` on bad input before
     any solve starts.
     """
-    pb = get_problem(problem)
+    pb = cached_problem(problem)
     horizons = _horizons(horizons)
     if part_size < 1:
         raise DatasetError(f"part size must be >= 1, got {part_size}")

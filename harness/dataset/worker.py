@@ -12,8 +12,8 @@ from typing import Any
 
 import numpy as np
 
-from harness.parallel import cached_solver
-from harness.problems import Problem, get_problem
+from harness.parallel import cached_problem, cached_solver
+from harness.problems import Problem
 from solvers import Solution, Solver, SolverError
 from solvers.certificate import TOLERANCES
 
@@ -67,7 +67,7 @@ def _residuals(sol: Solution) -> dict[str, float]:
 
 def solve_part(task: dict[str, Any]) -> list[dict[str, Any]]:
     """Every horizon and solver for one part's points -> rows (runs in a worker)."""
-    pb = get_problem(task["problem"])
+    pb = cached_problem(task["problem"])  # get_problem costs ~10 ms a call
     solvers = [(name, cached_solver(task["problem"], name, opts)) for name, opts in task["solvers"]]
     rows = []
     for k, sample_id in enumerate(task["sample_id"]):
