@@ -57,6 +57,10 @@ from policies.rmpc import Arch, RMPCPolicy, build_net, default_box, restore
 
 OBJECTIVES = ("paper", "balanced", "imitation")
 KINDS = ("rmpc", "mlp")
+#: learning-rate schedules (see :func:`learning_rate`)
+SCHEDULES = ("constant", "cosine")
+#: the cosine schedule ends at this fraction of ``lr``
+COSINE_FLOOR = 0.01
 #: weight of the path-constraint penalty of a new run (see the module doc)
 CONSTRAINT_PENALTY = 1e3
 #: the weight of a run stored before the penalty existed: those trained without it
@@ -83,6 +87,12 @@ class TrainSettings:
     #: ``rho`` of the path-constraint penalty of the rollout objectives (0: constraints ignored;
     #: ``imitation`` fits feasible optima and has none); see the module doc
     constraint_penalty: float = CONSTRAINT_PENALTY
+    #: ``constant``, or ``cosine``: from ``lr`` down to ``COSINE_FLOOR * lr`` over ``decay_iterations``
+    lr_schedule: str = "constant"
+    #: iterations of linear warm-up to ``lr`` (0: none); runs stored before it had none
+    warmup: int = 0
+    #: the cosine schedule's length (the run's planned iterations; later ones stay at the floor)
+    decay_iterations: int = 0
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -108,6 +118,14 @@ class TrainSettings:
         rho = self.constraint_penalty
         if isinstance(rho, bool) or not isinstance(rho, int | float) or not (0 <= rho < math.inf):
             raise PolicyError(f"constraint penalty must be a finite number >= 0, got {rho!r}")
+        if self.lr_schedule not in SCHEDULES:
+            raise PolicyError(f"unknown lr schedule {self.lr_schedule!r}; use {' or '.join(SCHEDULES)}")
+        for name in ("warmup", "decay_iterations"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise PolicyError(f"{name} must be an integer >= 0, got {value!r}")
+        if self.lr_schedule == "cosine" and self.decay_iterations < 1:
+            raise PolicyError("the cosine lr schedule needs decay_iterations >= 1 (the run's iterations)")
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -123,12 +141,16 @@ class TrainSettings:
             "seed": self.seed,
             "dataset": self.dataset,
             "constraint_penalty": self.constraint_penalty,
+            "lr_schedule": self.lr_schedule,
+            "warmup": self.warmup,
+            "decay_iterations": self.decay_iterations,
         }
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainSettings:
         """Stored settings; a run stored before ``constraint_penalty`` existed was trained without
-        the penalty, so it resumes with 0 (:data:`LEGACY_CONSTRAINT_PENALTY`), the same objective."""
+        the penalty, so it resumes with 0 (:data:`LEGACY_CONSTRAINT_PENALTY`), the same objective;
+        one stored before the schedule fields had a constant ``lr`` (their defaults)."""
         return cls(
             **{
                 "constraint_penalty": LEGACY_CONSTRAINT_PENALTY,
@@ -137,6 +159,21 @@ class TrainSettings:
                 "horizons": tuple(d["horizons"]),
             }
         )
+
+
+def learning_rate(settings: TrainSettings, iteration: int) -> float:
+    """The lr of step ``iteration + 1``: a function of the iteration alone, so resume stays exact.
+
+    Linear warm-up over ``warmup`` steps (a high ``lr`` on a fresh GRU otherwise starts with
+    oversized Adam steps), then constant or a cosine from ``lr`` to ``COSINE_FLOOR * lr`` at
+    ``decay_iterations``.
+    """
+    s = settings
+    scale = min(1.0, (iteration + 1) / s.warmup) if s.warmup else 1.0
+    if s.lr_schedule == "cosine":
+        done = min(1.0, iteration / s.decay_iterations)
+        scale *= COSINE_FLOOR + (1 - COSINE_FLOOR) * 0.5 * (1 + math.cos(math.pi * done))
+    return s.lr * scale
 
 
 def imitation_objective(
@@ -173,7 +210,48 @@ def rollout_terms(
     cost (a test proves they agree). ``starts`` (B,) gives each row's first step (1 = the paper's
     rollout); before it the row holds its ``x0`` and adds no cost or penalty, so ``pi^{N-s+1}``
     meets a fresh state. Every row ends at step N, where ``V_f`` is added.
+
+    Rows that have not started are not evaluated at all: sorted by ``starts``, the rows active at
+    step i are a prefix, so step i runs the policy and the dynamics on that prefix only (the
+    balanced objective's default restarts skip ~30% of the GRU cycles this way; the rows, costs
+    and gradients are the same as masking, up to float summation order).
     """
+    ops = torch_ops()
+    n_rows, n_steps = x0.shape[0], ref.shape[1]
+    if starts is None:
+        order, active = None, [n_rows] * n_steps
+    else:
+        order = torch.argsort(starts, stable=True)
+        x0, ref = x0[order], ref[order]
+        steps = torch.arange(1, n_steps + 1, dtype=starts.dtype)
+        active = torch.searchsorted(starts[order].contiguous(), steps, right=True).tolist()
+    x = x0
+    total = torch.zeros(n_rows, dtype=x0.dtype)
+    violation = torch.zeros(n_rows, dtype=x0.dtype)
+    for i, m in enumerate(active, start=1):
+        if m == 0:
+            continue
+        xa = x[:m]
+        u = net.last(xa, ref[:m, i - 1 :])
+        x_next = problem.step(xa, u, ops)
+        total = total + pad_rows(problem.utility(x_next, ref[:m, i - 1], u, ops), n_rows)
+        violation = violation + pad_rows(constraint_violation(problem, x_next, u), n_rows)
+        x = x_next if m == n_rows else torch.cat([x_next, x[m:]])
+    final = terminal_cost(problem, x, ref[:, -1])
+    if final is not None:
+        total = total + final
+    if order is None:
+        return total, violation
+    inverse = torch.argsort(order)
+    return total[inverse], violation[inverse]
+
+
+def masked_rollout_terms(
+    net: Any, problem: Problem, x0: Tensor, ref: Tensor, starts: Tensor | None
+) -> tuple[Tensor, Tensor]:
+    """:func:`rollout_terms` as it was first written: every row at every step, the unstarted
+    ones masked out. Kept as the reference the prefix evaluation is tested against, and as the
+    baseline code path of the time-to-accuracy benchmark."""
     ops = torch_ops()
     x = x0
     total = torch.zeros(x0.shape[0], dtype=x0.dtype)
@@ -192,6 +270,11 @@ def rollout_terms(
             violation = violation + torch.where(active, excess, torch.zeros_like(excess))
     final = terminal_cost(problem, x, ref[:, -1])
     return (total if final is None else total + final), violation
+
+
+def pad_rows(v: Tensor, n_rows: int) -> Tensor:
+    """``v`` (m,) extended with zeros to ``n_rows``: the rows that have not started add nothing."""
+    return v if v.shape[0] == n_rows else torch.cat([v, v.new_zeros(n_rows - v.shape[0])])
 
 
 def rollout_cost(
@@ -338,6 +421,9 @@ class Trainer:
             raise PolicyError(f"training diverged at iteration {self.iteration + 1} (loss {float(loss)})")
         self.optimizer.zero_grad()
         loss.backward()
+        lr = learning_rate(self.settings, self.iteration)
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
         self.optimizer.step()
         self.iteration += 1
         return float(loss.detach())

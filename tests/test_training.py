@@ -1,5 +1,6 @@
 """Algorithm 1 and its variants: J decreases, the balanced restart is the paper's objective
-from a fresh state, resume is exact, and ``harness train`` keeps its promises."""
+from a fresh state, skipping unstarted rows changes nothing, the lr schedule is a function of
+the iteration, resume is exact, and ``harness train`` keeps its promises."""
 
 import json
 
@@ -9,12 +10,22 @@ import torch
 from click.testing import CliRunner
 
 from harness.cli import main
+from harness.problems import DoubleIntegrator
 from policies import load_policy
 from policies.base import PolicyError
 from policies.checkpoint import CheckpointError, save_checkpoint
 from policies.rmpc import Arch
 from policies.runs import train_runs
-from policies.training import Evaluator, Trainer, TrainSettings, rmpc_objective
+from policies.training import (
+    COSINE_FLOOR,
+    Evaluator,
+    Trainer,
+    TrainSettings,
+    learning_rate,
+    masked_rollout_terms,
+    rmpc_objective,
+    rollout_terms,
+)
 
 TINY = Arch(hidden=8, head=(8,), activation="relu")
 LQ = {"name": "lq", "params": {}}
@@ -53,10 +64,64 @@ def test_balanced_restart_at_step_s_is_the_paper_objective_of_the_remaining_hori
         assert torch.allclose(restarted, rmpc_objective(net, pb, x0, ref[:, 2:], None))
 
 
-def test_resume_reproduces_an_uninterrupted_run_exactly(tmp_path):
-    straight = Trainer(settings(objective="balanced"))
+class Terminal(DoubleIntegrator):
+    """The double integrator (its |v| <= 1 constraint) plus a terminal cost."""
+
+    def terminal_cost(self, x_last, r_last, ops):
+        return 10.0 * (x_last[..., 0] - r_last[..., 0]) ** 2
+
+
+@pytest.mark.parametrize("problem", ["lq", "terminal"])
+def test_skipping_unstarted_rows_gives_the_masked_rollout_and_its_gradients(problem):
+    """Random starts (some rows never start before step N): per-row cost, penalty and gradient."""
+    pb = {"lq": None, "terminal": Terminal()}[problem]
+    trainer = Trainer(settings(problem=LQ if pb is None else {"name": "double_integrator", "params": {}}))
+    pb = pb or trainer.problem
+    x0, ref = (torch.tensor(a).float() for a in trainer.sampler.draw(np.random.default_rng(2), 64))
+    x0 = 3 * x0  # far out: the double integrator's constraint is violated on some rows
+    starts = torch.as_tensor(np.random.default_rng(3).integers(1, ref.shape[1] + 1, 64))
+    starts[:3] = ref.shape[1]  # rows that only take the last step
+    params = list(trainer.net.parameters())
+    terms = [fn(trainer.net, pb, x0, ref, starts) for fn in (rollout_terms, masked_rollout_terms)]
+    for new, old in zip(*terms, strict=True):
+        torch.testing.assert_close(new, old, rtol=1e-6, atol=1e-6)
+    assert problem == "lq" or float(terms[1][1].detach().max()) > 0  # the penalty term is exercised
+    grads = [torch.autograd.grad((cost + 10 * pen).mean(), params) for cost, pen in terms]
+    for new, old in zip(*grads, strict=True):
+        torch.testing.assert_close(new, old, rtol=1e-5, atol=1e-6)
+
+
+def test_lr_schedule_warms_up_linearly_and_decays_by_a_cosine_to_its_floor():
+    s = settings(lr=1e-2, lr_schedule="cosine", warmup=4, decay_iterations=20)
+    lr = [learning_rate(s, it) for it in range(30)]
+
+    def cosine(it):
+        return COSINE_FLOOR + (1 - COSINE_FLOOR) * (1 + np.cos(np.pi * it / 20)) / 2
+
+    assert lr[:4] == pytest.approx([1e-2 * (it + 1) / 4 * cosine(it) for it in range(4)])
+    assert lr[10] == pytest.approx(1e-2 * (1 + COSINE_FLOOR) / 2)
+    assert lr[20:] == pytest.approx([1e-2 * COSINE_FLOOR] * 10)  # past the planned iterations: the floor
+    assert all(a > b for a, b in zip(lr[3:20], lr[4:21], strict=True))
+    assert [learning_rate(settings(lr=3e-3), it) for it in (0, 7, 10**6)] == [3e-3] * 3
+
+
+def test_settings_stored_before_lr_schedules_resume_with_a_constant_lr():
+    stored = settings().as_dict()
+    for key in ("lr_schedule", "warmup", "decay_iterations"):
+        stored.pop(key)
+    old = TrainSettings.from_dict(stored)
+    assert (old.lr_schedule, old.warmup, old.decay_iterations) == ("constant", 0, 0)
+    assert (
+        TrainSettings.from_dict(settings(lr_schedule="cosine", decay_iterations=9).as_dict()).decay_iterations
+        == 9
+    )
+
+
+@pytest.mark.parametrize("schedule", [{}, {"lr_schedule": "cosine", "warmup": 2, "decay_iterations": 6}])
+def test_resume_reproduces_an_uninterrupted_run_exactly(tmp_path, schedule):
+    straight = Trainer(settings(objective="balanced", **schedule))
     straight.run(8, quiet=True)
-    first = Trainer(settings(objective="balanced"))
+    first = Trainer(settings(objective="balanced", **schedule))
     first.run(3, quiet=True, checkpoint_path=tmp_path / "half.pt")
     resumed = Trainer.resume(tmp_path / "half.pt")
     assert resumed.iteration == 3
@@ -94,6 +159,9 @@ def test_evaluator_gives_zero_for_the_exact_policy_and_more_for_a_fresh_network(
         ({"kind": "mlp", "objective": "balanced"}, "balanced"),
         ({"horizons": (3, 5)}, "single"),
         ({"lr": -1.0}, "lr"),
+        ({"lr_schedule": "fancy"}, "schedule"),
+        ({"lr_schedule": "cosine"}, "decay_iterations"),
+        ({"warmup": -1}, "warmup"),
     ],
 )
 def test_bad_settings_are_refused(kw, match):
@@ -159,6 +227,25 @@ def test_cli_resume_continues_and_refuses_other_settings(tmp_path):
     assert "4 in total" in res.output
     clash = CliRunner().invoke(main, ["train", "--resume", str(out), "--arch", "paper"])
     assert clash.exit_code == 2 and "--arch" in clash.output
+    clash = CliRunner().invoke(main, ["train", "--resume", str(out), "--lr-schedule", "cosine"])
+    assert clash.exit_code == 2 and "--lr-schedule" in clash.output
+
+
+def test_cli_cosine_schedule_decays_over_the_given_iterations(tmp_path):
+    from policies.checkpoint import load_checkpoint
+
+    out = tmp_path / "p.pt"
+    res = train(
+        "--iterations", "4", "--lr", "1e-2", "--lr-schedule", "cosine", "--warmup", "2", "--out", str(out)
+    )
+    assert res.exit_code == 0, res.output
+    stored = TrainSettings.from_dict(
+        {k: v for k, v in load_checkpoint(out).config["training"].items() if k not in ("iteration", "wall_s")}
+    )
+    assert (stored.lr_schedule, stored.warmup, stored.decay_iterations) == ("cosine", 2, 4)
+    res = CliRunner().invoke(main, ["-q", "train", "--resume", str(out), "--iterations", "6"])
+    assert res.exit_code == 0 and "6 in total" in res.output  # more iterations: the plan stays at 4
+    assert Trainer.resume(out).settings.decay_iterations == 4
 
 
 @pytest.mark.parametrize("workers", ["1", "2"])

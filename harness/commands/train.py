@@ -13,7 +13,7 @@ from harness.ranges import parse_int_list
 from harness.sampling import load_spec
 from policies.rmpc import parse_arch
 from policies.runs import run_paths, train_runs
-from policies.training import CONSTRAINT_PENALTY, OBJECTIVES, Trainer, TrainSettings
+from policies.training import CONSTRAINT_PENALTY, OBJECTIVES, SCHEDULES, Trainer, TrainSettings
 
 #: options a resumed run takes from its checkpoint; giving a different value is an error
 FIXED_ON_RESUME = (
@@ -28,6 +28,8 @@ FIXED_ON_RESUME = (
     "batch",
     "seed",
     "constraint_penalty",
+    "lr_schedule",
+    "warmup",
 )
 #: option name -> TrainSettings field where they differ
 SETTING_OF = {"policy_kind": "kind", "horizon": "horizons", "imitation_dataset": "dataset"}
@@ -64,6 +66,9 @@ def settings_from_options(opts: dict[str, Any], seed: int) -> TrainSettings:
         seed=seed,
         dataset=str(opts["imitation_dataset"]) if opts["imitation_dataset"] else None,
         constraint_penalty=opts["constraint_penalty"],
+        lr_schedule=opts["lr_schedule"],
+        warmup=opts["warmup"],
+        decay_iterations=opts["iterations"] if opts["lr_schedule"] == "cosine" else 0,
     )
 
 
@@ -135,7 +140,22 @@ def check_resume_options(ctx: click.Context, trainer: Trainer, opts: dict[str, A
     help="rho of the path-constraint penalty rho * sum_i sum_j max(0, h_j(x_i, u_{i-1}))^2 added to "
     "the loss (violations shrink like 1/rho; 0: train on the cost alone). No effect without constraints.",
 )
-@click.option("--lr", type=float, default=2e-4, show_default=True, help="Adam learning rate.")
+@click.option("--lr", type=float, default=2e-4, show_default=True, help="Adam learning rate (the peak one).")
+@click.option(
+    "--lr-schedule",
+    type=click.Choice(SCHEDULES),
+    default="constant",
+    show_default=True,
+    help="constant, or cosine: from --lr down to 1% of it over --iterations (fixed at the first run; "
+    "a resumed run past them stays at 1%).",
+)
+@click.option(
+    "--warmup",
+    type=click.IntRange(0),
+    default=0,
+    show_default=True,
+    help="Iterations of linear lr warm-up up to --lr (the fast, accurate run uses 100).",
+)
 @click.option(
     "--batch", type=click.IntRange(1, 1_000_000), default=256, show_default=True, help="Batch size."
 )
@@ -176,9 +196,10 @@ def check_resume_options(ctx: click.Context, trainer: Trainer, opts: dict[str, A
 @click.option(
     "--threads",
     type=click.IntRange(1, MAX_PROCESSES),
-    default=2,
+    default=1,
     show_default=True,
-    help="torch threads (2 = both cores; on a machine busy with other jobs, 1 is often faster).",
+    help="torch threads. 1 by default: a GRU-64 step is many small ops, so on 2 cores a second thread "
+    "gained <= 10% when idle and ran 5x slower at load 3 (20x at load 6) when other jobs held a core.",
 )
 @click.option(
     "--workers",
@@ -193,7 +214,13 @@ def train(ctx: click.Context, **opts: Any) -> None:
 
     \b
     Paper set-up:   harness train --arch paper --objective paper
-    Fast, accurate: harness train --arch small --objective balanced --lr 1e-3
+    Fast, accurate: harness train --arch small --objective balanced --lr 1e-2 --batch 128
+                      --lr-schedule cosine --warmup 100 --iterations 3000
+
+    On 2 quiet cores (1 thread, ~10 it/s) the fast, accurate run reached max e_N <= 1% over
+    N = 1..15 on 400 held-out vehicle points after 50 s and <= 0.5% after 145 s (seeds 1 and 2:
+    600-750 and 1350-1500 iterations), ending at 0.32%; the older --lr 1e-3 at batch 256 was
+    at 1.2% after 3 minutes. The cosine decay matters: at a constant 1e-2, e_N swung back up.
 
     Writes a checkpoint (weights + JSON config, loadable as rmpc:PATH or mlp:PATH) and a
     JSON Lines log with the loss and, with --eval-dataset, e_N per horizon over wall time.
