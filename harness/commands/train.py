@@ -92,7 +92,7 @@ def check_resume_options(ctx: click.Context, trainer: Trainer, opts: dict[str, A
 @click.option(
     "--sampler",
     type=click.Path(path_type=Path),
-    help="Sampler TOML for x0 and references (default: the problem's, as in datasets/vehicle.toml).",
+    help="Sampler for x0 and references: a TOML file or a shipped name (default: the problem's own).",
 )
 @click.option(
     "--policy",
