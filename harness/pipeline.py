@@ -172,8 +172,9 @@ class Run:
     def inputs(self, stage: Stage) -> dict[str, str]:
         return {str(p): content_digest(p) for p in stage.inputs}
 
-    def why_rerun(self, stage: Stage, key: str) -> str | None:
-        """None when the recorded result can be reused, else why the stage runs (for the log)."""
+    def why_rerun(self, stage: Stage, inputs: dict[str, str]) -> str | None:
+        """None when the recorded result can be reused, else why the stage runs (for the log);
+        ``inputs`` are the stage's input digests, hashed once by the caller."""
         rec = self.record["stages"].get(stage.name)
         if not rec or not rec.get("finished"):
             return "not run yet" if not rec else "did not finish"
@@ -181,9 +182,9 @@ class Run:
             return "its command changed"
         if "key" not in rec:
             return "recorded without an input key (by an older harness)"
-        if rec.get("key") != key:
+        if rec.get("key") != stage_key(stage, inputs):
             old = rec.get("inputs") or {}
-            changed = [p for p, d in self.inputs(stage).items() if old.get(p) != d]
+            changed = [p for p, d in inputs.items() if old.get(p) != d]
             what = f"inputs changed: {', '.join(changed)}" if changed else "code or package versions changed"
             return f"{what} since {rec['finished']}"
         missing = [str(p) for p in stage.outputs if not p.exists()]
@@ -197,12 +198,12 @@ class Run:
         return None
 
     def done(self, stage: Stage) -> bool:
-        return self.why_rerun(stage, stage_key(stage, self.inputs(stage))) is None
+        return self.why_rerun(stage, self.inputs(stage)) is None
 
     def run(self, stage: Stage, echo=print) -> dict[str, Any]:
         inputs = self.inputs(stage)
         key = stage_key(stage, inputs)
-        why = self.why_rerun(stage, key)
+        why = self.why_rerun(stage, inputs)
         if why is None:
             rec = self.record["stages"][stage.name]
             where = "here" if rec.get("origin") == self.origin else "elsewhere: a committed reference run"
