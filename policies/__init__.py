@@ -28,6 +28,7 @@ BUILTIN: dict[str, str] = {
     "zero": "policies.loaders:zero",
     "rmpc": "policies.loaders:rmpc",
     "mlp": "policies.loaders:mlp",
+    "stepmlp": "policies.loaders:stepmlp",
     "onnx": "policies.loaders:onnx",
     "casadi": "policies.loaders:casadi",
 }

@@ -54,6 +54,13 @@ def mlp(arg: str, problem: Problem | None) -> Policy:
     return load_mlp(_need_path("mlp", arg), problem)
 
 
+def stepmlp(arg: str, problem: Problem | None) -> Policy:
+    """``stepmlp:PATH``: the step-indexed MLP baseline from ``harness train --policy stepmlp``."""
+    from policies.stepmlp import load_stepmlp
+
+    return load_stepmlp(_need_path("stepmlp", arg), problem)
+
+
 def onnx(arg: str, problem: Problem | None) -> Policy:
     """``onnx:PATH``: a model from ``harness export --format onnx`` (ONNX Runtime)."""
     _require("onnx", "onnxruntime")
@@ -73,7 +80,7 @@ def casadi(arg: str, problem: Problem | None) -> Policy:
 #: policies shipped with the package, addressable as ``KIND:pretrained/NAME``
 PRETRAINED = Path(__file__).resolve().parent / "pretrained"
 #: the file a ``KIND:pretrained/NAME`` spec names: ``NAME-KIND.EXT``
-_SUFFIX = {"rmpc": ".pt", "mlp": ".pt", "onnx": ".onnx", "casadi": ".casadi"}
+_SUFFIX = {"rmpc": ".pt", "mlp": ".pt", "stepmlp": ".pt", "onnx": ".onnx", "casadi": ".casadi"}
 
 
 def shipped(kind: str) -> list[str]:

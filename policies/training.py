@@ -12,7 +12,14 @@ starts a fraction of each batch at a random step ``s`` from its fresh ``x0`` (st
 ``s`` are skipped), so every horizon is trained on fresh states too.
 
 The ``mlp`` baseline trains network N on the N-step cost of its open-loop sequence.
-``imitation`` (either kind) instead fits the first optimal controls stored in a dataset.
+``imitation`` (any kind) instead fits the first optimal controls stored in a dataset.
+
+The ``stepmlp`` baseline (GOPS FHADP style, :mod:`policies.stepmlp`) is one feed-forward network
+``pi(x, r_1..r_k, k)`` with the horizon as an input. It is the closest non-recurrent rival of RMPC:
+the same inputs, the same N_max and the same objectives (``paper``, ``balanced`` and ``imitation``
+run the very code RMPC runs, since :func:`rollout_terms` only calls ``net.last``), but no
+recurrence: ``pi^c`` is one forward pass of the whole network instead of c GRU cycles, so an
+equal-budget comparison of the two tests what the recurrence buys.
 
 Every rollout cost is the problem's: the stage costs plus its terminal cost ``V_f(x_N, r_N)``
 (every rollout, balanced restarts too, ends at step N). Path constraints ``h(x_i, u_{i-1}) <= 0``,
@@ -54,9 +61,12 @@ from policies.base import Policy, PolicyError
 from policies.checkpoint import Checkpoint, CheckpointError, load_checkpoint, save_checkpoint, versions
 from policies.mlp import MLPBank, MLPPolicy
 from policies.rmpc import Arch, RMPCPolicy, build_net, default_box, restore
+from policies.stepmlp import StepMLPPolicy, build_stepmlp
 
 OBJECTIVES = ("paper", "balanced", "imitation")
-KINDS = ("rmpc", "mlp")
+KINDS = ("rmpc", "mlp", "stepmlp")
+#: the kinds trained for one N_max that answer every horizon 1..N_max (checkpoint field ``horizon``)
+SINGLE_HORIZON = ("rmpc", "stepmlp")
 #: learning-rate schedules (see :func:`learning_rate`)
 SCHEDULES = ("constant", "cosine")
 #: the cosine schedule ends at this fraction of ``lr``
@@ -75,7 +85,7 @@ class TrainSettings:
     sampler: dict[str, Any] = field(default_factory=lambda: {"reference": {"family": "sine"}})
     kind: str = "rmpc"
     arch: Arch = Arch()
-    #: rmpc: ``[N_max]``; mlp: one network per listed horizon
+    #: rmpc, stepmlp: ``[N_max]``; mlp: one network per listed horizon
     horizons: tuple[int, ...] = (15,)
     objective: str = "paper"
     balanced_fraction: float = 0.5
@@ -100,13 +110,15 @@ class TrainSettings:
         if self.objective not in OBJECTIVES:
             raise PolicyError(f"unknown objective {self.objective!r}; use {' or '.join(OBJECTIVES)}")
         if self.kind == "mlp" and self.objective == "balanced":
-            raise PolicyError("the mlp baseline trains on its N-step cost; --objective balanced is for rmpc")
+            raise PolicyError(
+                "the mlp baseline trains on its N-step cost; --objective balanced is for rmpc and stepmlp"
+            )
         if (self.objective == "imitation") != (self.dataset is not None):
             raise PolicyError(
                 "--objective imitation needs a dataset (--imitation-dataset), and only it uses one"
             )
-        if self.kind == "rmpc" and len(self.horizons) != 1:
-            raise PolicyError("rmpc trains one N_max (a single --horizon)")
+        if self.kind in SINGLE_HORIZON and len(self.horizons) != 1:
+            raise PolicyError(f"{self.kind} trains one N_max (a single --horizon)")
         if not self.horizons or min(self.horizons) < 1:
             raise PolicyError("horizons must be >= 1")
         if not 0.0 <= self.balanced_fraction <= 1.0:
@@ -381,6 +393,8 @@ class Trainer:
         s = self.settings
         if s.kind == "mlp":
             return MLPBank(self.problem, list(s.horizons), s.arch, self.box)
+        if s.kind == "stepmlp":
+            return build_stepmlp(self.problem, s.arch, s.horizons[0], self.box)
         return build_net(self.problem, s.arch, self.box)
 
     # -- one step ------------------------------------------------------------------------
@@ -431,6 +445,8 @@ class Trainer:
     def policy(self) -> Policy:
         if self.settings.kind == "mlp":
             return MLPPolicy(self.net, self.problem)
+        if self.settings.kind == "stepmlp":
+            return StepMLPPolicy(self.net, self.problem)
         return RMPCPolicy(self.net, self.problem, self.settings.horizons[0])
 
     # -- checkpoints ----------------------------------------------------------------------
@@ -444,9 +460,8 @@ class Trainer:
             "training": {**s.as_dict(), "iteration": self.iteration, "wall_s": self.wall_s},
             "versions": versions(),
         }
-        config["horizon" if s.kind == "rmpc" else "horizons"] = (
-            s.horizons[0] if s.kind == "rmpc" else list(s.horizons)
-        )
+        single = s.kind in SINGLE_HORIZON
+        config["horizon" if single else "horizons"] = s.horizons[0] if single else list(s.horizons)
         resume = {
             "optimizer": self.optimizer.state_dict(),
             "numpy_rng": json.dumps(self.rng.bit_generator.state),

@@ -1,4 +1,4 @@
-"""``harness train``: the paper's Algorithm 1 (or the balanced variant, or the mlp baseline)."""
+"""``harness train``: the paper's Algorithm 1 (or the balanced variant, or the mlp and stepmlp baselines)."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from harness.ranges import parse_int_list
 from harness.sampling import load_spec
 from policies.rmpc import parse_arch
 from policies.runs import run_paths, train_runs
-from policies.training import CONSTRAINT_PENALTY, OBJECTIVES, SCHEDULES, Trainer, TrainSettings
+from policies.training import CONSTRAINT_PENALTY, KINDS, OBJECTIVES, SCHEDULES, Trainer, TrainSettings
 
 #: options a resumed run takes from its checkpoint; giving a different value is an error
 FIXED_ON_RESUME = (
@@ -97,20 +97,24 @@ def check_resume_options(ctx: click.Context, trainer: Trainer, opts: dict[str, A
 @click.option(
     "--policy",
     "policy_kind",
-    type=click.Choice(["rmpc", "mlp"]),
+    type=click.Choice(KINDS),
     default="rmpc",
     show_default=True,
-    help="rmpc: the recurrent policy; mlp: the fixed-horizon baseline (one network per --horizon).",
+    help="rmpc: the recurrent policy; mlp: the fixed-horizon baseline (one network per --horizon); "
+    "stepmlp: one MLP taking the horizon k as an input, pi(x, r_1..r_k, k) (GOPS FHADP style), trained "
+    "by the same objectives as rmpc: the closest non-recurrent rival.",
 )
 @click.option(
     "--horizon",
-    help="rmpc: N_max (default: the problem's, 15 for the vehicle); mlp: the horizons, e.g. 5,10,15.",
+    help="rmpc, stepmlp: N_max (default: the problem's, 15 for the vehicle); mlp: the horizons, "
+    "e.g. 5,10,15.",
 )
 @click.option(
     "--arch",
     default="paper",
     show_default=True,
-    help="paper (GRU 128, 4x128 ReLU head), small (GRU 64, 2x64), or gru=64,head=64x2,act=relu.",
+    help="paper (GRU 128, 4x128 ReLU head), small (GRU 64, 2x64), or gru=64,head=64x2,act=relu "
+    "(mlp and stepmlp use the head only).",
 )
 @click.option(
     "--objective",
@@ -222,8 +226,8 @@ def train(ctx: click.Context, **opts: Any) -> None:
     600-750 and 1350-1500 iterations), ending at 0.32%; the older --lr 1e-3 at batch 256 was
     at 1.2% after 3 minutes. The cosine decay matters: at a constant 1e-2, e_N swung back up.
 
-    Writes a checkpoint (weights + JSON config, loadable as rmpc:PATH or mlp:PATH) and a
-    JSON Lines log with the loss and, with --eval-dataset, e_N per horizon over wall time.
+    Writes a checkpoint (weights + JSON config, loadable as rmpc:PATH, mlp:PATH or stepmlp:PATH)
+    and a JSON Lines log with the loss and, with --eval-dataset, e_N per horizon over wall time.
     """
     quiet = bool((ctx.obj or {}).get("quiet"))
     time_limit = parse_duration(opts["time_limit"])
