@@ -22,6 +22,7 @@ COMMANDS = {
     "train": "harness.commands.train:train",
     "export": "harness.commands.export:export",
     "problems": "harness.commands.problems:problems",
+    "suite": "harness.commands.suite:suite",
 }
 
 

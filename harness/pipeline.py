@@ -20,8 +20,10 @@ import shlex
 import shutil
 import subprocess
 import sys
+import threading
 import time
 import uuid
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from functools import lru_cache
@@ -138,14 +140,25 @@ def origin_id(out: Path) -> str:
     return text
 
 
+#: how a stage's command is run: ``subprocess.call`` here, or a task on a Dask cluster
+Call = Callable[[Sequence[str]], int]
+
+
 class Run:
     """A directory with ``run.json``; stages run in order, finished ones are reused.
+
+    Stages may run from several threads at once (the suite runs independent chains side by
+    side): the record is changed and saved under one lock.
 
     Raises :class:`RunError` when ``out`` cannot be written or its ``run.json`` is not a run record.
     """
 
-    def __init__(self, out: Path, meta: dict[str, Any], reuse_committed: bool = False) -> None:
+    def __init__(
+        self, out: Path, meta: dict[str, Any], reuse_committed: bool = False, carry: tuple[str, ...] = ()
+    ) -> None:
+        """``carry``: keys of the previous record (of the same profile) kept besides its stages."""
         self.out = out
+        self.lock = threading.RLock()
         self.reuse_committed = reuse_committed
         self.path = out / "run.json"
         writable_dir(out)
@@ -164,10 +177,13 @@ class Run:
         }
         if previous and previous.get("profile") != meta.get("profile"):
             self.record["stages"] = {}  # another profile's results are not reusable
+        else:
+            self.record.update({k: previous[k] for k in carry if k in previous})
         self.save()
 
     def save(self) -> None:
-        write_text_atomic(self.path, strict_json(self.record, indent=2))
+        with self.lock:
+            write_text_atomic(self.path, strict_json(self.record, indent=2))
 
     def inputs(self, stage: Stage) -> dict[str, str]:
         return {str(p): content_digest(p) for p in stage.inputs}
@@ -200,43 +216,50 @@ class Run:
     def done(self, stage: Stage) -> bool:
         return self.why_rerun(stage, self.inputs(stage)) is None
 
-    def run(self, stage: Stage, echo=print) -> dict[str, Any]:
+    def run(
+        self, stage: Stage, echo: Callable[[str], None] = print, call: Call = subprocess.call
+    ) -> dict[str, Any]:
+        """Run ``stage`` (or reuse its finished result) and return its record; ``call`` runs the
+        command and returns its exit code. :class:`StageFailed` when the code is not an ok one."""
         inputs = self.inputs(stage)
         key = stage_key(stage, inputs)
-        why = self.why_rerun(stage, inputs)
-        if why is None:
-            rec = self.record["stages"][stage.name]
-            where = "here" if rec.get("origin") == self.origin else "elsewhere: a committed reference run"
-            echo(f"[{stage.name}] reused: inputs unchanged (finished {rec['finished']}, {where})")
-            self.outcome[stage.name] = "reused" if rec.get("origin") == self.origin else "reused committed"
-            return rec
-        self.outcome[stage.name] = "ran"
-        if stage.name in self.record["stages"]:
-            echo(f"[{stage.name}] rerun: {why}")
-        for path in stage.owned:
-            if path.is_dir() and not path.is_symlink():
-                shutil.rmtree(path)
-            elif path.exists() or path.is_symlink():
-                path.unlink()
-        echo(f"[{stage.name}] harness {shlex.join(stage.args)}")
-        start = time.monotonic()
-        started = datetime.now(timezone.utc).isoformat(timespec="seconds")
-        self.record["stages"][stage.name] = {
-            "command": shlex.join(stage.args),
-            "started": started,
-            "inputs": inputs,
-            "key": key,
-            "origin": self.origin,
-        }
-        self.save()
-        code = subprocess.call(stage.command)
-        rec = self.record["stages"][stage.name]
-        rec.update(seconds=round(time.monotonic() - start, 1), returncode=code)
-        if code not in stage.ok_codes:
+        with self.lock:
+            why = self.why_rerun(stage, inputs)
+            if why is None:
+                rec = self.record["stages"][stage.name]
+                here = rec.get("origin") == self.origin
+                where = "here" if here else "elsewhere: a committed reference run"
+                echo(f"[{stage.name}] reused: inputs unchanged (finished {rec['finished']}, {where})")
+                self.outcome[stage.name] = "reused" if here else "reused committed"
+                return rec
+            self.outcome[stage.name] = "ran"
+            if stage.name in self.record["stages"]:
+                echo(f"[{stage.name}] rerun: {why}")
+            for path in stage.owned:
+                if path.is_dir() and not path.is_symlink():
+                    shutil.rmtree(path)
+                elif path.exists() or path.is_symlink():
+                    path.unlink()
+            echo(f"[{stage.name}] harness {shlex.join(stage.args)}")
+            started = datetime.now(timezone.utc).isoformat(timespec="seconds")
+            rec = {
+                "command": shlex.join(stage.args),
+                "started": started,
+                "inputs": inputs,
+                "key": key,
+                "origin": self.origin,
+            }
+            self.record["stages"][stage.name] = rec
             self.save()
-            raise StageFailed(
-                f"stage {stage.name} failed with exit code {code}: harness {shlex.join(stage.args)}"
-            )
-        rec["finished"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
-        self.save()
+        start = time.monotonic()
+        code = call(stage.command)
+        with self.lock:
+            rec.update(seconds=round(time.monotonic() - start, 1), returncode=code)
+            if code not in stage.ok_codes:
+                self.save()
+                raise StageFailed(
+                    f"stage {stage.name} failed with exit code {code}: harness {shlex.join(stage.args)}"
+                )
+            rec["finished"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
+            self.save()
         return rec

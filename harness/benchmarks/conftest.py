@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 import platform
 from importlib.metadata import PackageNotFoundError, version
+from typing import Any
 
 import numpy as np
 import pytest
@@ -24,6 +25,9 @@ _VERSIONED = ("casadi", "numpy", "torch", "onnxruntime", "pytest-benchmark")
 #: The load when the suite was collected, before any benchmark ran (pytest-benchmark asks for
 #: the machine info only when it saves the JSON, at the end of the session).
 LOAD_AT_START = list(os.getloadavg())
+#: benchmarks that could not run here (a solver or kernel that cannot be built), each with its
+#: reason: saved in the JSON as ``"unavailable"`` so that a report lists them, never drops them
+UNAVAILABLE: list[dict[str, Any]] = []
 
 
 def cpu_model() -> str:
@@ -58,6 +62,16 @@ def pytest_benchmark_update_machine_info(config, machine_info):
     machine_info["versions"] = {name: _version(name) for name in _VERSIONED}
 
 
+def pytest_benchmark_update_json(config, benchmarks, output_json):
+    """What could not be timed, and why (:data:`UNAVAILABLE`): a skip alone leaves no trace in the JSON."""
+    output_json["unavailable"] = list(UNAVAILABLE)
+
+
+def sample_points(problem: Problem, n_ref: int) -> tuple[np.ndarray, np.ndarray]:
+    """``POINTS`` points of the problem's default sampler (seed 0), references for ``n_ref`` steps."""
+    return make_sampler(problem, n_ref=n_ref).sample(0, range(POINTS))
+
+
 @pytest.fixture(scope="session")
 def bench_problem() -> Problem:
     return get_problem("vehicle")
@@ -66,4 +80,4 @@ def bench_problem() -> Problem:
 @pytest.fixture(scope="session")
 def bench_points(bench_problem) -> tuple[np.ndarray, np.ndarray]:
     """``POINTS`` points of the default sampler (seed 0), references for ``max(HORIZONS) + 1`` steps."""
-    return make_sampler(bench_problem, n_ref=max(HORIZONS) + 1).sample(0, range(POINTS))
+    return sample_points(bench_problem, max(HORIZONS) + 1)

@@ -59,22 +59,24 @@ STARTS = ("cold", "warm")
 U_TOL = 1e-6
 
 
+def closed_loop_step(ipopt, x0: np.ndarray, ref: np.ndarray, horizon: int) -> list[tuple]:
+    """The problems one closed-loop step in: ``(x1, r_2..r_{N+1}, shifted warm start, ipopt's
+    optimum)`` per point (``ref`` covers ``horizon + 1`` steps)."""
+    rows = []
+    for i in range(x0.shape[0]):
+        first = ipopt.solve(x0[i], ref[i], horizon)
+        x1, ref1 = first.x[1], ref[i, 1 : horizon + 1]
+        optimum = ipopt.solve(x1, ref1, horizon)
+        assert first.success and optimum.success, f"ipopt N={horizon} point {i}"
+        rows.append((x1, ref1, np.concatenate([first.u[1:], first.u[-1:]]), optimum.u))
+    return rows
+
+
 @pytest.fixture(scope="module")
 def timed_problems(bench_problem, bench_points):
     """Per N: the problems one closed-loop step in, their warm starts and ipopt's optimum."""
     ipopt = get_solver("ipopt", bench_problem)
-    x0, ref = bench_points
-    out = {}
-    for horizon in HORIZONS:
-        rows = []
-        for i in range(x0.shape[0]):
-            first = ipopt.solve(x0[i], ref[i], horizon)
-            x1, ref1 = first.x[1], ref[i, 1 : horizon + 1]
-            optimum = ipopt.solve(x1, ref1, horizon)
-            assert first.success and optimum.success, f"ipopt N={horizon} point {i}"
-            rows.append((x1, ref1, np.concatenate([first.u[1:], first.u[-1:]]), optimum.u))
-        out[horizon] = rows
-    return out
+    return {horizon: closed_loop_step(ipopt, *bench_points, horizon) for horizon in HORIZONS}
 
 
 @pytest.fixture(scope="module")
@@ -128,6 +130,17 @@ def solve_arguments(solver, rows, horizon: int, start: str) -> list[tuple[dict, 
     return out
 
 
+def core_call_errors(solver, cases, horizon: int) -> tuple[list[float], int]:
+    """Per point ``max |u - u*|`` of the core ``nlpsol`` call, and how many calls flagged no success."""
+    fn = solver._nlp(horizon)[0]
+    errors, flagged = [], 0
+    for args, u_opt in cases:
+        w = np.asarray(fn(**args)["x"]).reshape(horizon, -1)
+        errors.append(float(np.abs(w[:, : solver.problem.n_u] - u_opt).max()))
+        flagged += not fn.stats()["success"]
+    return errors, flagged
+
+
 @pytest.mark.parametrize("horizon", HORIZONS, ids=lambda n: f"N{n}")
 @pytest.mark.parametrize("start", STARTS)
 @pytest.mark.parametrize("solver_name", SOLVERS)
@@ -135,12 +148,9 @@ def test_exact_solve(benchmark, solver_cache, timed_problems, solver_name, start
     solver = solver_cache(solver_name)
     fn = solver._nlp(horizon)[0]
     cases = solve_arguments(solver, timed_problems[horizon], horizon, start)
-    flagged = 0
-    for args, u_opt in cases:  # every timed call is a solve that reaches the optimum
-        w = np.asarray(fn(**args)["x"]).reshape(horizon, -1)
-        err = np.abs(w[:, : solver.problem.n_u] - u_opt).max()
-        assert err < U_TOL, f"{solver_name} {start} N={horizon}: |u - u*| = {err:.2e}"
-        flagged += not fn.stats()["success"]
+    errors, flagged = core_call_errors(solver, cases, horizon)
+    # every timed call is a solve that reaches the optimum
+    assert max(errors) < U_TOL, f"{solver_name} {start} N={horizon}: |u - u*| = {max(errors):.2e}"
     points = itertools.cycle([args for args, _ in cases])
     rate = certified_rate(certified_solutions(solver, timed_problems[horizon], horizon, start))
     benchmark.group = f"N={horizon}"
@@ -183,6 +193,17 @@ def acados_cases(rows, horizon: int, start: str, n_x: int) -> list[tuple]:
     ]
 
 
+def acados_errors(solver, cases, horizon: int) -> tuple[list[float], int]:
+    """Per point ``max |u - u*|`` of the generated solver's call from its start, and how many
+    calls returned a nonzero status (SQP: not converged; RTI: a failed QP)."""
+    errors, failed = [], 0
+    for x1, ref1, warm, u_opt in cases:
+        compiled = solver.load(x1, ref1, horizon, warm)[0]
+        failed += compiled.solve() != 0
+        errors.append(float(np.abs(compiled.result()[0] - u_opt).max()))
+    return errors, failed
+
+
 def pedantic_rounds(request, seconds_per_call: float) -> int:
     """As many rounds as the run's --benchmark-max-time allows, at least --benchmark-min-rounds."""
     max_time = float(request.config.getoption("benchmark_max_time"))
@@ -213,12 +234,9 @@ def time_generated_call(benchmark, request, solver, cases, horizon: int) -> None
 def test_acados_solve(benchmark, request, acados_solver, solver_cache, timed_problems, start, horizon):
     solver = acados_solver("acados")
     cases = acados_cases(timed_problems[horizon], horizon, start, solver.problem.n_x)
-    flagged = 0
-    for x1, ref1, warm, u_opt in cases:  # every timed call is a solve that reaches the optimum
-        compiled = solver.load(x1, ref1, horizon, warm)[0]
-        flagged += compiled.solve() != 0
-        err = np.abs(compiled.result()[0] - u_opt).max()
-        assert err < U_TOL, f"acados {start} N={horizon}: |u - u*| = {err:.2e}"
+    errors, flagged = acados_errors(solver, cases, horizon)
+    # every timed call is a solve that reaches the optimum
+    assert max(errors) < U_TOL, f"acados {start} N={horizon}: |u - u*| = {max(errors):.2e}"
     rate = certified_rate(
         certified_solutions(solver_cache("acados"), timed_problems[horizon], horizon, start)
     )
@@ -236,11 +254,8 @@ def test_acados_rti_step(benchmark, request, acados_solver, timed_problems, hori
     a failed QP is part of what RTI costs) and how far the step lands from the optimum."""
     solver = acados_solver("acados-rti")
     cases = acados_cases(timed_problems[horizon], horizon, "warm", solver.problem.n_x)
-    ok, du = 0, []
-    for x1, ref1, warm, u_opt in cases:
-        compiled = solver.load(x1, ref1, horizon, warm)[0]
-        ok += compiled.solve() == 0
-        du.append(float(np.abs(compiled.result()[0] - u_opt).max()))
+    du, failed = acados_errors(solver, cases, horizon)
+    ok = len(cases) - failed
     assert ok > 0, f"acados-rti N={horizon}: every QP failed"
     benchmark.group = f"N={horizon}"
     benchmark.extra_info.update(

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import click
 
+from harness import latency
 from harness.bench_report import load_run, load_warning, tail_stats, write_report
 from harness.cliutil import BadInput
 from harness.io import strict_json, writable_dir, write_text_atomic
@@ -57,6 +58,22 @@ def drop_raw_timings(json_path: Path, load_before: list[float] | None = None) ->
 @click.option("--name", help="JSON name under OUT/benchmarks/ (default: the date and time).")
 @click.option("-k", "select", metavar="EXPR", help="Only benchmarks matching this pytest -k expression.")
 @click.option(
+    "--problem",
+    "problems",
+    multiple=True,
+    metavar="SPEC",
+    help=f"A problem for the per-problem latency benchmarks (repeatable; default vehicle): "
+    f"sets {latency.ENV_PROBLEMS}.",
+)
+@click.option(
+    "--policy",
+    "policies",
+    multiple=True,
+    metavar="PROBLEM=SPEC",
+    help=f"A policy the latency benchmarks time on PROBLEM, one of the --problem specs (repeatable; "
+    f"e.g. cartpole=rmpc:run/policy.pt): sets {latency.ENV_POLICIES}.",
+)
+@click.option(
     "--from-json",
     "from_json",
     type=click.Path(path_type=Path),
@@ -71,7 +88,7 @@ def drop_raw_timings(json_path: Path, load_before: list[float] | None = None) ->
     help="Where benchmarks/NAME.json, timing.md and timing.png go.",
 )
 @click.pass_context
-def bench(ctx, report, quick, name, select, from_json, out_dir) -> None:
+def bench(ctx, report, quick, name, select, problems, policies, from_json, out_dir) -> None:
     """Time exact solvers and RMPC policy backends with pytest-benchmark.
 
     Runs the suite shipped in harness/benchmarks (pip install 'rmpc-harness[bench]': every
@@ -84,6 +101,12 @@ def bench(ctx, report, quick, name, select, from_json, out_dir) -> None:
     ipopt and the fastest exact solver; the overhead split; the closed-loop table; scaling and
     the issue-15 targets) and OUT/timing.png (time against N, log scale).
 
+    Per-problem latency (-k problem_latency): for every --problem at N = c = its N_max, ipopt,
+    fatrop and acados SQP (warm), one acados SQP-RTI step, and every --policy PROBLEM=SPEC at
+    batch 1 (torch; native for RMPC), from one closed-loop step; a solver that cannot be built is
+    listed in the JSON's "unavailable" with its reason. Every problem and policy is checked
+    before the run.
+
     Timings are only as good as the machine is quiet: check `uptime` first.
     Exit codes: 0 done, 1 a benchmark failed (the JSON and report are still written), 2 bad input.
     """
@@ -95,6 +118,12 @@ def bench(ctx, report, quick, name, select, from_json, out_dir) -> None:
         for made in ("timing.md", "timing.png"):
             if (out_dir / made).is_dir():
                 raise BadInput(f"--out {out_dir}: {out_dir / made} is a directory")
+    if (problems or policies) and from_json is not None:
+        raise BadInput("--problem and --policy choose what a run times: they do not go with --from-json")
+    env = None  # the latency request, checked now (inherited variables too), not minutes into the run
+    requested = problems or policies or {latency.ENV_PROBLEMS, latency.ENV_POLICIES} & set(os.environ)
+    if from_json is None and requested:
+        env = latency.request_environment(problems, policies, os.environ)
     if from_json is None:
         missing = [m for m in ("pytest", "pytest_benchmark") if importlib.util.find_spec(m) is None]
         if missing:
@@ -112,7 +141,9 @@ def bench(ctx, report, quick, name, select, from_json, out_dir) -> None:
             click.echo(busy.strip("*"), err=True)
         checkout = (ROOT / "pyproject.toml").is_file()
         done = subprocess.run(
-            pytest_command(json_path.resolve(), quick, select, quiet), cwd=ROOT if checkout else SUITE
+            pytest_command(json_path.resolve(), quick, select, quiet),
+            cwd=ROOT if checkout else SUITE,
+            env=env,
         )
         if done.returncode == 5:
             raise BadInput(f"no benchmark matches -k {select!r}" if select else "no benchmarks collected")

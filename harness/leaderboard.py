@@ -1,0 +1,476 @@
+"""The suite's leaderboard, written from a run's files alone (``run.json``, training logs, verify
+reports, latency benchmarks): one table per problem, one claims table, figures, a JSON twin.
+
+Nothing here runs a solver or a policy: every number is read from a file the run wrote, and a
+stage that failed or did not run is a row that says so, not a missing row.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from harness.checks.closed_loop import MAX_COST_RATIO, within_gate
+from harness.checks.policy_error import ERROR_FROM, MAX_ERROR
+from harness.errors import HarnessError
+from harness.io import strict_json, write_text_atomic
+from harness.pipeline import RunError, _previous_record
+from harness.report import format_table, pyplot
+from harness.reproduce import read_training_log
+from harness.suite import KIND, POLICIES, slug
+
+#: the speed claim of the paper (RMPC over 5x faster than ipopt)
+SPEED_CLAIM = 5.0
+
+
+def _read_json(path: Path) -> dict[str, Any] | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _stage_state(record: dict[str, Any], name: str, failed: dict[str, str]) -> str | None:
+    """None when the stage finished, else what happened to it (for the row's status)."""
+    rec = record.get("stages", {}).get(name)
+    if name in failed:
+        return failed[name]
+    if rec is None:
+        return "not run"
+    if not rec.get("finished"):
+        code = rec.get("returncode")
+        return "did not finish" if code is None else f"failed (exit {code})"
+    return None
+
+
+def policy_row(out: Path, spec: str, policy: str, record: dict[str, Any], failed: dict[str, str]) -> dict:
+    """One learned policy on one problem: its verify numbers, training time and status."""
+    d, name = out / slug(spec), slug(spec)
+    row: dict[str, Any] = {"method": policy, "kind": KIND.get(policy, policy)}
+    log = read_training_log(d / "train" / f"{policy}.jsonl")
+    if log:
+        row["train_s"] = log[-1].get("wall_s")
+        row["iterations"] = log[-1].get("iteration")
+    state = _stage_state(record, f"train-{name}-{policy}", failed) or _stage_state(
+        record, f"verify-{name}-{policy}", failed
+    )
+    verify = _read_json(d / "verify" / policy / "report.json")
+    if state is not None or verify is None:
+        row["status"] = state or "no verify report"
+        return row
+    checks = verify.get("checks", {})
+    limits = verify.get("thresholds", {})
+    n_from = limits.get(ERROR_FROM.name, ERROR_FROM.default)
+    pe = checks.get("policy_error", {}).get("horizons", [])
+    per_n = {h["N"]: h["e"] for h in pe}
+    row["e_N"] = {str(n): e for n, e in sorted(per_n.items())}
+    row["max_e_gated"] = max((e for n, e in per_n.items() if n >= n_from), default=math.nan)
+    row["max_e_all"] = max(per_n.values(), default=math.nan)
+    gaps = [h["cost_gap_mean"] for h in checks.get("bellman", {}).get("horizons", [])]
+    row["bellman_gap_worst_N"] = max(gaps, default=math.nan)
+    cycles = checks.get("closed_loop", {}).get("cycles", [])
+    row["L_ratio_by_c"] = {str(c["c"]): c["ratio"] for c in cycles}
+    row["L_policy_by_c"] = {str(c["c"]): c["L_policy_mean"] for c in cycles}
+    if cycles:
+        last = max(cycles, key=lambda c: c["c"])
+        ci = last.get("ratio_ci") or {}
+        row["c_max"], row["L_ratio"] = last["c"], last["ratio"]
+        row["L_ratio_ci"] = [ci.get("low"), ci.get("high")]
+    cons = checks.get("constraints", {}).get("details", checks.get("constraints", {}))
+    closed = (cons.get("closed_loop") or {}).get("policy") if isinstance(cons, dict) else None
+    if closed:
+        row["violation_share"], row["violation_ub95"] = closed["share"], closed["share_ucb95"]
+    failed_checks = [k for k, v in checks.items() if not v.get("passed")]
+    row["status"] = "passed" if not failed_checks else "failed: " + ", ".join(failed_checks)
+    return row
+
+
+def latency_rows(out: Path, spec: str, policies: list[str]) -> dict[str, Any]:
+    """The timing stage's medians: per learned policy its fastest backend, and every solver."""
+    data = read_latency(out / slug(spec) / "timing" / "benchmarks" / "latency.json")
+    return data.get(spec) or data.get("*", {})
+
+
+def read_latency(path: Path) -> dict[str, Any]:
+    """:func:`harness.latency.problem_latency` of a timing stage's JSON ({} when there is none); a
+    file that is not a latency benchmark gives one entry per problem saying so, not a traceback."""
+    from harness.latency import problem_latency
+
+    if not path.exists():
+        return {}
+    try:
+        return problem_latency(path)
+    except (HarnessError, KeyError, TypeError, ValueError) as err:
+        return {"*": {"unavailable": [{"label": str(path), "reason": str(err).partition("\n")[0]}]}}
+
+
+def problem_table(
+    out: Path, spec: str, policies: list[str], record: dict[str, Any], failed: dict[str, str]
+) -> dict[str, Any]:
+    """Everything the leaderboard shows for one problem (also its JSON)."""
+    rows = [policy_row(out, spec, p, record, failed) for p in policies]
+    latency = latency_rows(out, spec, policies)
+    timed = latency.get("rows", [])
+    exact = [r for r in timed if r.get("kind") != "policy"]
+    ipopt = next((r["median_s"] for r in exact if r["label"].startswith("ipopt")), None)
+    for row in rows:
+        mine = [
+            r
+            for r in timed
+            if r.get("kind") == "policy" and checkpoint_name(r.get("policy", "")) == row["method"]
+        ]
+        if mine:
+            fastest = min(mine, key=lambda r: r["median_s"])
+            row["latency_s"], row["latency_backend"] = fastest["median_s"], fastest["backend"]
+            row["x_fastest_exact"] = fastest.get("ratio_vs_fastest_exact")
+            row["x_rti"] = fastest.get("ratio_vs_rti")
+            row["x_ipopt"] = ipopt / fastest["median_s"] if ipopt else None
+    solvers = [
+        {
+            "method": r["label"],
+            "kind": r["kind"],
+            "latency_s": r["median_s"],
+            "certified": r.get("certified"),
+            "status": "real-time iteration (one SQP step, not solved to optimality)"
+            if r["kind"] == "rti"
+            else ("fastest certified exact" if r["label"] == latency.get("fastest_exact") else "exact"),
+        }
+        for r in exact
+    ]
+    return {
+        "problem": spec,
+        "n_x": latency.get("n_x"),
+        "policies": rows,
+        "solvers": solvers,
+        "unavailable": latency.get("unavailable", []),
+        "fastest_exact": latency.get("fastest_exact"),
+    }
+
+
+def checkpoint_name(spec: str) -> str:
+    """``rmpc:OUT/P/train/rmpc-balanced.pt`` -> ``rmpc-balanced``: which suite policy a timed spec is."""
+    return Path(spec.partition(":")[2]).stem
+
+
+def _pct(v: Any) -> str:
+    return "—" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.2%}"
+
+
+def _num(v: Any, fmt: str = ".3g") -> str:
+    return "—" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, fmt)
+
+
+def table_lines(t: dict[str, Any]) -> list[str]:
+    """One problem's table in Markdown, failing policies first."""
+    rows = []
+    order = sorted(t["policies"], key=lambda r: r.get("status") == "passed")
+    for r in order:
+        ci = r.get("L_ratio_ci") or [None, None]
+        rows.append(
+            {
+                "method": r["method"],
+                "status": r.get("status"),
+                "max e_N (N>=5)": _pct(r.get("max_e_gated")),
+                "max e_N (all N)": _pct(r.get("max_e_all")),
+                "Bellman gap (worst N)": _pct(r.get("bellman_gap_worst_N")),
+                "L ratio at c_max [95% CI]": f"{_num(r.get('L_ratio'), '.4f')} [{_num(ci[0], '.4f')}, "
+                f"{_num(ci[1], '.4f')}] (c={r.get('c_max', '—')})",
+                "violations (95% ub)": f"{_pct(r.get('violation_share'))} ({_pct(r.get('violation_ub95'))})"
+                if "violation_share" in r
+                else "no constraints",
+                "train s (it)": f"{_num(r.get('train_s'), '.0f')} ({r.get('iterations', '—')})",
+                "latency us": f"{_num(1e6 * r['latency_s'] if 'latency_s' in r else None, '.1f')}"
+                + (f" ({r['latency_backend']})" if "latency_backend" in r else ""),
+                "x fastest exact": _num(r.get("x_fastest_exact"), ".1f"),
+                "x RTI": _num(r.get("x_rti"), ".1f"),
+            }
+        )
+    for s in t["solvers"]:
+        rows.append(
+            {
+                "method": s["method"],
+                "status": s["status"],
+                "latency us": _num(1e6 * s["latency_s"], ".1f"),
+                "certified": _pct(s.get("certified")),
+            }
+        )
+    lines = [f"### `{t['problem']}` (n_x = {t.get('n_x', '?')})", "", format_table(rows, markdown=True)]
+    if t["unavailable"]:
+        lines += [
+            "",
+            "Not timed: " + "; ".join(f"{u.get('label')}: {u.get('reason')}" for u in t["unavailable"]),
+        ]
+    return lines
+
+
+def _verdict(ok: bool | None) -> str:
+    return "not measured" if ok is None else ("held" if ok else "not held")
+
+
+def _claim(value: float | None, held: Callable[[float], bool], shown: str) -> str:
+    """``held (1.23%)``: the verdict on ``value`` and the value; "not measured" when there is none."""
+    if value is None or not math.isfinite(value):
+        return "not measured"
+    return f"{_verdict(held(value))} ({shown})"
+
+
+def claims(tables: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per problem and RMPC objective, the paper's claims judged on this run's numbers: e_N under
+    the gate for N >= 5, L within the two-sided band at the largest c, over 5x faster than ipopt,
+    faster than one RTI step, and L at the largest c below L at the smallest."""
+    max_error, max_ratio = MAX_ERROR.default, MAX_COST_RATIO.default
+    out = []
+    for t in tables:
+        for r in (r for r in t["policies"] if r["kind"] == "rmpc"):
+            e, ratio, speed, rti = (r.get(k) for k in ("max_e_gated", "L_ratio", "x_ipopt", "x_rti"))
+            by_c = {int(c): v for c, v in (r.get("L_policy_by_c") or {}).items()}
+            fewer = by_c[max(by_c)] - by_c[min(by_c)] if len(by_c) >= 2 else None
+            out.append(
+                {
+                    "problem": t["problem"],
+                    "policy": r["method"],
+                    f"e_N < {max_error:.0%} (N >= {ERROR_FROM.default})": _claim(
+                        e, lambda v: v < max_error, _pct(e)
+                    ),
+                    f"L within {max_ratio:.0%} of MPC at c_max": _claim(
+                        ratio,
+                        lambda v: within_gate(v - 1, max_ratio, "two-sided"),
+                        _num(None if ratio is None else ratio - 1, "+.2%"),
+                    ),
+                    f"> {SPEED_CLAIM:g}x ipopt": _claim(
+                        speed, lambda v: v > SPEED_CLAIM, f"{_num(speed, '.1f')}x"
+                    ),
+                    "faster than RTI": _claim(rti, lambda v: v > 1, f"{_num(rti, '.1f')}x"),
+                    "more cycles, lower L": _claim(
+                        fewer,
+                        lambda v: v < 0,
+                        f"L {_num(by_c.get(min(by_c or [0])))} -> {_num(by_c.get(max(by_c or [0])))}",
+                    ),
+                }
+            )
+    return out
+
+
+# -- figures -------------------------------------------------------------------------------
+def _grid(n: int) -> tuple[Any, Any, list[Any]]:
+    plt = pyplot()
+    cols = min(3, n)
+    rows = math.ceil(n / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.2 * rows), squeeze=False)
+    flat = list(axes.ravel())
+    for ax in flat[n:]:
+        ax.set_visible(False)
+    return plt, fig, flat[:n]
+
+
+def plot_errors(tables: list[dict[str, Any]], path: Path) -> str | None:
+    """e_N against N per problem, one line per learned policy, the gate dashed."""
+    shown = [t for t in tables if any(r.get("e_N") for r in t["policies"])]
+    if not shown:
+        return None
+    plt, fig, axes = _grid(len(shown))
+    for ax, t in zip(axes, shown, strict=True):
+        for r in t["policies"]:
+            if r.get("e_N"):
+                ns = [int(n) for n in r["e_N"]]
+                ax.plot(ns, [max(v, 1e-5) for v in r["e_N"].values()], marker="o", ms=2, label=r["method"])
+        ax.axhline(MAX_ERROR.default, color="k", ls="--", lw=1)
+        ax.set(yscale="log", xlabel="horizon N", ylabel="e_N", title=t["problem"])
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path.name
+
+
+def plot_ratios(tables: list[dict[str, Any]], path: Path) -> str | None:
+    """Closed-loop L_policy / L_mpc against c per problem, the two-sided band shaded."""
+    shown = [t for t in tables if any(r.get("L_ratio_by_c") for r in t["policies"])]
+    if not shown:
+        return None
+    plt, fig, axes = _grid(len(shown))
+    m = MAX_COST_RATIO.default
+    for ax, t in zip(axes, shown, strict=True):
+        for r in t["policies"]:
+            if r.get("L_ratio_by_c"):
+                cs = [int(c) for c in r["L_ratio_by_c"]]
+                ax.plot(cs, list(r["L_ratio_by_c"].values()), marker="o", ms=3, label=r["method"])
+        ax.axhspan(1 - m, 1 + m, color="g", alpha=0.12, lw=0)
+        ax.set(
+            yscale="log", xlabel="cycles c (MPC horizon N = c)", ylabel="L_policy / L_mpc", title=t["problem"]
+        )
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path.name
+
+
+def plot_scaling(scaling: dict[str, Any], path: Path) -> str | None:
+    """Batch-1 latency against n_x over the chain sizes: one line per method."""
+    if not scaling:
+        return None
+    lines: dict[str, list[tuple[int, float]]] = {}
+    for info in scaling.values():
+        for r in info.get("rows", []):
+            label = (
+                r["label"]
+                if r.get("kind") != "policy"
+                else f"{checkpoint_name(r['policy'])} ({r['backend']})"
+            )
+            lines.setdefault(label, []).append((info["n_x"], r["median_s"]))
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(6, 3.8))
+    for label, pts in sorted(lines.items()):
+        pts.sort()
+        ax.plot([p[0] for p in pts], [1e6 * p[1] for p in pts], marker="o", ms=3, label=label)
+    ax.set(xscale="log", yscale="log", xlabel="state dimension n_x (chain of masses)", ylabel="latency [us]")
+    ax.set_title("Batch-1 latency at c = N = N_max against the state dimension")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path.name
+
+
+# -- the files -----------------------------------------------------------------------------
+def read_board(out: Path) -> tuple[dict[str, Any], list[dict[str, Any]], dict[str, Any]]:
+    """``run.json``, the per-problem tables and the chain-scaling latencies of a run directory."""
+    record = _previous_record(out / "run.json")
+    if not record:
+        raise RunError(f"{out / 'run.json'} not found: the leaderboard needs a suite run's directory")
+    failed = record.get("failed", {})
+    policies = [p for p in record.get("policies", POLICIES) if p in POLICIES]
+    tables = [problem_table(out, spec, policies, record, failed) for spec in record.get("problems", [])]
+    scaling = read_latency(out / "chain-scaling" / "benchmarks" / "latency.json")
+    return record, tables, scaling
+
+
+LEADERBOARD_START, LEADERBOARD_END = "<!-- suite:start -->", "<!-- suite:end -->"
+
+
+def stage_rows(record: dict[str, Any]) -> list[dict[str, Any]]:
+    failed = record.get("failed", {})
+    return [
+        {
+            "stage": name,
+            "budget": rec.get("budget", ""),
+            "seconds": rec.get("seconds"),
+            "exit": rec.get("returncode"),
+            "result": failed.get(name, "finished" if rec.get("finished") else "did not finish"),
+        }
+        for name, rec in record.get("stages", {}).items()
+    ] + [{"stage": n, "result": why} for n, why in failed.items() if n not in record.get("stages", {})]
+
+
+def write_leaderboard(out: Path) -> Path:
+    """``out/leaderboard.md``, ``leaderboard.json`` and ``figures/`` from the run's files alone."""
+    record, tables, scaling = read_board(out)
+    figures = out / "figures"
+    figures.mkdir(parents=True, exist_ok=True)
+    made = [
+        ("e_N against N", plot_errors(tables, figures / "errors.png")),
+        ("Closed-loop L ratio against c", plot_ratios(tables, figures / "cost_ratio.png")),
+        ("Latency against n_x (chain of masses)", plot_scaling(scaling, figures / "chain_latency.png")),
+    ]
+    rows = claims(tables)
+    failing = [
+        f"`{t['problem']}` {r['method']}: {r['status']}"
+        for t in tables
+        for r in t["policies"]
+        if r.get("status") != "passed"
+    ]
+    machine = record.get("machine", {})
+    lines = [
+        f"# Suite leaderboard ({record.get('profile', '?')} profile)",
+        "",
+        LEADERBOARD_START,
+        *summary_lines(tables, rows, failing),
+        LEADERBOARD_END,
+        "",
+        "## Per problem",
+        "",
+        "Learned policies against exact MPC (ipopt) on each problem's held-out dataset and in closed "
+        "loop; latency at batch 1, c = N = N_max; `x fastest exact` and `x RTI` are how many times "
+        "faster than the fastest certified exact solver and acados SQP-RTI in the same benchmark run.",
+        "",
+    ]
+    for t in tables:
+        lines += [*table_lines(t), ""]
+    lines += ["## Stages and their budgets", "", format_table(stage_rows(record), markdown=True), ""]
+    lines += [
+        f"Versions: {', '.join(f'{k} {v}' for k, v in record.get('versions', {}).items())}; "
+        f"CPU: {machine.get('cpu', '?')} x {machine.get('cores', '?')}.",
+        "",
+        "## Figures",
+        "",
+    ]
+    lines += [f"### {title}\n\n![{title}](figures/{name})\n" for title, name in made if name]
+    board = out / "leaderboard.md"
+    write_text_atomic(board, "\n".join(lines))
+    write_text_atomic(
+        out / "leaderboard.json",
+        strict_json(
+            {"profile": record.get("profile"), "problems": tables, "claims": rows, "scaling": scaling},
+            indent=1,
+        ),
+    )
+    return board
+
+
+def summary_lines(tables: list[dict[str, Any]], rows: list[dict[str, Any]], failing: list[str]) -> list[str]:
+    """What the README repeats: the gates each policy passed per problem, then the claims table."""
+    counts = {}
+    for t in tables:
+        for r in t["policies"]:
+            counts.setdefault(r["method"], [0, 0])
+            counts[r["method"]][1] += 1
+            counts[r["method"]][0] += r.get("status") == "passed"
+    said = "; ".join(f"{m} passes every verify gate on {k} of {n} problems" for m, (k, n) in counts.items())
+    return [
+        "## Summary",
+        "",
+        f"{said or 'No policy was verified in this run'}.",
+        "",
+        *(["Failing: " + "; ".join(failing) + ".", ""] if failing else []),
+        "## The paper's claims per problem",
+        "",
+        format_table(rows, markdown=True) if rows else "No RMPC policy was verified in this run.",
+    ]
+
+
+def check_readme(readme: Path) -> str:
+    """The README's text; :class:`RunError` if it lacks the suite markers."""
+    try:
+        text = readme.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as err:
+        raise RunError(f"cannot read {readme}: {err}") from None
+    head, sep, rest = text.partition(LEADERBOARD_START)
+    if not sep or LEADERBOARD_END not in rest:
+        raise RunError(f"{readme} needs the markers {LEADERBOARD_START} and {LEADERBOARD_END}")
+    return text
+
+
+def readme_summary(board: Path, readme: Path) -> None:
+    """Put the leaderboard's summary (between its markers) into the README's, links made relative."""
+    text = check_readme(readme)
+    part = board.read_text(encoding="utf-8").partition(LEADERBOARD_START)[2].partition(LEADERBOARD_END)[0]
+    base = Path(os.path.relpath(board.parent, readme.parent)).as_posix()
+    block = "\n".join(
+        line.replace("## ", "### ", 1) if line.startswith("## ") else line
+        for line in part.strip().splitlines()
+    )
+    intro = (
+        f"Generated from [{base}/leaderboard.md]({base}/leaderboard.md) by "
+        f"`harness suite report --out {base} --readme README.md`."
+    )
+    head, _, rest = text.partition(LEADERBOARD_START)
+    _, _, tail = rest.partition(LEADERBOARD_END)
+    write_text_atomic(readme, f"{head}{LEADERBOARD_START}\n{intro}\n\n{block}\n{LEADERBOARD_END}{tail}")

@@ -1,0 +1,458 @@
+"""``harness suite``: every problem of the suite x every learned policy, against exact MPC.
+
+The form is benchopt's: a declared set of problems and policies, each result a recorded
+``harness`` command (:mod:`harness.pipeline`, the machinery ``reproduce`` uses: a stage is reused
+only when its command, inputs, code and versions match and it was made here), then one table
+per problem and one summary, written from the files alone (:mod:`harness.leaderboard`).
+
+Per problem: a held-out dataset (ipopt; the policies never train on it, they only report e_N on
+it), then per policy a training run under a time limit (the same for every policy: comparable
+budgets), a verify against exact MPC, and a latency benchmark of every policy and solver. The
+stages run in phases (datasets, training, verification, timing); inside a phase, independent
+chains run side by side: training runs two at a time on a 2-core machine (one torch thread
+each), verifies of one problem one after the other (the first computes the exact-MPC closed
+loops, the others reuse them from the MPC cache), timing alone on a quiet machine. With a Dask
+scheduler the datasets and verifies hand their solves to the cluster, and training runs are
+cluster tasks; timing always runs here, since it measures this machine.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import re
+import shlex
+import shutil
+import subprocess
+from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import ExitStack, contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from harness.io import read_json, strict_json, write_text_atomic
+from harness.pipeline import Call, Run, RunError, Stage, StageFailed, _previous_record
+from harness.problems import get_problem
+
+#: learned policies of the suite: name -> ``harness train`` arguments (besides the shared ones)
+POLICIES: dict[str, tuple[str, ...]] = {
+    "rmpc-balanced": ("--policy", "rmpc", "--objective", "balanced"),
+    "rmpc-paper": ("--policy", "rmpc", "--objective", "paper"),
+    "stepmlp": ("--policy", "stepmlp", "--objective", "balanced"),
+    "mlp": ("--policy", "mlp", "--objective", "paper"),
+}
+#: the policy kind each trains (the spec verify and bench load it by)
+KIND = {"rmpc-balanced": "rmpc", "rmpc-paper": "rmpc", "stepmlp": "stepmlp", "mlp": "mlp"}
+#: the six standard problems
+PROBLEMS = ("vehicle", "double_integrator", "cartpole", "cstr", "chain", "quadrotor")
+#: verify's checks for the leaderboard's columns
+CHECKS = "policy_error,bellman,closed_loop,constraints,bounds"
+
+
+@dataclass(frozen=True)
+class SuiteProfile:
+    name: str
+    problems: tuple[str, ...]
+    #: held-out samples per problem
+    samples: int
+    #: per training run: a wall-time cap, and per problem the iterations (the same for every policy
+    #: of a problem, and the length of the cosine lr schedule), sized from measured speeds so that
+    #: the schedule ends near the cap; "default" for problems not listed
+    time_limit: str
+    iterations: dict[str, int]
+    eval_every: int
+    initial_states: int
+    steps: int
+    #: extra ``harness bench`` arguments of the timing stage
+    bench: tuple[str, ...]
+    #: chain sizes (masses) whose latency is measured for the latency-against-n_x figure
+    chain_sizes: tuple[int, ...]
+    expected: str
+
+
+PROFILES = {
+    "quick": SuiteProfile(
+        name="quick",
+        problems=("double_integrator", "cartpole"),
+        samples=16,
+        time_limit="8s",
+        iterations={"default": 400},
+        eval_every=100,
+        initial_states=3,
+        steps=40,
+        bench=("--quick",),
+        chain_sizes=(),
+        expected="about 3 minutes on 2 cores (a smoke run: every stage at toy sizes)",
+    ),
+    "tiny": SuiteProfile(
+        name="tiny",
+        problems=("double_integrator",),
+        samples=4,
+        time_limit="3s",
+        iterations={"default": 20},
+        eval_every=10,
+        initial_states=2,
+        steps=10,
+        bench=("--quick",),
+        chain_sizes=(),
+        expected="about a minute (the test suite's run on one problem at toy sizes)",
+    ),
+    "full": SuiteProfile(
+        name="full",
+        problems=PROBLEMS,
+        samples=100,
+        time_limit="3m",
+        # it/s of rmpc at batch 128 on one thread, measured: cstr 2.3, quadrotor 3.7, chain 3.5
+        iterations={"default": 3000, "cartpole": 1500, "chain": 600, "quadrotor": 600, "cstr": 400},
+        eval_every=250,
+        initial_states=10,
+        steps=100,
+        bench=("--quick",),
+        chain_sizes=(3, 4, 5),
+        expected="about 75 minutes on 2 cores (6 problems x 4 policies, at most 3 minutes of training each)",
+    ),
+}
+
+
+def slug(spec: str) -> str:
+    """A problem spec as a directory and stage name: ``chain:masses=5`` -> ``chain-masses=5``."""
+    return re.sub(r"[^A-Za-z0-9_.=-]+", "-", spec).strip("-")
+
+
+@dataclass
+class SuiteStage:
+    """A pipeline stage with the suite's bookkeeping: its phase, the stages it needs, its budget."""
+
+    stage: Stage
+    phase: str
+    needs: tuple[str, ...] = ()
+    budget: str = ""
+    #: stages this one can do without: name -> the arguments (and input) dropped when it failed, so
+    #: one diverged training does not cost its problem the timing of every other policy
+    optional: dict[str, tuple[list[str], Path]] = field(default_factory=dict)
+
+    def without(self, failed: dict[str, str]) -> Stage:
+        """The stage with the parts of failed optional stages removed."""
+        gone = [self.optional[n] for n in self.optional if n in failed]
+        if not gone:
+            return self.stage
+        args, inputs = list(self.stage.args), list(self.stage.inputs)
+        for part, path in gone:
+            i = next(i for i in range(len(args)) if args[i : i + len(part)] == part)
+            del args[i : i + len(part)]
+            inputs.remove(path)
+        return dataclasses.replace(self.stage, args=args, inputs=inputs)
+
+
+@dataclass
+class Plan:
+    """The stages of one suite run, by problem."""
+
+    out: Path
+    profile: SuiteProfile
+    problems: tuple[str, ...]
+    policies: tuple[str, ...]
+    stages: list[SuiteStage] = field(default_factory=list)
+
+    def problem_dir(self, spec: str) -> Path:
+        return self.out / slug(spec)
+
+    def checkpoint(self, spec: str, policy: str) -> Path:
+        return self.problem_dir(spec) / "train" / f"{policy}.pt"
+
+
+def plan(
+    p: SuiteProfile,
+    out: Path,
+    problems: tuple[str, ...] | None = None,
+    policies: tuple[str, ...] | None = None,
+    workers: int | None = None,
+    scheduler: str | None = None,
+) -> Plan:
+    """Every stage of a profile (restricted to ``problems`` and ``policies`` when given), in order."""
+    result = Plan(out, p, tuple(problems or p.problems), tuple(policies or POLICIES))
+    solve = ["--scheduler", scheduler] if scheduler else (["--workers", str(workers)] if workers else [])
+    for spec in result.problems:
+        pb = get_problem(spec)
+        d = result.problem_dir(spec)
+        name = slug(spec)
+        data = d / "dataset"
+        build = ["build-dataset", "--problem", spec, "--samples", str(p.samples)]
+        build += ["--horizons", f"1-{pb.N_max}", "--solver", "ipopt", "--seed", "2000", "--out", str(data)]
+        result.stages.append(
+            SuiteStage(
+                Stage(f"dataset-{name}", build + solve, [data / "dataset.json"], (0, 1), owned=[data]),
+                "dataset",
+                budget=f"{p.samples} held-out samples x N = 1..{pb.N_max} (ipopt)",
+            )
+        )
+        iterations = p.iterations.get(pb.name, p.iterations["default"])
+        for policy in result.policies:
+            ckpt = result.checkpoint(spec, policy)
+            log = ckpt.with_suffix(".jsonl")
+            horizon = f"1-{pb.N_max}" if KIND[policy] == "mlp" else str(pb.N_max)
+            args = ["train", "--problem", spec, *POLICIES[policy], "--horizon", horizon, "--arch", "small"]
+            args += ["--lr", "1e-2", "--batch", "128", "--lr-schedule", "cosine", "--warmup", "100"]
+            args += ["--iterations", str(iterations), "--time-limit", p.time_limit, "--threads", "1"]
+            args += ["--eval-dataset", str(data), "--eval-every", str(p.eval_every), "--seed", "0"]
+            args += ["--out", str(ckpt), "--log", str(log)]
+            result.stages.append(
+                SuiteStage(
+                    Stage(f"train-{name}-{policy}", args, [ckpt, log], inputs=[data], owned=[ckpt, log]),
+                    "train",
+                    needs=(f"dataset-{name}",),
+                    budget=f"{iterations} iterations or {p.time_limit}, whichever comes first",
+                )
+            )
+        cycles = sorted({1, max(1, pb.N_max // 4), max(1, pb.N_max // 2), (3 * pb.N_max) // 4, pb.N_max})
+        for policy in result.policies:
+            ckpt = result.checkpoint(spec, policy)
+            report = d / "verify" / policy
+            args = [
+                "verify",
+                "--policy",
+                f"{KIND[policy]}:{ckpt}",
+                "--dataset",
+                str(data),
+                "--checks",
+                CHECKS,
+            ]
+            args += ["--cycles", ",".join(map(str, cycles)), "--initial-states", str(p.initial_states)]
+            args += ["--steps", str(p.steps), "--out", str(report), *solve]
+            result.stages.append(
+                SuiteStage(
+                    Stage(
+                        f"verify-{name}-{policy}",
+                        args,
+                        [report / "report.json"],
+                        (0, 1),
+                        inputs=[ckpt, data],
+                        owned=[report],
+                    ),
+                    "verify",
+                    needs=(f"dataset-{name}", f"train-{name}-{policy}"),
+                    budget=f"{p.initial_states} initial states x {p.steps} steps at c = "
+                    f"{','.join(map(str, cycles))}; MPC ipopt",
+                )
+            )
+        ckpts = [result.checkpoint(spec, policy) for policy in result.policies]
+        timing = d / "timing"
+        args = ["bench", *p.bench, "--problem", spec, "-k", "test_problem_latency"]
+        optional = {}
+        for policy, ckpt in zip(result.policies, ckpts, strict=True):
+            part = ["--policy", f"{spec}={KIND[policy]}:{ckpt}"]
+            args += part
+            optional[f"train-{name}-{policy}"] = (part, ckpt)
+        args += ["--name", "latency", "--out", str(timing)]
+        result.stages.append(
+            SuiteStage(
+                Stage(
+                    f"timing-{name}",
+                    args,
+                    [timing / "benchmarks" / "latency.json"],
+                    inputs=ckpts,
+                    owned=[timing],
+                ),
+                "timing",
+                budget=f"batch-1 latency at c = N = {pb.N_max}: " + " ".join(p.bench),
+                optional=optional,
+            )
+        )
+    if p.chain_sizes:
+        result.stages += chain_scaling(p, out, result.policies)
+    return result
+
+
+#: the policies timed against the chain's n_x (rmpc-paper has rmpc-balanced's network and speed)
+SCALING_POLICIES = ("rmpc-balanced", "stepmlp", "mlp")
+
+
+def chain_scaling(p: SuiteProfile, out: Path, policies: tuple[str, ...]) -> list[SuiteStage]:
+    """Latency against n_x on the chain of ``p.chain_sizes`` masses: each policy's network is made by
+    a one-iteration ``harness train`` (a latency does not depend on the weights, only on the sizes),
+    then one latency benchmark over every size."""
+    base = out / "chain-scaling"
+    stages, timed = [], []
+    for masses in p.chain_sizes:
+        spec = f"chain:masses={masses}"
+        pb = get_problem(spec)
+        for policy in (q for q in SCALING_POLICIES if q in policies):
+            ckpt = base / slug(spec) / f"{policy}.pt"
+            horizon = f"1-{pb.N_max}" if KIND[policy] == "mlp" else str(pb.N_max)
+            args = ["train", "--problem", spec, *POLICIES[policy], "--horizon", horizon, "--arch", "small"]
+            args += ["--iterations", "1", "--seed", "0", "--threads", "1", "--out", str(ckpt)]
+            stages.append(
+                SuiteStage(
+                    Stage(
+                        f"scaling-{slug(spec)}-{policy}",
+                        args,
+                        [ckpt],
+                        owned=[ckpt, ckpt.with_suffix(".jsonl")],
+                    ),
+                    "train",
+                    budget="1 iteration: a network of the suite's size, for timing only (not trained)",
+                )
+            )
+            timed.append((spec, policy, ckpt))
+    args = ["bench", *p.bench, "-k", "test_problem_latency"]
+    for masses in p.chain_sizes:
+        args += ["--problem", f"chain:masses={masses}"]
+    for spec, policy, ckpt in timed:
+        args += ["--policy", f"{spec}={KIND[policy]}:{ckpt}"]
+    args += ["--name", "latency", "--out", str(base)]
+    stages.append(
+        SuiteStage(
+            Stage(
+                "timing-chain-scaling",
+                args,
+                [base / "benchmarks" / "latency.json"],
+                inputs=[c for _, _, c in timed],
+                owned=[base / "benchmarks"],
+            ),
+            "timing",
+            needs=tuple(s.stage.name for s in stages),
+            budget=f"batch-1 latency at c = N = N_max, chains of {', '.join(map(str, p.chain_sizes))} masses",
+        )
+    )
+    return stages
+
+
+#: the phases in order, and how many of a phase's chains run at once here (None: one per core)
+PHASES: dict[str, int | None] = {"dataset": 1, "train": None, "verify": 1, "timing": 1}
+
+
+def chains(stages: list[SuiteStage], phase: str) -> list[list[SuiteStage]]:
+    """A phase's stages as chains that may run side by side: training runs each alone, the other
+    phases one chain per problem (a problem's verifies share its exact-MPC closed loops)."""
+    mine = [s for s in stages if s.phase == phase]
+    if phase == "train":
+        return [[s] for s in mine]
+    by_problem: dict[str, list[SuiteStage]] = {}
+    for s in mine:
+        by_problem.setdefault(s.needs[0] if s.needs else s.stage.name, []).append(s)
+    return list(by_problem.values())
+
+
+@contextmanager
+def dask_call(address: str) -> Iterator[Call]:
+    """Run a stage's command as a task on the Dask cluster at ``address`` (its exit code back);
+    the workers must see this machine's files and Python, as for ``build-dataset --scheduler``."""
+    from dask.distributed import Client
+
+    client = Client(address, timeout="10s")
+
+    def call(command: list[str]) -> int:
+        return int(client.submit(subprocess.call, list(command), pure=False).result())
+
+    try:
+        yield call
+    finally:
+        client.close()
+
+
+def execute(
+    run: Run,
+    the_plan: Plan,
+    echo: Callable[[str], None] = print,
+    scheduler: str | None = None,
+    local: Call = subprocess.call,
+) -> dict[str, str]:
+    """Run the plan phase by phase; a failed stage stops only the stages that need it. ``local``
+    runs a command here (tests pass a fake); with ``scheduler`` training runs go to the cluster.
+
+    Returns the failures: stage name -> why (its exit code, or the failed stage it needed).
+    """
+    failed: dict[str, str] = {}
+    with run.lock:  # a run in parts (--problems) adds to what earlier parts covered
+        for key, names in (("problems", the_plan.problems), ("policies", the_plan.policies)):
+            run.record[key] = list(dict.fromkeys([*run.record.get(key, []), *names]))
+        run.record["failed"] = {
+            k: v
+            for k, v in run.record.get("failed", {}).items()
+            if k not in {s.stage.name for s in the_plan.stages}
+        }
+        run.save()
+    with ExitStack() as stack:
+        remote = stack.enter_context(dask_call(scheduler)) if scheduler else None
+        _phases(run, the_plan, echo, local, remote, failed)
+    with run.lock:
+        run.record["failed"].update(failed)
+        run.save()
+    return failed
+
+
+def _phases(
+    run: Run,
+    the_plan: Plan,
+    echo: Callable[[str], None],
+    local: Call,
+    remote: Call | None,
+    failed: dict[str, str],
+) -> None:
+    """:func:`execute`'s loop: each phase's chains side by side, stages of a chain in order."""
+    for phase, local_jobs in PHASES.items():
+        jobs = local_jobs or os.cpu_count() or 1
+        call = local
+        if remote is not None and phase == "train":
+            jobs, call = len(chains(the_plan.stages, phase)) or 1, remote
+
+        def run_chain(chain: list[SuiteStage], call: Call = call) -> None:
+            for s in chain:
+                missing = [n for n in s.needs if n in failed]
+                if missing:
+                    failed[s.stage.name] = f"needs {', '.join(missing)}, which failed"
+                    echo(f"[{s.stage.name}] not run: {failed[s.stage.name]}")
+                    continue
+                try:
+                    run.run(s.without(failed), echo=echo, call=call)
+                except StageFailed as err:
+                    failed[s.stage.name] = str(err)
+                    echo(f"[{s.stage.name}] FAILED: {err}")
+                with run.lock:
+                    run.record["stages"].get(s.stage.name, {})["budget"] = s.budget
+                    run.save()
+
+        todo = chains(the_plan.stages, phase)
+        with ThreadPoolExecutor(max(1, min(jobs, len(todo) or 1))) as pool:
+            list(pool.map(run_chain, todo))
+
+
+def commands(the_plan: Plan) -> list[str]:
+    """The plan's commands, for ``--dry-run``."""
+    return [f"[{s.phase}] harness {shlex.join(s.stage.args)}" for s in the_plan.stages]
+
+
+#: what ``publish`` ships per problem: the balanced RMPC run (the project's recommended objective)
+SHIPPED_POLICY = "rmpc-balanced"
+
+
+def publish(out: Path, dest: Path, skip: tuple[str, ...] = ("vehicle",)) -> list[Path]:
+    """Copy each problem's finished ``rmpc-balanced`` run of the suite at ``out`` to
+    ``dest/PROBLEM-rmpc.pt`` with its log, and record where it came from and the command that
+    trained it in ``dest/suite-policies.json`` (problems in ``skip`` keep their own policy)."""
+    record = _previous_record(out / "run.json")
+    if not record:
+        raise RunError(f"{out / 'run.json'} not found: publish needs a finished suite run")
+    manifest_path = dest / "suite-policies.json"
+    manifest = read_json(manifest_path) if manifest_path.exists() else {}
+    copied = []
+    for spec in record.get("problems", []):
+        name = slug(spec)
+        rec = record.get("stages", {}).get(f"train-{name}-{SHIPPED_POLICY}", {})
+        ckpt = out / name / "train" / f"{SHIPPED_POLICY}.pt"
+        if spec in skip or not rec.get("finished") or not ckpt.exists():
+            continue
+        target = dest / f"{name}-rmpc.pt"
+        shutil.copyfile(ckpt, target)
+        shutil.copyfile(ckpt.with_suffix(".jsonl"), target.with_suffix(".jsonl"))
+        manifest[name] = {
+            "problem": spec,
+            "command": f"harness {rec['command']}",
+            "finished": rec["finished"],
+            "seconds": rec.get("seconds"),
+            "source": json.dumps({"suite": str(out), "profile": record.get("profile")}),
+        }
+        copied.append(target)
+    write_text_atomic(manifest_path, strict_json(manifest, indent=2))
+    return copied
