@@ -425,19 +425,45 @@ def write_leaderboard(out: Path) -> Path:
     return board
 
 
+def method_summary(tables: list[dict[str, Any]]) -> list[str]:
+    """One sentence per learned policy: on which problems it met each gate, and its speed range."""
+    max_error, max_ratio = MAX_ERROR.default, MAX_COST_RATIO.default
+    lines = []
+    methods = list(dict.fromkeys(r["method"] for t in tables for r in t["policies"]))
+    for m in methods:
+        rows = [(t["problem"], r) for t in tables for r in t["policies"] if r["method"] == m]
+        err = [p for p, r in rows if r.get("max_e_gated") is not None and r["max_e_gated"] < max_error]
+        band = [
+            p
+            for p, r in rows
+            if r.get("L_ratio") is not None and within_gate(r["L_ratio"] - 1, max_ratio, "two-sided")
+        ]
+        every = [p for p, r in rows if r.get("status") == "passed"]
+        fast = [r["x_fastest_exact"] for _, r in rows if r.get("x_fastest_exact")]
+        speed = (
+            f"batch-1 latency {min(fast):.1f}x to {max(fast):.1f}x faster than the fastest certified exact "
+            "solver (below 1x: slower)"
+            if fast
+            else "not timed"
+        )
+        lines.append(
+            f"- **{m}** ({len(rows)} problems): e_N < {max_error:.0%} (N >= {ERROR_FROM.default}) on "
+            f"{_listed(err)}; closed-loop L within {max_ratio:.0%} of exact MPC at c_max on {_listed(band)}; "
+            f"every verify gate on {_listed(every)}; {speed}."
+        )
+    return lines
+
+
+def _listed(problems: list[str]) -> str:
+    return f"{len(problems)} ({', '.join(problems)})" if problems else "none"
+
+
 def summary_lines(tables: list[dict[str, Any]], rows: list[dict[str, Any]], failing: list[str]) -> list[str]:
-    """What the README repeats: the gates each policy passed per problem, then the claims table."""
-    counts = {}
-    for t in tables:
-        for r in t["policies"]:
-            counts.setdefault(r["method"], [0, 0])
-            counts[r["method"]][1] += 1
-            counts[r["method"]][0] += r.get("status") == "passed"
-    said = "; ".join(f"{m} passes every verify gate on {k} of {n} problems" for m, (k, n) in counts.items())
+    """What the README repeats: per policy where it met the gates, what failed, the claims table."""
     return [
         "## Summary",
         "",
-        f"{said or 'No policy was verified in this run'}.",
+        *(method_summary(tables) or ["No policy was verified in this run."]),
         "",
         *(["Failing: " + "; ".join(failing) + ".", ""] if failing else []),
         "## The paper's claims per problem",

@@ -9,6 +9,7 @@ default); a test fails when a README is stale, so neither can drift from the cod
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -303,10 +304,30 @@ def pretrained_comparison(directory: Path = PRETRAINED) -> str:
     return "\n".join(lines)
 
 
+def suite_policies(directory: Path = PRETRAINED) -> str:
+    """The policies ``harness suite publish`` shipped: per problem the file, the command that trained
+    it and the last evaluation of its log (from ``suite-policies.json`` and the logs)."""
+    manifest = directory / "suite-policies.json"
+    if not manifest.exists():
+        return "No suite policies shipped yet (`harness suite publish`)."
+    lines = [
+        "| problem | policy | iterations | wall [s] | final max e_N | command |",
+        "|---|---|---:|---:|---:|---|",
+    ]
+    for name, entry in sorted(json.loads(manifest.read_text()).items()):
+        last = _log(f"{name}-rmpc.jsonl", directory)[-1]
+        lines.append(
+            f"| `{entry['problem']}` | `rmpc:pretrained/{name}` | {last['iteration']} | "
+            f"{last['wall_s']:.0f} | {max(last['e_N'].values()):.2%} | `{entry['command']}` |"
+        )
+    return "\n".join(lines)
+
+
 #: marker name -> generator, in policies/pretrained/README.md
 PRETRAINED_BLOCKS = {
     "training": pretrained_training,
     "objectives": pretrained_comparison,
+    "suite-policies": suite_policies,
 }
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -19,9 +19,23 @@ def test_a_shipped_policy_by_name_is_the_shipped_file():
 
 def test_an_unknown_shipped_name_is_a_one_line_error_listing_what_is_shipped():
     with pytest.raises(
-        PolicyError, match=r"no shipped rmpc policy 'pretrained/boat' \(shipped: pretrained/vehicle"
+        PolicyError, match=r"no shipped rmpc policy 'pretrained/boat' \(shipped: .*pretrained/vehicle"
     ):
         load_policy("rmpc:pretrained/boat")
+
+
+def test_every_policy_the_suite_shipped_loads_for_its_problem():
+    """``harness suite publish``'s checkpoints load by name, for the problem its manifest names."""
+    import json
+
+    from policies.loaders import PRETRAINED
+
+    manifest = json.loads((PRETRAINED / "suite-policies.json").read_text())
+    assert manifest
+    for name, entry in manifest.items():
+        policy = load_policy(f"rmpc:pretrained/{name}")
+        assert policy.problem.spec == load_policy(f"rmpc:pretrained/{name}", entry["problem"]).problem.spec
+        assert (PRETRAINED / f"{name}-rmpc.jsonl").exists() and entry["command"].startswith("harness train")
 
 
 def test_a_users_own_file_of_that_path_wins(tmp_path, monkeypatch):

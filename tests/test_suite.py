@@ -14,7 +14,7 @@ from click.testing import CliRunner
 from harness.cli import main
 from harness.leaderboard import write_leaderboard
 from harness.pipeline import Run
-from harness.suite import POLICIES, PROFILES, dask_call, execute, plan
+from harness.suite import POLICIES, PROFILES, dask_call, execute, plan, publish
 
 
 def fake_call(codes: dict[str, int], calls: list[str], the_plan):
@@ -165,7 +165,7 @@ def test_quick_profile_end_to_end(tmp_path):
     for t in board["problems"]:
         methods = {r["method"] for r in t["policies"]}
         assert methods == set(POLICIES)
-        assert {s["method"] for s in t["solvers"]} >= {"ipopt"}
+        assert any(s["method"].startswith("ipopt") for s in t["solvers"])
         for r in t["policies"]:
             report = json.loads((out / t["problem"] / "verify" / r["method"] / "report.json").read_text())
             per_n = {h["N"]: h["e"] for h in report["checks"]["policy_error"]["horizons"]}
@@ -178,3 +178,22 @@ def test_quick_profile_end_to_end(tmp_path):
     if res.returncode == 1:
         assert json.loads((out / "run.json").read_text())["failed"]
     assert Path(out / "run.json").exists()
+
+
+def test_publish_ships_finished_balanced_runs_with_their_command(tmp_path):
+    """publish copies each finished rmpc-balanced run (not the vehicle's, nor an unfinished one)."""
+    out, dest = tmp_path / "suite", tmp_path / "pretrained"
+    dest.mkdir()
+    the_plan = plan(PROFILES["quick"], out, policies=("rmpc-balanced",))
+    run = Run(out, {"profile": "quick"}, carry=("problems", "policies", "failed"))
+    execute(
+        run, the_plan, echo=lambda s: None, local=fake_call({"train-cartpole-rmpc-balanced": 1}, [], the_plan)
+    )
+    for spec in PROFILES["quick"].problems:  # the fake wrote the checkpoint; the log is written here
+        (out / spec / "train" / "rmpc-balanced.jsonl").write_text('{"iteration": 1}\n')
+    shipped = publish(out, dest)
+    assert shipped == [dest / "double_integrator-rmpc.pt"]  # cartpole's training failed
+    manifest = json.loads((dest / "suite-policies.json").read_text())
+    assert set(manifest) == {"double_integrator"}
+    assert manifest["double_integrator"]["command"].startswith("harness train --problem double_integrator")
+    assert (dest / "double_integrator-rmpc.jsonl").read_text() == '{"iteration": 1}\n'
