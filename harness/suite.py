@@ -110,7 +110,7 @@ PROFILES = {
         steps=100,
         bench=("--quick",),
         chain_sizes=(3, 4, 5),
-        expected="about 75 minutes on 2 cores (6 problems x 4 policies, at most 3 minutes of training each)",
+        expected="about 50 minutes on 2 cores (6 problems x 4 policies, <= 3 minutes of training each)",
     ),
 }
 

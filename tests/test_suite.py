@@ -197,3 +197,24 @@ def test_publish_ships_finished_balanced_runs_with_their_command(tmp_path):
     assert set(manifest) == {"double_integrator"}
     assert manifest["double_integrator"]["command"].startswith("harness train --problem double_integrator")
     assert (dest / "double_integrator-rmpc.jsonl").read_text() == '{"iteration": 1}\n'
+
+
+def test_the_committed_leaderboard_and_readme_block_are_what_the_run_files_give(tmp_path):
+    """``harness suite report`` on a copy of the committed run gives the committed leaderboard.md,
+    .json and README block: every number in them comes from the run's files."""
+    import shutil
+
+    from harness.leaderboard import LEADERBOARD_START, readme_summary
+
+    root = Path(__file__).resolve().parents[1]
+    committed = root / "reports" / "suite"
+    copy = tmp_path / "reports" / "suite"
+    shutil.copytree(committed, copy, ignore=shutil.ignore_patterns("*.png", "dataset", "*.pt"))
+    board = write_leaderboard(copy)
+    assert board.read_text() == (committed / "leaderboard.md").read_text()
+    assert (copy / "leaderboard.json").read_text() == (committed / "leaderboard.json").read_text()
+    readme = tmp_path / "README.md"
+    text = (root / "README.md").read_text()
+    readme.write_text(text.replace(LEADERBOARD_START, LEADERBOARD_START + "\nstale line", 1))
+    readme_summary(board, readme)
+    assert readme.read_text() == text

@@ -38,7 +38,7 @@ def suite() -> None:
     default="quick",
     show_default=True,
     help="quick: two small problems at toy sizes (minutes, a smoke run); full: the six problems, "
-    "3-minute training runs (about 90 minutes on 2 cores).",
+    "3-minute training runs (about 50 minutes on 2 cores).",
 )
 @click.option(
     "--problems",
