@@ -20,6 +20,7 @@ from harness.errors import HarnessError
 from harness.io import strict_json, write_text_atomic
 from harness.pipeline import RunError, _previous_record
 from harness.report import format_table, pyplot
+from harness.reproduce import check_readme as check_markers
 from harness.reproduce import read_training_log
 from harness.suite import KIND, POLICIES, slug
 
@@ -267,6 +268,15 @@ def _grid(n: int) -> tuple[Any, Any, list[Any]]:
     return plt, fig, flat[:n]
 
 
+def _save(plt: Any, fig: Any, legend_ax: Any, path: Path) -> str:
+    """Legend, layout, the PNG at ``path``; its name (what the Markdown links)."""
+    legend_ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path.name
+
+
 def plot_errors(tables: list[dict[str, Any]], path: Path) -> str | None:
     """e_N against N per problem, one line per learned policy, the gate dashed."""
     shown = [t for t in tables if any(r.get("e_N") for r in t["policies"])]
@@ -281,11 +291,7 @@ def plot_errors(tables: list[dict[str, Any]], path: Path) -> str | None:
         ax.axhline(MAX_ERROR.default, color="k", ls="--", lw=1)
         ax.set(yscale="log", xlabel="horizon N", ylabel="e_N", title=t["problem"])
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path.name
+    return _save(plt, fig, axes[0], path)
 
 
 def plot_ratios(tables: list[dict[str, Any]], path: Path) -> str | None:
@@ -305,11 +311,7 @@ def plot_ratios(tables: list[dict[str, Any]], path: Path) -> str | None:
             yscale="log", xlabel="cycles c (MPC horizon N = c)", ylabel="L_policy / L_mpc", title=t["problem"]
         )
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path.name
+    return _save(plt, fig, axes[0], path)
 
 
 def plot_scaling(scaling: dict[str, Any], path: Path) -> str | None:
@@ -333,11 +335,7 @@ def plot_scaling(scaling: dict[str, Any], path: Path) -> str | None:
     ax.set(xscale="log", yscale="log", xlabel="state dimension n_x (chain of masses)", ylabel="latency [us]")
     ax.set_title("Batch-1 latency at c = N = N_max against the state dimension")
     ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path.name
+    return _save(plt, fig, ax, path)
 
 
 # -- the files -----------------------------------------------------------------------------
@@ -474,14 +472,7 @@ def summary_lines(tables: list[dict[str, Any]], rows: list[dict[str, Any]], fail
 
 def check_readme(readme: Path) -> str:
     """The README's text; :class:`RunError` if it lacks the suite markers."""
-    try:
-        text = readme.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as err:
-        raise RunError(f"cannot read {readme}: {err}") from None
-    head, sep, rest = text.partition(LEADERBOARD_START)
-    if not sep or LEADERBOARD_END not in rest:
-        raise RunError(f"{readme} needs the markers {LEADERBOARD_START} and {LEADERBOARD_END}")
-    return text
+    return check_markers(readme, (LEADERBOARD_START, LEADERBOARD_END))
 
 
 def readme_summary(board: Path, readme: Path) -> None:

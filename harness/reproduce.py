@@ -618,7 +618,7 @@ def _stage_figures(out: Path, verify: dict[str, Any]) -> list[tuple[Path, str]]:
 RESULTS_START, RESULTS_END = "<!-- results:start -->", "<!-- results:end -->"
 
 
-def check_readme(readme: Path) -> str:
+def check_readme(readme: Path, markers: tuple[str, str] = (RESULTS_START, RESULTS_END)) -> str:
     """The README's text; :class:`RunError` if it cannot be read or lacks the results markers.
 
     Called before a run too, so a README that cannot take the results fails in seconds, not
@@ -630,9 +630,10 @@ def check_readme(readme: Path) -> str:
         raise RunError(f"cannot read {readme}: {err.strerror or err}") from None
     except UnicodeDecodeError:
         raise RunError(f"cannot read {readme}: not UTF-8 text") from None
-    head, sep, rest = text.partition(RESULTS_START)
-    if not sep or RESULTS_END not in rest:
-        raise RunError(f"{readme} needs the markers {RESULTS_START} and {RESULTS_END}")
+    start, end = markers
+    head, sep, rest = text.partition(start)
+    if not sep or end not in rest:
+        raise RunError(f"{readme} needs the markers {start} and {end}")
     return text
 
 
