@@ -14,11 +14,14 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from scipy.stats import spearmanr
+
 from harness.checks.closed_loop import MAX_COST_RATIO, within_gate
 from harness.checks.policy_error import ERROR_FROM, MAX_ERROR
 from harness.errors import HarnessError
 from harness.io import strict_json, write_text_atomic
 from harness.pipeline import RunError, _previous_record
+from harness.problems import get_problem
 from harness.report import format_table, pyplot
 from harness.reproduce import check_readme as check_markers
 from harness.reproduce import read_training_log
@@ -48,26 +51,46 @@ def _stage_state(record: dict[str, Any], name: str, failed: dict[str, str]) -> s
     return None
 
 
+def training_summary(path: Path) -> dict[str, Any]:
+    """Wall time and iterations from a training log's last record; a log that cannot be read says so."""
+    try:
+        last = read_training_log(path)[-1:] if path.exists() else []
+        if last and not isinstance(last[0], dict):
+            raise ValueError("a record is not an object")
+    except ValueError as err:
+        return {"train_note": f"damaged training log ({str(err).partition(chr(10))[0]})"}
+    return {"train_s": last[0].get("wall_s"), "iterations": last[0].get("iteration")} if last else {}
+
+
 def policy_row(out: Path, spec: str, policy: str, record: dict[str, Any], failed: dict[str, str]) -> dict:
     """One learned policy on one problem: its verify numbers, training time and status."""
     d, name = out / slug(spec), slug(spec)
     row: dict[str, Any] = {"method": policy, "kind": KIND.get(policy, policy)}
-    log = read_training_log(d / "train" / f"{policy}.jsonl")
-    if log:
-        row["train_s"] = log[-1].get("wall_s")
-        row["iterations"] = log[-1].get("iteration")
+    row.update(training_summary(d / "train" / f"{policy}.jsonl"))
     state = _stage_state(record, f"train-{name}-{policy}", failed) or _stage_state(
         record, f"verify-{name}-{policy}", failed
     )
-    verify = _read_json(d / "verify" / policy / "report.json")
-    if state is not None or verify is None:
-        row["status"] = state or "no verify report"
+    path = d / "verify" / policy / "report.json"
+    if state is not None:
+        row["status"] = state
         return row
-    checks = verify.get("checks", {})
-    limits = verify.get("thresholds", {})
-    n_from = limits.get(ERROR_FROM.name, ERROR_FROM.default)
-    pe = checks.get("policy_error", {}).get("horizons", [])
-    per_n = {h["N"]: h["e"] for h in pe}
+    verify = _read_json(path)
+    checks = verify.get("checks") if isinstance(verify, dict) else None
+    if not isinstance(checks, dict) or not checks or not all(isinstance(v, dict) for v in checks.values()):
+        row["status"] = "no verify report" if not path.exists() else "damaged verify report (no checks in it)"
+        return row
+    try:
+        row.update(verify_numbers(verify, checks))
+    except (KeyError, TypeError, AttributeError, ValueError) as err:
+        row["status"] = f"damaged verify report ({type(err).__name__}: {err})"
+    return row
+
+
+def verify_numbers(verify: dict[str, Any], checks: dict[str, Any]) -> dict[str, Any]:
+    """The leaderboard's columns from one verify report, and its status (failed checks named)."""
+    row: dict[str, Any] = {}
+    n_from = verify.get("thresholds", {}).get(ERROR_FROM.name, ERROR_FROM.default)
+    per_n = {h["N"]: h["e"] for h in checks.get("policy_error", {}).get("horizons", [])}
     row["e_N"] = {str(n): e for n, e in sorted(per_n.items())}
     row["max_e_gated"] = max((e for n, e in per_n.items() if n >= n_from), default=math.nan)
     row["max_e_all"] = max(per_n.values(), default=math.nan)
@@ -81,10 +104,13 @@ def policy_row(out: Path, spec: str, policy: str, record: dict[str, Any], failed
         ci = last.get("ratio_ci") or {}
         row["c_max"], row["L_ratio"] = last["c"], last["ratio"]
         row["L_ratio_ci"] = [ci.get("low"), ci.get("high")]
-    cons = checks.get("constraints", {}).get("details", checks.get("constraints", {}))
-    closed = (cons.get("closed_loop") or {}).get("policy") if isinstance(cons, dict) else None
-    if closed:
+    cons = checks.get("constraints", {})
+    if cons.get("skipped"):
+        row["constraints"] = "none declared"
+    elif cons.get("closed_loop"):
+        closed, opened = cons["closed_loop"]["policy"], cons["open_loop"]["policy"]
         row["violation_share"], row["violation_ub95"] = closed["share"], closed["share_ucb95"]
+        row["open_loop_violation_share"] = opened["share"]
     failed_checks = [k for k, v in checks.items() if not v.get("passed")]
     row["status"] = "passed" if not failed_checks else "failed: " + ", ".join(failed_checks)
     return row
@@ -106,7 +132,7 @@ def read_latency(path: Path) -> dict[str, Any]:
     try:
         return problem_latency(path)
     except (HarnessError, KeyError, TypeError, ValueError) as err:
-        return {"*": {"unavailable": [{"label": str(path), "reason": str(err).partition("\n")[0]}]}}
+        return {"*": {"unavailable": [{"label": "every row", "reason": str(err).partition("\n")[0]}]}}
 
 
 def problem_table(
@@ -144,7 +170,7 @@ def problem_table(
     ]
     return {
         "problem": spec,
-        "n_x": latency.get("n_x"),
+        "n_x": latency.get("n_x") or get_problem(spec).n_x,
         "policies": rows,
         "solvers": solvers,
         "unavailable": latency.get("unavailable", []),
@@ -177,13 +203,15 @@ def table_lines(t: dict[str, Any]) -> list[str]:
                 "status": r.get("status"),
                 "max e_N (N>=5)": _pct(r.get("max_e_gated")),
                 "max e_N (all N)": _pct(r.get("max_e_all")),
-                "Bellman gap (worst N)": _pct(r.get("bellman_gap_worst_N")),
+                "Bellman gap V/V*-1 (worst N)": _pct(r.get("bellman_gap_worst_N")),
                 "L ratio at c_max [95% CI]": f"{_num(r.get('L_ratio'), '.4f')} [{_num(ci[0], '.4f')}, "
                 f"{_num(ci[1], '.4f')}] (c={r.get('c_max', '—')})",
-                "violations (95% ub)": f"{_pct(r.get('violation_share'))} ({_pct(r.get('violation_ub95'))})"
+                "violations: closed loop (95% ub); open loop": f"{_pct(r.get('violation_share'))} "
+                f"({_pct(r.get('violation_ub95'))}); {_pct(r.get('open_loop_violation_share'))}"
                 if "violation_share" in r
-                else "no constraints",
-                "train s (it)": f"{_num(r.get('train_s'), '.0f')} ({r.get('iterations', '—')})",
+                else r.get("constraints", "—"),
+                "train s (it)": r.get("train_note")
+                or f"{_num(r.get('train_s'), '.0f')} ({r.get('iterations', '—')})",
                 "latency us": f"{_num(1e6 * r['latency_s'] if 'latency_s' in r else None, '.1f')}"
                 + (f" ({r['latency_backend']})" if "latency_backend" in r else ""),
                 "x fastest exact": _num(r.get("x_fastest_exact"), ".1f"),
@@ -222,14 +250,20 @@ def _claim(value: float | None, held: Callable[[float], bool], shown: str) -> st
 def claims(tables: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Per problem and RMPC objective, the paper's claims judged on this run's numbers: e_N under
     the gate for N >= 5, L within the two-sided band at the largest c, over 5x faster than ipopt,
-    faster than one RTI step, and L at the largest c below L at the smallest."""
+    faster than one RTI step (with the backend timed: native where its kernel passed its check,
+    else torch), and more cycles lowering L (Spearman rho(c, L) < 0 and L at the largest c below L
+    at the smallest, as ``reproduce`` judges it)."""
     max_error, max_ratio = MAX_ERROR.default, MAX_COST_RATIO.default
     out = []
     for t in tables:
         for r in (r for r in t["policies"] if r["kind"] == "rmpc"):
             e, ratio, speed, rti = (r.get(k) for k in ("max_e_gated", "L_ratio", "x_ipopt", "x_rti"))
-            by_c = {int(c): v for c, v in (r.get("L_policy_by_c") or {}).items()}
-            fewer = by_c[max(by_c)] - by_c[min(by_c)] if len(by_c) >= 2 else None
+            by_c = dict(sorted((int(c), v) for c, v in (r.get("L_policy_by_c") or {}).items()))
+            rho = float(spearmanr(list(by_c), list(by_c.values())).statistic) if len(by_c) > 2 else None
+            backend = r.get("latency_backend", "")
+            first, last = (by_c[min(by_c)], by_c[max(by_c)]) if by_c else (None, None)
+            lower = by_c and last < first
+            ends = f"{_num(first)} -> {_num(last)}"
             out.append(
                 {
                     "problem": t["problem"],
@@ -243,13 +277,13 @@ def claims(tables: list[dict[str, Any]]) -> list[dict[str, Any]]:
                         _num(None if ratio is None else ratio - 1, "+.2%"),
                     ),
                     f"> {SPEED_CLAIM:g}x ipopt": _claim(
-                        speed, lambda v: v > SPEED_CLAIM, f"{_num(speed, '.1f')}x"
+                        speed, lambda v: v > SPEED_CLAIM, f"{_num(speed, '.1f')}x, {backend}"
                     ),
-                    "faster than RTI": _claim(rti, lambda v: v > 1, f"{_num(rti, '.1f')}x"),
+                    "faster than RTI": _claim(rti, lambda v: v > 1, f"{_num(rti, '.1f')}x, {backend}"),
                     "more cycles, lower L": _claim(
-                        fewer,
-                        lambda v: v < 0,
-                        f"L {_num(by_c.get(min(by_c or [0])))} -> {_num(by_c.get(max(by_c or [0])))}",
+                        rho,
+                        lambda v, lower=lower: v < 0 and lower,
+                        f"Spearman rho(c, L) {_num(rho, '.2f')}; L {ends}",
                     ),
                 }
             )
@@ -397,7 +431,11 @@ def write_leaderboard(out: Path) -> Path:
         "",
         "Learned policies against exact MPC (ipopt) on each problem's held-out dataset and in closed "
         "loop; latency at batch 1, c = N = N_max; `x fastest exact` and `x RTI` are how many times "
-        "faster than the fastest certified exact solver and acados SQP-RTI in the same benchmark run.",
+        "faster than the fastest certified exact solver and acados SQP-RTI in the same benchmark run. "
+        "`certified`: the share of the timed points whose solution passes the KKT certificate "
+        "(solvers/certificate.py); only a solver certified on every point can be the fastest exact one. "
+        "RTI is one SQP iteration per step, not a solve. The violation column is the policy's: closed-loop "
+        "steps over a path constraint (95% Clopper-Pearson upper bound), then open-loop rollout steps.",
         "",
     ]
     for t in tables:

@@ -434,6 +434,7 @@ def publish(out: Path, dest: Path, skip: tuple[str, ...] = ("vehicle",)) -> list
     record = _previous_record(out / "run.json")
     if not record:
         raise RunError(f"{out / 'run.json'} not found: publish needs a finished suite run")
+    dest.mkdir(parents=True, exist_ok=True)
     manifest_path = dest / "suite-policies.json"
     manifest = read_json(manifest_path) if manifest_path.exists() else {}
     copied = []

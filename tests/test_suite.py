@@ -218,3 +218,44 @@ def test_the_committed_leaderboard_and_readme_block_are_what_the_run_files_give(
     readme.write_text(text.replace(LEADERBOARD_START, LEADERBOARD_START + "\nstale line", 1))
     readme_summary(board, readme)
     assert readme.read_text() == text
+
+
+@pytest.mark.parametrize(
+    "damage, expected",
+    [
+        ("vehicle/verify/mlp/report.json=[]", "damaged verify report"),
+        ("vehicle/verify/mlp/report.json={}", "damaged verify report"),
+        ('vehicle/verify/mlp/report.json={"checks": []}', "damaged verify report"),
+        ("vehicle/verify/mlp/report.json={", "damaged verify report"),
+        ("vehicle/train/mlp.jsonl={", "damaged training log"),
+        ("vehicle/train/mlp.jsonl=[]", "damaged training log"),
+        ("vehicle/timing/benchmarks/latency.json={", "Not timed: every row: "),
+        ("vehicle/timing/benchmarks/latency.json=[]", "is not a pytest-benchmark JSON"),
+    ],
+)
+def test_a_damaged_run_file_is_a_row_that_says_so_not_a_traceback(tmp_path, damage, expected):
+    """Every file the leaderboard reads is checked: a damaged one shows in its row, never as a pass."""
+    import shutil
+
+    committed = Path(__file__).resolve().parents[1] / "reports" / "suite"
+    copy = tmp_path / "suite"
+    shutil.copytree(committed, copy, ignore=shutil.ignore_patterns("*.png", "dataset", "*.pt", "*.npz"))
+    name, _, text = damage.partition("=")
+    (copy / name).write_text(text)
+    board = write_leaderboard(copy)
+    data = json.loads((copy / "leaderboard.json").read_text())
+    vehicle = next(t for t in data["problems"] if t["problem"] == "vehicle")
+    row = next(r for r in vehicle["policies"] if r["method"] == "mlp")  # passes every gate when intact
+    assert expected in board.read_text()
+    if "verify" in name:  # never a pass; a damaged log or timing file costs its columns only
+        assert row["status"].startswith("damaged verify report")
+    assert vehicle["n_x"] == 4
+
+
+def test_publish_creates_a_missing_destination(tmp_path):
+    out, dest = tmp_path / "suite", tmp_path / "new" / "pretrained"
+    the_plan = plan(PROFILES["tiny"], out, policies=("rmpc-balanced",))
+    run = Run(out, {"profile": "tiny"}, carry=("problems", "policies", "failed"))
+    execute(run, the_plan, echo=lambda s: None, local=fake_call({}, [], the_plan))
+    (out / "double_integrator" / "train" / "rmpc-balanced.jsonl").write_text('{"iteration": 1}\n')
+    assert publish(out, dest) == [dest / "double_integrator-rmpc.pt"]

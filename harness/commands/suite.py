@@ -37,7 +37,8 @@ def suite() -> None:
     type=click.Choice(sorted(PROFILES)),
     default="quick",
     show_default=True,
-    help="quick: two small problems at toy sizes (minutes, a smoke run); full: the six problems, "
+    help="tiny: one problem at toy sizes (about a minute, the tests' run); quick: two small problems "
+    "at toy sizes (minutes, a smoke run); full: the six problems, "
     "3-minute training runs (about 50 minutes on 2 cores).",
 )
 @click.option(
@@ -82,8 +83,9 @@ def run_cmd(
     Each stage is a plain `harness` command recorded in OUT/run.json with its budget, seconds,
     exit code and a key over its inputs, the code and the versions; a rerun reuses finished
     stages whose key matches, so an interrupted run continues, and `--problems` runs a profile in
-    parts. A failed stage stops only the stages that need it; the leaderboard shows it failing
-    and the command exits 1.
+    parts. A failed stage (a crash or bad input) stops only the stages that need it; the
+    leaderboard shows it failing and the command exits 1. A policy that fails a verify gate is a
+    result, not a failed stage: the leaderboard shows it failing and the command exits 0.
     """
     p = PROFILES[profile]
     the_plan = plan(
