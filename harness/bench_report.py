@@ -83,7 +83,7 @@ class Timing:
 
 
 def load_run(path: Path) -> tuple[dict[str, Any], list[Timing]]:
-    """``(machine_info + datetime, timings)`` from a ``--benchmark-json`` file."""
+    """``(machine_info + datetime, policies, unavailable; timings)`` from a ``--benchmark-json`` file."""
     data = read_json(path)
     if not isinstance(data, dict) or not isinstance(data.get("benchmarks"), list):
         raise BenchReportError(f"{path} is not a pytest-benchmark JSON file (no 'benchmarks' list)")
@@ -103,6 +103,8 @@ def load_run(path: Path) -> tuple[dict[str, Any], list[Timing]]:
     meta["policies"] = sorted(
         {str(b["extra_info"]["policy"]) for b in data["benchmarks"] if "policy" in b["extra_info"]}
     )
+    #: what the run could not time (solvers, kernels), as the timing suite's conftest records it
+    meta["unavailable"] = data.get("unavailable") or []
     return meta, timings
 
 

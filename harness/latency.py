@@ -27,7 +27,6 @@ from typing import Any
 
 from harness.bench_report import BenchReportError, Timing, load_run
 from harness.errors import HarnessError
-from harness.io import read_json
 from harness.problems import Problem, get_problem
 
 #: ``;``-separated problem specs (a spec holds ``:`` and ``,``, never ``;``); default :data:`DEFAULT_PROBLEMS`
@@ -203,7 +202,7 @@ def problem_latency(json_path: str | Path) -> dict[str, dict[str, Any]]:
     """``{problem spec: {"n_x", "n_u", "N", "rows", "fastest_exact", "rti", "unavailable"}}`` from one
     pytest-benchmark JSON: rows fastest first, ``fastest_exact`` and ``rti`` the reference labels
     (None when the run has none), ``unavailable`` ``[{"label", "kind", "reason"}]``."""
-    _, timings = load_run(Path(json_path))
+    meta, timings = load_run(Path(json_path))
     out: dict[str, dict[str, Any]] = {}
     by_problem: dict[str, list[Timing]] = {}
     for t in timings:
@@ -211,7 +210,7 @@ def problem_latency(json_path: str | Path) -> dict[str, dict[str, Any]]:
             info = _checked(t)
             out.setdefault(str(info["problem"]), _entry(info))
             by_problem.setdefault(str(info["problem"]), []).append(t)
-    for record in read_json(Path(json_path)).get("unavailable") or []:
+    for record in meta["unavailable"]:
         if not isinstance(record, dict) or any(k not in record for k in (*REQUIRED, "reason")):
             keys = ", ".join((*REQUIRED, "reason"))
             raise BenchReportError(f"{json_path}: an 'unavailable' entry lacks one of {keys}")

@@ -7,7 +7,6 @@ stage that failed or did not run is a row that says so, not a missing row.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from collections.abc import Callable
@@ -19,23 +18,15 @@ from scipy.stats import spearmanr
 from harness.checks.closed_loop import MAX_COST_RATIO, within_gate
 from harness.checks.policy_error import ERROR_FROM, MAX_ERROR
 from harness.errors import HarnessError
-from harness.io import strict_json, write_text_atomic
+from harness.io import InputError, read_json, read_jsonl, strict_json, write_text_atomic
 from harness.pipeline import RunError, _previous_record
 from harness.problems import get_problem
 from harness.report import format_table, pyplot
 from harness.reproduce import check_readme as check_markers
-from harness.reproduce import read_training_log
 from harness.suite import KIND, POLICIES, slug
 
 #: the speed claim of the paper (RMPC over 5x faster than ipopt)
 SPEED_CLAIM = 5.0
-
-
-def _read_json(path: Path) -> dict[str, Any] | None:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
 
 
 def _stage_state(record: dict[str, Any], name: str, failed: dict[str, str]) -> str | None:
@@ -53,13 +44,17 @@ def _stage_state(record: dict[str, Any], name: str, failed: dict[str, str]) -> s
 
 def training_summary(path: Path) -> dict[str, Any]:
     """Wall time and iterations from a training log's last record; a log that cannot be read says so."""
+    if not path.exists():
+        return {}
     try:
-        last = read_training_log(path)[-1:] if path.exists() else []
-        if last and not isinstance(last[0], dict):
-            raise ValueError("a record is not an object")
-    except ValueError as err:
-        return {"train_note": f"damaged training log ({str(err).partition(chr(10))[0]})"}
-    return {"train_s": last[0].get("wall_s"), "iterations": last[0].get("iteration")} if last else {}
+        records = list(read_jsonl(path))
+    except InputError as err:
+        return {"train_note": f"damaged training log ({err})"}
+    bad = next(((n, why) for n, _, why in records if why), None)
+    if bad:
+        return {"train_note": f"damaged training log (line {bad[0]}: {bad[1]})"}
+    last = records[-1][1] if records else {}
+    return {"train_s": last.get("wall_s"), "iterations": last.get("iteration")} if last else {}
 
 
 def policy_row(out: Path, spec: str, policy: str, record: dict[str, Any], failed: dict[str, str]) -> dict:
@@ -74,10 +69,17 @@ def policy_row(out: Path, spec: str, policy: str, record: dict[str, Any], failed
     if state is not None:
         row["status"] = state
         return row
-    verify = _read_json(path)
+    if not path.exists():
+        row["status"] = "no verify report"
+        return row
+    try:
+        verify = read_json(path)
+    except InputError as err:
+        row["status"] = f"damaged verify report ({err})"
+        return row
     checks = verify.get("checks") if isinstance(verify, dict) else None
     if not isinstance(checks, dict) or not checks or not all(isinstance(v, dict) for v in checks.values()):
-        row["status"] = "no verify report" if not path.exists() else "damaged verify report (no checks in it)"
+        row["status"] = "damaged verify report (no checks in it)"
         return row
     try:
         row.update(verify_numbers(verify, checks))

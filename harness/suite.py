@@ -33,7 +33,7 @@ from pathlib import Path
 
 from harness.io import read_json, strict_json, write_text_atomic
 from harness.pipeline import Call, Run, RunError, Stage, StageFailed, _previous_record
-from harness.problems import get_problem
+from harness.problems import Problem, get_problem
 
 #: learned policies of the suite: name -> ``harness train`` arguments (besides the shared ones)
 POLICIES: dict[str, tuple[str, ...]] = {
@@ -162,6 +162,13 @@ class Plan:
         return self.problem_dir(spec) / "train" / f"{policy}.pt"
 
 
+def train_args(spec: str, pb: Problem, policy: str) -> list[str]:
+    """``harness train`` of one suite policy on one problem: its kind and objective, the small
+    architecture, N_max (the mlp bank: one network per N = 1..N_max)."""
+    horizon = f"1-{pb.N_max}" if KIND[policy] == "mlp" else str(pb.N_max)
+    return ["train", "--problem", spec, *POLICIES[policy], "--horizon", horizon, "--arch", "small"]
+
+
 def plan(
     p: SuiteProfile,
     out: Path,
@@ -191,8 +198,7 @@ def plan(
         for policy in result.policies:
             ckpt = result.checkpoint(spec, policy)
             log = ckpt.with_suffix(".jsonl")
-            horizon = f"1-{pb.N_max}" if KIND[policy] == "mlp" else str(pb.N_max)
-            args = ["train", "--problem", spec, *POLICIES[policy], "--horizon", horizon, "--arch", "small"]
+            args = train_args(spec, pb, policy)
             args += ["--lr", "1e-2", "--batch", "128", "--lr-schedule", "cosine", "--warmup", "100"]
             args += ["--iterations", str(iterations), "--time-limit", p.time_limit, "--threads", "1"]
             args += ["--eval-dataset", str(data), "--eval-every", str(p.eval_every), "--seed", "0"]
@@ -279,8 +285,7 @@ def chain_scaling(p: SuiteProfile, out: Path, policies: tuple[str, ...]) -> list
         pb = get_problem(spec)
         for policy in (q for q in SCALING_POLICIES if q in policies):
             ckpt = base / slug(spec) / f"{policy}.pt"
-            horizon = f"1-{pb.N_max}" if KIND[policy] == "mlp" else str(pb.N_max)
-            args = ["train", "--problem", spec, *POLICIES[policy], "--horizon", horizon, "--arch", "small"]
+            args = train_args(spec, pb, policy)
             args += ["--iterations", "1", "--seed", "0", "--threads", "1", "--out", str(ckpt)]
             stages.append(
                 SuiteStage(
