@@ -15,6 +15,7 @@ targets table and the scaling sweeps (section and figures) come from :mod:`harne
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -96,6 +97,11 @@ def load_run(path: Path) -> tuple[dict[str, Any], list[Timing]]:
         ) from None
     if not isinstance(data.get("machine_info", {}), dict):
         raise BenchReportError(f"{path}: machine_info is not an object")
+    why = _typed(data.get("machine_info") or {}, MACHINE_TYPES, "machine_info")
+    if why:
+        raise BenchReportError(f"{path}: {why}")
+    if not isinstance(data.get("unavailable") or [], list):
+        raise BenchReportError(f"{path}: unavailable is not a list")
     if not timings:
         raise BenchReportError(f"{path} holds no timings (was it run with --benchmark-disable?)")
     meta = dict(data.get("machine_info") or {})
@@ -114,16 +120,52 @@ def tail_stats(data: Any) -> dict[str, float]:
     return {"p99": float(np.percentile(values, 99))} if values.size else {}
 
 
+#: what the closed-loop table needs of each closed-loop benchmark
+CLOSED_LOOP_KEYS = ("step_median_s", "step_p99_s", "step_max_s", "L_mean")
+#: what each extra_info value the report reads must be, when present: a benchmark that holds
+#: anything else is damaged (a string rate, a zero time, a "true" that is not a JSON boolean)
+INFO_TYPES = {
+    "N": "count", "batch": "count", "certified_rate": "share", "qp_success_rate": "share",
+    "max_du_from_optimum": "nonnegative", "step_median_s": "positive", "step_p99_s": "positive",
+    "step_max_s": "positive", "L_mean": "finite", "steps": "natural", "states": "natural",
+    "failed_steps": "natural", **bench_targets.INFO_TYPES,
+}  # fmt: skip
+_TYPES = {
+    "count": (lambda v: _integer(v) and v >= 1, "an integer >= 1"),
+    "natural": (lambda v: _integer(v) and v >= 0, "an integer >= 0"),
+    "share": (lambda v: _finite(v) and 0 <= v <= 1, "a number from 0 to 1"),
+    "positive": (lambda v: _finite(v) and v > 0, "a positive, finite number"),
+    "nonnegative": (lambda v: _finite(v) and v >= 0, "a finite number >= 0"),
+    "finite": (lambda v: _finite(v), "a finite number"),
+    "bool": (lambda v: isinstance(v, bool), "true or false"),
+    "text": (lambda v: isinstance(v, str), "a string"),
+    "object": (lambda v: isinstance(v, dict), "an object"),
+    "loads": (lambda v: isinstance(v, list) and all(_finite(x) and x >= 0 for x in v), "a list of loads"),
+}  # fmt: skip
+#: a benchmark's statistics (seconds per call), those every entry has first
+STATS_TYPES = {"median": "positive", "q1": "positive", "q3": "positive", "rounds": "count",
+               "max": "positive|null", "p99": "positive|null", "iterations": "count"}  # fmt: skip
+STATS_REQUIRED = ("median", "q1", "q3", "rounds")
+#: the machine information the report prints
+MACHINE_TYPES = {
+    "cpu_count": "count|null", "versions": "object|null", "cpu": "object|null",
+    "load_average": "loads|null", "load_average_before": "loads|null", "load_average_end": "loads|null",
+}  # fmt: skip
+
+
 def _timings(benchmarks: list[Any]) -> list[Timing]:
-    """One Timing per benchmark with statistics (entries normalised: ``extra_info`` a dict)."""
+    """One Timing per benchmark (entries normalised: ``extra_info`` a dict). An entry that is not a
+    complete timing (no stats, a median that is missing, zero, negative or not finite...) is a
+    ValueError naming it: a damaged entry is never dropped or reported as a time."""
     timings = []
-    for bench in benchmarks:
-        bench["extra_info"] = bench.get("extra_info") or {}
-        if not isinstance(bench["extra_info"], dict):
-            raise TypeError("extra_info is not an object")
-        stats, info = bench.get("stats") or {}, bench["extra_info"]
-        if "median" not in stats:
-            continue
+    for i, bench in enumerate(benchmarks):
+        if not isinstance(bench, dict):
+            raise ValueError(f"benchmarks[{i}] is not an object")
+        name = bench.get("name", f"benchmarks[{i}]")
+        why = _entry_problem(bench)
+        if why:
+            raise ValueError(f"benchmark {name!r} is damaged: {why}")
+        stats, info = bench["stats"], bench["extra_info"]
         p99 = stats.get("p99")
         if p99 is None and stats.get("data"):  # a JSON written by pytest itself: raw timings kept
             p99 = tail_stats(stats["data"]).get("p99")
@@ -137,7 +179,7 @@ def _timings(benchmarks: list[Any]) -> list[Timing]:
                 median=float(stats["median"]),
                 q1=float(stats["q1"]),
                 q3=float(stats["q3"]),
-                rounds=int(stats.get("rounds", 0)),
+                rounds=int(stats["rounds"]),
                 name=str(bench.get("name", "?")),
                 p99=None if p99 is None else float(p99),
                 worst=float(stats["max"]) if "max" in stats else None,
@@ -146,6 +188,45 @@ def _timings(benchmarks: list[Any]) -> list[Timing]:
             )
         )
     return timings
+
+
+def _entry_problem(bench: dict[str, Any]) -> str | None:
+    """Why a benchmark entry is not a usable timing (None: it is); normalises ``extra_info``."""
+    bench["extra_info"] = bench.get("extra_info") or {}
+    stats, info = bench.get("stats"), bench["extra_info"]
+    if not isinstance(info, dict):
+        return "extra_info is not an object"
+    if not isinstance(stats, dict):
+        return f"it has no timings (stats is {type(stats).__name__}, not an object)"
+    missing = [k for k in STATS_REQUIRED if k not in stats]
+    if missing:
+        return f"stats lacks {', '.join(missing)}"
+    why = _typed(stats, STATS_TYPES, "stats")
+    if why:
+        return why
+    if not stats["q1"] <= stats["median"] <= stats["q3"] or (stats.get("max") or math.inf) < stats["median"]:
+        return "stats must have q1 <= median <= q3 and median <= max"
+    missing = [k for k in CLOSED_LOOP_KEYS if k not in info] if info.get("kind") == "closed_loop" else []
+    if missing:
+        return f"a closed-loop benchmark needs extra_info.{missing[0]}"
+    return _typed(info, INFO_TYPES, "extra_info")
+
+
+def _typed(values: dict[str, Any], types: dict[str, str], where: str) -> str | None:
+    """The first of ``values`` that is not what ``types`` says of it (``kind`` or ``kind|null``)."""
+    for key, value in values.items():
+        kind, _, nullable = types.get(key, "").partition("|")
+        if kind and not (nullable and value is None) and not _TYPES[kind][0](value):
+            return f"{where}.{key} must be {_TYPES[kind][1]}, got {value!r}"
+    return None
+
+
+def _finite(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _integer(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
 
 
 def per_horizon(timings: list[Timing]) -> dict[int, list[Timing]]:
@@ -222,7 +303,7 @@ def overhead_split(timings: list[Timing], n: int = TARGET_N) -> list[dict[str, A
 
 def closed_loop(timings: list[Timing]) -> list[dict[str, Any]]:
     """The closed-loop benchmark's controllers: time per step (median, p99, worst), L and L / L_ipopt."""
-    rows = [t for t in timings if t.kind == "closed_loop" and "step_median_s" in t.info]
+    rows = [t for t in timings if t.kind == "closed_loop"]
     ipopt = next((t.info["L_mean"] for t in rows if t.backend == "ipopt"), None)
     out = []
     for t in sorted(rows, key=lambda t: t.info["step_median_s"]):

@@ -46,6 +46,16 @@ REQUIRED = {
     "verify_cache": ("first_s", "second_s", "speedup", "identical"),
     "solver_policy_verify": ("column_selective_s", "identical"),
 }
+#: what each extra_info value a target reads must be, when present (see harness.bench_report.INFO_TYPES)
+INFO_TYPES = {
+    "sweep": "text", "load_average": "loads|null", "variant": "text", "levers": "object|null",
+    "time_to_1pct_s": "positive|null", "time_to_half_pct_s": "positive|null", "budget_s": "positive|null",
+    "final_max_eN_percent": "nonnegative|null", "workers": "count", "solver_share": "share",
+    "solve_call_share": "share|null", "speedup_vs_1_worker": "positive", "rows_per_s": "positive",
+    "solves_per_s_per_core": "positive|null", "first_s": "positive", "second_s": "positive",
+    "speedup": "positive", "target_speedup": "positive", "identical": "bool", "target_s": "positive",
+    "column_selective_s": "positive", "all_columns_s": "positive", "baseline_column_selective_s": "positive",
+}  # fmt: skip
 #: issue 15's numbers: time to max e_N <= 1% and <= 0.5%, dataset solver share and 2-worker speed-up,
 #: the exact-MPC cache speed-up and the column-selective verify time (when an entry does not say)
 ACCURACY_TARGETS = ((1.0, "time_to_1pct_s", 90.0), (0.5, "time_to_half_pct_s", 300.0))
@@ -154,7 +164,8 @@ def _time(seconds: float | None) -> str:
 
 
 def _slope(sweep: Sweep) -> str:
-    return "-" if sweep.slope is None else f"{sweep.slope:.2f}"
+    """The fitted slope to two decimals; a flat sweep's fit (about -4e-16) reads 0.00, not -0.00."""
+    return "-" if sweep.slope is None else f"{round(sweep.slope, 2) + 0.0:.2f}"
 
 
 def _sizes(values: Sequence[float]) -> str:
@@ -213,7 +224,7 @@ def _loglog_figure(path: Path, sweeps: list[Sweep], xlabel: str, ylabel: str, ti
                 "-",
                 color=points.get_color(),
                 lw=1,
-                label=f"{name}: slope {s.fit[0]:.2f}",
+                label=f"{name}: slope {_slope(s)}",
             )
         elif len(sweeps) > 1:
             points.set_label(name)

@@ -33,11 +33,14 @@ def parse_floats(text: str, what: str) -> list[float]:
 
 
 def parse_key_values(items: tuple[str, ...], what: str) -> dict[str, str]:
-    """Repeated ``KEY=VALUE`` options -> dict."""
-    out: dict[str, str] = {}
+    """Repeated ``KEY=VALUE`` options -> dict, read by the specs' own key=value reader
+    (``parse_pairs``): a key given twice is an error, not the last one silently winning."""
+    from harness.problems import ProblemError, parse_pairs
+
     for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
+        if "=" not in item or not item.partition("=")[0].strip():
             raise BadInput(f"{what} must look like KEY=VALUE, got {item!r}")
-        out[key] = value
-    return out
+    try:
+        return parse_pairs(items)
+    except ProblemError as err:
+        raise BadInput(f"{what}: {err}") from None

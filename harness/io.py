@@ -132,10 +132,21 @@ def read_text(path: Path) -> str:
         raise InputError(f"cannot read {path}: not UTF-8 text (byte {err.start})") from None
 
 
-def _loads(text: str) -> Any:
-    """``json.loads`` whose every failure is a ``ValueError`` (deep nesting is a RecursionError)."""
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    """A JSON object whose keys are unique: a repeated key would let a file say two things."""
+    out: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in out:
+            raise ValueError(f"key {key!r} appears twice in one object")
+        out[key] = value
+    return out
+
+
+def loads(text: str) -> Any:
+    """``json.loads`` whose every failure is a ``ValueError``: deep nesting (a RecursionError)
+    and a key repeated in one object (which ``json.loads`` resolves silently, last one wins)."""
     try:
-        return json.loads(text)
+        return json.loads(text, object_pairs_hook=_unique_keys)
     except RecursionError:
         raise ValueError("nested too deeply") from None
 
@@ -143,7 +154,7 @@ def _loads(text: str) -> Any:
 def read_json(path: Path) -> Any:
     """A JSON file's value, or :class:`InputError` with one line; the caller checks its shape."""
     try:
-        return _loads(read_text(path))
+        return loads(read_text(path))
     except ValueError as err:
         raise InputError(f"{path} is not valid JSON ({getattr(err, 'msg', err)})") from None
 
@@ -158,7 +169,7 @@ def read_jsonl(path: Path) -> Iterator[tuple[int, dict[str, Any] | None, str | N
         if not line.strip():
             continue
         try:
-            obj = _loads(line)
+            obj = loads(line)
         except ValueError as err:
             yield number, None, f"not valid JSON ({getattr(err, 'msg', err)})"
             continue

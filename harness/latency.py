@@ -27,6 +27,7 @@ from typing import Any
 
 from harness.bench_report import BenchReportError, Timing, load_run
 from harness.errors import HarnessError
+from harness.io import loads
 from harness.problems import Problem, get_problem
 
 #: ``;``-separated problem specs (a spec holds ``:`` and ``,``, never ``;``); default :data:`DEFAULT_PROBLEMS`
@@ -74,8 +75,8 @@ def parse_policies(text: str | None, problems: Sequence[str]) -> dict[str, list[
     if text is None:
         return default_policies(problems)
     try:
-        value = json.loads(text)
-    except json.JSONDecodeError as err:
+        value = loads(text)
+    except ValueError as err:
         raise LatencyError(f"{ENV_POLICIES} is not JSON ({err})") from None
     shape = "a JSON object {problem spec: [policy spec, ...]}"
     if not isinstance(value, dict) or not all(

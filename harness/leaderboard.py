@@ -2,7 +2,10 @@
 reports, latency benchmarks): one table per problem, one claims table, figures, a JSON twin.
 
 Nothing here runs a solver or a policy: every number is read from a file the run wrote, and a
-stage that failed or did not run is a row that says so, not a missing row.
+stage that failed or did not run is a row that says so, not a missing row. The files are data:
+``run.json`` is type-checked and names registered problems only, a verify report counts as
+passed only when it is complete and says so in full, and figures are written as verify writes
+its own (never through a link).
 """
 
 from __future__ import annotations
@@ -19,11 +22,11 @@ from harness.checks.closed_loop import MAX_COST_RATIO, within_gate
 from harness.checks.policy_error import ERROR_FROM, MAX_ERROR
 from harness.errors import HarnessError
 from harness.io import InputError, read_json, read_jsonl, strict_json, write_text_atomic
-from harness.pipeline import RunError, _previous_record
-from harness.problems import get_problem
-from harness.report import format_table, pyplot
+from harness.pipeline import RunError, read_record
+from harness.problems import Problem
+from harness.report import format_table, pyplot, save_figure, verify_status
 from harness.reproduce import check_readme as check_markers
-from harness.suite import KIND, POLICIES, slug
+from harness.suite import CHECKS, KIND, POLICIES, record_problems, slug
 
 #: the speed claim of the paper (RMPC over 5x faster than ipopt)
 SPEED_CLAIM = 5.0
@@ -77,19 +80,18 @@ def policy_row(out: Path, spec: str, policy: str, record: dict[str, Any], failed
     except InputError as err:
         row["status"] = f"damaged verify report ({err})"
         return row
-    checks = verify.get("checks") if isinstance(verify, dict) else None
-    if not isinstance(checks, dict) or not checks or not all(isinstance(v, dict) for v in checks.values()):
-        row["status"] = "damaged verify report (no checks in it)"
-        return row
-    try:
-        row.update(verify_numbers(verify, checks))
-    except (KeyError, TypeError, AttributeError, ValueError) as err:
-        row["status"] = f"damaged verify report ({type(err).__name__}: {err})"
+    status = verify_status(verify, CHECKS.split(","))
+    if not status.startswith("damaged"):
+        try:
+            row.update(verify_numbers(verify, verify["checks"]))
+        except (KeyError, TypeError, AttributeError, ValueError) as err:
+            status = f"damaged verify report ({type(err).__name__}: {err})"
+    row["status"] = status
     return row
 
 
 def verify_numbers(verify: dict[str, Any], checks: dict[str, Any]) -> dict[str, Any]:
-    """The leaderboard's columns from one verify report, and its status (failed checks named)."""
+    """The leaderboard's columns from one verify report (its status is :func:`verify_status`'s)."""
     row: dict[str, Any] = {}
     n_from = verify.get("thresholds", {}).get(ERROR_FROM.name, ERROR_FROM.default)
     per_n = {h["N"]: h["e"] for h in checks.get("policy_error", {}).get("horizons", [])}
@@ -113,8 +115,6 @@ def verify_numbers(verify: dict[str, Any], checks: dict[str, Any]) -> dict[str, 
         closed, opened = cons["closed_loop"]["policy"], cons["open_loop"]["policy"]
         row["violation_share"], row["violation_ub95"] = closed["share"], closed["share_ucb95"]
         row["open_loop_violation_share"] = opened["share"]
-    failed_checks = [k for k, v in checks.items() if not v.get("passed")]
-    row["status"] = "passed" if not failed_checks else "failed: " + ", ".join(failed_checks)
     return row
 
 
@@ -138,9 +138,14 @@ def read_latency(path: Path) -> dict[str, Any]:
 
 
 def problem_table(
-    out: Path, spec: str, policies: list[str], record: dict[str, Any], failed: dict[str, str]
+    out: Path,
+    spec: str,
+    policies: list[str],
+    record: dict[str, Any],
+    failed: dict[str, str],
+    problem: Problem,
 ) -> dict[str, Any]:
-    """Everything the leaderboard shows for one problem (also its JSON)."""
+    """Everything the leaderboard shows for one problem, ``spec`` (also its JSON)."""
     rows = [policy_row(out, spec, p, record, failed) for p in policies]
     latency = latency_rows(out, spec, policies)
     timed = latency.get("rows", [])
@@ -172,7 +177,7 @@ def problem_table(
     ]
     return {
         "problem": spec,
-        "n_x": latency.get("n_x") or get_problem(spec).n_x,
+        "n_x": latency.get("n_x") or problem.n_x,
         "policies": rows,
         "solvers": solvers,
         "unavailable": latency.get("unavailable", []),
@@ -293,7 +298,7 @@ def claims(tables: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 # -- figures -------------------------------------------------------------------------------
-def _grid(n: int) -> tuple[Any, Any, list[Any]]:
+def _grid(n: int) -> tuple[Any, list[Any]]:
     plt = pyplot()
     cols = min(3, n)
     rows = math.ceil(n / cols)
@@ -301,16 +306,15 @@ def _grid(n: int) -> tuple[Any, Any, list[Any]]:
     flat = list(axes.ravel())
     for ax in flat[n:]:
         ax.set_visible(False)
-    return plt, fig, flat[:n]
+    return fig, flat[:n]
 
 
-def _save(plt: Any, fig: Any, legend_ax: Any, path: Path) -> str:
-    """Legend, layout, the PNG at ``path``; its name (what the Markdown links)."""
+def _save(fig: Any, legend_ax: Any, path: Path) -> str:
+    """Legend, layout, the PNG at ``path`` (:func:`~harness.report.save_figure`: one atomic write);
+    its name (what the Markdown links)."""
     legend_ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path.name
+    return save_figure(fig, path, 100)
 
 
 def plot_errors(tables: list[dict[str, Any]], path: Path) -> str | None:
@@ -318,7 +322,7 @@ def plot_errors(tables: list[dict[str, Any]], path: Path) -> str | None:
     shown = [t for t in tables if any(r.get("e_N") for r in t["policies"])]
     if not shown:
         return None
-    plt, fig, axes = _grid(len(shown))
+    fig, axes = _grid(len(shown))
     for ax, t in zip(axes, shown, strict=True):
         for r in t["policies"]:
             if r.get("e_N"):
@@ -327,7 +331,7 @@ def plot_errors(tables: list[dict[str, Any]], path: Path) -> str | None:
         ax.axhline(MAX_ERROR.default, color="k", ls="--", lw=1)
         ax.set(yscale="log", xlabel="horizon N", ylabel="e_N", title=t["problem"])
         ax.grid(alpha=0.3)
-    return _save(plt, fig, axes[0], path)
+    return _save(fig, axes[0], path)
 
 
 def plot_ratios(tables: list[dict[str, Any]], path: Path) -> str | None:
@@ -335,7 +339,7 @@ def plot_ratios(tables: list[dict[str, Any]], path: Path) -> str | None:
     shown = [t for t in tables if any(r.get("L_ratio_by_c") for r in t["policies"])]
     if not shown:
         return None
-    plt, fig, axes = _grid(len(shown))
+    fig, axes = _grid(len(shown))
     m = MAX_COST_RATIO.default
     for ax, t in zip(axes, shown, strict=True):
         for r in t["policies"]:
@@ -347,7 +351,7 @@ def plot_ratios(tables: list[dict[str, Any]], path: Path) -> str | None:
             yscale="log", xlabel="cycles c (MPC horizon N = c)", ylabel="L_policy / L_mpc", title=t["problem"]
         )
         ax.grid(alpha=0.3)
-    return _save(plt, fig, axes[0], path)
+    return _save(fig, axes[0], path)
 
 
 def plot_scaling(scaling: dict[str, Any], path: Path) -> str | None:
@@ -371,18 +375,19 @@ def plot_scaling(scaling: dict[str, Any], path: Path) -> str | None:
     ax.set(xscale="log", yscale="log", xlabel="state dimension n_x (chain of masses)", ylabel="latency [us]")
     ax.set_title("Batch-1 latency at c = N = N_max against the state dimension")
     ax.grid(alpha=0.3, which="both")
-    return _save(plt, fig, ax, path)
+    return _save(fig, ax, path)
 
 
 # -- the files -----------------------------------------------------------------------------
 def read_board(out: Path) -> tuple[dict[str, Any], list[dict[str, Any]], dict[str, Any]]:
     """``run.json``, the per-problem tables and the chain-scaling latencies of a run directory."""
-    record = _previous_record(out / "run.json")
+    record = read_record(out / "run.json")
     if not record:
         raise RunError(f"{out / 'run.json'} not found: the leaderboard needs a suite run's directory")
+    problems = record_problems(record, out / "run.json")
     failed = record.get("failed", {})
     policies = [p for p in record.get("policies", POLICIES) if p in POLICIES]
-    tables = [problem_table(out, spec, policies, record, failed) for spec in record.get("problems", [])]
+    tables = [problem_table(out, spec, policies, record, failed, pb) for spec, pb in problems.items()]
     scaling = read_latency(out / "chain-scaling" / "benchmarks" / "latency.json")
     return record, tables, scaling
 

@@ -9,15 +9,20 @@ stages' outputs), the package versions and the harness's own source, and the key
 It must also have been made here: each output directory has an untracked ``.run-origin`` id,
 so a ``run.json`` committed from another machine (or another checkout) is shown as a
 committed reference run and rerun, unless the caller asks to reuse it.
+
+``run.json`` is data: :func:`read_record` checks the type of every field it knows before anything
+uses one, and a rerun removes only the files the stage's record lists as its own (see
+:meth:`Run.run`), never a file a user put there.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import shlex
-import shutil
+import stat
 import subprocess
 import sys
 import threading
@@ -27,7 +32,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from functools import lru_cache
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Any
 
 from harness.errors import HarnessError
@@ -43,25 +48,89 @@ class StageFailed(RuntimeError):
     """A stage's command exited with an unexpected code."""
 
 
-def _previous_record(path: Path) -> dict[str, Any]:
-    """The ``run.json`` of an earlier run ({} if there is none); :class:`RunError` if it is not one."""
+def _text(v: Any) -> bool:
+    return isinstance(v, str)
+
+
+def _integer(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _seconds(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0
+
+
+def _texts(v: Any) -> bool:
+    return isinstance(v, list) and all(isinstance(x, str) for x in v)
+
+
+def _text_map(v: Any) -> bool:
+    return isinstance(v, dict) and all(isinstance(x, str) for x in v.values())
+
+
+def _machine(v: Any) -> bool:
+    return (
+        isinstance(v, dict) and _text(v.get("cpu", "")) and (v.get("cores") is None or _integer(v["cores"]))
+    )
+
+
+#: every field of ``run.json`` that is read, with its test and what it must be
+RECORD_FIELDS: dict[str, tuple[Callable[[Any], bool], str]] = {
+    "profile": (_text, "a string"),
+    "workers": (lambda v: v is None or _integer(v), "an integer or null"),
+    "versions": (_text_map, "an object of strings"),
+    "machine": (_machine, 'an object {"cpu": string, "cores": integer or null}'),
+    "problems": (_texts, "a list of strings"),
+    "policies": (_texts, "a list of strings"),
+    "failed": (_text_map, "an object of strings"),
+    "total_seconds": (_seconds, "a number of seconds"),
+}
+#: every field of a stage record, likewise (``command`` is required)
+STAGE_FIELDS: dict[str, tuple[Callable[[Any], bool], str]] = {
+    "command": (_text, "a string"),
+    "started": (_text, "a string"),
+    "finished": (_text, "a string"),
+    "key": (_text, "a string"),
+    "origin": (_text, "a string"),
+    "budget": (_text, "a string"),
+    "inputs": (_text_map, "an object of strings"),
+    "seconds": (_seconds, "a number of seconds"),
+    "returncode": (_integer, "an integer"),
+    "outputs": (_texts, "a list of strings"),
+}
+
+
+def _wrong_field(fields: dict[str, tuple[Callable[[Any], bool], str]], obj: dict[str, Any]) -> str | None:
+    """What is wrong with the first field of ``obj`` that fails its test, or None."""
+    for key, (ok, what) in fields.items():
+        if key in obj and not ok(obj[key]):
+            return f"{key!r} is {json.dumps(obj[key])[:40]}, expected {what}"
+    return None
+
+
+def read_record(path: Path) -> dict[str, Any]:
+    """The ``run.json`` of an earlier run ({} if there is none), every known field type-checked;
+    :class:`RunError` (one line) if it is not a run record."""
     if not path.exists():
         return {}
     try:
         previous = read_json(path)
     except InputError as err:
         raise RunError(f"{path} is not a run record ({err}); move it away to start afresh") from None
-    stages = previous.get("stages", {}) if isinstance(previous, dict) else None
-    if not isinstance(stages, dict) or not all(
-        isinstance(rec, dict)
-        and isinstance(rec.get("command"), str)
-        and all(isinstance(rec.get(k), str) for k in ("started", "finished") if k in rec)
-        for rec in stages.values()
-    ):
-        raise RunError(
-            f"{path} is not a run record (expected an object with a 'stages' object of stage records); "
-            "move it away to start afresh"
-        )
+    stages = previous.get("stages") if isinstance(previous, dict) else None
+    if not isinstance(stages, dict):
+        why = "expected an object with a 'stages' object of stage records"
+    else:
+        why = _wrong_field(RECORD_FIELDS, previous)
+        for name, rec in stages.items():
+            if why:
+                break
+            if not isinstance(rec, dict) or "command" not in rec:
+                why = f"stage {name!r} is not an object with a 'command'"
+            elif wrong := _wrong_field(STAGE_FIELDS, rec):
+                why = f"stage {name!r}: {wrong}"
+    if why:
+        raise RunError(f"{path} is not a run record ({why}); move it away to start afresh")
     return previous
 
 
@@ -75,8 +144,9 @@ class Stage:
     ok_codes: tuple[int, ...] = (0,)
     #: files and directories whose content the result depends on (part of the stage's key)
     inputs: list[Path] = field(default_factory=list)
-    #: files and directories the stage writes and nothing else does: removed before it reruns, so a
-    #: resumable command (build-dataset) computes afresh instead of resuming a stale result
+    #: files and directories (inside the run directory) the stage writes: before it reruns, the files
+    #: its record lists as its outputs are removed, so a resumable command (build-dataset) computes
+    #: afresh instead of resuming a stale result; nothing else in them is touched (see :meth:`Run.run`)
     owned: list[Path] = field(default_factory=list)
 
     @property
@@ -125,6 +195,71 @@ def stage_key(stage: Stage, inputs: dict[str, str]) -> str:
     return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()
 
 
+#: a file's identity (device, inode, size, mtime, ctime): a file the command wrote or replaced has another
+Identity = tuple[int, int, int, int, int]
+
+
+def _identity(path: Path) -> Identity | None:
+    try:
+        st = path.lstat()
+    except FileNotFoundError:
+        return None
+    return st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns
+
+
+def owned_files(out: Path, owned: Path) -> dict[str, Identity]:
+    """Every file and link at or under ``owned`` (links are never followed: a linked folder is one
+    entry), by its path relative to ``out`` in POSIX form."""
+    try:
+        if not stat.S_ISDIR(owned.lstat().st_mode):
+            found = {owned}
+        else:
+            found = set()
+            for root, dirs, files in os.walk(owned):  # does not descend into linked folders
+                found.update(Path(root, n) for n in files)
+                found.update(Path(root, n) for n in dirs if Path(root, n).is_symlink())
+    except FileNotFoundError:
+        return {}
+    ids = {Path(os.path.relpath(p, out)).as_posix(): _identity(p) for p in found}
+    return {name: i for name, i in ids.items() if i is not None}
+
+
+def _real_folders(out: Path, rel: PurePosixPath) -> bool:
+    """Every folder between ``out`` and ``out/rel`` exists and is a folder, not a link to one."""
+    for i in range(1, len(rel.parts)):
+        try:
+            if not stat.S_ISDIR(out.joinpath(*rel.parts[:i]).lstat().st_mode):
+                return False
+        except FileNotFoundError:
+            return False
+    return True
+
+
+def remove_recorded(out: Path, owned: list[PurePosixPath], outputs: list[str]) -> None:
+    """Remove the files a stage's record lists (``outputs``, relative to ``out``), and the folders
+    that leaves empty. An entry outside ``owned``, or reached through a link, is not removed: a
+    record is a data file, and may not choose what is deleted."""
+    for entry in outputs:
+        rel = PurePosixPath(entry)
+        root = next((o for o in owned if rel == o or o in rel.parents), None)
+        if rel.is_absolute() or ".." in rel.parts or root is None or not _real_folders(out, rel):
+            continue
+        path = out.joinpath(*rel.parts)
+        try:
+            if stat.S_ISDIR(path.lstat().st_mode):
+                continue
+            path.unlink()
+        except FileNotFoundError:
+            continue
+        for parent in rel.parents:
+            if len(parent.parts) < len(root.parts):
+                break
+            try:
+                out.joinpath(*parent.parts).rmdir()
+            except OSError:  # not empty (a user's file, another output): kept
+                break
+
+
 def origin_id(out: Path) -> str:
     """This output directory's own id (``OUT/.run-origin``, untracked): records carrying another
     id were made elsewhere."""
@@ -164,7 +299,7 @@ class Run:
         writable_dir(out)
         if self.path.is_dir():
             raise RunError(f"{self.path} is a directory")
-        previous = _previous_record(self.path)
+        previous = read_record(self.path)
         out.mkdir(parents=True, exist_ok=True)
         self.origin = origin_id(out)
         #: per stage of this invocation: "ran", or "reused" (the record says when it finished)
@@ -216,11 +351,32 @@ class Run:
     def done(self, stage: Stage) -> bool:
         return self.why_rerun(stage, self.inputs(stage)) is None
 
+    def owned(self, stage: Stage) -> list[PurePosixPath]:
+        """``stage.owned`` relative to the run directory; :class:`RunError` for one outside it."""
+        rel = [PurePosixPath(Path(os.path.relpath(p, self.out)).as_posix()) for p in stage.owned]
+        outside = [str(p) for p, r in zip(stage.owned, rel, strict=True) if r.parts[:1] in (("..",), ())]
+        if outside:
+            raise RunError(f"stage {stage.name} writes {outside[0]}, which is not inside {self.out}")
+        return rel
+
+    def files(self, stage: Stage) -> dict[str, Identity]:
+        """Every file under the stage's owned paths now (:func:`owned_files`)."""
+        return {k: v for p in stage.owned for k, v in owned_files(self.out, p).items()}
+
     def run(
         self, stage: Stage, echo: Callable[[str], None] = print, call: Call = subprocess.call
     ) -> dict[str, Any]:
         """Run ``stage`` (or reuse its finished result) and return its record; ``call`` runs the
-        command and returns its exit code. :class:`StageFailed` when the code is not an ok one."""
+        command and returns its exit code. :class:`StageFailed` when the code is not an ok one.
+
+        Before the command runs, the files the stage's previous record lists as its ``outputs`` are
+        removed; any other file under its owned paths (a user's, or one from a run recorded by an
+        older harness, which kept no list) is left where it is and named in the log, and the
+        command writes beside it. Afterwards (whatever its exit code), ``outputs`` lists every file
+        under the owned paths that the command created or replaced: what a rerun may remove. A
+        stage killed before that (SIGKILL, power cut) lists nothing, so its partial files stay.
+        """
+        owned = self.owned(stage)
         inputs = self.inputs(stage)
         key = stage_key(stage, inputs)
         with self.lock:
@@ -235,11 +391,15 @@ class Run:
             self.outcome[stage.name] = "ran"
             if stage.name in self.record["stages"]:
                 echo(f"[{stage.name}] rerun: {why}")
-            for path in stage.owned:
-                if path.is_dir() and not path.is_symlink():
-                    shutil.rmtree(path)
-                elif path.exists() or path.is_symlink():
-                    path.unlink()
+            remove_recorded(self.out, owned, self.record["stages"].get(stage.name, {}).get("outputs", []))
+            before = self.files(stage)
+            if before:
+                kept = sorted(before)
+                echo(
+                    f"[{stage.name}] kept {len(kept)} file(s) no run of the harness recorded: "
+                    + ", ".join(kept[:3])
+                    + (", ..." if len(kept) > 3 else "")
+                )
             echo(f"[{stage.name}] harness {shlex.join(stage.args)}")
             started = datetime.now(timezone.utc).isoformat(timespec="seconds")
             rec = {
@@ -252,7 +412,13 @@ class Run:
             self.record["stages"][stage.name] = rec
             self.save()
         start = time.monotonic()
-        code = call(stage.command)
+        try:
+            code = call(stage.command)
+        finally:
+            after = self.files(stage)
+            with self.lock:
+                rec["outputs"] = sorted(p for p, i in after.items() if before.get(p) != i)
+                self.save()
         with self.lock:
             rec.update(seconds=round(time.monotonic() - start, 1), returncode=code)
             if code not in stage.ok_codes:

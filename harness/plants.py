@@ -10,8 +10,8 @@ model (and exact MPC) stays nominal. Spec syntax:
     model's problem name (an import path ``pkg.mod:Class`` for a problem of your own).
 ``rk4[:substeps=K][,key=value,...]``
     a finer integration of the continuous-time model ``problem.derivative(x, u, ops)``: ``K``
-    classical Runge-Kutta steps (default 10) per sampling period with a zero-order hold on ``u``;
-    extra ``key=value`` pairs change parameters too (``rk4:substeps=20,mu=0.8``).
+    classical Runge-Kutta steps (default 10, at most 1000) per sampling period with a zero-order
+    hold on ``u``; extra ``key=value`` pairs change parameters too (``rk4:substeps=20,mu=0.8``).
 
 Costs are always evaluated with the model's utility (the plant only moves the state).
 
@@ -33,7 +33,7 @@ import numpy as np
 from harness.errors import HarnessError
 from harness.ops import casadi_ops, numpy_ops
 from harness.problems import Problem, ProblemError, parse_overrides
-from harness.problems.base import integrate
+from harness.problems.base import MAX_SUBSTEPS, integrate
 
 
 class PlantError(HarnessError):
@@ -93,8 +93,8 @@ def parse_plant(spec: str, model: Problem) -> Plant:
             substeps = int(overrides.pop("substeps", "10"))
         except ValueError:
             raise PlantError(f"plant {spec!r}: substeps must be an integer") from None
-        if substeps < 1:
-            raise PlantError(f"plant {spec!r}: substeps must be >= 1")
+        if not 1 <= substeps <= MAX_SUBSTEPS:  # CasADi builds every step into one graph: bounded
+            raise PlantError(f"plant {spec!r}: substeps must be >= 1 and <= {MAX_SUBSTEPS}, got {substeps}")
         return Plant(spec, _with_params(model, overrides, spec), substeps)
     if name == model.name:
         return Plant(spec, _with_params(model, overrides, spec))

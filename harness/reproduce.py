@@ -10,7 +10,6 @@ rewrites the report (and the README's results section) from a finished run's fil
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import re
@@ -23,10 +22,10 @@ import numpy as np
 
 from harness.checks.closed_loop import MAX_COST_RATIO, within_gate
 from harness.checks.policy_error import ERROR_FROM, MAX_ERROR
-from harness.io import strict_json, write_text_atomic
-from harness.pipeline import RunError, Stage, _previous_record
+from harness.io import InputError, read_json, read_jsonl, strict_json, write_text_atomic
+from harness.pipeline import RunError, Stage, read_record
 from harness.problems import get_problem
-from harness.report import check_verdicts, format_table, mean_ci, pyplot
+from harness.report import check_verdicts, format_table, mean_ci, pyplot, save_figure, verify_status
 from harness.sampling import SAMPLERS
 from policies.loaders import PRETRAINED as SHIPPED_POLICIES
 
@@ -173,9 +172,17 @@ def _run_path(base: Path, runs: int, r: int) -> Path:
 
 # -- reading the stages' outputs -----------------------------------------------------------
 def read_training_log(path: Path) -> list[dict[str, Any]]:
+    """A training log's records ([] when there is none); :class:`RunError` naming a damaged line."""
     if not path.exists():
         return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    try:
+        records = list(read_jsonl(path))
+    except InputError as err:
+        raise RunError(str(err)) from None
+    bad = next(((n, why) for n, _, why in records if why), None)
+    if bad:
+        raise RunError(f"{path}:{bad[0]}: {bad[1]}; the training log is damaged")
+    return [rec for _, rec, _ in records]
 
 
 def training_curves(records: list[dict[str, Any]]) -> dict[str, Any]:
@@ -222,9 +229,7 @@ def plot_training(curves: dict[str, Any], path: Path, title: str) -> str | None:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path.name
+    return save_figure(fig, path, 110)
 
 
 def plot_objectives(paper: dict[str, Any], balanced: dict[str, Any], path: Path) -> str | None:
@@ -247,9 +252,7 @@ def plot_objectives(paper: dict[str, Any], balanced: dict[str, Any], path: Path)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path.name
+    return save_figure(fig, path, 110)
 
 
 # -- the claims ----------------------------------------------------------------------------
@@ -442,15 +445,18 @@ def verify_checks(verify: dict[str, Any], record: dict[str, Any]) -> list[str]:
     code = record.get("stages", {}).get("verify", {}).get("returncode")
     if not verify.get("checks"):
         return ["No verify report in this run."]
+    status = verify_status(verify)
+    exited = f"`harness verify` exited {code if code is not None else '?'}"
+    if status.startswith("damaged"):
+        return [f"{exited}: {status}."]
     failed = [row["check"] for row in check_verdicts(verify) if not row["verdict"]]
-    said = (
-        f"{len(failed)} of {len(verify['checks'])} checks failed ({', '.join(failed)})"
-        if failed
-        else f"all {len(verify['checks'])} checks passed"
-    )
+    n = len(verify["checks"])
+    said = f"{len(failed)} of {n} checks failed ({', '.join(failed)})" if failed else f"all {n} checks passed"
+    if status != "passed" and not (status.startswith("failed") and failed):
+        # an incomplete report, or one not passed with no check failed: never "all passed"
+        said = status + (f"; {said}" if failed else "")
     return [
-        f"`harness verify` exited {code if code is not None else '?'}: {said}. "
-        "Details and thresholds: [the verification report](verify/report.md).",
+        f"{exited}: {said}. Details and thresholds: [the verification report](verify/report.md).",
         "",
         format_table(check_verdicts(verify), markdown=True),
     ]
@@ -477,7 +483,12 @@ def read_run(out: Path) -> RunFiles:
     paper = training_curves(read_training_log(out / "train" / "rmpc-paper.jsonl"))
     balanced = training_curves(read_training_log(out / "train" / "rmpc-balanced.jsonl"))
     verify_path = out / "verify" / "report.json"
-    verify = json.loads(verify_path.read_text()) if verify_path.exists() else {}
+    try:
+        verify = read_json(verify_path) if verify_path.exists() else {}
+    except InputError as err:
+        raise RunError(str(err)) from None
+    if verify and verify_status(verify).startswith("damaged"):
+        raise RunError(f"{verify_path}: {verify_status(verify)}; rerun the verify stage")
     bench_jsons = sorted((out / "bench" / "benchmarks").glob("*.json"))
     bench = bench_numbers(bench_jsons[-1]) if bench_jsons else None
     rows = claims(paper, verify, bench["vs_ipopt"] if bench else None, bench)
@@ -568,7 +579,7 @@ def report_only(out: Path, profile: str | None = None) -> Path:
     verify report, the bench JSON) without running or recording anything; :class:`RunError` when
     ``out`` holds no run or ``profile`` is not the run's."""
     path = out / "run.json"
-    record = _previous_record(path)  # RunError when it is not a run record
+    record = read_record(path)  # RunError when it is not a run record
     if not record:
         raise RunError(f"{path} not found: --report-only needs a finished run's directory")
     if record.get("profile") not in PROFILES:

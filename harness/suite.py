@@ -14,6 +14,9 @@ each), verifies of one problem one after the other (the first computes the exact
 loops, the others reuse them from the MPC cache), timing alone on a quiet machine. With a Dask
 scheduler the datasets and verifies hand their solves to the cluster, and training runs are
 cluster tasks; timing always runs here, since it measures this machine.
+
+A run directory is data: the problems its ``run.json`` names load only if they are registered
+(:func:`stored_problem`), and ``publish`` ships only the run's own regular files.
 """
 
 from __future__ import annotations
@@ -23,17 +26,18 @@ import json
 import os
 import re
 import shlex
-import shutil
 import subprocess
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import ExitStack, contextmanager
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
-from harness.io import read_json, strict_json, write_text_atomic
-from harness.pipeline import Call, Run, RunError, Stage, StageFailed, _previous_record
-from harness.problems import Problem, get_problem
+from harness.io import InputError, read_json, strict_json, writable_file, write_atomic, write_text_atomic
+from harness.parallel import SchedulerError
+from harness.pipeline import Call, Run, RunError, Stage, StageFailed, read_record
+from harness.problems import Problem, get_problem, parse_overrides, problem_from_stored
 
 #: learned policies of the suite: name -> ``harness train`` arguments (besides the shared ones)
 POLICIES: dict[str, tuple[str, ...]] = {
@@ -113,6 +117,26 @@ PROFILES = {
         expected="about 50 minutes on 2 cores (6 problems x 4 policies, <= 3 minutes of training each)",
     ),
 }
+
+
+def stored_problem(spec: Any, source: str) -> Problem:
+    """The problem a run record names (a spec string ``name[:key=value,...]``), loaded as
+    :func:`~harness.problems.problem_from_stored` loads a stored spec: registered problems only,
+    so a data file never chooses code to import. :class:`ProblemError` or :class:`RunError`."""
+    if not isinstance(spec, str):
+        raise RunError(f"{source}: a problem is {json.dumps(spec)[:40]}, expected a spec string")
+    name, _, rest = spec.partition(":")
+    try:
+        params = {k: float(v) for k, v in parse_overrides(rest).items()}
+    except ValueError as err:
+        problem_from_stored({"name": name}, source=source)  # an unregistered name says so first
+        raise RunError(f"{source}: problem {spec!r} is not name[:key=number,...] ({err})") from None
+    return problem_from_stored({"name": name, "params": params}, source=source)
+
+
+def record_problems(record: dict[str, Any], path: Path) -> dict[str, Problem]:
+    """Every problem of a run record (``path``, its ``run.json``), by spec; checked before use."""
+    return {spec: stored_problem(spec, str(path)) for spec in record.get("problems", [])}
 
 
 def slug(spec: str) -> str:
@@ -339,13 +363,28 @@ def chains(stages: list[SuiteStage], phase: str) -> list[list[SuiteStage]]:
     return list(by_problem.values())
 
 
+#: how long ``suite run --scheduler`` waits for the scheduler before it refuses the address
+CONNECT_TIMEOUT = "3s"
+
+
 @contextmanager
 def dask_call(address: str) -> Iterator[Call]:
     """Run a stage's command as a task on the Dask cluster at ``address`` (its exit code back);
-    the workers must see this machine's files and Python, as for ``build-dataset --scheduler``."""
+    the workers must see this machine's files and Python, as for ``build-dataset --scheduler``.
+
+    An address that cannot be used (no scheme or port, nobody listening within
+    :data:`CONNECT_TIMEOUT`) is a one-line :class:`~harness.parallel.SchedulerError`: enter this
+    before anything is run or written.
+    """
     from dask.distributed import Client
 
-    client = Client(address, timeout="10s")
+    if not address.strip():
+        raise SchedulerError("--scheduler needs an address, e.g. tcp://host:8786")
+    try:
+        client = Client(address, timeout=CONNECT_TIMEOUT)
+    except (OSError, ValueError, TypeError) as err:
+        why = str(err).partition("\n")[0] or type(err).__name__
+        raise SchedulerError(f"cannot use the Dask scheduler {address!r}: {why}") from None
 
     def call(command: list[str]) -> int:
         return int(client.submit(subprocess.call, list(command), pure=False).result())
@@ -360,15 +399,18 @@ def execute(
     run: Run,
     the_plan: Plan,
     echo: Callable[[str], None] = print,
-    scheduler: str | None = None,
+    remote: Call | None = None,
     local: Call = subprocess.call,
 ) -> dict[str, str]:
     """Run the plan phase by phase; a failed stage stops only the stages that need it. ``local``
-    runs a command here (tests pass a fake); with ``scheduler`` training runs go to the cluster.
+    runs a command here (tests pass a fake); with ``remote`` (:func:`dask_call`) training runs go
+    to the cluster. The problems the run's record already names (earlier parts) are checked
+    first, so a record naming an unregistered one is refused before any stage runs.
 
     Returns the failures: stage name -> why (its exit code, or the failed stage it needed).
     """
     failed: dict[str, str] = {}
+    record_problems(run.record, run.path)
     with run.lock:  # a run in parts (--problems) adds to what earlier parts covered
         for key, names in (("problems", the_plan.problems), ("policies", the_plan.policies)):
             run.record[key] = list(dict.fromkeys([*run.record.get(key, []), *names]))
@@ -378,9 +420,7 @@ def execute(
             if k not in {s.stage.name for s in the_plan.stages}
         }
         run.save()
-    with ExitStack() as stack:
-        remote = stack.enter_context(dask_call(scheduler)) if scheduler else None
-        _phases(run, the_plan, echo, local, remote, failed)
+    _phases(run, the_plan, echo, local, remote, failed)
     with run.lock:
         run.record["failed"].update(failed)
         run.save()
@@ -432,26 +472,77 @@ def commands(the_plan: Plan) -> list[str]:
 SHIPPED_POLICY = "rmpc-balanced"
 
 
+def _run_file(out: Path, path: Path, what: str) -> bytes:
+    """The bytes of one file of the run at ``out``: a regular file inside it, not a link (to
+    /etc/passwd, say) nor reached through one out of the run; :class:`RunError` otherwise."""
+    if path.is_symlink():
+        raise RunError(f"{what} {path} is a symbolic link; publish ships only the run's own files")
+    if not path.resolve().is_relative_to(out.resolve()):
+        raise RunError(f"{what} {path} is outside the run directory {out}")
+    if not path.is_file():
+        raise RunError(f"{what} {path} is missing or not a file, though its stage finished; rerun the suite")
+    try:
+        return path.read_bytes()
+    except OSError as err:
+        raise RunError(f"cannot read {what} {path}: {err.strerror or err}") from None
+
+
+def _published(path: Path) -> dict[str, Any] | None:
+    """The manifest an earlier publish wrote at ``path``, or None when the file is not one."""
+    try:
+        manifest = read_json(path)
+    except InputError:
+        return None
+    entries = isinstance(manifest, dict) and all(
+        isinstance(e, dict) and isinstance(e.get("problem"), str) and isinstance(e.get("command"), str)
+        for e in manifest.values()
+    )
+    return manifest if entries else None
+
+
+def _same_bytes(path: Path, data: bytes) -> bool:
+    try:
+        return path.read_bytes() == data
+    except OSError:
+        return False
+
+
 def publish(out: Path, dest: Path, skip: tuple[str, ...] = ("vehicle",)) -> list[Path]:
     """Copy each problem's finished ``rmpc-balanced`` run of the suite at ``out`` to
     ``dest/PROBLEM-rmpc.pt`` with its log, and record where it came from and the command that
-    trained it in ``dest/suite-policies.json`` (problems in ``skip`` keep their own policy)."""
-    record = _previous_record(out / "run.json")
+    trained it in ``dest/suite-policies.json`` (problems in ``skip`` keep their own policy).
+
+    Everything is checked before anything is written: the record's types and problems (registered
+    ones only), each shipped file (a regular file of the run, not a link, not missing), and each
+    destination, which may replace only what an earlier publish wrote (listed in its manifest, or
+    byte for byte the file being shipped). Each file is written atomically (a link at the
+    destination is replaced, never written through), the manifest last.
+    """
+    path = out / "run.json"
+    record = read_record(path)
     if not record:
-        raise RunError(f"{out / 'run.json'} not found: publish needs a finished suite run")
-    dest.mkdir(parents=True, exist_ok=True)
+        raise RunError(f"{path} not found: publish needs a finished suite run")
+    problems = record_problems(record, path)
     manifest_path = dest / "suite-policies.json"
-    manifest = read_json(manifest_path) if manifest_path.exists() else {}
-    copied = []
-    for spec in record.get("problems", []):
+    writable_file(manifest_path, "publish manifest", ours=lambda p: _published(p) is not None)
+    manifest = (_published(manifest_path) if manifest_path.exists() else None) or {}
+    earlier = set(manifest)  # the problems an earlier publish shipped here
+    files: list[tuple[Path, bytes]] = []
+    for spec in problems:
         name = slug(spec)
-        rec = record.get("stages", {}).get(f"train-{name}-{SHIPPED_POLICY}", {})
-        ckpt = out / name / "train" / f"{SHIPPED_POLICY}.pt"
-        if spec in skip or not rec.get("finished") or not ckpt.exists():
+        rec = record["stages"].get(f"train-{name}-{SHIPPED_POLICY}", {})
+        if spec in skip or not rec.get("finished"):
             continue
+        ckpt = out / name / "train" / f"{SHIPPED_POLICY}.pt"
         target = dest / f"{name}-rmpc.pt"
-        shutil.copyfile(ckpt, target)
-        shutil.copyfile(ckpt.with_suffix(".jsonl"), target.with_suffix(".jsonl"))
+        pair = [
+            (target, _run_file(out, ckpt, "checkpoint")),
+            (target.with_suffix(".jsonl"), _run_file(out, ckpt.with_suffix(".jsonl"), "training log")),
+        ]
+        for file, data in pair:
+            mine = name in earlier
+            writable_file(file, "published file", ours=lambda p, d=data, mine=mine: mine or _same_bytes(p, d))
+        files += pair
         manifest[name] = {
             "problem": spec,
             "command": f"harness {rec['command']}",
@@ -459,6 +550,8 @@ def publish(out: Path, dest: Path, skip: tuple[str, ...] = ("vehicle",)) -> list
             "seconds": rec.get("seconds"),
             "source": json.dumps({"suite": str(out), "profile": record.get("profile")}),
         }
-        copied.append(target)
+    dest.mkdir(parents=True, exist_ok=True)
+    for file, data in files:
+        write_atomic(file, data)
     write_text_atomic(manifest_path, strict_json(manifest, indent=2))
-    return copied
+    return [file for file, _ in files[::2]]

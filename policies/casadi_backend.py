@@ -40,9 +40,14 @@ first, ``'a'`` = 0; strings are an int32 length and the bytes; a function is def
    the class names ``External``, ``Importer``, ``DllLibrary`` anywhere in the stream.
 
 This is a scan of the stream, not a full parser: anything it does not recognise is
-refused, and the opt-in is the way to load such a file on purpose. Not checked: the
-``dump_in``/``dump_out`` options (they write the inputs/outputs as text files when the
-function is evaluated), which a harness export never sets.
+refused, and the opt-in is the way to load such a file on purpose.
+
+Loading does not evaluate anything, so after the scan one more check runs on the loaded
+function before it is ever called (:func:`writing_function`): no function in its graph (it and
+every function it calls, at any depth) may set the options that write files, or print, each
+time it is evaluated: ``dump_in``/``dump_out`` write its inputs/outputs as files into
+``dump_dir`` (in ``dump_format``), ``print_in``/``print_out`` print them. A harness export
+never sets them; such a file is refused (``allow_native`` skips this check too).
 """
 
 from __future__ import annotations
@@ -180,6 +185,34 @@ def scan_casadi(data: bytes) -> str | None:
     return None
 
 
+#: the options a function evaluates quietly with (no files, no printing): what an export has
+QUIET_OPTIONS = (
+    ("dump_in", False),
+    ("dump_out", False),
+    ("dump_dir", "."),
+    ("dump_format", "mtx"),
+    ("print_in", False),
+    ("print_out", False),
+)
+
+
+def writing_function(function: casadi.Function) -> str | None:
+    """The name of the first function in ``function``'s graph that writes files or prints when it
+    is evaluated (:data:`QUIET_OPTIONS` not at their defaults), or None.
+
+    CasADi has no getter for options: each function's own options are set to the quiet values
+    and its stream compared with the one before, which differs exactly when the file set one.
+    Callers are checked before their callees, so a difference is the checked function's own.
+    """
+    for f in [function, *function.find_functions()]:
+        before = f.serialize()
+        for name, value in QUIET_OPTIONS:
+            f.change_option(name, value)
+        if f.serialize() != before:
+            return f.name()
+    return None
+
+
 class CasadiPolicy:
     #: exported from a squashed network: ``mid + half tanh(y)`` is in the function
     squashed = True
@@ -204,6 +237,13 @@ class CasadiPolicy:
             self.function = casadi.Function.load(str(path))
         except RuntimeError as err:
             raise PolicyError(f"{path} is not a loadable CasADi Function: {err}".splitlines()[0]) from None
+        writer = None if allow_native else writing_function(self.function)
+        if writer is not None:
+            options = ", ".join(name for name, _ in QUIET_OPTIONS)
+            raise PolicyError(
+                f"{path}: function {writer!r} sets one of {options}, so it would write files or print each "
+                f"time it is evaluated; refused (use casadi:{path},{ALLOW_NATIVE} only for a file you trust)"
+            )
         self.max_cycles = meta["cycles"]
         pb = self.problem
         expected = [(pb.n_x, 1), (self.max_cycles * pb.n_r, 1)]

@@ -36,8 +36,8 @@ from typing import Any
 
 import torch
 
+from harness.io import loads, write_atomic
 from harness.io import versions as versions  # re-exported: the versions a checkpoint records
-from harness.io import write_atomic
 from policies.base import PolicyError
 
 FORMAT = "rmpc-harness-checkpoint/1"
@@ -148,9 +148,9 @@ def load_checkpoint(path: Path, kind: str | None = None) -> Checkpoint:
     ):
         raise _unreadable(path, "its weights are not named tensors")
     try:
-        config = json.loads(config_text)
-    except json.JSONDecodeError as err:
-        raise _unreadable(path, f"its config is not JSON: {err.msg}") from None
+        config = loads(config_text)
+    except ValueError as err:
+        raise _unreadable(path, f"its config is not JSON: {getattr(err, 'msg', err)}") from None
     if not isinstance(config, dict):
         raise CheckpointError(f"{path}: its config is a JSON {type(config).__name__}, not an object")
     if config.get("format") != FORMAT:

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from harness.problems import Problem, ProblemError, problem_from_stored
+from harness.problems import Problem, ProblemError, parse_overrides, problem_from_stored
 from policies.base import PolicyError, check_inputs, to_bounds
 from policies.checkpoint import Checkpoint, CheckpointError, check_problem, config_field, load_checkpoint
 
@@ -59,7 +59,7 @@ def parse_arch(text: str) -> Arch:
         return PRESETS[text]
     fields = dict(PRESETS["small"].as_dict())
     try:
-        for key, _, value in (kv.strip().partition("=") for kv in text.split(",") if kv.strip()):
+        for key, value in parse_overrides(text).items():  # a key given twice is an error
             if key == "gru":
                 fields["hidden"] = int(value)
             elif key == "head":

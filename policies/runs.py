@@ -10,7 +10,6 @@ torch threads. A run whose training fails (it diverged) is reported in its
 
 from __future__ import annotations
 
-import json
 import multiprocessing
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -20,7 +19,7 @@ from typing import Any
 
 import torch
 
-from harness.io import InputError, OutputError, read_text, strict_json, writable_file
+from harness.io import InputError, OutputError, loads, read_text, strict_json, writable_file
 from policies.base import PolicyError
 from policies.checkpoint import CheckpointError, load_checkpoint
 from policies.training import Evaluator, RunResult, Trainer, TrainSettings
@@ -93,7 +92,7 @@ def _is_log(path: Path) -> bool:
     """Empty, or a training log (JSON Lines whose first record has an iteration)."""
     try:
         first = next((line for line in read_text(path).splitlines() if line.strip()), None)
-        return first is None or "iteration" in json.loads(first)
+        return first is None or "iteration" in loads(first)
     except (InputError, ValueError, TypeError, RecursionError):
         return False
 

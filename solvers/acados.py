@@ -40,7 +40,9 @@ import contextlib
 import ctypes
 import hashlib
 import json
+import logging
 import os
+import secrets
 import shutil
 import subprocess
 import sys
@@ -55,12 +57,15 @@ from typing import Any
 import casadi
 import numpy as np
 
+from harness.io import InputError, read_json
 from harness.problems import Problem
 from solvers.base import Solution, SolverError
 from solvers.buffered import Buffered
 from solvers.casadi_nlp import _fit
 from solvers.options import parse_option_value
 from solvers.silence import captured_stdout
+
+log = logging.getLogger(__name__)
 
 RUNTIME_ENV = "RMPC_ACADOS_DIR"
 CACHE_ENV = "RMPC_ACADOS_CACHE"
@@ -288,8 +293,13 @@ def load_runtime() -> _Runtime:
 
 
 def cache_root() -> Path:
+    """Where compiled solvers are kept; :class:`SolverError` when that is not a folder."""
     env = os.environ.get(CACHE_ENV)
-    return Path(env).expanduser() if env else Path.home() / ".cache" / "rmpc-harness" / "acados"
+    root = Path(env).expanduser() if env else Path.home() / ".cache" / "rmpc-harness" / "acados"
+    if root.exists() and not root.is_dir():
+        where = f"{CACHE_ENV}={env}" if env else str(root)
+        raise SolverError(f"the acados cache {where} is not a directory: point {CACHE_ENV} at a folder")
+    return root
 
 
 # -- options ----------------------------------------------------------------------------------
@@ -484,6 +494,57 @@ class AcadosSolver:
         text = json.dumps(self.cache_key(), sort_keys=True, default=str)
         return cache_root() / hashlib.sha256(text.encode()).hexdigest()[:20]
 
+    def entry_problem(self, final: Path) -> str | None:
+        """Why the cache entry ``final`` must not be loaded (None: load it).
+
+        An entry is loaded only when it is this solver's own build: a real folder (not a link)
+        whose ``key.json`` holds this solver's key, and whose ``ocp.json`` (which tells acados
+        where the libraries are) names the entry itself as the generated code's directory, this
+        runtime's library folder and the entry's model, with that model's library a regular file
+        inside the entry. Anything else (edited, copied, foreign or linked from elsewhere) is
+        set aside and rebuilt, so no file in the cache chooses the code that is loaded.
+        """
+        if final.is_symlink():
+            return f"is a symbolic link (to {os.readlink(final)})"
+        if not final.is_dir():
+            return "is not a directory"
+        model = f"rmpc_{final.name}"
+        for name in ("key.json", "ocp.json", f"libacados_ocp_solver_{model}.so"):
+            if (final / name).is_symlink() or not (final / name).is_file():
+                return f"has no {name} of its own (missing, or a link)"
+        try:
+            key, spec = read_json(final / "key.json"), read_json(final / "ocp.json")
+        except InputError as err:
+            return f"has an unreadable file ({err})"
+        if key != json.loads(json.dumps(self.cache_key(), default=str)):
+            return "holds another solver's key.json"
+        expected = {
+            "code_export_directory": str(final),
+            "acados_lib_path": str(self.runtime.install / "lib"),
+            "model": model,
+        }
+        found = {k: spec.get(k) for k in expected} if isinstance(spec, dict) else {}
+        if isinstance(found.get("model"), dict):
+            found["model"] = found["model"].get("name")
+        wrong = [k for k, v in expected.items() if found.get(k) != v]
+        if wrong:
+            return f"has an ocp.json whose {wrong[0]} is not the entry's own"
+        return None
+
+    def _set_aside(self, final: Path, why: str) -> None:
+        """Rename an entry that must not be loaded out of the way (never delete what may not be
+        ours): ``.NAME.rejected-*`` next to it, for the user to inspect or delete."""
+        aside = final.with_name(f".{final.name}.rejected-{os.getpid()}-{secrets.token_hex(4)}")
+        try:
+            os.rename(final, aside)
+        except FileNotFoundError:  # another process set it aside first
+            return
+        except OSError as err:
+            raise SolverError(
+                f"acados cache entry {final} {why}, and cannot be moved aside ({err.strerror}): delete it"
+            ) from None
+        log.warning("acados cache entry %s %s: moved to %s and built again", final, why, aside)
+
     def _ocp(self, model_name: str, directory: Path) -> Any:
         """The OCP at :data:`CODEGEN_N` stages (each solver is created with its own N)."""
         pb, t = self.problem, self.runtime.template
@@ -525,8 +586,13 @@ class AcadosSolver:
         for tool in ("make", "cc"):
             if shutil.which(tool) is None:
                 raise SolverError(f"acados compiles its solvers: {tool!r} not found on PATH")
-        final.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", dir=final.parent))
+        try:
+            final.parent.mkdir(parents=True, exist_ok=True)
+            tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", dir=final.parent))
+        except OSError as err:
+            raise SolverError(
+                f"cannot build in the acados cache {final.parent}: {err.strerror or err}"
+            ) from None
         try:
             model_name = f"rmpc_{final.name}"
             ocp = self._ocp(model_name, tmp)
@@ -553,28 +619,37 @@ class AcadosSolver:
             (tmp / "key.json").write_text(json.dumps(self.cache_key(), indent=1, sort_keys=True, default=str))
             try:
                 os.rename(tmp, final)
-            except OSError:
-                if not (final / "key.json").is_file():  # not a concurrent build that won: a real error
-                    raise
+            except OSError as err:
+                why = self.entry_problem(final)
+                if why is not None:  # not a concurrent build that won: a real error
+                    raise SolverError(
+                        f"acados solver built but not stored as {final} ({err.strerror}; the entry {why})"
+                    ) from None
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
 
     def library(self) -> Path:
-        """The compiled solver's directory, built now unless this or another process did before."""
+        """The compiled solver's directory, built now unless this or another process did before
+        (an entry that is not its own build, see :meth:`entry_problem`, is set aside and rebuilt)."""
         if self._library is None:
             start = time.perf_counter()
             final = self.cache_dir()
-            built = not (final / "key.json").is_file()
-            if built:
+            why = self.entry_problem(final)
+            if why is not None:
+                if os.path.lexists(final):
+                    self._set_aside(final, why)
                 self._build(final)
             self._library = final
-            self.library_time = (time.perf_counter() - start, built)
+            self.library_time = (time.perf_counter() - start, why is not None)
         return self._library
 
     def _compiled(self, horizon: int) -> _Compiled:
         if horizon in self._solvers:
             return self._solvers[horizon]
         final = self.library()
+        why = self.entry_problem(final)  # each horizon reads the entry again: checked each time
+        if why is not None:
+            raise SolverError(f"acados cache entry {final} {why} (changed while in use): not loaded")
         with _quiet_in(final):
             try:
                 ocp_solver = self.runtime.template.AcadosOcpSolver(

@@ -8,6 +8,7 @@ detection needs, and it gives every plugin the same problem.
 
 from __future__ import annotations
 
+import functools
 import re
 import time
 from typing import Any
@@ -75,14 +76,23 @@ class BufferedNLP(Buffered):
         return self._buffer.stats()
 
 
+def plugin_key(plugin: str, key: str) -> str:
+    """The nlpsol option a user's key sets: bare plugin options get a prefix (``tol`` -> ``ipopt.tol``)."""
+    if plugin != "sqpmethod" and "." not in key and key not in _top_level(plugin):
+        return f"{plugin}.{key}"
+    return key
+
+
+@functools.cache
+def _top_level(plugin: str) -> frozenset[str]:
+    return frozenset(casadi.nlpsol_options(plugin)) | _GENERIC_OPTIONS
+
+
 def plugin_options(plugin: str, overrides: dict[str, Any]) -> dict[str, Any]:
-    """Defaults merged with user options; bare keys go to the plugin (``tol`` -> ``ipopt.tol``)."""
+    """Defaults merged with user options (keys as :func:`plugin_key` reads them)."""
     opts: dict[str, Any] = {"print_time": False, **PLUGIN_DEFAULTS[plugin]}
-    top_level = set(casadi.nlpsol_options(plugin)) | _GENERIC_OPTIONS
     for key, value in overrides.items():
-        if plugin != "sqpmethod" and "." not in key and key not in top_level:
-            key = f"{plugin}.{key}"
-        opts[key] = parse_option_value(value) if isinstance(value, str) else value
+        opts[plugin_key(plugin, key)] = parse_option_value(value) if isinstance(value, str) else value
     return opts
 
 

@@ -21,6 +21,10 @@ range (``z = u / (u_max - u_min)``) and the cost by ``max(1, V)``, from the retu
   sign the constraint allows);
 - ``complementarity``: the largest multiplier times its constraint's distance from zero.
 
+A point with any value that is not a finite number (its controls, the solver's states, cost,
+bound excursion or defect, the rollout, the cost's gradient, ``h`` or its Jacobian) has NaN
+residuals, so it is never certified: NaN compares false with every tolerance.
+
 Verdicts: ``optimal`` (every residual within its tolerance, whatever the status said),
 ``uncertified`` (the solver said success, the residuals disagree), ``infeasible`` (the solver
 reported an infeasible problem and the point is not certified) and ``solver_failed`` (anything
@@ -84,22 +88,23 @@ class Certifier:
         self._grads: dict[int, Buffered] = {}
 
     def _grad(self, horizon: int) -> Buffered:
-        """``(V, dV/du, h, dh/du)`` of the controls; ``h`` stacks ``h(x_i, u_{i-1})`` step by step."""
+        """``(V, dV/du, h, dh/du, x_1..x_N)`` of the controls; ``h`` stacks ``h(x_i, u_{i-1})`` by step."""
         if horizon not in self._grads:
             pb = self.problem
             u = casadi.SX.sym("u", pb.n_u, horizon)
             x0 = casadi.SX.sym("x0", pb.n_x)
             ref = casadi.SX.sym("r", pb.n_r, horizon)
-            x, cost, h = x0, 0, []
+            x, cost, h, states = x0, 0, [], []
             for k in range(horizon):
                 x = pb.casadi_step(x, u[:, k])
+                states.append(x)
                 cost += pb.casadi_utility(x, ref[:, k], u[:, k])
                 h.append(pb.casadi_constraints(x, u[:, k]))
             cost += pb.casadi_terminal(x, ref[:, horizon - 1])
             h = casadi.vertcat(*h)
             jac = casadi.densify(casadi.jacobian(h, casadi.vec(u)))
-            fn = casadi.Function("dV", [u, x0, ref], [cost, casadi.gradient(cost, u), h, jac.T])
-            self._grads[horizon] = Buffered(fn)
+            outputs = [cost, casadi.gradient(cost, u), h, jac.T, casadi.vertcat(*states)]
+            self._grads[horizon] = Buffered(casadi.Function("dV", [u, x0, ref], outputs))
         return self._grads[horizon]
 
     def residuals(
@@ -112,11 +117,12 @@ class Certifier:
         """
         pb = self.problem
         horizon = u.shape[0]
-        out, grad, h, jac_t = self._grad(horizon)(u, x0, np.asarray(ref)[:horizon])
+        out, grad, h, jac_t, states = self._grad(horizon)(u, x0, np.asarray(ref)[:horizon])
         value = float(out.item())
         g = np.reshape(grad, u.shape)  # (N, n_u): Buffered takes and gives the transposed layout
-        if not (np.isfinite(value) and np.all(np.isfinite(g)) and np.all(np.isfinite(h))):
-            return dict.fromkeys(TOLERANCES, float("nan"))  # an overflowing cost proves nothing
+        if not all(np.all(np.isfinite(a)) for a in (value, g, h, jac_t, states, raw_excess, defect)):
+            # an overflowing cost or a rollout that left the numbers proves nothing
+            return dict.fromkeys(TOLERANCES, float("nan"))
         u_min, u_max = pb.u_min, pb.u_max  # properties: each read builds its arrays again
         span = u_max - u_min
         scale = span / max(1.0, abs(value))
@@ -125,7 +131,7 @@ class Certifier:
         at_upper = below <= ACTIVE * span
         distance = np.where(at_lower, above, 0.0) + np.where(at_upper, below, 0.0)
         h = np.reshape(h, -1)
-        infeasible = float(max(raw_excess, defect, np.max(h, initial=0.0)))
+        infeasible = float(np.max([raw_excess, defect, np.max(h, initial=0.0)]))
         active_h = np.flatnonzero(h >= -ACTIVE_H)
         if not active_h.size:  # box only: the multipliers in closed form
             projected = np.where(at_lower, np.minimum(g, 0.0), np.where(at_upper, np.maximum(g, 0.0), g))
@@ -162,8 +168,14 @@ class Certifier:
         status: str,
         raw_excess: float = 0.0,
         defect: float = 0.0,
+        x: np.ndarray | None = None,
+        cost: float | None = None,
     ) -> Certificate:
-        if not np.all(np.isfinite(u)):
+        """The certificate of ``u``; ``x`` and ``cost`` are the solution's own states and cost
+        (when given): a NaN or infinite value anywhere (controls, states, cost, residuals) is
+        never certified, whichever the residuals would say of the rest."""
+        given = [u, *(a for a in (x, cost) if a is not None)]
+        if not all(np.all(np.isfinite(a)) for a in given):
             nan = float("nan")
             return Certificate(nan, nan, nan, verdict({k: nan for k in TOLERANCES}, solver_success, status))
         res = self.residuals(x0, ref, u, raw_excess, defect)
@@ -187,7 +199,7 @@ class CertifiedSolver:
         sol = self.solver.solve(x0, ref, horizon, warm)
         x0, ref = self.certifier.problem.check_point(x0, ref, horizon)
         cert = self.certifier.certify(
-            x0, ref, sol.u, sol.success, sol.status, sol.bound_violation, sol.defect
+            x0, ref, sol.u, sol.success, sol.status, sol.bound_violation, sol.defect, sol.x, sol.cost
         )
         return dataclasses.replace(sol, certificate=cert)
 

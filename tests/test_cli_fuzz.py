@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+from collections import defaultdict
 from pathlib import Path
 
 import click
@@ -50,17 +51,47 @@ BASE = {
     "bench": ["bench", "--out", "outputs/b"],
     "reproduce": ["reproduce", "--out", "outputs/r"],
     "problems": ["problems"],
+    "problems --json": ["problems", "--json"],
+    "suite run": ["suite", "run", "--out", "suite", "--profile", "tiny"],
+    "suite report": ["suite", "report", "--out", "suite"],
+    "suite publish": ["suite", "publish", "--out", "suite", "--dest", "outputs/pub"],
+    "dataset cache list": ["dataset", "cache", "list", "--dir", "cache"],
+    "dataset cache clear": ["dataset", "cache", "clear", "--dir", "cache"],
 }  # fmt: skip
 #: appended last, so no random option can turn these commands into minutes of real work
-LAST = {"bench": ["--from-json", "bench.json"], "reproduce": ["--profile", "nonesuch"]}
+LAST = {
+    "bench": ["--from-json", "bench.json"],
+    "reproduce": ["--profile", "nonesuch"],
+    "suite run": ["--dry-run"],
+}
 #: the only option values never drawn (valid runs that take long; code by design)
 EXPENSIVE = {
     "--workers": {"2"},
     "--iterations": {"99999999999999999999"},  # a valid run of 1e20 training iterations
     "--profile": {"paper", "quick", "tiny"},
 }
-OUTPUT_OPTIONS = {"--out", "--log"}
+OUTPUT_OPTIONS = {"--out", "--log", "--dest"}
 FILES = ["points.jsonl", "x0.jsonl", "sampler.toml", "ckpt.pt", "bench.json", "budgets.txt", "nowhere/x"]
+#: one problem of the committed suite run (its record cut down to that problem), fuzzed like the rest
+SUITE_PROBLEM = "double_integrator"
+SUITE_FILES = [
+    "suite/run.json",
+    f"suite/{SUITE_PROBLEM}/train/rmpc-balanced.jsonl",
+    f"suite/{SUITE_PROBLEM}/train/rmpc-balanced.pt",
+    f"suite/{SUITE_PROBLEM}/verify/rmpc-balanced/report.json",
+    f"suite/{SUITE_PROBLEM}/timing/benchmarks/latency.json",
+]
+#: a closed-loop cache holding only what the harness did not write: a folder with an entry's name and a
+#: manifest's name but a file of the user's beside it, and a link to the suite's folder (clear must keep all)
+CACHE_ENTRY = "cache/closed-loops/" + "ab" * 32
+CACHE_FILES = [f"{CACHE_ENTRY}/closed-loops.json", f"{CACHE_ENTRY}/thesis.txt"]
+#: problem parameters as a user (or a hostile file) might give them: out of range, duplicated, huge
+PARAMETER_SPECS = st.sampled_from(
+    ["vehicle:dt=0", "vehicle:dt=-0.05", "vehicle:mass=-1500", "vehicle:vx=0", "vehicle:mass=1,mass=2",
+     "cartpole:dt=-0.05", "lq:vx=0", "chain:masses=1e9", "chain:masses=2", "chain:masses=3.5",
+     "chain:masses=4", "quadrotor:dt=nan", "cstr:dt=inf", "double_integrator:w_u=0", "vehicle:mass=1e400",
+     "vehicle:nosuch=1", "vehicle:mass", "vehicle:=1", "vehicle:mass=1700"]
+)  # fmt: skip
 
 ints = st.sampled_from(["-1", "0", "1", "2", "3", "x", "1.5", "", "1e3", "99999999999999999999"])
 floats = st.sampled_from(["0", "-1", "1e-9", "1e300", "-1e300", "nan", "inf", "-inf", "", "x", "0.5"])
@@ -88,13 +119,22 @@ PLAUSIBLE = {
     "--eval-dataset": ["ds"], "--imitation-dataset": ["ds"], "--resume": ["ckpt.pt"],
     "--budget-profile": ["constant", "trace:budgets.txt"], "--plant": ["model", "lq:mass=1700"],
     "--arch": ["gru=4,head=4x1", "small"], "--reference": ["sine", "sine:amplitude=1,period=5"],
+    "--problems": [SUITE_PROBLEM, "lq", "vehicle:mass=-1", "http.server:test", ".."],
+    "--policies": ["rmpc-balanced", "mlp,stepmlp", "nonesuch"], "--dir": ["cache", "cache/closed-loops"],
+    "--scheduler": ["bogus", "tcp://127.0.0.1:1", ""], "--readme": ["points.jsonl", "outputs/README.md"],
 }  # fmt: skip
 
 
 def option_value(param: click.Parameter) -> st.SearchStrategy[str]:
+    """Two draws in three a plausible value (the option's own default where none is listed), so most
+    examples reach the command's code; the third a hostile one."""
     plausible = PLAUSIBLE.get(param.opts[0])
+    if not plausible and isinstance(param.default, (int, float)) and not isinstance(param.default, bool):
+        plausible = [str(param.default)]
     hostile = _hostile(param)
-    return st.one_of(st.sampled_from(plausible), hostile) if plausible else hostile
+    if not plausible:
+        return hostile
+    return st.integers(0, 2).flatmap(lambda i: hostile if i == 0 else st.sampled_from(plausible))
 
 
 def _hostile(param: click.Parameter) -> st.SearchStrategy[str]:
@@ -123,7 +163,7 @@ def subcommand(words: list[str]) -> click.Command:
 def invocation(draw) -> list[str]:
     name = draw(st.sampled_from(sorted(BASE)))
     base = BASE[name]
-    cmd = subcommand(base[:2])
+    cmd = subcommand(base)
     options = [p for p in cmd.params if isinstance(p, click.Option) and p.opts[0] != "--help"]
     extra: list[str] = []
     for param in draw(st.lists(st.sampled_from(options), max_size=4)) if options else []:
@@ -137,6 +177,11 @@ def invocation(draw) -> list[str]:
         extra += [flag, value]
     if draw(st.integers(0, 4)) == 0:
         extra.insert(draw(st.integers(0, len(extra))), draw(texts))  # a stray token
+    if name.startswith("problems"):
+        extra += draw(st.lists(PARAMETER_SPECS, max_size=2))
+    if name == "dataset cache clear":
+        keys = st.sampled_from(["", "..", "/", "ab", "a/b", "ab" * 32, "zz", "*"])
+        extra += draw(st.lists(keys, max_size=2))
     return [*base, *extra, *LAST.get(name, [])]
 
 
@@ -184,7 +229,24 @@ def valid_files(tmp_path_factory) -> dict[str, bytes]:
     files["x0.jsonl"] = b'{"x0": [0.1, 0, 0, 0]}\n'
     files["sampler.toml"] = b'[reference]\nfamily = "sine"\n'
     files["budgets.txt"] = b"0.1\n0.2\n"
+    committed = REPO / "reports" / "suite"
+    record = json.loads((committed / "run.json").read_text())
+    record["problems"] = [SUITE_PROBLEM]
+    ours = (f"-{SUITE_PROBLEM}", f"-{SUITE_PROBLEM}-")
+    record["stages"] = {k: v for k, v in record["stages"].items() if k.endswith(ours[0]) or ours[1] in k}
+    files["suite/run.json"] = json.dumps(record).encode()
+    for name in SUITE_FILES[1:]:
+        source = committed / Path(name).relative_to("suite")
+        files[name] = PRETRAINED.read_bytes() if name.endswith(".pt") else source.read_bytes()
+    files[CACHE_FILES[0]] = json.dumps({"kind": "closed-loops", "key": "ab" * 32, "parts": []}).encode()
+    files[CACHE_FILES[1]] = b"my own notes\n"
     return files
+
+
+#: per command, whether each example got past click's parsing (a usage error prints "Usage:")
+TALLY: dict[str, list[bool]] = defaultdict(list)
+#: the share of examples that must reach the command's own code, so the fuzz tests more than the parser
+MIN_PAST_PARSING = 0.5
 
 
 def snapshot(root: Path) -> dict[str, bytes]:
@@ -198,7 +260,7 @@ def snapshot(root: Path) -> dict[str, bytes]:
 def allowed(path: str, args: list[str]) -> bool:
     """New files may appear under the output paths given (or the defaults when none is)."""
     outs = [args[i + 1] for i, a in enumerate(args[:-1]) if a in OUTPUT_OPTIONS]
-    roots = [o.rstrip("/") for o in outs] + ["checkpoints", "reports", "outputs"]
+    roots = [o.rstrip("/") for o in outs] + ["checkpoints", "reports", "outputs", "policies/pretrained"]
     stems = [str(Path(o).with_suffix("")) for o in outs]
     return any(
         path == r or path.startswith(r + "/") or path.startswith(s) for r in roots for s in [*stems, r]
@@ -218,20 +280,28 @@ def allowed(path: str, args: list[str]) -> bool:
 @given(data=st.data())
 def test_cli_never_crashes_and_writes_only_its_outputs(data, valid_files, tmp_path_factory):
     root = tmp_path_factory.mktemp("fuzz")
-    for name in [*FILES[:-1], *[k for k in valid_files if k.startswith("ds/")]]:
+    for name in [*FILES[:-1], *[k for k in valid_files if k.startswith("ds/")], *SUITE_FILES, *CACHE_FILES]:
         target = root / name
         target.parent.mkdir(parents=True, exist_ok=True)
         target.write_bytes(data.draw(file_contents(name, valid_files), label=name))
+    (root / CACHE_ENTRY).with_name("cd" * 32).symlink_to(root / "suite", target_is_directory=True)
     (root / "outputs").mkdir()
     args = data.draw(invocation(), label="args")
     before = snapshot(root)
-    home = os.getcwd()
+    home, cache = os.getcwd(), os.environ.get("RMPC_HARNESS_CACHE")
     os.chdir(root)
+    os.environ["RMPC_HARNESS_CACHE"] = str(root / "cache")  # never the user's, nor another example's
     try:
         result = CliRunner().invoke(main, ["-q", *args])
     finally:
         os.chdir(home)
+        if cache is None:
+            os.environ.pop("RMPC_HARNESS_CACHE", None)
+        else:
+            os.environ["RMPC_HARNESS_CACHE"] = cache
     trace = f"harness {' '.join(args)}\n{result.output}"
+    name = max((n for n in BASE if args[: len(BASE[n])] == BASE[n]), key=len)
+    TALLY[name].append("Usage:" not in result.output)
     assert result.exit_code in (0, 1, 2), trace
     assert result.exception is None or isinstance(result.exception, SystemExit), (
         f"{trace}\n{type(result.exception).__name__}: {result.exception}"
@@ -243,3 +313,11 @@ def test_cli_never_crashes_and_writes_only_its_outputs(data, valid_files, tmp_pa
     strays = [name for name in after if name not in before and not allowed(name, args)]
     assert not strays, f"{trace}\nwritten outside its outputs: {strays}"
     shutil.rmtree(root, ignore_errors=True)
+
+
+def test_most_fuzz_examples_reach_the_commands_own_code():
+    """The fuzz above proves little if its examples all stop at click's parser: count them."""
+    if not TALLY:
+        pytest.fail("the fuzz test did not run first in this process (run the whole module)")
+    share = sum(sum(v) for v in TALLY.values()) / sum(len(v) for v in TALLY.values())
+    assert share >= MIN_PAST_PARSING, f"{share:.0%} of examples got past parsing: {dict(TALLY)}"

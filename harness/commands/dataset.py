@@ -127,8 +127,8 @@ def info(path: Path, problem: str | None, as_json: bool) -> None:
     cover the intact ones). PATH may also be a closed-loop cache entry (`harness dataset
     cache list` prints their paths): its spec and, per c, states, failed solves and mean L.
     Exit codes: 0 summary printed (also for an incomplete or damaged dataset: the summary
-    says so; `harness dataset check` exits 1 then), 2 PATH is not a dataset (no or a
-    malformed dataset.json).
+    says so; `harness dataset check` exits 1 then), 2 PATH is not a dataset or a cache entry
+    (no or a malformed dataset.json or closed-loops.json).
     """
     if closed_loops.is_entry(path):
         summary = closed_loops.describe_entry(path)
@@ -142,15 +142,19 @@ def info(path: Path, problem: str | None, as_json: bool) -> None:
 @click.argument("path", type=click.Path(path_type=Path))
 @click.option("--problem", help=NAMED)
 def check(path: Path, problem: str | None) -> None:
-    """Re-hash every part against the manifest and check its problem can be loaded.
+    """Run the validation a load (verify, train) runs, and list everything it would refuse.
 
-    A problem given by import path is only loaded when you name it with --problem (a data
-    file never chooses code to run); registered problems need nothing.
+    Every part is re-hashed and its rows checked against the manifest (one row per sample,
+    horizon and solver, the counts) and against the problem (dimensions, and each certified
+    row's states, cost and bounds re-computed from its controls). A problem given by import
+    path is only loaded when you name it with --problem (a data file never chooses code to
+    run); registered problems need nothing. A closed-loop cache entry gets the check a verify
+    does before using it: hashes, and every closed loop re-simulated through its plant.
 
-    Exit codes: 0 intact and usable, 1 a part is missing or corrupt, the build is incomplete,
-    or the problem cannot be loaded (not registered here, or an import path not named with
-    --problem), 2 PATH is not a dataset (no or a malformed dataset.json). A closed-loop
-    cache entry is re-hashed the same way.
+    Exit codes: 0 intact and usable, 1 a part is missing, corrupt or inconsistent, the build
+    is incomplete, or the problem cannot be loaded (not registered here, or an import path not
+    named with --problem), 2 PATH is not a dataset (no, a malformed or a self-contradicting
+    dataset.json).
     """
     if closed_loops.is_entry(path):
         problems = closed_loops.check_entry(path, problem=problem)
@@ -161,7 +165,7 @@ def check(path: Path, problem: str | None) -> None:
     if problems:
         click.echo(f"{len(problems)} problem(s) found")
     else:
-        click.echo("OK: every part matches its hash and the problem loads")
+        click.echo("OK: every part is intact and agrees with the manifest and the problem")
     sys.exit(1 if problems else 0)
 
 
@@ -184,29 +188,44 @@ def cache() -> None:
 def cache_list(root: Path | None, as_json: bool) -> None:
     """Every entry: key, problem, plant, solver, initial states, steps, cycle counts and size.
 
-    `harness dataset info ENTRY` shows one in full, `harness dataset check ENTRY` re-hashes it.
+    `harness dataset info ENTRY` shows one in full, `harness dataset check ENTRY` validates it
+    as verify would before using it. Anything else in the cache folder (a malformed entry, a
+    link, a foreign file) is named on stderr, one line each, with why it is not used.
     """
     root = root or closed_loops.default_root()
-    found = [closed_loops.describe_entry(p) for p in closed_loops.entries(root)]
+    good, bad = closed_loops.scan(root)
+    found = [closed_loops.describe_entry(p) for p in good]
     if as_json:
         click.echo(strict_json(found))
-        return
-    if not found:
+    elif not found:
         click.echo(f"no closed loops cached under {closed_loops.closed_loops_dir(root)}")
-    for entry in found:
-        spec, cycles = entry["spec"], [p["cycles"] for p in entry["cycles"]]
-        click.echo(
-            f"{entry['key'][:16]}  {spec['problem']['name']} plant={spec['plant']} {spec['solver']} "
-            f"K={spec['initial_states']} steps={spec['steps']} c={','.join(map(str, cycles))} "
-            f"{entry['bytes'] / 1e6:.2f} MB  {entry['path']}"
-        )
+    else:
+        for entry in found:
+            spec, cycles = entry["spec"], [p["cycles"] for p in entry["cycles"]]
+            click.echo(
+                f"{entry['key'][:16]}  {spec['problem']['name']} plant={spec['plant']} {spec['solver']} "
+                f"K={spec['initial_states']} steps={spec['steps']} c={','.join(map(str, cycles))} "
+                f"{entry['bytes'] / 1e6:.2f} MB  {entry['path']}"
+            )
+    _report_skipped(bad, "not an entry")
 
 
 @cache.command("clear")
 @CACHE_DIR
 @click.argument("keys", nargs=-1)
 def cache_clear(root: Path | None, keys: tuple[str, ...]) -> None:
-    """Delete every entry, or those whose key starts with one of KEYS; verify then solves again."""
+    """Delete every entry, or those whose key starts with one of KEYS; verify then solves again.
+
+    Only folders laid out as the harness writes them are deleted; anything else in the cache
+    folder (a link, a folder with files of yours, a malformed manifest) is left and named.
+    """
     root = root or closed_loops.default_root()
-    gone = closed_loops.clear(root, list(keys) or None)
+    gone, kept = closed_loops.clear(root, list(keys) or None)
     click.echo(f"deleted {len(gone)} closed-loop cache entr{'y' if len(gone) == 1 else 'ies'}")
+    _report_skipped(kept, "left")
+
+
+def _report_skipped(skipped: list[tuple[Path, str]], what: str) -> None:
+    """One line on stderr per folder a cache command did not use, and why (stdout stays the listing)."""
+    for path, why in skipped:
+        click.echo(f"{what}: {path}: {why}", err=True)

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import json
 from typing import Any
 
 import click
 
+from harness.io import strict_json
 from harness.problems import available_problems, get_problem
 from harness.sampling import default_spec
 
@@ -59,6 +59,6 @@ def problems(names: tuple[str, ...], as_json: bool) -> None:
     rows = problem_rows(list(names) or None)
     if as_json:
         for row in rows:
-            click.echo(json.dumps(row))
+            click.echo(strict_json(row))
     else:
         click.echo(markdown_table(rows))

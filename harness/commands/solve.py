@@ -120,6 +120,8 @@ def solve(problem, solver, solver_options, x0, ref, horizons, input_path, as_jso
     1 one was not, 2 bad input.
     """
     pb, slv = problem_and_solver(problem, solver, solver_options)
+    if multistart and not (np.all(np.isfinite(pb.u_min)) and np.all(np.isfinite(pb.u_max))):
+        raise BadInput(f"--multistart draws starts in the control box; {pb.name!r} has an unbounded control")
     wanted = parse_int_list(horizons) if horizons else None
     if input_path is not None:
         sys.exit(_solve_batch(pb, slv, input_path, wanted, multistart, seed))

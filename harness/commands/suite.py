@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from contextlib import nullcontext
 from pathlib import Path
 
 import click
@@ -10,7 +11,7 @@ import click
 from harness.cliutil import MAX_PROCESSES, BadInput
 from harness.leaderboard import check_readme, readme_summary, write_leaderboard
 from harness.pipeline import Run
-from harness.suite import POLICIES, PROFILES, commands, execute, plan, publish
+from harness.suite import POLICIES, PROFILES, commands, dask_call, execute, plan, publish
 
 
 def _names(text: str | None, known: tuple[str, ...] | None, what: str) -> tuple[str, ...] | None:
@@ -101,15 +102,19 @@ def run_cmd(
         return
     if readme is not None:
         check_readme(readme)
-    run = Run(
-        out,
-        {"profile": p.name, "workers": workers},
-        reuse_committed=reuse_committed,
-        carry=("problems", "policies", "failed"),
-    )
-    click.echo(f"harness suite run --profile {p.name}: expect {p.expected}; results in {out}/leaderboard.md")
-    start = time.monotonic()
-    failed = execute(run, the_plan, echo=click.echo, scheduler=scheduler)
+    # the scheduler first: an address that cannot be used is refused before OUT is touched
+    with dask_call(scheduler) if scheduler is not None else nullcontext() as remote:
+        run = Run(
+            out,
+            {"profile": p.name, "workers": workers},
+            reuse_committed=reuse_committed,
+            carry=("problems", "policies", "failed"),
+        )
+        click.echo(
+            f"harness suite run --profile {p.name}: expect {p.expected}; results in {out}/leaderboard.md"
+        )
+        start = time.monotonic()
+        failed = execute(run, the_plan, echo=click.echo, remote=remote)
     board = write_leaderboard(out)
     if readme is not None:
         readme_summary(board, readme)

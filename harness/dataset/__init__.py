@@ -41,14 +41,13 @@ retry, in the workers), :mod:`~harness.dataset.store` (manifest, hashes, lock, c
 
 from harness.dataset import closed_loops
 from harness.dataset.build import DEFAULT_PART_SIZE, build_dataset
-from harness.dataset.load import DatasetArrays, describe, format_summary, load_dataset
+from harness.dataset.load import DatasetArrays, check_dataset, describe, format_summary, load_dataset
 from harness.dataset.points import PointLine, Points, iter_point_lines, read_points
 from harness.dataset.schema import DatasetError, schema
 from harness.dataset.store import (
     FORMAT,
     MANIFEST,
     PARTS,
-    check_dataset,
     part_name,
     read_manifest,
     validate_manifest,

@@ -32,6 +32,7 @@ from harness.problems import Problem
 from harness.progress import bar as progress_bar
 from harness.sampling import make_sampler
 from solvers.options import parse_option_value
+from solvers.stored_options import check_stored_options
 
 DEFAULT_PART_SIZE = 25
 #: the longest horizon a build accepts (the sampler holds samples x N_max references in memory)
@@ -73,6 +74,8 @@ def build_dataset(
     options = {
         str(k): parse_option_value(v) if isinstance(v, str) else v for k, v in (solver_options or {}).items()
     }
+    for name in solvers:  # the manifest stores them, and a manifest may only hold harmless ones
+        check_stored_options(name, options, "a dataset stores its solver options in dataset.json: ")
     built = {name: cached_solver(pb.spec, name, options) for name in solvers}  # bad ones fail now
     inexact = [name for name, s in built.items() if not getattr(s, "exact", True)]
     if inexact:

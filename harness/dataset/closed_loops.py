@@ -19,10 +19,15 @@ verdicts       list<string> (steps)        each step's certificate verdict
 =============  ==========================  =============================================
 
 Parts are written atomically and listed in the manifest only once in place (under a lock, so
-two verifies may share a cache); a part whose hash, columns or shapes do not match is not used
-but solved again (with a warning), so a damaged or edited cache costs time, never a wrong
-result. The reference window each part used is hashed into its manifest entry and compared on
-load. ``harness dataset info|check`` read an entry; ``harness dataset cache`` lists and clears.
+two verifies may share a cache); only finite closed loops are stored. A part is used only if
+its hash, columns and shapes match, its values are finite, its first states are the entry's
+initial states, its states are what the entry's plant makes of its controls (re-simulated: a
+hash can be recomputed, a closed loop cannot be faked without solving it) and its costs are
+those states' L; otherwise it is solved again (with a warning), so a damaged or edited cache
+costs time, never a wrong result. The reference window each part used is hashed into its
+manifest entry and compared on load. ``harness dataset info|check`` read an entry (check runs
+the validation a load does); ``harness dataset cache`` lists and clears, and touches only
+folders laid out exactly as this module writes them (never through a symbolic link).
 """
 
 from __future__ import annotations
@@ -34,7 +39,6 @@ import json
 import logging
 import os
 import re
-import shutil
 from collections.abc import Iterator
 from contextlib import contextmanager
 from datetime import datetime, timezone
@@ -47,8 +51,13 @@ import pyarrow.parquet as pq
 
 from harness.dataset.schema import DatasetError
 from harness.dataset.store import read_part
+from harness.errors import HarnessError
 from harness.io import InputError, package_versions, read_json, write_atomic
-from harness.problems import ProblemError, parse_stored_spec, problem_from_stored
+from harness.parallel import cached_problem
+from harness.plants import Plant, parse_plant
+from harness.problems import Problem, ProblemError, parse_stored_spec, problem_from_stored
+from harness.sampling import parse_reference
+from harness.simulation import closed_loop_cost, reference_values, simulate
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +71,13 @@ SOLVER_PACKAGES = ("rmpc-harness", "numpy", "scipy", "casadi")
 ENV = "RMPC_HARNESS_CACHE"
 _PART = re.compile(r"parts/c-(\d{5})\.parquet")
 _KEY = re.compile(r"[0-9a-f]{64}")
+#: what ``harness dataset cache clear`` takes: the start of a key, as ``cache list`` prints it
+_KEY_PREFIX = re.compile(r"[0-9a-f]{1,64}")
+#: the files of an entry: the manifest, parts, and :func:`~harness.io.write_atomic`'s temporary files
+_ENTRY_FILE = re.compile(rf"{re.escape(MANIFEST)}|\.{re.escape(MANIFEST)}\.[^/]+\.tmp")
+_PART_FILE = re.compile(r"c-\d{5}\.parquet|\.c-\d{5}\.parquet\.[^/]+\.tmp")
+#: a stored closed loop is re-simulated on load and must agree to this relative tolerance
+REPLAY_RTOL = 1e-9
 
 SCHEMA = pa.schema(
     [
@@ -187,7 +203,32 @@ def _manifest_problem(m: Any) -> str | None:
             return f"parts[{json.dumps(name)}].sha256 must be a sha256"
         if not isinstance(info.get("reference_sha256"), str):
             return f"parts[{json.dumps(name)}].reference_sha256 is required"
+        why = _part_info_problem(info, spec)
+        if why:
+            return f"parts[{json.dumps(name)}].{why}"
     return None
+
+
+def _part_info_problem(info: dict[str, Any], spec: dict[str, Any]) -> str | None:
+    """What is wrong with a part's counts (``dataset info`` prints them, load reads ``seconds``)."""
+    if _int(info.get("rows")) != spec["initial_states"]:
+        return f"rows must be the entry's {spec['initial_states']} initial states"
+    failures = _int(info.get("failures"))
+    if failures is None or not 0 <= failures <= spec["initial_states"] * spec["steps"]:
+        return "failures must be an integer from 0 to initial_states x steps"
+    if not _finite(info.get("mean_cost")):
+        return "mean_cost must be a finite number"
+    if not _finite(info.get("seconds")) or info["seconds"] < 0:
+        return "seconds must be a finite number >= 0"
+    return None
+
+
+def _int(value: Any) -> int | None:
+    return value if isinstance(value, int) and not isinstance(value, bool) else None
+
+
+def _finite(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and np.isfinite(value)
 
 
 def read_manifest(path: Path) -> dict[str, Any]:
@@ -203,6 +244,42 @@ def read_manifest(path: Path) -> dict[str, Any]:
 
 def is_entry(path: Path) -> bool:
     return (Path(path) / MANIFEST).is_file()
+
+
+def _layout_problem(entry: Path) -> str | None:
+    """Why ``entry`` is not a folder laid out as this module writes it (None: it is): a folder named
+    by a key holding the manifest, ``parts/`` and their temporary files only, none of them a link."""
+    entry = Path(entry)
+    if entry.is_symlink():
+        return f"a symbolic link (to {os.readlink(entry)}), never followed"
+    if not entry.is_dir():
+        return "not a directory"
+    if not _KEY.fullmatch(entry.name):
+        return "not named by a cache key (64 hex digits)"
+    for child in os.scandir(entry):
+        if child.name == "parts" and child.is_dir(follow_symlinks=False):
+            foreign = [f.name for f in os.scandir(child) if not _is_file(f, _PART_FILE)]
+            if foreign:
+                return f"parts/ holds {foreign[0]!r}, which the harness does not write"
+        elif not _is_file(child, _ENTRY_FILE):
+            return f"holds {child.name!r}, which the harness does not write"
+    return None
+
+
+def _is_file(child: os.DirEntry, names: re.Pattern) -> bool:
+    return bool(names.fullmatch(child.name)) and child.is_file(follow_symlinks=False)
+
+
+def _entry_problem(entry: Path) -> str | None:
+    """Why ``entry`` is not a cache entry of ours (layout, manifest, a name that is its key), or None."""
+    why = _layout_problem(entry)
+    if why is None:
+        try:
+            if read_manifest(entry)["key"] != Path(entry).name:
+                why = "its manifest's key is not its folder's name"
+        except DatasetError as err:
+            why = str(err)
+    return why
 
 
 @contextmanager
@@ -238,6 +315,58 @@ def _decode(data: bytes, k_states: int, steps: int, n_x: int, n_u: int) -> Runs 
     return Runs(x, u, table["cost"].to_numpy(), failures, verdicts)
 
 
+class _Replay:
+    """The stored controls, step by step: re-simulating them gives the states they must have made."""
+
+    def __init__(self, u: np.ndarray) -> None:
+        self.u = u
+
+    def control(self, k: int, x: np.ndarray, ref: np.ndarray) -> np.ndarray:
+        return self.u[:, k]
+
+
+def _close(a: np.ndarray, b: np.ndarray) -> bool:
+    return bool(np.all(np.abs(a - b) <= REPLAY_RTOL * (1.0 + np.abs(b))))
+
+
+def _replay_problem(
+    runs: Runs, spec: dict[str, Any], info: dict[str, Any], problem: Problem, plant: Plant, r: np.ndarray
+) -> str | None:
+    """Why stored runs are not the closed loops they claim to be (None: they are): values not
+    finite, first states not the entry's, states that the plant does not make of the controls,
+    costs that are not the states' L on ``problem``, or manifest counts that do not match."""
+    if not _finite_runs(runs):
+        return "states, controls or costs are not finite"
+    if array_sha256(runs.x[:, 0]) != spec["x0_sha256"]:
+        return "its first states are not the entry's initial states"
+    replayed = simulate(_Replay(runs.u), plant.step, runs.x[:, 0], r, spec["steps"], 1).x
+    if not _close(runs.x, replayed):
+        off = float(np.max(np.abs(runs.x - replayed)))
+        return f"its states do not follow from the controls through plant {plant.spec} (off by {off:.3g})"
+    if not _close(runs.cost, closed_loop_cost(problem, runs.x, runs.u, r)):
+        return "its cost column is not the L of its states and controls"
+    if int(np.sum(runs.failures)) != info["failures"] or not _close(np.mean(runs.cost), info["mean_cost"]):
+        return "the manifest's failures or mean_cost do not match the part"
+    return None
+
+
+def _usable_part(
+    entry: Path, manifest: dict[str, Any], c: int, problem: Problem, plant: Plant, r: np.ndarray
+) -> Runs | str:
+    """Part ``c``'s runs if every check passes (hash, columns, shapes, the replay), else why not:
+    the one validation a load and ``harness dataset check`` share."""
+    spec, info = manifest["spec"], manifest["parts"][part_name(c)]
+    data, why = read_part(entry, part_name(c), info)
+    runs = why or _decode(data, spec["initial_states"], spec["steps"], problem.n_x, problem.n_u)
+    if isinstance(runs, str):
+        return runs
+    return _replay_problem(runs, spec, info, problem, plant, r) or runs
+
+
+def _finite_runs(runs: Runs) -> bool:
+    return all(bool(np.all(np.isfinite(a))) for a in (runs.x, runs.u, runs.cost))
+
+
 class ClosedLoopCache:
     """Closed loops under ``root`` (see the module docstring); ``root=None`` stores nothing."""
 
@@ -249,31 +378,46 @@ class ClosedLoopCache:
         return None if self.root is None else self.root / spec_key(spec)
 
     def load(self, spec: dict[str, Any], c: int, r: np.ndarray, n_x: int, n_u: int) -> Runs | None:
-        """The stored runs at ``c`` if present and intact for this reference window, else None."""
+        """The stored runs at ``c`` if present, intact and re-simulated to the same states for this
+        reference window (see the module docstring), else None."""
         entry = self.entry(spec)
-        if entry is None or not is_entry(entry):
+        if entry is None or not (entry.is_symlink() or is_entry(entry)):
             return None
+        why = _layout_problem(entry)
         try:
-            manifest = read_manifest(entry)
+            manifest = None if why else read_manifest(entry)
         except DatasetError as err:
-            log.warning("ignoring the cached closed loops in %s: %s", entry, err)
+            why = str(err)
+        if why:
+            log.warning("ignoring the cached closed loops in %s: %s", entry, why)
             return None
         if manifest["spec"] != spec or part_name(c) not in manifest["parts"]:
             return None
         info = manifest["parts"][part_name(c)]
         if info["reference_sha256"] != array_sha256(r):
             return None
-        data, why = read_part(entry, part_name(c), info)
-        runs = why or _decode(data, spec["initial_states"], spec["steps"], n_x, n_u)
-        if isinstance(runs, str):
-            log.warning("%s: %s; solving those closed loops again", entry / part_name(c), runs)
+        try:  # the caller's own problem and plant (the manifest's spec is the caller's)
+            problem = cached_problem(spec["problem"])
+            runs = _usable_part(entry, manifest, c, problem, parse_plant(spec["plant"], problem), r)
+        except HarnessError as err:
+            runs = str(err)
+        if isinstance(runs, str) or (runs.x.shape[2], runs.u.shape[2]) != (n_x, n_u):
+            why = runs if isinstance(runs, str) else "x or u does not have the problem's shape"
+            log.warning("%s: %s; solving those closed loops again", entry / part_name(c), why)
             return None
-        return dataclasses.replace(runs, seconds=float(info.get("seconds", 0.0)))
+        return dataclasses.replace(runs, seconds=float(info["seconds"]))
 
     def save(self, spec: dict[str, Any], c: int, r: np.ndarray, runs: Runs) -> None:
         """Store one cycle count's runs; a cache that cannot be written warns once and is skipped."""
         entry = self.entry(spec)
         if entry is None:
+            return
+        if not _finite_runs(runs):  # a load would refuse them: solved again next time
+            log.info("not caching the closed loops at c = %d: they hold non-finite values", c)
+            return
+        why = _layout_problem(entry) if entry.is_symlink() or entry.exists() else None
+        if why:
+            log.warning("not writing to the closed-loop cache entry %s: %s", entry, why)
             return
         k_states = runs.x.shape[0]
         table = pa.table(
@@ -351,7 +495,7 @@ def describe_entry(path: str | Path) -> dict[str, Any]:
             {k: p.get(k) for k in ("cycles", "rows", "failures", "mean_cost", "seconds")} for p in parts
         ],
         "damaged_parts": damaged,
-        "bytes": sum(f.stat().st_size for f in path.rglob("*") if f.is_file()),
+        "bytes": sum(f.lstat().st_size for f in path.rglob("*") if not f.is_symlink() and f.is_file()),
     }
 
 
@@ -375,34 +519,110 @@ def format_entry(summary: dict[str, Any]) -> str:
 
 
 def check_entry(path: str | Path, problem: Any = None) -> list[str]:
-    """One message per missing or damaged part and for a problem that cannot be loaded (empty:
-    intact and usable); :class:`DatasetError` if ``path`` is not an entry."""
+    """One message per part a load would not use (the same validation: hash, columns, the replay
+    through the entry's plant, the costs on its reference) and for a problem, plant or reference
+    that cannot be built (empty: intact and usable); :class:`DatasetError` if ``path`` is not an
+    entry."""
     path = Path(path)
     manifest = read_manifest(path)
-    problems = []
+    spec = manifest["spec"]
+    problems = [f"layout: {why}" for why in [_layout_problem(path)] if why]
     try:
-        problem_from_stored(manifest["spec"]["problem"], problem, source=str(path))
-    except ProblemError as err:
-        problems.append(f"problem: {err}")
+        pb = problem_from_stored(spec["problem"], problem, source=str(path))
+        plant = parse_plant(spec["plant"], pb)
+        reference, _ = parse_reference(spec["reference"], pb.n_r)
+    except HarnessError as err:  # without them the parts can only be re-hashed
+        hashes = {name: read_part(path, name, info)[1] for name, info in manifest["parts"].items()}
+        return [*problems, f"problem: {err}", *(f"{name}: {why}" for name, why in hashes.items() if why)]
     for name, info in manifest["parts"].items():
-        _, why = read_part(path, name, info)
-        if why is not None:
-            problems.append(f"{name}: {why}")
+        r = reference_values(reference, pb.dt, spec["steps"] + info["cycles"])
+        if info["reference_sha256"] != array_sha256(r):
+            problems.append(f"{name}: its reference window is not spec.reference's")
+            continue
+        runs = _usable_part(path, manifest, info["cycles"], pb, plant, r)
+        if isinstance(runs, str):
+            problems.append(f"{name}: {runs}")
     return problems
 
 
+def _cache_folder(root: str | Path) -> Path:
+    """``ROOT/closed-loops``; :class:`DatasetError` when it or the root is a link or not a folder
+    (the cache commands never delete or list through a link)."""
+    root = Path(root)
+    for path in (root, closed_loops_dir(root)):
+        if path.is_symlink():
+            raise DatasetError(f"cache {path} is a symbolic link; name the folder it points to with --dir")
+        if path.exists() and not path.is_dir():
+            raise DatasetError(f"cache {path} is not a directory")
+    return closed_loops_dir(root)
+
+
+def scan(root: str | Path) -> tuple[list[Path], list[tuple[Path, str]]]:
+    """The entries under a cache root (oldest first) and everything else in its ``closed-loops/``
+    folder with why it is not an entry of ours (a link, a foreign file, a malformed manifest...)."""
+    base = _cache_folder(root)
+    good, bad = [], []
+    for path in sorted(base.iterdir()) if base.is_dir() else []:
+        why = _entry_problem(path)
+        if why:
+            bad.append((path, why))
+        else:
+            good.append(path)
+    return sorted(good, key=lambda p: p.stat().st_mtime), bad
+
+
 def entries(root: str | Path) -> list[Path]:
-    """The entries under a cache root, oldest first."""
+    """The entries under a cache root, oldest first (see :func:`scan`)."""
+    return scan(root)[0]
+
+
+def clear(root: str | Path, keys: list[str] | None = None) -> tuple[list[Path], list[tuple[Path, str]]]:
+    """Delete every entry (or those whose key starts with one of ``keys``); returns what went, and
+    what was left with why: folders that are not entries of ours (links included) are never
+    touched, and an entry's files are removed through folder descriptors opened without following
+    links, so nothing outside the cache folder is reached even if the folder changes meanwhile."""
+    for key in keys or []:
+        if not _KEY_PREFIX.fullmatch(key):
+            raise DatasetError(
+                f"a cache key to clear must be the start of a key (hex digits, as `harness dataset cache "
+                f"list` prints it), got {key!r}"
+            )
+    good, bad = scan(root)
+
+    def chosen(path: Path) -> bool:
+        return keys is None or any(path.name.startswith(k) for k in keys)
+
+    gone, kept = [], [(path, why) for path, why in bad if chosen(path)]
     base = closed_loops_dir(Path(root))
-    found = [p for p in base.iterdir() if is_entry(p)] if base.is_dir() else []
-    return sorted(found, key=lambda p: p.stat().st_mtime)
-
-
-def clear(root: str | Path, keys: list[str] | None = None) -> list[Path]:
-    """Delete every entry (or those whose key starts with one of ``keys``); returns what went."""
-    gone = []
-    for entry in entries(root):
-        if keys is None or any(entry.name.startswith(k) for k in keys):
-            shutil.rmtree(entry)
+    for entry in filter(chosen, good):
+        try:
+            _remove_entry(base, entry.name)
             gone.append(entry)
-    return gone
+        except OSError as err:
+            kept.append((entry, f"not deleted: {err.strerror or err}"))
+    return gone, kept
+
+
+def _remove_entry(base: Path, name: str) -> None:
+    """Unlink the manifest, parts and temporary files of entry ``name`` and remove its folders
+    (anything else left in them makes the removal fail, so it stays)."""
+    flags = os.O_RDONLY | os.O_DIRECTORY | os.O_NOFOLLOW
+    base_fd = os.open(base, flags)
+    try:
+        entry_fd = os.open(name, flags, dir_fd=base_fd)
+        try:
+            if "parts" in os.listdir(entry_fd):
+                parts_fd = os.open("parts", flags, dir_fd=entry_fd)
+                try:
+                    for file in filter(_PART_FILE.fullmatch, os.listdir(parts_fd)):
+                        os.unlink(file, dir_fd=parts_fd)
+                finally:
+                    os.close(parts_fd)
+                os.rmdir("parts", dir_fd=entry_fd)
+            for file in filter(_ENTRY_FILE.fullmatch, os.listdir(entry_fd)):
+                os.unlink(file, dir_fd=entry_fd)
+        finally:
+            os.close(entry_fd)
+        os.rmdir(name, dir_fd=base_fd)
+    finally:
+        os.close(base_fd)

@@ -1,5 +1,6 @@
-"""Reading a dataset back: one solver's rows as numpy arrays (after checking every part's hash),
-and the summary that ``harness dataset info`` and the end of a build print.
+"""Reading a dataset back: one solver's rows as numpy arrays, after the validation that
+``harness dataset check`` runs too (:func:`dataset_problems`: hashes, rows against the manifest
+and the problem), and the summary that ``harness dataset info`` and the end of a build print.
 """
 
 from __future__ import annotations
@@ -16,8 +17,16 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from harness.dataset.schema import DatasetError, schema
-from harness.dataset.store import content_hash, incomplete, problem_status, read_manifest, read_part
+from harness.dataset.store import (
+    content_hash,
+    incomplete,
+    part_name,
+    problem_status,
+    read_manifest,
+    read_part,
+)
 from harness.problems import Problem, ProblemError, problem_from_stored
+from solvers.certificate import TOLERANCES
 
 #: the columns the summary reads
 SUMMARY_COLUMNS = ["horizon", "solver", "status", "success", "verdict", "retried", "solve_time_s"]
@@ -29,27 +38,154 @@ def _first_line(err: BaseException) -> str:
     return (str(err).strip().splitlines() or [type(err).__name__])[0]
 
 
-def _read_table(path: Path, manifest: dict[str, Any]) -> pa.Table:
-    """Every part's rows, each part read once: its hash checked on the bytes that are then parsed."""
-    parts = {name: read_part(path, name, info) for name, info in manifest["parts"].items()}
-    problems = [f"{name}: {why}" for name, (_, why) in parts.items() if why is not None] + incomplete(
-        manifest
-    )
-    if problems:
-        raise DatasetError(
-            f"{path}: {problems[0]}" + (f" (and {len(problems) - 1} more)" if len(problems) > 1 else "")
-        )
+def dataset_problems(
+    path: Path, manifest: dict[str, Any], pb: Problem | None
+) -> tuple[list[str], list[pa.Table]]:
+    """Every reason the dataset's rows are not what its manifest says, and the intact parts' tables:
+    the one validation :func:`load_dataset` (so verify and training) and :func:`check_dataset` share.
+
+    Each part is read once, its hash checked on the bytes that are then parsed; its rows must be
+    exactly one per (sample, horizon, solver) of the manifest's spec, with its counts. With the
+    problem ``pb``, every row must fit its dimensions, share its sample's initial state and
+    reference, and every certified row must be the problem's: states the rollout of its controls
+    from x0, its cost the problem's cost, its controls inside the bounds (so data of another
+    problem, or rows edited with their hash recomputed, are refused).
+    """
     expected = schema(with_point_id="points" in manifest["spec"])
-    tables = []
-    for name, (data, _) in parts.items():
+    problems, tables = [], []
+    for name, info in manifest["parts"].items():
+        data, why = read_part(path, name, info)
+        if why is None:
+            try:
+                table = pq.read_table(pa.BufferReader(data))
+            except (OSError, pa.ArrowException) as err:
+                why = f"not a readable Parquet file ({_first_line(err)})"
+        if why is None and not table.schema.remove_metadata().equals(expected):
+            why = "does not have the dataset's columns and types"
+        why = why or _rows_problem(table, info, manifest["spec"])
+        if why:
+            problems.append(f"{name}: {why}")
+        else:
+            tables.append(table)
+    mismatch = _problem_mismatch(pa.concat_tables(tables), pb) if tables and pb is not None else None
+    if mismatch:  # checked on every part at once (a part's table is small, the calls are not)
+        sample, n, why = mismatch
+        part = part_name(sample // manifest["spec"]["part_size"])
+        problems.append(f"{part}: sample {sample}, horizon {n}: {why}")
+    return problems + incomplete(manifest), tables
+
+
+def _rows_problem(table: pa.Table, info: dict[str, Any], spec: dict[str, Any]) -> str | None:
+    """Why a part's rows are not one per (sample, horizon, solver) with the manifest's counts."""
+    horizons, solvers = spec["horizons"], [s["name"] for s in spec["solvers"]]
+    first, last = info["samples"]
+    if table.num_rows != info["rows"]:
+        return f"holds {table.num_rows} rows, but the manifest says {info['rows']}"
+    ids = table["sample_id"].to_numpy()
+    outside = ids[(ids < first) | (ids > last)]
+    if outside.size:
+        return f"holds sample {outside[0]}, outside the part's samples {first}..{last}"
+    for what, listed in (("horizon", horizons), ("solver", solvers)):
+        extra = sorted(set(table[what].to_pylist()) - set(listed))
+        if extra:
+            return f"holds rows of {what} {extra[0]!r}, which spec.{what}s does not list"
+    grid = np.zeros((last - first + 1, len(horizons), len(solvers)), dtype=int)
+    at_n, at_s = {n: i for i, n in enumerate(horizons)}, {s: i for i, s in enumerate(solvers)}
+    np.add.at(grid, (ids - first, [at_n[n] for n in table["horizon"].to_pylist()],
+                     [at_s[s] for s in table["solver"].to_pylist()]), 1)  # fmt: skip
+    if np.any(grid != 1):
+        k, i, j = np.argwhere(grid != 1)[0]
+        count = "no row" if grid[k, i, j] == 0 else f"{grid[k, i, j]} rows"
+        return f"has {count} for sample {first + k}, horizon {horizons[i]}, solver {solvers[j]!r}"
+    failures = int(pc.sum(pc.not_equal(table["verdict"], "optimal").cast(pa.int64())).as_py() or 0)
+    if failures != info["failures"]:
+        return f"holds {failures} failed rows, but the manifest's failures say {info['failures']}"
+    return None
+
+
+def _problem_mismatch(table: pa.Table, pb: Problem) -> tuple[int, int, str] | None:
+    """The first sample and horizon whose row is not ``pb``'s, and why: shapes, one x0 and reference
+    per sample, and every certified row's rollout, cost and bounds (within :data:`ROW_RTOL`, far
+    below a real difference); None when every row is."""
+    rows = {}
+    for n in sorted(set(table["horizon"].to_pylist())):
+        t = table.filter(pc.equal(table["horizon"], n))
         try:
-            table = pq.read_table(pa.BufferReader(data))
-        except (OSError, pa.ArrowException) as err:
-            raise DatasetError(f"{path}: {name} is not a readable Parquet file: {_first_line(err)}") from None
-        if not table.schema.remove_metadata().equals(expected):
-            raise DatasetError(f"{path}: {name} does not have the dataset's columns and types")
-        tables.append(table)
-    return pa.concat_tables(tables)
+            rows[n] = _Rows.of(t, n, pb)
+        except ValueError as err:
+            return int(t["sample_id"][0].as_py()), n, f"rows do not fit problem {pb.name} ({err})"
+    longest = rows[max(rows)]  # every sample's x0 and reference, at index sample id - first
+    first, count = int(longest.ids.min()), int(longest.ids.max() - longest.ids.min() + 1)
+    x0_of, ref_of = np.empty((count, pb.n_x)), np.empty((count, max(rows), pb.n_r))
+    x0_of[longest.ids - first], ref_of[longest.ids - first] = longest.x0, longest.ref
+    slack = 10 * TOLERANCES["primal_infeasibility"]
+    low, high = pb.u_min - slack * (1 + abs(pb.u_min)), pb.u_max + slack * (1 + abs(pb.u_max))
+    for n, r in rows.items():
+        finite = np.all(np.isfinite(r.x0), axis=1) & np.all(np.isfinite(r.ref), axis=(1, 2))
+        same = np.all(r.x0 == x0_of[r.ids - first], axis=1)
+        same &= np.all(r.ref == ref_of[r.ids - first, :n], axis=(1, 2))
+        ok, name = r.ok, pb.name
+        x, u, ids = r.x[ok], r.u[ok], r.ids[ok]
+        rolled, cost = pb.rollout(r.x0[ok], u), pb.trajectory_cost(x, u, r.ref[ok])
+        usable = np.all(np.isfinite(x), axis=(1, 2)) & np.all(np.isfinite(u), axis=(1, 2))
+        usable &= np.isfinite(r.cost[ok])
+        checks = (
+            (~finite, r.ids, "x0 or ref is not finite"),
+            (~same, r.ids, "x0 or ref differs from the sample's other rows"),
+            (~usable, ids, "a certified row's u, x or cost is not finite"),
+            (~_close(x, rolled, (1, 2)), ids, f"x is not the rollout of u by {name}'s dynamics"),
+            (~_close(r.cost[ok], cost, ()), ids, f"the cost is not {name}'s cost"),
+            (np.any((u < low) | (u > high), axis=(1, 2)), ids, f"u leaves {name}'s control bounds"),
+        )
+        for bad, of, why in checks:
+            if bad.any():
+                return int(of[bad][0]), n, why
+    return None
+
+
+@dataclass
+class _Rows:
+    """One horizon's rows as arrays of the problem's shapes."""
+
+    ids: np.ndarray
+    x0: np.ndarray
+    ref: np.ndarray
+    u: np.ndarray
+    x: np.ndarray
+    cost: np.ndarray
+    ok: np.ndarray  # certified optimal
+
+    @classmethod
+    def of(cls, t: pa.Table, n: int, pb: Problem) -> _Rows:
+        return cls(
+            t["sample_id"].to_numpy(),
+            _lists(t, "x0", (pb.n_x,)),
+            _lists(t, "ref", (n, pb.n_r)),
+            _lists(t, "u", (n, pb.n_u)),
+            _lists(t, "x", (n + 1, pb.n_x)),
+            t["cost"].to_numpy(),
+            pc.equal(t["verdict"], "optimal").to_numpy(zero_copy_only=False),
+        )
+
+
+#: a certified row must agree with the problem's own rollout and cost to this relative tolerance
+ROW_RTOL = 1e-8
+
+
+def _close(a: np.ndarray, b: np.ndarray, axis: tuple[int, ...]) -> np.ndarray:
+    return np.all(np.abs(a - b) <= ROW_RTOL * (1.0 + np.abs(b)), axis=axis)
+
+
+def _lists(table: pa.Table, name: str, shape: tuple[int, ...]) -> np.ndarray:
+    """A (nested) list column -> ``(rows, *shape)``; ValueError unless every list has exactly that
+    shape (a reshape alone would accept ragged lists of the right total length)."""
+    values = table[name].combine_chunks()
+    for size in shape:
+        lengths = pc.list_value_length(values)
+        if lengths.null_count or not pc.all(pc.equal(lengths, size)).as_py():
+            raise ValueError(f"{name} is not {'x'.join(map(str, shape))} in every row")
+        values = pc.list_flatten(values)
+    return values.to_numpy(zero_copy_only=False).reshape(table.num_rows, *shape)
 
 
 def _select(columns: list[str]) -> pa.Schema:
@@ -212,16 +348,11 @@ class DatasetArrays:
         return content_hash(self.manifest)
 
 
-def _matrix(column: pa.ChunkedArray, shape: tuple[int, ...]) -> np.ndarray:
-    """A list<list<double>> column -> ``(rows, *shape)``."""
-    flat = pc.list_flatten(pc.list_flatten(column))
-    return flat.to_numpy().reshape(len(column), *shape)
-
-
 def load_dataset(
     path: str | Path, solver: str | None = None, problem: str | Problem | None = None
 ) -> DatasetArrays:
-    """One solver's rows (default: the first) as numpy arrays, after checking every part's hash.
+    """One solver's rows (default: the first) as numpy arrays, after :func:`dataset_problems` found
+    nothing wrong (every part's hash, its rows against the manifest and the problem).
 
     A registered problem is built from the manifest. A problem known only by import path
     (``package.module:Class``) is never imported because a manifest says so: name it as
@@ -239,32 +370,48 @@ def load_dataset(
         pb = problem_from_stored(spec["problem"], problem, source=str(path))
     except ProblemError as err:
         raise DatasetError(str(err)) from None
-    table = _read_table(path, manifest)
+    problems, tables = dataset_problems(path, manifest, pb)
+    if problems:
+        more = f" (and {len(problems) - 1} more: harness dataset check lists them)" if problems[1:] else ""
+        raise DatasetError(f"{path}: {problems[0]}{more}")
+    table = pa.concat_tables(tables)
     table = table.filter(pc.equal(table["solver"], solver)).sort_by(
         [("horizon", "ascending"), ("sample_id", "ascending")]
     )
+    return _arrays(path, manifest, pb, solver, table)
+
+
+def check_dataset(path: str | Path, problem: Any = None) -> list[str]:
+    """What :func:`load_dataset` would refuse, one message each: missing or corrupt parts, rows that
+    are not what the manifest or the problem says, an incomplete build, and a problem that cannot
+    be loaded (not registered here, or an import path the user did not name as ``problem``, a
+    spec string or a Problem). Empty = intact and usable. A missing or malformed manifest raises
+    :class:`DatasetError`."""
+    path = Path(path)
+    manifest = read_manifest(path)
     try:
-        return _arrays(path, manifest, pb, solver, table)
-    except (ValueError, pa.ArrowException) as err:  # lists of the wrong length for the problem
-        raise DatasetError(f"{path}: rows do not fit problem {pb.name} ({_first_line(err)})") from None
+        pb = problem_from_stored(manifest["spec"]["problem"], problem, source=str(path))
+        status = []
+    except ProblemError as err:
+        pb, status = None, [f"problem: {err}"]
+    return dataset_problems(path, manifest, pb)[0] + status
 
 
 def _arrays(path: Path, manifest: dict, pb: Problem, solver: str, table: pa.Table) -> DatasetArrays:
+    """The validated rows of one solver as arrays (failed solves NaN)."""
     horizons = manifest["spec"]["horizons"]
     ids = np.unique(table["sample_id"].to_numpy())
     u, x, cost, success = {}, {}, {}, {}
     for n in horizons:
         rows = table.filter(pc.equal(table["horizon"], n))
-        if not np.array_equal(rows["sample_id"].to_numpy(), ids):
-            raise DatasetError(f"{path}: horizon {n} does not hold exactly one row per sample")
         ok = pc.equal(rows["verdict"], "optimal").to_numpy(zero_copy_only=False)
         bad = np.where(ok, 1.0, math.nan)
-        u[n] = _matrix(rows["u"], (n, pb.n_u)) * bad[:, None, None]
-        x[n] = _matrix(rows["x"], (n + 1, pb.n_x)) * bad[:, None, None]
+        u[n] = _lists(rows, "u", (n, pb.n_u)) * bad[:, None, None]
+        x[n] = _lists(rows, "x", (n + 1, pb.n_x)) * bad[:, None, None]
         cost[n] = rows["cost"].to_numpy() * bad
         success[n] = ok
         if n == horizons[0]:
-            x0 = pc.list_flatten(rows["x0"]).to_numpy().reshape(len(ids), pb.n_x)
+            x0 = _lists(rows, "x0", (pb.n_x,))
         if n == horizons[-1]:
-            ref = _matrix(rows["ref"], (n, pb.n_r))
+            ref = _lists(rows, "ref", (n, pb.n_r))
     return DatasetArrays(path, manifest, pb, solver, ids, x0, ref, list(horizons), u, x, cost, success)

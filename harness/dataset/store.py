@@ -27,6 +27,7 @@ import pyarrow.parquet as pq
 from harness.dataset.schema import DatasetError, schema
 from harness.io import InputError, read_json, versions, write_atomic
 from harness.problems import ProblemError, parse_stored_spec, problem_from_stored
+from solvers.stored_options import stored_options_problem
 
 log = logging.getLogger(__name__)
 
@@ -108,6 +109,8 @@ def _manifest_problem(m: Any) -> str | None:
             or not isinstance(s.get("options"), dict)
         ):
             return f'spec.solvers[{i}] must be {{"name": str, "options": {{...}}, ...}}'
+        if why := stored_options_problem(s["name"], s["options"]):  # re-solves obey them: data only
+            return f"spec.solvers[{i}].options: {why}"
     if len({s["name"] for s in solvers}) != len(solvers):
         return "spec.solvers names a solver twice"
     horizons = spec["horizons"]
@@ -151,8 +154,18 @@ def _manifest_problem(m: Any) -> str | None:
         ):
             shape = '{"sha256": hex, "rows": int, "samples": [int, int], "failures": int}'
             return f"parts[{json.dumps(name)}] must be {shape}"
+        k = int(match[1])
+        first, last = k * spec["part_size"], min((k + 1) * spec["part_size"], count) - 1
+        if info["samples"] != [first, last]:
+            return f"parts[{json.dumps(name)}].samples must be [{first}, {last}] (of {count} samples)"
+        if info["failures"] > info["rows"]:
+            return f"parts[{json.dumps(name)}].failures is more than its rows"
     if not isinstance(m.get("complete"), bool) or not _is_int(m.get("rows")):
         return "complete (a boolean) and rows (an integer) are required"
+    if m["complete"] != (len(parts) == n_parts):
+        return f"complete must say whether every part is listed ({len(parts)} of {n_parts} are)"
+    if m["rows"] != sum(info["rows"] for info in parts.values()):
+        return "rows must be the sum of the parts' rows"
     if not isinstance(m.get("points_path"), (str, type(None))):
         return "points_path must be a string or null"
     return None
@@ -287,21 +300,6 @@ def content_hash(manifest: dict[str, Any]) -> str:
     return hashlib.sha256(digests.encode()).hexdigest()
 
 
-def check_dataset(path: str | Path, problem: Any = None) -> list[str]:
-    """Re-hash every part and check that the problem can be loaded: one message per missing or
-    corrupt part, for an incomplete build, and for a problem that cannot be loaded (not
-    registered here, or an import path the user did not name as ``problem``, a spec string or
-    a Problem). Empty = intact and usable. A missing or malformed manifest raises
-    :class:`DatasetError`."""
-    path = Path(path)
-    manifest = read_manifest(path)
-    problems = part_problems(path, manifest)
-    status = problem_status(manifest, problem, source=f"{path}")
-    if status:
-        problems.append(f"problem: {status}")
-    return problems
-
-
 def read_part(path: Path, name: str, info: dict[str, Any]) -> tuple[bytes | None, str | None]:
     """A listed part's bytes, read once and checked against its hash; or why it cannot be used
     (``"missing"``, unreadable, a hash that does not match), so the bytes hashed are the bytes used."""
@@ -325,9 +323,3 @@ def incomplete(manifest: dict[str, Any]) -> list[str]:
         f"incomplete: {len(manifest['parts'])} of {manifest['n_parts']} parts; "
         "resume the build with the same command"
     ]
-
-
-def part_problems(path: Path, manifest: dict[str, Any]) -> list[str]:
-    """Re-hash every part: one message per missing or corrupt part, and one if incomplete."""
-    reasons = {name: read_part(path, name, info)[1] for name, info in manifest["parts"].items()}
-    return [f"{name}: {why}" for name, why in reasons.items() if why is not None] + incomplete(manifest)

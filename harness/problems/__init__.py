@@ -18,11 +18,11 @@ from __future__ import annotations
 
 import importlib
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from importlib.metadata import entry_points
 from typing import Any
 
-from harness.problems.base import ContinuousTimeProblem, Params, Problem, ProblemError
+from harness.problems.base import ContinuousTimeProblem, Params, Problem, ProblemError, first_line, param
 from harness.problems.cartpole import CartPole
 from harness.problems.chain import Chain, ChainParams
 from harness.problems.cstr import CSTR
@@ -49,15 +49,27 @@ def available_problems() -> dict[str, Callable[[], Problem]]:
     return found
 
 
-def parse_overrides(text: str) -> dict[str, str]:
-    """``"mass=1650,mu=0.8"`` -> ``{"mass": "1650", "mu": "0.8"}``."""
+def parse_pairs(items: Iterable[str]) -> dict[str, str]:
+    """``["mass=1650", "mu=0.8"]`` -> ``{"mass": "1650", "mu": "0.8"}``: the one key=value reader
+    of every spec and repeated option (problems, plants, references, budget profiles, solver
+    options, thresholds). A key given twice is an error, never a silent override."""
     out: dict[str, str] = {}
-    for item in filter(None, (s.strip() for s in text.split(","))):
+    for item in items:
         key, sep, value = item.partition("=")
-        if not sep or not key.strip():
+        key = key.strip()
+        if not sep or not key:
             raise ProblemError(f"expected key=value, got {item!r}")
-        out[key.strip()] = value.strip()
+        if key in out:
+            raise ProblemError(
+                f"{key} given twice ({key}={out[key]} and {key}={value.strip()}); give it once"
+            )
+        out[key] = value.strip()
     return out
+
+
+def parse_overrides(text: str) -> dict[str, str]:
+    """``"mass=1650,mu=0.8"`` -> ``{"mass": "1650", "mu": "0.8"}`` (see :func:`parse_pairs`)."""
+    return parse_pairs(filter(None, (s.strip() for s in text.split(","))))
 
 
 def _split_spec(spec: str) -> tuple[str, str]:
@@ -70,15 +82,40 @@ def _split_spec(spec: str) -> tuple[str, str]:
     return head, rest
 
 
-def _import_problem(path: str) -> Problem:
+def _import_factory(path: str) -> Callable[[], Problem]:
+    """The class (or factory) at ``module:attr`` as a factory of the problem it names."""
     module, _, attr = path.partition(":")
     try:
-        problem = getattr(importlib.import_module(module), attr)()
-    except (ImportError, AttributeError) as err:
-        raise ProblemError(f"cannot import problem {path!r}: {err}") from None
-    if not isinstance(problem, Problem):
-        raise ProblemError(f"{path!r} did not give a harness Problem")
-    problem.name = path  # so manifests and checkpoints find it again
+        factory = getattr(importlib.import_module(module), attr)
+    except Exception as err:  # the user's module may raise anything on import (SyntaxError too)
+        raise ProblemError(
+            f"cannot import problem {path!r}: {type(err).__name__}: {first_line(err)}"
+        ) from None
+
+    def make() -> Problem:
+        problem = factory()
+        if not isinstance(problem, Problem):
+            raise ProblemError(f"{path!r} did not give a harness Problem")
+        problem.name = path  # so manifests and checkpoints find it again
+        return problem
+
+    return make
+
+
+def _build(name: str, make: Callable[[], Problem], overrides: dict[str, Any]) -> Problem:
+    """``make()`` with ``overrides``, checked by :meth:`Problem.validate`: a class that raises or
+    declares inconsistent names or shapes is one :class:`ProblemError` naming the problem."""
+    try:
+        problem = make()
+        if overrides:
+            problem = problem.with_params(**overrides)
+        problem.validate()
+    except ProblemError as err:
+        raise ProblemError(f"problem {name!r}: {err}") from None
+    except Exception as err:  # construction is the problem author's code: any error is theirs
+        raise ProblemError(
+            f"problem {name!r} cannot be built: {type(err).__name__}: {first_line(err)}"
+        ) from None
     return problem
 
 
@@ -88,7 +125,9 @@ def get_problem(spec: str | dict | Problem) -> Problem:
 
     Spec strings: ``name[:key=value,...]`` for registered problems, or
     ``package.module:Class[:key=value,...]`` for a problem class of your own (imported).
-    Never pass a spec read from a file here: use :func:`problem_from_stored`.
+    Never pass a spec read from a file here: use :func:`problem_from_stored`. Every parameter
+    must be within its declared range and the problem must pass :meth:`Problem.validate`;
+    anything else is a one-line :class:`ProblemError`.
     """
     if isinstance(spec, Problem):
         return spec
@@ -99,14 +138,12 @@ def get_problem(spec: str | dict | Problem) -> Problem:
         overrides = parse_overrides(rest)
     factories = available_problems()
     if name in factories:
-        problem = factories[name]()
-    elif ":" in name:
-        problem = _import_problem(name)
-    else:
-        raise ProblemError(
-            f"unknown problem {name!r}; available: {', '.join(sorted(factories))}, or package.module:Class"
-        )
-    return problem.with_params(**overrides) if overrides else problem
+        return _build(name, factories[name], overrides)
+    if ":" in name:
+        return _build(name, _import_factory(name), overrides)
+    raise ProblemError(
+        f"unknown problem {name!r}; available: {', '.join(sorted(factories))}, or package.module:Class"
+    )
 
 
 def parse_stored_spec(spec: Any, source: str = "stored problem spec") -> tuple[str, dict[str, float]]:
@@ -154,9 +191,8 @@ def problem_from_stored(
     name, params = parse_stored_spec(spec, source)
     factories = available_problems()
     if name in factories:
-        problem = factories[name]()
         try:
-            return problem.with_params(**params) if params else problem
+            return _build(name, factories[name], params)
         except ProblemError as err:
             raise ProblemError(f"{source}: {err}") from None
     named = None if given is None else get_problem(given)
@@ -208,6 +244,9 @@ __all__ = [
     "available_problems",
     "get_problem",
     "is_registered",
+    "param",
+    "parse_overrides",
+    "parse_pairs",
     "parse_stored_spec",
     "problem_from_stored",
 ]

@@ -18,9 +18,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from abc import ABC, abstractmethod
 from functools import cached_property
-from typing import Any
+from typing import Any, ClassVar
 
 import casadi
 import numpy as np
@@ -34,10 +35,101 @@ class ProblemError(HarnessError):
 
 
 @dataclasses.dataclass(frozen=True)
+class Range:
+    """Where a parameter is valid: between ``low`` and ``high``, each bound included or not; an
+    integer if ``integer``. Non-finite values are never valid."""
+
+    low: float = -math.inf
+    high: float = math.inf
+    low_included: bool = True
+    high_included: bool = True
+    integer: bool = False
+
+    def contains(self, value: float) -> bool:
+        above = value >= self.low if self.low_included else value > self.low
+        below = value <= self.high if self.high_included else value < self.high
+        return math.isfinite(value) and above and below and (not self.integer or float(value).is_integer())
+
+    def __str__(self) -> str:
+        """``"> 0"``, ``">= 1 and < 10"``, ``"an integer >= 3 and <= 40"``, ``"finite"``."""
+        sides = []
+        if self.low > -math.inf:
+            sides.append(f"{'>=' if self.low_included else '>'} {self.low:g}")
+        if self.high < math.inf:
+            sides.append(f"{'<=' if self.high_included else '<'} {self.high:g}")
+        text = " and ".join(sides)
+        if self.integer:
+            return f"an integer {text}".rstrip()
+        return text or "finite"
+
+
+def param(
+    default: float,
+    *,
+    gt: float | None = None,
+    ge: float | None = None,
+    lt: float | None = None,
+    le: float | None = None,
+    integer: bool = False,
+) -> Any:
+    """A :class:`Params` field with its valid range: ``dt: float = param(0.05, gt=0)``.
+
+    ``gt``/``ge`` is the lower bound (excluded/included), ``lt``/``le`` the upper one; a size
+    (``integer=True``) needs an upper bound, so that no spec can ask for unbounded memory.
+    """
+    if (gt is not None and ge is not None) or (lt is not None and le is not None):
+        raise TypeError("param: give at most one lower bound (gt or ge) and one upper bound (lt or le)")
+    if integer and lt is None and le is None:
+        raise TypeError("param: an integer size needs an upper bound (lt or le)")
+    bounds = Range(
+        low=-math.inf if gt is None and ge is None else float(gt if gt is not None else ge),
+        high=math.inf if lt is None and le is None else float(lt if lt is not None else le),
+        low_included=gt is None,
+        high_included=lt is None,
+        integer=integer,
+    )
+    return dataclasses.field(default=default, metadata={"range": bounds})
+
+
+#: the range of a parameter declared without :func:`param`: any finite number
+ANY_FINITE = Range()
+
+
+@dataclasses.dataclass(frozen=True)
 class Params:
-    """Base for a problem's parameters; subclasses are frozen dataclasses."""
+    """Base for a problem's parameters; subclasses are frozen dataclasses of numbers.
+
+    Each field declares its valid range with :func:`param`; :attr:`ordered` names pairs of
+    fields that must satisfy ``low < high`` (bounds of a box). Every instance is validated when
+    it is made, so a spec (command line, stored file or Python) can never build a problem with
+    a parameter out of range, NaN or infinite.
+    """
+
+    #: ``(low, high)`` field pairs with ``low < high`` required
+    ordered: ClassVar[tuple[tuple[str, str], ...]] = ()
+
+    def __post_init__(self) -> None:
+        ranges = self.ranges()
+        for name, value in self.as_dict().items():
+            if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+                raise ProblemError(f"parameter {name} must be a number, got {value!r}")
+            if not ranges[name].contains(value):
+                finite = "" if math.isfinite(value) or ranges[name] == ANY_FINITE else "finite and "
+                raise ProblemError(f"parameter {name} must be {finite}{ranges[name]}, got {value:g}")
+        for low, high in self.ordered:
+            if not getattr(self, low) < getattr(self, high):
+                raise ProblemError(
+                    f"need {low} < {high}, got {low} = {getattr(self, low):g} and {high} = "
+                    f"{getattr(self, high):g}"
+                )
+
+    @classmethod
+    def ranges(cls) -> dict[str, Range]:
+        """Every parameter's valid range (:data:`ANY_FINITE` where none is declared)."""
+        return {f.name: f.metadata.get("range", ANY_FINITE) for f in dataclasses.fields(cls)}
 
     def replace(self, **overrides: Any) -> Params:
+        """These parameters with some changed; values may be numbers or their text (a spec)."""
         names = {f.name for f in dataclasses.fields(self)}
         unknown = sorted(set(overrides) - names)
         if unknown:
@@ -48,9 +140,6 @@ class Params:
             values = {k: float(v) for k, v in overrides.items()}
         except (TypeError, ValueError) as err:
             raise ProblemError(f"parameter values must be numbers: {err}") from None
-        bad = sorted(k for k, v in values.items() if not math.isfinite(v))
-        if bad:
-            raise ProblemError(f"parameter values must be finite, got {', '.join(bad)} = {values[bad[0]]}")
         return dataclasses.replace(self, **values)
 
     def as_dict(self) -> dict[str, float]:
@@ -144,8 +233,18 @@ class Problem(ABC):
 
     # -- derived ----------------------------------------------------------------------
     def with_params(self, **overrides: Any) -> Problem:
-        """The same problem with some parameters changed (e.g. a mismatched plant)."""
-        changed = type(self)(self.params.replace(**overrides))
+        """The same problem with some parameters changed (e.g. a mismatched plant); parameters out
+        of range, or a class of one's own that raises on them, are a :class:`ProblemError`."""
+        params = self.params.replace(**overrides)
+        try:
+            changed = type(self)(params)
+        except ProblemError:
+            raise
+        except Exception as err:  # the problem author's constructor
+            raise ProblemError(
+                f"{self.name} cannot be built with {params.as_dict()}: "
+                f"{type(err).__name__}: {first_line(err)}"
+            ) from None
         changed.name = self.name  # an imported problem is named by its import path
         return changed
 
@@ -242,12 +341,101 @@ class Problem(ABC):
             "sampler": self.sampler_file,
             "reference": self.closed_loop_reference,
             "source": self.source,
+            "parameters": {
+                name: {"value": value, "range": str(self.params.ranges()[name])}
+                for name, value in self.params.as_dict().items()
+            },
         }
 
     @property
     def model_kind(self) -> str:
         """How ``step`` is made: ``discrete`` here, the integrator for continuous-time models."""
         return "discrete"
+
+    def validate(self) -> None:
+        """Raise :class:`ProblemError` unless what the problem declares agrees with itself.
+
+        Sizes are positive integers; names are strings, and names and units have one entry per
+        state, control and reference; the x0 box, the control bounds, the reference range and
+        ``dt`` are numbers of the declared shapes (x0 box, ``dt`` and reference range finite, no
+        NaN bound, lower <= upper); and ``step``, ``utility``, ``constraints`` and
+        ``terminal_cost`` give values of their declared shapes at one point (the middle of the
+        x0 box, the control nearest 0).
+        The problem loaders call this, so a class of one's own that is inconsistent is one
+        error line, not a traceback deep inside a solver.
+        """
+        for size in ("n_x", "n_u", "n_r", "N_max"):
+            value = getattr(self, size)
+            if not _is_count(value, math.inf):
+                raise ProblemError(f"{size} must be an integer >= 1, got {value!r}")
+        for text in ("name", "closed_loop_reference", "source", "sampler_file"):
+            value = getattr(self, text)
+            if not isinstance(value, str) and not (text == "sampler_file" and value is None):
+                raise ProblemError(f"{text} must be a string, got {value!r}")
+        for names, size, optional in (
+            ("state_names", "n_x", False),
+            ("state_units", "n_x", True),
+            ("control_names", "n_u", True),
+            ("control_units", "n_u", True),
+            ("reference_names", "n_r", True),
+            ("constraint_names", None, True),
+        ):
+            value = getattr(self, names)
+            if not isinstance(value, (tuple, list)) or not all(isinstance(v, str) for v in value):
+                raise ProblemError(f"{names} must be a tuple of strings, got {value!r}")
+            wanted = getattr(self, size) if size else len(value)
+            if len(value) != wanted and not (optional and not value):
+                raise ProblemError(f"{names} has {len(value)} entries, but {size} is {wanted}")
+        low, high = self._vector("x0_low", self.n_x), self._vector("x0_high", self.n_x)
+        if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high)) and np.all(low <= high)):
+            raise ProblemError(
+                f"x0_low and x0_high must be finite with x0_low <= x0_high, got {low} and {high}"
+            )
+        u_max, u_min = self._vector("u_max", self.n_u), self._vector("u_min", self.n_u)
+        if not np.all(u_min <= u_max):  # False for NaN too; an unbounded control (inf) is allowed
+            raise ProblemError(f"u_min and u_max must satisfy u_min <= u_max, got {u_min} and {u_max}")
+        r_low, r_high = self._vector("ref_low", None), self._vector("ref_high", None)
+        if not (np.isfinite(r_low) and np.isfinite(r_high) and r_low <= r_high):
+            raise ProblemError(
+                f"ref_low and ref_high must be finite with ref_low <= ref_high, got {r_low} and {r_high}"
+            )
+        dt = self._vector("dt", None)
+        if not (np.isfinite(dt) and dt > 0):
+            raise ProblemError(f"dt (the sampling period) must be a finite number > 0, got {dt}")
+        mid = (low + high) / 2, np.clip(0.0, u_min, u_max), np.full(self.n_r, (r_low + r_high) / 2)
+        self._check_functions(*mid)
+
+    def _vector(self, attr: str, size: int | None) -> np.ndarray:
+        """An attribute as floats of shape ``(size,)`` (``()`` for ``size=None``), or ProblemError."""
+        try:
+            value = np.asarray(getattr(self, attr), dtype=float)
+        except Exception as err:  # a property of the user's raising anything, or not numbers
+            raise ProblemError(f"{attr}: {type(err).__name__}: {first_line(err)}") from None
+        shape = () if size is None else (size,)
+        if value.shape != shape:
+            raise ProblemError(f"{attr} must have shape {shape}, got {value.shape}")
+        return value
+
+    def _check_functions(self, x: np.ndarray, u: np.ndarray, r: np.ndarray) -> None:
+        """The model's functions at ``(x, u, r)`` give the declared shapes (values are not judged)."""
+        scalar = [(), (1,)]  # a cost written elementwise on a one-state problem is a 1-vector
+        ops = numpy_ops
+        calls = [
+            ("step(x, u)", [(self.n_x,)], lambda: self.step(x, u, ops)),
+            ("utility(x_next, r, u)", scalar, lambda: self.utility(self.step(x, u, ops), r, u, ops)),
+        ]
+        if self.n_h:
+            calls.append(("constraints(x_next, u)", [(self.n_h,)], lambda: self.constraints(x, u, ops)))
+        if self.has_terminal_cost:
+            calls.append(("terminal_cost(x_last, r_last)", scalar, lambda: self.terminal_cost(x, r, ops)))
+        for what, shapes, call in calls:
+            try:
+                with np.errstate(all="ignore"):
+                    got = np.shape(call())
+            except Exception as err:
+                raise ProblemError(f"{what} raised {type(err).__name__}: {first_line(err)}") from None
+            if got not in shapes:
+                raise ProblemError(f"{what} must return shape {shapes[0]}, got {got}")
 
     def check_point(self, x0: Any, ref: Any, horizon: int) -> tuple[np.ndarray, np.ndarray]:
         """Validate one ``(x0, r)`` for an N-step problem; return them as float arrays.
@@ -296,6 +484,19 @@ class Problem(ABC):
 
 
 INTEGRATORS = ("euler", "rk4")
+#: the most integration steps per sampling period a model or plant may ask for (bounded memory:
+#: CasADi builds every step into one expression graph)
+MAX_SUBSTEPS = 1000
+
+
+def _is_count(value: Any, most: float) -> bool:
+    """``value`` is an integer (not a bool) in ``[1, most]``."""
+    return not isinstance(value, bool) and isinstance(value, (int, np.integer)) and 1 <= value <= most
+
+
+def first_line(err: BaseException) -> str:
+    """An error's message up to its first line break (every harness error is one line)."""
+    return str(err).partition("\n")[0]
 
 
 def integrate(derivative: Any, x: Any, u: Any, dt: float, method: str, substeps: int, ops: Ops) -> Any:
@@ -333,3 +534,13 @@ class ContinuousTimeProblem(Problem):
     @property
     def model_kind(self) -> str:
         return f"{self.integrator} x{self.substeps}"
+
+    def validate(self) -> None:
+        """:meth:`Problem.validate`, and a known integrator with 1..MAX_SUBSTEPS steps."""
+        if self.integrator not in INTEGRATORS:
+            raise ProblemError(f"unknown integrator {self.integrator!r}; known: {', '.join(INTEGRATORS)}")
+        if not _is_count(self.substeps, MAX_SUBSTEPS):
+            raise ProblemError(
+                f"substeps must be an integer >= 1 and <= {MAX_SUBSTEPS}, got {self.substeps!r}"
+            )
+        super().validate()

@@ -25,22 +25,24 @@ from typing import Any
 import numpy as np
 
 from harness.ops import Ops
-from harness.problems.base import ContinuousTimeProblem, Params
+from harness.problems.base import ContinuousTimeProblem, Params, param
 
 
 @dataclasses.dataclass(frozen=True)
 class CartPoleParams(Params):
-    m_cart: float = 1.0  # cart mass [kg]
-    m: float = 0.1  # pole (ball) mass [kg]
-    g: float = 9.81  # [m/s^2]
-    l: float = 0.8  # rod length [m]
-    F_max: float = 80.0  # |F| <= F_max [N]
-    dt: float = 0.05  # sampling period [s]
-    w_p: float = 1e3
-    w_theta: float = 1e3
-    w_v: float = 1e-2
-    w_omega: float = 1e-2
-    w_u: float = 1e-2
+    """The accelerations divide by ``m_cart + m sin^2(theta)`` and by ``l``: ``m_cart, l > 0``."""
+
+    m_cart: float = param(1.0, gt=0)  # cart mass [kg]
+    m: float = param(0.1, ge=0)  # pole (ball) mass [kg]
+    g: float = param(9.81, ge=0)  # [m/s^2]
+    l: float = param(0.8, gt=0)  # rod length [m]
+    F_max: float = param(80.0, gt=0)  # |F| <= F_max [N]
+    dt: float = param(0.05, gt=0)  # sampling period [s]
+    w_p: float = param(1e3, ge=0)
+    w_theta: float = param(1e3, ge=0)
+    w_v: float = param(1e-2, ge=0)
+    w_omega: float = param(1e-2, ge=0)
+    w_u: float = param(1e-2, ge=0)
 
 
 class CartPole(ContinuousTimeProblem):

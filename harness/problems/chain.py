@@ -39,20 +39,27 @@ import casadi
 import numpy as np
 
 from harness.ops import Ops, casadi_ops
-from harness.problems.base import ContinuousTimeProblem, Params, ProblemError
+from harness.problems.base import ContinuousTimeProblem, Params, ProblemError, param
+
+#: the most masses a chain may have: n_x = 111, where an N = 20 ipopt solve takes 1.7 GB
+MAX_MASSES = 20
 
 
 @dataclasses.dataclass(frozen=True)
 class ChainParams(Params):
-    masses: float = 3.0  # n, counting the fixed first ball and the controlled last one (integer >= 3)
-    m: float = 0.033  # mass of each ball [kg]
-    D: float = 1.0  # spring constant [N/m]
-    L: float = 0.033  # rest length of each spring [m]
-    g: float = 9.81  # [m/s^2]
-    stretch: float = 6.0  # the end's target is at x = stretch * L * (n - 1)
-    dt: float = 0.2  # sampling period [s]
-    u_max: float = 1.0  # |u_j| <= u_max [m/s]
-    w_u: float = 0.01  # control weight
+    """``masses`` is a size, capped at :data:`MAX_MASSES` so that no spec can ask for unbounded
+    memory. The springs divide by ``m`` and by their length, which ``L > 0`` and ``stretch > 0``
+    keep away from zero at rest."""
+
+    masses: float = param(3.0, ge=3, le=MAX_MASSES, integer=True)  # n, the fixed ball and the end included
+    m: float = param(0.033, gt=0)  # mass of each ball [kg]
+    D: float = param(1.0, gt=0)  # spring constant [N/m]
+    L: float = param(0.033, gt=0)  # rest length of each spring [m]
+    g: float = param(9.81, ge=0)  # [m/s^2]
+    stretch: float = param(6.0, gt=0)  # the end's target is at x = stretch * L * (n - 1)
+    dt: float = param(0.2, gt=0)  # sampling period [s]
+    u_max: float = param(1.0, gt=0)  # |u_j| <= u_max [m/s]
+    w_u: float = param(0.01, ge=0)  # control weight
 
 
 #: half-width of the default x0 box around the rest state: positions [m] (links stay longer
@@ -82,15 +89,7 @@ class Chain(ContinuousTimeProblem):
         "Kouzoupis et al. 2018)"
     )
 
-    def __init__(self, params: ChainParams | None = None) -> None:
-        params = params or ChainParams()
-        n = params.masses
-        if n < 3 or not float(n).is_integer():
-            raise ProblemError(f"chain: masses must be an integer >= 3, got {n:g}")
-        bad = [k for k in ("m", "D", "L", "stretch", "dt", "u_max") if getattr(params, k) <= 0]
-        if bad:
-            raise ProblemError(f"chain: {', '.join(bad)} must be > 0")
-        super().__init__(params)
+    params_type = ChainParams
 
     # -- sizes that grow with the number of masses ------------------------------------------
     @property
@@ -161,9 +160,9 @@ class Chain(ContinuousTimeProblem):
         pos = casadi.SX.sym("p", 3 * free)
         x = casadi.vertcat(pos, self.end_position, np.zeros(3 * free))
         acc = self.derivative(x, np.zeros(3), casadi_ops)[3 * free + 3 :]
-        newton = casadi.rootfinder(
-            "chain_rest", "newton", casadi.Function("dv", [pos], [acc]), {"abstol": 1e-13, "max_iter": 100}
-        )
+        # an unusable parameter set is a ProblemError below, not CasADi's warnings on stderr
+        options = {"abstol": 1e-13, "max_iter": 100, "show_eval_warnings": False}
+        newton = casadi.rootfinder("chain_rest", "newton", casadi.Function("dv", [pos], [acc]), options)
         # start from the straight line, sagging: Newton then finds the hanging (stable) branch
         s = np.arange(1, free + 1) / (free + 1)
         guess = np.outer(s, self.end_position) - np.outer(s * (1 - s), [0.0, 0.0, self.end_position[0]])

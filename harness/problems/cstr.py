@@ -45,7 +45,7 @@ from typing import Any
 import numpy as np
 
 from harness.ops import Ops
-from harness.problems.base import ContinuousTimeProblem, Params
+from harness.problems.base import ContinuousTimeProblem, Params, param
 
 #: do-mpc's model is in hours, the harness's dt in seconds
 SECONDS_PER_HOUR = 3600.0
@@ -53,42 +53,60 @@ SECONDS_PER_HOUR = 3600.0
 KJ_PER_MJ = 1000.0
 
 
+#: absolute zero [degC]: the Arrhenius rates divide by ``T_R + 273.15``
+ABSOLUTE_ZERO = -273.15
+
+
 @dataclasses.dataclass(frozen=True)
 class CSTRParams(Params):
-    K0_ab: float = 1.287e12  # [1/h]
-    K0_bc: float = 1.287e12  # [1/h]
-    K0_ad: float = 9.043e9  # [l/(mol h)]
-    E_A_ab: float = 9758.3  # activation energy over R [K]
-    E_A_bc: float = 9758.3  # [K]
-    E_A_ad: float = 8560.0  # [K]
-    H_R_ab: float = 4.2  # reaction enthalpy [kJ/mol A]
-    H_R_bc: float = -11.0  # [kJ/mol B] exothermic
-    H_R_ad: float = -41.85  # [kJ/mol A] exothermic
-    Rou: float = 0.9342  # density [kg/l]
-    Cp: float = 3.01  # heat capacity [kJ/(kg K)]
-    Cp_k: float = 2.0  # coolant heat capacity [kJ/(kg K)]
-    A_R: float = 0.215  # reactor wall area [m^2]
-    V_R: float = 10.01  # reactor volume [l]
-    m_k: float = 5.0  # coolant mass [kg]
-    T_in: float = 130.0  # inflow temperature [degC]
-    K_w: float = 4032.0  # heat transfer coefficient [kJ/(h m^2 K)]
-    C_A0: float = 5.1  # feed concentration of A, (5.7 + 4.5) / 2 [mol/l]
-    alpha: float = 1.0  # uncertain factor on E_A_ad (nominal)
-    beta: float = 1.0  # uncertain factor on K0_ab (nominal)
-    t_step: float = 0.005  # sampling period [h] (do-mpc's t_step; dt = 18 s)
-    F_min: float = 5.0  # [1/h]
-    F_max: float = 100.0
-    Q_min: float = -8500.0  # [kJ/h]
-    Q_max: float = 0.0
-    C_a_min: float = 0.1  # [mol/l]
-    C_a_max: float = 2.0
-    C_b_min: float = 0.1
-    C_b_max: float = 2.0
-    T_R_min: float = 50.0  # [degC]
-    T_R_max: float = 140.0
-    T_K_min: float = 50.0
-    T_K_max: float = 140.0
-    w_u: float = 1e-2  # input regularisation, per input range squared
+    """Rates, enthalpies and temperatures as do-mpc has them; the heat balances divide by
+    ``Rou Cp V_R`` and ``m_k Cp_k`` (> 0), the Arrhenius terms by the absolute temperature
+    (temperature bounds above absolute zero), and the utility and the constraints by the width
+    of each input and state box (bounds that do not cross)."""
+
+    ordered = (
+        ("F_min", "F_max"),
+        ("Q_min", "Q_max"),
+        ("C_a_min", "C_a_max"),
+        ("C_b_min", "C_b_max"),
+        ("T_R_min", "T_R_max"),
+        ("T_K_min", "T_K_max"),
+    )
+
+    K0_ab: float = param(1.287e12, ge=0)  # [1/h]
+    K0_bc: float = param(1.287e12, ge=0)  # [1/h]
+    K0_ad: float = param(9.043e9, ge=0)  # [l/(mol h)]
+    E_A_ab: float = param(9758.3, ge=0)  # activation energy over R [K]
+    E_A_bc: float = param(9758.3, ge=0)  # [K]
+    E_A_ad: float = param(8560.0, ge=0)  # [K]
+    H_R_ab: float = param(4.2)  # reaction enthalpy [kJ/mol A]
+    H_R_bc: float = param(-11.0)  # [kJ/mol B] exothermic
+    H_R_ad: float = param(-41.85)  # [kJ/mol A] exothermic
+    Rou: float = param(0.9342, gt=0)  # density [kg/l]
+    Cp: float = param(3.01, gt=0)  # heat capacity [kJ/(kg K)]
+    Cp_k: float = param(2.0, gt=0)  # coolant heat capacity [kJ/(kg K)]
+    A_R: float = param(0.215, ge=0)  # reactor wall area [m^2]
+    V_R: float = param(10.01, gt=0)  # reactor volume [l]
+    m_k: float = param(5.0, gt=0)  # coolant mass [kg]
+    T_in: float = param(130.0, gt=ABSOLUTE_ZERO)  # inflow temperature [degC]
+    K_w: float = param(4032.0, ge=0)  # heat transfer coefficient [kJ/(h m^2 K)]
+    C_A0: float = param(5.1, ge=0)  # feed concentration of A, (5.7 + 4.5) / 2 [mol/l]
+    alpha: float = param(1.0, ge=0)  # uncertain factor on E_A_ad (nominal)
+    beta: float = param(1.0, ge=0)  # uncertain factor on K0_ab (nominal)
+    t_step: float = param(0.005, gt=0)  # sampling period [h] (do-mpc's t_step; dt = 18 s)
+    F_min: float = param(5.0, ge=0)  # [1/h]
+    F_max: float = param(100.0, gt=0)
+    Q_min: float = param(-8500.0)  # [kJ/h]
+    Q_max: float = param(0.0)
+    C_a_min: float = param(0.1, ge=0)  # [mol/l]
+    C_a_max: float = param(2.0, gt=0)
+    C_b_min: float = param(0.1, ge=0)
+    C_b_max: float = param(2.0, gt=0)
+    T_R_min: float = param(50.0, gt=ABSOLUTE_ZERO)  # [degC]
+    T_R_max: float = param(140.0, gt=ABSOLUTE_ZERO)
+    T_K_min: float = param(50.0, gt=ABSOLUTE_ZERO)
+    T_K_max: float = param(140.0, gt=ABSOLUTE_ZERO)
+    w_u: float = param(1e-2, ge=0)  # input regularisation, per input range squared
 
 
 #: the bounded states, in order, as (name, lower bound field, upper bound field)

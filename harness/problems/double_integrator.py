@@ -19,17 +19,19 @@ import casadi
 import numpy as np
 
 from harness.ops import Ops
-from harness.problems.base import Params, Problem, ProblemError
+from harness.problems.base import Params, Problem, ProblemError, param
 from harness.problems.condensing import prediction_matrices
 
 
 @dataclasses.dataclass(frozen=True)
 class DoubleIntegratorParams(Params):
-    dt: float = 0.1  # [s]
-    u_max: float = 1.0  # |u| <= u_max [m/s^2]
-    v_max: float = 1.0  # |v_i| <= v_max [m/s]
-    w_v: float = 0.1
-    w_u: float = 0.01
+    """``w_u > 0`` keeps the QP oracle strictly convex; ``v_max > 0`` leaves a feasible set."""
+
+    dt: float = param(0.1, gt=0)  # [s]
+    u_max: float = param(1.0, gt=0)  # |u| <= u_max [m/s^2]
+    v_max: float = param(1.0, gt=0)  # |v_i| <= v_max [m/s]
+    w_v: float = param(0.1, ge=0)
+    w_u: float = param(0.01, gt=0)
 
 
 class DoubleIntegrator(Problem):

@@ -9,14 +9,26 @@ The control bound is wide so it never binds on the default sampling box.
 
 from __future__ import annotations
 
+import dataclasses
 from functools import cached_property
 from typing import Any
 
 import numpy as np
 
 from harness.ops import Ops
+from harness.problems.base import param
 from harness.problems.condensing import prediction_matrices
 from harness.problems.vehicle import Vehicle, VehicleParams
+
+
+@dataclasses.dataclass(frozen=True)
+class LQParams(VehicleParams):
+    """The vehicle's parameters with a wide control bound, and ``w_u > 0``: the closed form
+    solves ``H U = -g`` with ``H = Gamma' Q Gamma + w_u I``, positive definite for any w_u > 0
+    (``Gamma' Q Gamma`` alone may be singular)."""
+
+    u_max: float = param(10.0, gt=0)
+    w_u: float = param(10.0, gt=0)
 
 
 class LinearVehicle(Vehicle):
@@ -24,9 +36,7 @@ class LinearVehicle(Vehicle):
 
     name = "lq"
     source = "the vehicle linearised at the origin (small angles, linear tires); closed-form oracle"
-
-    def __init__(self, params: VehicleParams | None = None) -> None:
-        super().__init__(params or VehicleParams(u_max=10.0))
+    params_type = LQParams
 
     @cached_property
     def continuous_matrices(self) -> tuple[np.ndarray, np.ndarray]:

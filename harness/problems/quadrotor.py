@@ -40,22 +40,26 @@ from typing import Any
 import numpy as np
 
 from harness.ops import Ops
-from harness.problems.base import ContinuousTimeProblem, Params, ProblemError
+from harness.problems.base import ContinuousTimeProblem, Params, param
 
 
 @dataclasses.dataclass(frozen=True)
 class QuadrotorParams(Params):
-    g: float = 9.8066  # [m/s^2]
-    dt: float = 0.1  # sampling period [s]
-    thrust_min: float = 2.0  # bounds of the mass-normalised collective thrust g T [m/s^2]
-    thrust_max: float = 20.0
-    rate_xy_max: float = 3.0  # roll and pitch rate bound [rad/s]
-    rate_z_max: float = 1.0  # yaw rate bound [rad/s]
-    w_z: float = 2.5  # weights relative to the horizontal position's (see the module docstring)
-    w_q: float = 0.25
-    w_v: float = 0.05
-    w_T: float = 5e-4 * 9.8066**2  # on (T - 1)^2: rpg's 0.1 / 200 on (g T - g)^2
-    w_w: float = 5e-4  # on |w|^2
+    """The thrust bounds divide by ``g > 0``; thrust is never negative and its bounds do not cross."""
+
+    ordered = (("thrust_min", "thrust_max"),)
+
+    g: float = param(9.8066, gt=0)  # [m/s^2]
+    dt: float = param(0.1, gt=0)  # sampling period [s]
+    thrust_min: float = param(2.0, ge=0)  # bounds of the mass-normalised collective thrust g T [m/s^2]
+    thrust_max: float = param(20.0, gt=0)
+    rate_xy_max: float = param(3.0, gt=0)  # roll and pitch rate bound [rad/s]
+    rate_z_max: float = param(1.0, gt=0)  # yaw rate bound [rad/s]
+    w_z: float = param(2.5, ge=0)  # weights relative to the horizontal position's (see the module docstring)
+    w_q: float = param(0.25, ge=0)
+    w_v: float = param(0.05, ge=0)
+    w_T: float = param(5e-4 * 9.8066**2, ge=0)  # on (T - 1)^2: rpg's 0.1 / 200 on (g T - g)^2
+    w_w: float = param(5e-4, ge=0)  # on |w|^2
 
 
 class Quadrotor(ContinuousTimeProblem):
@@ -85,16 +89,7 @@ class Quadrotor(ContinuousTimeProblem):
     x0_low = np.array([-1.0, -1.0, -1.0, 1.0, -0.1, -0.1, -0.1, -1.0, -1.0, -1.0])
     x0_high = np.array([1.0, 1.0, 1.0, 1.0, 0.1, 0.1, 0.1, 1.0, 1.0, 1.0])
 
-    def __init__(self, params: QuadrotorParams | None = None) -> None:
-        params = params or QuadrotorParams()
-        if not 0 <= params.thrust_min < params.thrust_max:
-            raise ProblemError(
-                f"quadrotor: need 0 <= thrust_min < thrust_max, got {params.thrust_min:g} and "
-                f"{params.thrust_max:g}"
-            )
-        if min(params.g, params.dt, params.rate_xy_max, params.rate_z_max) <= 0:
-            raise ProblemError("quadrotor: g, dt, rate_xy_max and rate_z_max must be > 0")
-        super().__init__(params)
+    params_type = QuadrotorParams
 
     @property
     def u_max(self) -> np.ndarray:

@@ -14,24 +14,27 @@ from typing import Any
 import numpy as np
 
 from harness.ops import Ops
-from harness.problems.base import ContinuousTimeProblem, Params
+from harness.problems.base import ContinuousTimeProblem, Params, param
 
 
 @dataclasses.dataclass(frozen=True)
 class VehicleParams(Params):
-    vx: float = 16.0  # longitudinal speed [m/s]
-    mass: float = 1500.0  # [kg]
-    a: float = 1.14  # CG to front axle [m]
-    b: float = 1.40  # CG to rear axle [m]
-    Iz: float = 2420.0  # yaw inertia [kg m^2]
-    mu: float = 1.0  # tire-road friction
-    g: float = 9.81  # [m/s^2]
-    Cf: float = 88000.0  # front cornering stiffness [N/rad]
-    Cr: float = 94000.0  # rear cornering stiffness [N/rad]
-    dt: float = 0.05  # sampling period [s] (20 Hz)
-    u_max: float = 0.2  # steering bound [rad]
-    w_u: float = 10.0  # control weight in the utility
-    w_omega: float = 1.0  # yaw-rate weight in the utility
+    """Slip angles divide by ``vx`` and the Fiala force by ``mu m g`` and the stiffnesses, the
+    axle loads by ``a + b``: those are all > 0, like the sampling period and the steering bound."""
+
+    vx: float = param(16.0, gt=0)  # longitudinal speed [m/s]
+    mass: float = param(1500.0, gt=0)  # [kg]
+    a: float = param(1.14, gt=0)  # CG to front axle [m]
+    b: float = param(1.40, gt=0)  # CG to rear axle [m]
+    Iz: float = param(2420.0, gt=0)  # yaw inertia [kg m^2]
+    mu: float = param(1.0, gt=0)  # tire-road friction
+    g: float = param(9.81, gt=0)  # [m/s^2]
+    Cf: float = param(88000.0, gt=0)  # front cornering stiffness [N/rad]
+    Cr: float = param(94000.0, gt=0)  # rear cornering stiffness [N/rad]
+    dt: float = param(0.05, gt=0)  # sampling period [s] (20 Hz)
+    u_max: float = param(0.2, gt=0)  # steering bound [rad]
+    w_u: float = param(10.0, ge=0)  # control weight in the utility
+    w_omega: float = param(1.0, ge=0)  # yaw-rate weight in the utility
 
 
 def tracking_utility(p: VehicleParams, x_next: Any, r: Any, u: Any, ops: Ops) -> Any:
