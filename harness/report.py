@@ -24,6 +24,8 @@ from harness.io import package_versions, strict_json, write_atomic, write_text_a
 
 #: report.json ``schema`` value; bump when a documented key changes meaning
 SCHEMA = "harness.verify/1"
+#: a verdict (report.json's ``verdict`` key, of the run and of each check) as people read it
+VERDICTS = {"pass": "PASS", "fail": "FAIL", "vacuous": "CHECKED NOTHING", "incomplete": "INCOMPLETE"}
 _VERSIONED = ("rmpc-harness", "numpy", "scipy", "casadi", "torch", "matplotlib")
 
 
@@ -108,6 +110,32 @@ def format_table(rows: Sequence[dict[str, Any]], markdown: bool = False) -> str:
     )
 
 
+def verify_status(report: Any, planned: Sequence[str] = ()) -> str:
+    """A verify report (``report.json`` as read, any shape) in one phrase: ``passed`` only when it is
+    complete (``complete`` the JSON true, each of ``planned`` among its checks) and its ``passed``
+    and every check's are the JSON true; else ``failed: CHECKS``, ``incomplete verify report
+    (...)`` or ``damaged verify report (...)``. Whatever a report adds (a gate that checked
+    nothing, say), anything short of that full pass is never shown as one."""
+    checks = report.get("checks") if isinstance(report, dict) else None
+    if not isinstance(checks, dict) or not checks or not all(isinstance(v, dict) for v in checks.values()):
+        return "damaged verify report (no checks in it)"
+    for where, part in (("report", report), *((f"check {k}", v) for k, v in checks.items())):
+        if not isinstance(part.get("passed"), bool):
+            shown = json.dumps(part.get("passed"), default=repr)[:40]
+            return f"damaged verify report ({where}: 'passed' is {shown}, not true or false)"
+    if not isinstance(report.get("complete"), bool):
+        shown = json.dumps(report.get("complete"), default=repr)[:40]
+        return f"damaged verify report ('complete' is {shown}, not true or false)"
+    missing = [c for c in planned if c not in checks]
+    if not report["complete"] or missing:
+        gone = f"; {', '.join(missing)} missing" if missing else ""
+        return f"incomplete verify report (only {', '.join(checks)} ran{gone})"
+    failed = [k for k, v in checks.items() if not v["passed"]]
+    if report["passed"]:
+        return f"damaged verify report (passed, but {', '.join(failed)} failed)" if failed else "passed"
+    return "failed: " + (", ".join(failed) or "the report is not passed, though no check is marked failed")
+
+
 #: summary columns that name a row: its plant or budget profile, then its c or N
 _GROUP_KEYS, _AT_KEYS = ("plant", "profile"), ("c", "N")
 
@@ -120,12 +148,13 @@ def check_verdicts(report: dict[str, Any]) -> list[dict[str, Any]]:
     for name, section in report["checks"].items():
         summary = section.get("summary") or []
         failed = [row for row in summary if any(value is False for value in row.values())]
+        vacuous = section.get("vacuous")
         rows.append(
             {
                 "check": name,
-                "verdict": bool(section["passed"]),
+                "verdict": section.get("passed") is True,  # the JSON true only: "no" is not a pass
                 "failing rows": f"{len(failed)} of {len(summary)}",
-                "what failed": failures_text(failed) or "-",
+                "what failed": f"checked nothing: {vacuous}" if vacuous else failures_text(failed) or "-",
             }
         )
     return sorted(rows, key=lambda row: row["verdict"])  # a stable sort: run order within each verdict
@@ -217,11 +246,16 @@ def plot_tracking(path: Path, t: np.ndarray, ref: np.ndarray, runs: dict[int, di
     return save_figure(fig, path, 100)
 
 
+def _verdict(part: dict[str, Any]) -> str:
+    """A report's or a section's verdict as people read it (older reports have ``passed`` only)."""
+    return VERDICTS.get(part.get("verdict"), "PASS" if part.get("passed") is True else "FAIL")
+
+
 def render_markdown(report: dict[str, Any]) -> str:
     """The human-readable report: header, then one section per check with its table and figures."""
     head = report["header"]
     lines = [
-        f"# Verification report: {'PASS' if report['passed'] else 'FAIL'}",
+        f"# Verification report: {_verdict(report)}",
         "",
         f"- policy: `{head.get('policy')}`",
         f"- dataset: `{head.get('dataset')}` (hash `{head.get('dataset_hash')}`)",
@@ -232,7 +266,9 @@ def render_markdown(report: dict[str, Any]) -> str:
         "",
     ]
     for name, section in report["checks"].items():
-        lines += [f"## {name}: {'PASS' if section['passed'] else 'FAIL'}", ""]
+        lines += [f"## {name}: {_verdict(section)}", ""]
+        if section.get("vacuous"):
+            lines += [f"**Checked nothing** (not a pass): {section['vacuous']}.", ""]
         if section.get("description"):
             lines += [section["description"], ""]
         lines += [format_table(section["summary"], markdown=True), ""]

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
-from harness.checks.base import Context, Threshold, VerifyError
+from harness.checks.base import Threshold, VerifyError
 
 #: below this many samples BCa is unreliable (and scipy's jackknife may degenerate): the fallback is used
 MIN_BOOTSTRAP = 10
@@ -29,8 +29,16 @@ MIN_BOOTSTRAP = 10
 MAX_BOOTSTRAP = 5000
 BOOTSTRAP_RESAMPLES = 2000
 GUARANTEE_DELTA = Threshold(
-    "guarantee_delta", 0.05, "Certificates: exceedance upper bounds hold with confidence 1 - this."
+    "guarantee_delta",
+    0.05,
+    "Certificates: exceedance upper bounds hold with confidence 1 - this.",
+    low=0,
+    high=1,
+    exclusive=True,
 )
+#: the most samples a ``--guarantee`` may need to be certified with no failure: a smaller mu is
+#: refused up front (mu = 1e-300 needs 3e300, which no run draws and no bound computes)
+MAX_CERTIFICATE_SAMPLES = 10**12
 
 
 def clopper_pearson_upper(k: int, n: int, confidence: float = 0.95) -> float:
@@ -120,8 +128,8 @@ class Guarantee:
     delta: float
 
     def __post_init__(self) -> None:
-        values = (self.eps, self.mu, self.delta)
-        if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in values):
+        numbers = [v for v in (self.eps, self.mu, self.delta) if not isinstance(v, bool)]
+        if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in numbers) or len(numbers) < 3:
             raise VerifyError(
                 f"--guarantee needs finite numbers, got eps={self.eps}, mu={self.mu}, delta={self.delta}"
             )
@@ -130,13 +138,20 @@ class Guarantee:
                 f"--guarantee needs eps > 0, 0 < mu < 1, 0 < delta < 1, got eps={self.eps:g}, "
                 f"mu={self.mu:g}, delta={self.delta:g}"
             )
+        needed = math.log(self.delta) / math.log1p(-self.mu)  # samples_needed(mu, delta), unrounded
+        if needed > MAX_CERTIFICATE_SAMPLES:
+            raise VerifyError(
+                f"--guarantee mu={self.mu:g}, delta={self.delta:g} needs {needed:.3g} samples even with no "
+                f"failure, more than {MAX_CERTIFICATE_SAMPLES:.0e}: no run can certify it; use a larger mu"
+            )
 
     @classmethod
     def parse(cls, text: str) -> Guarantee:
-        """``"eps=0.01,mu=0.05,delta=0.05"`` (all three keys, any order)."""
-        parts = dict(p.partition("=")[::2] for p in text.replace(" ", "").split(",") if p)
-        if set(parts) != {"eps", "mu", "delta"}:
-            raise VerifyError(f"--guarantee must be eps=...,mu=...,delta=..., got {text!r}")
+        """``"eps=0.01,mu=0.05,delta=0.05"`` (all three keys once, any order)."""
+        pairs = [p.partition("=")[::2] for p in text.replace(" ", "").split(",") if p]
+        parts = dict(pairs)
+        if set(parts) != {"eps", "mu", "delta"} or len(pairs) != 3:
+            raise VerifyError(f"--guarantee must be eps=...,mu=...,delta=..., each once, got {text!r}")
         try:
             values = {key: float(value) for key, value in parts.items()}
         except ValueError:
@@ -282,15 +297,6 @@ def interval_text(ci: dict[str, Any]) -> str:
         return f"n/a ({ci['method']}) n={ci['n']}"
     tag = "" if ci["method"] == "bca" else f" ({ci['method']})"
     return f"[{ci['low']:.4g}, {ci['high']:.4g}] n={ci['n']}{tag}"
-
-
-def validate_certificate(ctx: Context, eps_name: str | None) -> None:
-    """A check's certificate tolerance (when it has its own) must be > 0, ``guarantee_delta`` in (0, 1)."""
-    delta = ctx.thresholds[GUARANTEE_DELTA.name]
-    if eps_name is not None and not ctx.thresholds[eps_name] > 0:
-        raise VerifyError(f"threshold {eps_name} must be > 0, got {ctx.thresholds[eps_name]}")
-    if not 0 < delta < 1:
-        raise VerifyError(f"threshold guarantee_delta must be in (0, 1), got {delta}")
 
 
 def guarantee_description(guarantee: dict | None) -> str:

@@ -2,8 +2,10 @@
 
 Is a policy a faithful and safe approximation of N-step MPC, for every N? Every input is
 resolved and validated first (:class:`~harness.checks.base.VerifyError`, nothing has run),
-then the checks run in report order, and ``report.json``/``report.md`` are rewritten after each
-one, so a later failure loses nothing. ``harness verify`` only parses its options into this.
+then the checks run in report order, and ``report.json``/``report.md`` are written before the
+first and rewritten after each one, so a later failure loses nothing. A check whose gate judged no
+row has the verdict ``vacuous`` (:func:`harness.checks.base.settle`): the run does not pass.
+``harness verify`` only parses its options into this.
 """
 
 from __future__ import annotations
@@ -18,17 +20,22 @@ from typing import Any
 import numpy as np
 
 from harness.checks import Check, Context, Section, VerifyError, all_thresholds, resolve_checks
+from harness.checks.base import finish
 from harness.checks.bounds import BOUND_TOL, BoundsMonitor
+from harness.dataset.build import MAX_HORIZON
 from harness.dataset.closed_loops import ClosedLoopCache, default_root
 from harness.errors import HarnessError
-from harness.io import writable_dir
+from harness.io import strict_json, writable_dir
 from harness.parallel import InlineExecutor, executor
 from harness.problems import Problem, get_problem
-from harness.ranges import parse_int_list
+from harness.ranges import MAX_VALUES, parse_int_list
 from harness.report import SCHEMA, header, write_report
 
 #: the most closed-loop steps or initial states a run takes (checked before anything is allocated)
 MAX_RUN = 1_000_000
+#: the most states one closed-loop check holds, cycle counts x initial states x (steps + 1) x n_x
+#: (float64: 400 MB for the policy's, as much for MPC's), refused before anything runs
+MAX_CLOSED_LOOP_VALUES = 50_000_000
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,6 +73,12 @@ class Settings:
     guarantee: Any = None
 
 
+#: names a threshold may not take: the settings and :func:`verify`'s own arguments
+RESERVED = frozenset(
+    {f.name for f in dataclasses.fields(Settings)} | {"policy", "dataset", "checks", "out", "thresholds"}
+)
+
+
 @dataclasses.dataclass
 class Report:
     """A verify run's result; :meth:`as_dict` is ``report.json`` (``docs/report-schema.md``)."""
@@ -82,13 +95,26 @@ class Report:
 
     @property
     def passed(self) -> bool:
-        """Every planned check ran and passed (an incomplete report never passes)."""
+        """Every planned check ran and passed (an incomplete report never passes, nor one with a check
+        that checked nothing)."""
         return self.complete and all(s.passed for s in self.sections.values())
+
+    @property
+    def verdict(self) -> str:
+        """``pass``; ``fail`` (a check failed); ``incomplete`` (not every check ran, none failed);
+        ``vacuous`` (all ran, none failed, but at least one checked nothing)."""
+        verdicts = {s.verdict for s in self.sections.values()}
+        if "fail" in verdicts:
+            return "fail"
+        if not self.complete:
+            return "incomplete"
+        return "vacuous" if "vacuous" in verdicts else "pass"
 
     def as_dict(self) -> dict[str, Any]:
         return {
             "schema": SCHEMA,
             "passed": self.passed,
+            "verdict": self.verdict,
             "complete": self.complete,
             "header": self.header,
             "options": self.options,
@@ -121,8 +147,13 @@ def _subset(data: Any, samples: int | None) -> Any:
 
 
 def _thresholds(checks: list[Check], given: Mapping[str, Any] | None) -> dict[str, Any]:
-    """Every threshold of the built-ins and the planned checks: given values parsed, the rest default."""
+    """Every threshold of the built-ins and the planned checks: given values parsed (each against its
+    declared range), the rest default. A threshold may not take a setting's name (``steps``): it
+    would replace that option."""
     known = {**all_thresholds(None), **all_thresholds(checks)}
+    taken = sorted(set(known) & RESERVED)
+    if taken:
+        raise VerifyError(f"threshold(s) {', '.join(taken)} take the name of a verify setting; rename them")
     unknown = sorted(set(given or {}) - set(known))
     if unknown:
         raise VerifyError(f"unknown threshold(s) {', '.join(unknown)}; known: {', '.join(known)}")
@@ -153,11 +184,21 @@ def _guarantee(value: Any) -> Any:
 
 
 def _int_list(value: Any, what: str) -> list[int] | None:
+    """Horizons or cycle counts as text (``1-15``) or integers, each in 1..MAX_HORIZON (an exact
+    policy answers for a million cycles; an MPC of that horizon is no test)."""
     if value is None:
         return None
     if isinstance(value, str):
-        return parse_int_list(value, what)
-    return sorted({int(v) for v in value})
+        values = parse_int_list(value, what)
+    else:
+        values = list(value) if isinstance(value, (list, tuple, range, set, np.ndarray)) else [value]
+        ints = all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in values)
+        if not ints or len(values) > MAX_VALUES or any(v < 1 for v in values):
+            raise VerifyError(f"{what} must be at most {MAX_VALUES} integers >= 1, got {value!r}")
+        values = sorted({int(v) for v in values})
+    if values and values[-1] > MAX_HORIZON:
+        raise VerifyError(f"{what} must be in 1..{MAX_HORIZON}, got {values[-1]}")
+    return values
 
 
 def plan(
@@ -205,10 +246,18 @@ def plan(
             raise VerifyError("--steps, --initial-states, --threads and --workers must be >= 1")
         if max(s.steps, s.initial_states) > MAX_RUN:
             raise VerifyError(f"--steps and --initial-states must be <= {MAX_RUN}")
-        if s.initial_states_file:
-            x0 = read_initial_states(Path(s.initial_states_file), problem)
-        else:
-            x0, _ = make_sampler(problem, n_ref=1).sample(s.seed, range(s.initial_states))
+        x0 = read_initial_states(Path(s.initial_states_file), problem) if s.initial_states_file else None
+        states = len(x0) if x0 is not None else s.initial_states
+        held = len(cycles) * states * (s.steps + 1) * problem.n_x
+        if "closed_loop" in needs and held > MAX_CLOSED_LOOP_VALUES:
+            raise VerifyError(
+                f"the closed loops would hold {held:.3g} state values (cycle counts x initial states x "
+                f"(steps + 1) x n_x), more than {MAX_CLOSED_LOOP_VALUES:.0e}: use fewer --cycles, "
+                "--initial-states or --steps"
+            )
+        # the seed also seeds the bootstrap intervals: checked even when the states come from a file
+        sampled, _ = make_sampler(problem, n_ref=1).sample(s.seed, range(0 if x0 is not None else states))
+        x0 = sampled if x0 is None else x0
         reference, _ = parse_reference(s.reference or problem.closed_loop_reference, problem.n_r)
         plants = list(s.plants) or (default_plants(problem) if "plant" in names else [])
         for spec in plants:
@@ -296,13 +345,16 @@ def verify(
         thresholds=ctx.thresholds,
         planned=ctx.checks,
     )
+    write_report(report.as_dict(), ctx.out)  # an earlier run's report never stands for this one
     needs_pool = any("solver" in c.needs for c in wanted)
     with executor(s.workers, s.scheduler) if needs_pool else nullcontext(InlineExecutor()) as pool:
         ctx.pool = pool
         for check in wanted:
-            section = check.run(ctx)
-            section.figures = check.figures(section, ctx)
-            section.description = check.describe(section, ctx)
+            section = finish(check, ctx)
+            try:
+                strict_json(section.as_dict())
+            except (TypeError, ValueError) as err:
+                raise VerifyError(f"check {check.name!r}: its section is not JSON ({err})") from None
             report.sections[check.name] = section
             write_report(report.as_dict(), ctx.out)
             if on_section is not None:

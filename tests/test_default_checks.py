@@ -30,7 +30,8 @@ def test_user_problem_without_a_plant_runs_the_default_checks(tmp_path):
     result = CliRunner().invoke(
         main,
         ["-q", "verify", "--policy", "solver:ipopt", "--problem", PENDULUM, "--dataset", str(data),
-         "--cycles", "2", "--initial-states", "2", "--steps", "8", "--workers", "1", "--out", str(out)],
+         "--cycles", "2", "--initial-states", "2", "--steps", "8", "--workers", "1", "--out", str(out),
+         "--error-from-horizon", "1", "--cost-from-cycles", "1"],  # gates on the rows this toy run has
     )  # fmt: skip
     assert result.exit_code == 0, result.output  # exact MPC as the policy passes everything that ran
     report = json.loads((out / "report.json").read_text())

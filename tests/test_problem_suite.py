@@ -24,6 +24,7 @@ def test_a_dataset_builds_and_exact_mpc_passes_every_default_check(name, tmp_pat
         tmp_path / "data",
         "all",
         tmp_path / "verify",
+        {"error_from_horizon": 1, "cost_from_cycles": 1},  # gates on the rows this toy run has
         cycles=[3],
         steps=6,
         initial_states=1,

@@ -90,7 +90,8 @@ def test_writes_never_follow_a_symlink(lq_data, tmp_path):
     target.write_text("keep me")
     for name in ("report.md", "report.json", "policy_error.png"):
         (out / name).symlink_to(target)
-    result = verify("--policy", "closed-form", "--dataset", lq_data, "--checks", "policy_error", "--out", out)
+    result = verify("--policy", "closed-form", "--dataset", lq_data, "--checks", "policy_error",
+                    "--error-from-horizon", "1", "--out", out)  # fmt: skip
     assert result.exit_code == 0, result.output
     assert target.read_text() == "keep me"
     for name in ("report.md", "report.json", "policy_error.png"):

@@ -69,6 +69,8 @@ PREEMPTION_S = 10e-6
 PASS_SHARE = 0.99
 #: float rounding of perf_counter differences (ulps at hours of uptime), allowed on the exact bound
 CLOCK_ROUNDING_S = 1e-9
+#: the largest budget per control step [ms] (``--budget-ms``, a profile's): a minute is no real-time control
+MAX_BUDGET_MS = 60_000.0
 
 
 class AnytimeError(PolicyError):
@@ -103,23 +105,38 @@ def single_threaded_torch() -> Iterator[None]:
         torch.set_num_threads(before)
 
 
+def check_budget_ms(budget_ms: Any) -> None:
+    """``--budget-ms`` must be a number in (0, MAX_BUDGET_MS] (NaN and inf are not)."""
+    number = isinstance(budget_ms, (int, float)) and not isinstance(budget_ms, bool)
+    if not (number and 0 < budget_ms <= MAX_BUDGET_MS):
+        raise AnytimeError(f"--budget-ms must be > 0 and <= {MAX_BUDGET_MS:g}, got {budget_ms}")
+
+
 def budget_profile(spec: str, budget_ms: float, steps: int) -> np.ndarray:
-    """Budgets in seconds per step from a profile spec; ``budget_ms`` is the nominal budget."""
+    """Budgets in seconds per step from a profile spec; ``budget_ms`` is the nominal budget. Every
+    budget is in (0, MAX_BUDGET_MS] ms, a random profile's seed an integer in 0..2**63-1."""
     kind, _, rest = spec.partition(":")
     if kind == "constant" and not rest:
         budgets_ms = np.full(steps, budget_ms)
     elif kind == "random":
         try:
-            opts = {k: float(v) for k, v in parse_overrides(rest).items()}
+            given = parse_overrides(rest)
+            opts = {k: float(v) for k, v in given.items() if k != "seed"}
         except ValueError as err:
             raise AnytimeError(f"budget profile {spec!r}: {err}") from None
-        unknown = set(opts) - {"low", "high", "seed"}
+        unknown = set(given) - {"low", "high", "seed"}
         low, high = opts.get("low", budget_ms / 40), opts.get("high", budget_ms)
-        if unknown or not 0 < low <= high:
+        if unknown or not 0 < low <= high <= MAX_BUDGET_MS:
             raise AnytimeError(
-                f"budget profile {spec!r}: use random:low=MS,high=MS,seed=N with 0 < low <= high"
+                f"budget profile {spec!r}: use random:low=MS,high=MS,seed=N with 0 < low <= high <= "
+                f"{MAX_BUDGET_MS:g}"
             )
-        budgets_ms = np.random.default_rng(int(opts.get("seed", 0))).uniform(low, high, steps)
+        seed = given.get("seed", "0")
+        if not (seed.isascii() and seed.isdigit()) or int(seed) >= 2**63:
+            raise AnytimeError(
+                f"budget profile {spec!r}: seed must be an integer in 0..2**63-1, got {seed!r}"
+            )
+        budgets_ms = np.random.default_rng(int(seed)).uniform(low, high, steps)
     elif kind == "trace" and rest:
         try:
             values = [float(v) for v in Path(rest).read_text().split()]
@@ -127,8 +144,8 @@ def budget_profile(spec: str, budget_ms: float, steps: int) -> np.ndarray:
             raise AnytimeError(f"cannot read budget trace {rest}: {err.strerror}") from None
         except ValueError:
             raise AnytimeError(f"budget trace {rest} must hold one number (ms) per line") from None
-        if not values or min(values) <= 0 or not np.all(np.isfinite(values)):
-            raise AnytimeError(f"budget trace {rest} needs positive finite budgets (ms)")
+        if not values or not all(0 < v <= MAX_BUDGET_MS for v in values):
+            raise AnytimeError(f"budget trace {rest} needs positive budgets (ms) <= {MAX_BUDGET_MS:g}")
         budgets_ms = np.resize(values, steps)
     else:
         raise AnytimeError(
@@ -328,8 +345,7 @@ def anytime_section(
     backend: str = "auto",
 ) -> Section:
     """The anytime section (see the module doc), from the first ``max_initial_states`` of ``x0``."""
-    if not budget_ms > 0:
-        raise AnytimeError(f"--budget-ms must be > 0, got {budget_ms}")
+    check_budget_ms(budget_ms)
     specs = list(profiles or DEFAULT_PROFILES)
     budgets = {spec: budget_profile(spec, budget_ms, steps) for spec in specs}  # refuse bad specs first
     stepper = recurrent_stepper(policy, backend)
@@ -397,9 +413,10 @@ class AnytimeCheck(Check):
 
     def validate(self, ctx: Context) -> None:
         s = ctx.settings
-        if s.budget_ms is None or s.budget_ms <= 0:
-            raise VerifyError("--checks anytime needs --budget-ms > 0")
+        if s.budget_ms is None:
+            raise VerifyError("--checks anytime needs --budget-ms (the compute budget per step)")
         try:
+            check_budget_ms(s.budget_ms)
             for spec in s.budget_profiles or DEFAULT_PROFILES:
                 budget_profile(spec, s.budget_ms, s.steps)
             recurrent_stepper(ctx.policy, "torch")  # refuses a policy that is not recurrent

@@ -4,6 +4,10 @@ A check is a class with a ``name``, what it ``needs`` from the run, its ``thresh
 declared once: the CLI options, the report's ``thresholds`` and the reproduce claims read
 them from there) and ``run(context) -> Section``, which only computes. ``figures`` and
 ``describe`` turn a finished section into PNG files and prose, apart from the numbers.
+
+A section that passes although its gate judged no row (every horizon below the gate's first N, a
+plugin's empty table...) checked nothing: :func:`settle` gives it the verdict ``vacuous``, which is
+not a pass, for every check alike.
 """
 
 from __future__ import annotations
@@ -45,27 +49,55 @@ class Threshold:
     aliases: tuple[str, ...] = ()
     #: a gate that is a named choice (``cost_gate``) rather than a number: the allowed values
     choices: tuple[str, ...] = ()
+    #: the valid values, ends included (None: unbounded on that side); ``exclusive`` leaves out the
+    #: ends that are given (``guarantee_delta`` in (0, 1)). Every value is refused outside it.
+    low: float | None = None
+    high: float | None = None
+    exclusive: bool = False
 
     @property
     def flag(self) -> str:
         return "--" + self.name.replace("_", "-")
 
+    @property
+    def range_text(self) -> str:
+        """The valid values in words: ``>= 0``, ``in (0, 1)``, a count ``>= 2 and <= 100000``; ''
+        when any finite value goes."""
+        low, high = (v if v is None or self.type is not int else int(v) for v in (self.low, self.high))
+        above = f"{'>' if self.exclusive else '>='} {low:g}" if low is not None else ""
+        below = f"{'<' if self.exclusive else '<='} {high:g}" if high is not None else ""
+        if above and below and self.type is not int:
+            left, right = "()" if self.exclusive else "[]"
+            return f"in {left}{low:g}, {high:g}{right}"
+        return " and ".join(part for part in (above, below) if part)
+
+    def _in_range(self, value: float) -> bool:
+        above = self.low is None or (value > self.low if self.exclusive else value >= self.low)
+        below = self.high is None or (value < self.high if self.exclusive else value <= self.high)
+        return above and below
+
     def parse(self, value: Any) -> float | int | str:
+        """``value`` as this gate's type, or :class:`VerifyError`: not a number (an integer for an
+        int gate: 2.5 is not rounded), not finite, or outside its declared range."""
         if self.choices:
             if value not in self.choices:
                 raise VerifyError(
                     f"threshold {self.name} must be one of {', '.join(self.choices)}, got {value!r}"
                 )
             return value
+        kind = "an integer" if self.type is int else "a number"
+        fraction = self.type is int and isinstance(value, float) and not value.is_integer()
         try:
+            if isinstance(value, bool) or fraction:
+                raise TypeError
             parsed = self.type(value)
             finite = math.isfinite(parsed) and abs(parsed) < 1e300  # an int of 20 digits is no gate
         except (TypeError, ValueError, OverflowError):
-            raise VerifyError(
-                f"threshold {self.name} must be a {self.type.__name__}, got {value!r}"
-            ) from None
+            raise VerifyError(f"threshold {self.name} must be {kind}, got {value!r}") from None
         if not finite:
             raise VerifyError(f"threshold {self.name} must be finite, got {value!r}")
+        if not self._in_range(parsed):
+            raise VerifyError(f"threshold {self.name} must be {self.range_text}, got {value!r}")
         return parsed
 
 
@@ -78,11 +110,30 @@ class Section:
     details: dict[str, Any] = dataclasses.field(default_factory=dict)
     description: str = ""
     figures: list[str] = dataclasses.field(default_factory=list)
+    #: why the gate judged nothing, set by :func:`settle` (the verdict is then ``vacuous``)
+    vacuous: str | None = None
+
+    @property
+    def judged_rows(self) -> int:
+        """Summary rows with a True/False cell (what the table prints as PASS/FAIL): the rows a gate
+        judged. A row that is reported but not gated (N below the gate's first) says None there."""
+        return sum(any(isinstance(v, (bool, np.bool_)) for v in row.values()) for row in self.summary)
+
+    @property
+    def verdict(self) -> str:
+        """``pass``, ``fail``, or ``vacuous``: it passed, but its gate checked nothing (not a pass)."""
+        if self.vacuous is not None:
+            return "vacuous"
+        return "pass" if self.passed else "fail"
 
     def as_dict(self) -> dict[str, Any]:
-        """The report.json section: ``passed``, ``description``, the details, ``summary``, ``figures``."""
+        """The report.json section: ``passed``, ``verdict`` (and ``vacuous``, why, when it checked
+        nothing), ``description``, the details, ``summary``, ``figures``."""
+        why = {"vacuous": self.vacuous} if self.vacuous is not None else {}
         return {
             "passed": bool(self.passed),
+            "verdict": self.verdict,
+            **why,
             "description": self.description,
             **{k: _plain(v) for k, v in self.details.items()},
             "summary": self.summary,
@@ -152,3 +203,45 @@ class Check:
     def describe(self, section: Section, ctx: Context) -> str:
         """What was measured and how it is gated, for the report."""
         return ""
+
+    def nothing_checked(self, section: Section, ctx: Context) -> str:
+        """Why a passing ``section`` judged no row, in this check's words (its gate and the run's options)."""
+        return f"none of its {len(section.summary)} summary row(s) has a PASS/FAIL verdict"
+
+
+def settle(check: Check, section: Any, ctx: Context) -> Section:
+    """``section`` as the report keeps it: what ``run`` returned must be a :class:`Section` of the
+    documented types (:class:`VerifyError` otherwise: a plugin returning None), and a pass whose gate
+    judged no row (:attr:`Section.judged_rows` 0), here or in a section nested in its details (one
+    per plant), is no pass: its verdict becomes ``vacuous``, with the check's reason."""
+    what = f"check {check.name!r}: run() returned"
+    if not isinstance(section, Section):
+        raise VerifyError(f"{what} {type(section).__name__}, not a harness.checks.base.Section")
+    if not isinstance(section.passed, (bool, np.bool_)):
+        raise VerifyError(f"{what} a Section whose passed is {type(section.passed).__name__}, not a bool")
+    if not (isinstance(section.summary, list) and all(isinstance(row, dict) for row in section.summary)):
+        raise VerifyError(f"{what} a Section whose summary is not a list of dicts (one per table row)")
+    if not isinstance(section.details, dict):
+        raise VerifyError(f"{what} a Section whose details are {type(section.details).__name__}, not a dict")
+    section.passed = bool(section.passed)
+    if section.passed and section.judged_rows == 0:
+        section.passed, section.vacuous = False, check.nothing_checked(section, ctx)
+    for value in section.details.values():
+        for sub in value.values() if isinstance(value, dict) else [value]:
+            if isinstance(sub, Section) and sub.passed and sub.judged_rows == 0:
+                sub.passed, sub.vacuous = False, check.nothing_checked(sub, ctx)
+    return section
+
+
+def finish(check: Check, ctx: Context) -> Section:
+    """Run ``check`` and complete its section: :func:`settle`, then its figures (a list of file names)
+    and description (text), each refused with :class:`VerifyError` when of another type."""
+    section = settle(check, check.run(ctx), ctx)
+    figures = check.figures(section, ctx)
+    if not (isinstance(figures, list) and all(isinstance(f, str) for f in figures)):
+        raise VerifyError(f"check {check.name!r}: figures() returned {figures!r:.80}, not a list of names")
+    description = check.describe(section, ctx)
+    if not isinstance(description, str):
+        raise VerifyError(f"check {check.name!r}: describe() returned {type(description).__name__}, not text")
+    section.figures, section.description = figures, description
+    return section

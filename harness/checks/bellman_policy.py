@@ -20,7 +20,7 @@ from harness.report import plot_series
 from harness.simulation import shrinking_horizon_rollout
 from harness.stats import bootstrap_ci, interval_text
 
-MAX_COST_GAP = Threshold("max_cost_gap", 0.05, "Largest mean V/V* - 1.")
+MAX_COST_GAP = Threshold("max_cost_gap", 0.05, "Largest mean V/V* - 1.", low=0)
 
 
 def _stat(values: np.ndarray, fn) -> float:

@@ -22,7 +22,7 @@ from harness.checks.base import Check, Context, Section, Threshold
 from harness.sampling import make_sampler
 from policies.base import Policy, checked_controls
 
-BOUND_TOL = Threshold("bound_tol", 1e-9, "Tolerance on [u_min, u_max].")
+BOUND_TOL = Threshold("bound_tol", 1e-9, "Tolerance on [u_min, u_max].", low=0)
 
 
 class BoundsMonitor:

@@ -54,12 +54,19 @@ from harness.stats import (
     guarantee_description,
     interval_text,
     ratio_ci,
-    validate_certificate,
 )
 
-MAX_COST_RATIO = Threshold("max_cost_ratio", 0.05, "Largest |L_policy/L_mpc - 1| in closed loop.")
-COST_FROM = Threshold("cost_from_cycles", 7, "L is gated for c >= this.", type=int, aliases=("--cost-from",))
-COST_EPS = Threshold("cost_eps", 0.05, "Certificate tolerance on |L_policy/L_mpc - 1| per initial state.")
+MAX_COST_RATIO = Threshold("max_cost_ratio", 0.05, "Largest |L_policy/L_mpc - 1| in closed loop.", low=0)
+COST_FROM = Threshold(
+    "cost_from_cycles", 7, "L is gated for c >= this.", type=int, aliases=("--cost-from",), low=1
+)
+COST_EPS = Threshold(
+    "cost_eps",
+    0.05,
+    "Certificate tolerance on |L_policy/L_mpc - 1| per initial state.",
+    low=0,
+    exclusive=True,
+)
 COST_GATES = ("two-sided", "worse-only")
 COST_GATE = Threshold(
     "cost_gate",
@@ -273,7 +280,8 @@ def closed_loop_section(ctx: Context, plant_spec: str, name: str) -> Section:
 
 
 def closed_loop_row(row: dict[str, Any]) -> dict[str, Any]:
-    """One table row per c: the means, their intervals with n, the ratio's, the certificate."""
+    """One table row per c: the means, their intervals with n, the ratio's, the certificate; ``passed``
+    None ("-") for a c below the gate that passed (reported, not gated)."""
 
     def ci(who: str) -> str:
         low, high = row[f"L_{who}_ci"]
@@ -294,7 +302,7 @@ def closed_loop_row(row: dict[str, Any]) -> dict[str, Any]:
     }
     if row["guarantee"] is not None:
         out["guarantee"] = certificate_text(row["guarantee"])
-    return {**out, "passed": row["passed"]}
+    return {**out, "passed": None if row["threshold"] is None and row["passed"] else row["passed"]}
 
 
 def closed_loop_figures(section: Section, ctx: Context, name: str) -> list[str]:
@@ -414,6 +422,16 @@ def closed_loop_description(section: Section) -> str:
     )
 
 
+def cycles_not_gated(section: Section) -> str:
+    """Why a closed-loop section (or the plant check's, whose plants share the cycles) judged no c."""
+    d = section.details
+    d = d if "cycles" in d else next(iter(d["plants"].values())).details
+    return (
+        f"L is gated for c >= {d['from_cycles']} (cost_from_cycles) and this run's cycles are "
+        f"{', '.join(str(row['c']) for row in d['cycles'])}; lower --cost-from-cycles or add --cycles"
+    )
+
+
 def validate_closed_loop(ctx: Context) -> None:
     """The MPC solver and its options must build for the problem before any run starts."""
     from solvers import SolverError, get_solver
@@ -431,11 +449,13 @@ class ClosedLoopCheck(Check):
     in_all = True
 
     def validate(self, ctx: Context) -> None:
-        validate_certificate(ctx, COST_EPS.name)
         validate_closed_loop(ctx)
 
     def run(self, ctx: Context) -> Section:
         return closed_loop_section(ctx, "model", self.name)
+
+    def nothing_checked(self, section: Section, ctx: Context) -> str:
+        return cycles_not_gated(section)
 
     def figures(self, section: Section, ctx: Context) -> list[str]:
         return closed_loop_figures(section, ctx, self.name)

@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from harness.checks.base import Check, Context, Section, Threshold, VerifyError
+from harness.checks.base import Check, Context, Section, Threshold
 from harness.checks.closed_loop import mpc_loops, mpc_sources, policy_runs, sources_text, validate_closed_loop
 from harness.plants import parse_plant
 from harness.progress import bar
@@ -38,12 +38,17 @@ from harness.stats import (
     clopper_pearson_upper,
     exceedance,
     guarantee_description,
-    validate_certificate,
 )
 
-CONSTRAINT_TOL = Threshold("constraint_tol", 1e-6, "A step violates a path constraint when max_j h_j > this.")
+CONSTRAINT_TOL = Threshold(
+    "constraint_tol", 1e-6, "A step violates a path constraint when max_j h_j > this.", low=0
+)
 MAX_VIOLATION_SHARE = Threshold(
-    "max_violation_share", 0.0, "Largest share of the policy's steps violating a path constraint."
+    "max_violation_share",
+    0.0,
+    "Largest share of the policy's steps violating a path constraint.",
+    low=0,
+    high=1,
 )
 #: confidence level of the one-sided upper bound on the violation probability
 LEVEL = 0.95
@@ -104,12 +109,6 @@ class ConstraintCheck(Check):
     in_all = True
 
     def validate(self, ctx: Context) -> None:
-        tol, share = ctx.thresholds["constraint_tol"], ctx.thresholds["max_violation_share"]
-        if tol < 0:
-            raise VerifyError(f"threshold constraint_tol must be >= 0, got {tol}")
-        if not 0 <= share <= 1:
-            raise VerifyError(f"threshold max_violation_share must be in [0, 1], got {share}")
-        validate_certificate(ctx, None)
         if ctx.problem.n_h:
             validate_closed_loop(ctx)
 

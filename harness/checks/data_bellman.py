@@ -20,6 +20,7 @@ from harness.parallel import cached_solver, executor, run_tasks
 from harness.problems import get_problem
 from harness.progress import bar
 from solvers import SolverError
+from solvers.stored_options import check_stored_options
 
 #: samples per task sent to a worker
 CHUNK = 8
@@ -80,6 +81,7 @@ def check_dataset_bellman(
     take = len(data.sample_id) if samples is None else min(int(samples), len(data.sample_id))
     spec = data.manifest["spec"]
     options = next(s["options"] for s in spec["solvers"] if s["name"] == data.solver)
+    check_stored_options(data.solver, options)  # the tails are solved with them: a file's data
     flagged: list[dict[str, Any]] = []
     items = []
     for n in data.horizons:

@@ -58,11 +58,19 @@ from harness.simulation import (
 )
 from policies.base import checked_controls
 
-BUDGET = Threshold("falsify_budget", 100, "falsify: exact solves per N for the search (and for random).", int)
-SECONDS = Threshold("falsify_seconds", 0.0, "falsify: seconds per N for the search (0: no limit).")
-LOOPS = Threshold("falsify_loops", 0, "falsify: closed loops for the L_policy/L_mpc search (0: skip).", int)
+#: the most exact solves per N and arm, and closed loops per arm (each ``--steps`` MPC solves), a run takes
+MAX_BUDGET, MAX_LOOPS = 100_000, 10_000
+BUDGET = Threshold(
+    "falsify_budget", 100, "falsify: exact solves per N for the search (and for random).", int, low=2,
+    high=MAX_BUDGET,
+)  # fmt: skip
+SECONDS = Threshold("falsify_seconds", 0.0, "falsify: seconds per N for the search (0: no limit).", low=0)
+LOOPS = Threshold(
+    "falsify_loops", 0, "falsify: closed loops for the L_policy/L_mpc search (0: skip).", int, low=0,
+    high=MAX_LOOPS,
+)  # fmt: skip
 MAX_WORST_ERROR = Threshold(
-    "max_worst_error", 0.0, "falsify: largest allowed worst normalised error found, per N (0: off)."
+    "max_worst_error", 0.0, "falsify: largest allowed worst normalised error found, per N (0: off).", low=0
 )
 #: the file of counterexamples under ``--out``
 POINTS_FILE = "falsify_counterexamples.jsonl"
@@ -371,12 +379,6 @@ class FalsifyCheck(Check):
 
     def validate(self, ctx: Context) -> None:
         t = ctx.thresholds
-        if t["falsify_budget"] < 2:
-            raise VerifyError(
-                f"threshold falsify_budget must be >= 2 exact solves, got {t['falsify_budget']}"
-            )
-        if t["falsify_seconds"] < 0 or t["falsify_loops"] < 0 or t["max_worst_error"] < 0:
-            raise VerifyError("thresholds falsify_seconds, falsify_loops and max_worst_error must be >= 0")
         if t["falsify_loops"] == 1:
             raise VerifyError("threshold falsify_loops must be 0 (skip) or >= 2 closed loops")
         too_long = [n for n in self.horizons(ctx) if n > ctx.policy.max_cycles]

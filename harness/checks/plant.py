@@ -17,10 +17,11 @@ from harness.checks.closed_loop import (
     closed_loop_description,
     closed_loop_figures,
     closed_loop_section,
+    cycles_not_gated,
     validate_closed_loop,
 )
 from harness.plants import no_default_plant_reason
-from harness.stats import GUARANTEE_DELTA, validate_certificate
+from harness.stats import GUARANTEE_DELTA
 
 
 class PlantCheck(Check):
@@ -30,7 +31,6 @@ class PlantCheck(Check):
     in_all = True
 
     def validate(self, ctx: Context) -> None:
-        validate_certificate(ctx, COST_EPS.name)
         if ctx.plants:
             validate_closed_loop(ctx)
 
@@ -50,6 +50,9 @@ class PlantCheck(Check):
             summary=[{"plant": spec, **row} for spec, s in sections.items() for row in s.summary],
             details={"skipped": None, "plants": sections},
         )
+
+    def nothing_checked(self, section: Section, ctx: Context) -> str:
+        return cycles_not_gated(section)
 
     def figures(self, section: Section, ctx: Context) -> list[str]:
         figures = []

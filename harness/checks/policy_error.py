@@ -26,15 +26,18 @@ from harness.stats import (
     exceedance,
     guarantee_description,
     interval_text,
-    validate_certificate,
 )
 
-MAX_ERROR = Threshold("max_error", 0.02, "Largest allowed e_N.")
+MAX_ERROR = Threshold("max_error", 0.02, "Largest allowed e_N.", low=0)
 ERROR_FROM = Threshold(
-    "error_from_horizon", 5, "e_N is gated for N >= this.", type=int, aliases=("--error-from",)
+    "error_from_horizon", 5, "e_N is gated for N >= this.", type=int, aliases=("--error-from",), low=1
 )
 ERROR_EPS = Threshold(
-    "error_eps", 0.01, "Certificate tolerance on a sample's normalised error (1 = the control range)."
+    "error_eps",
+    0.01,
+    "Certificate tolerance on a sample's normalised error (1 = the control range).",
+    low=0,
+    exclusive=True,
 )
 #: the relative error's denominator is at least this share of the control range (|u0*| near 0)
 REL_FLOOR = 0.05
@@ -56,9 +59,6 @@ class PolicyErrorCheck(Check):
     needs = frozenset({"dataset"})
     thresholds = (MAX_ERROR, ERROR_FROM, ERROR_EPS, GUARANTEE_DELTA)
     in_all = True
-
-    def validate(self, ctx: Context) -> None:
-        validate_certificate(ctx, ERROR_EPS.name)
 
     def run(self, ctx: Context) -> Section:
         """``e_N`` for every N of ``ctx.horizons``; passes when ``e_N <= max_error`` for N >= the gate."""
@@ -122,6 +122,13 @@ class PolicyErrorCheck(Check):
             },
         )
 
+    def nothing_checked(self, section: Section, ctx: Context) -> str:
+        d = section.details
+        return (
+            f"e_N is gated for N >= {d['from_horizon']} (error_from_horizon) and this run's horizons are "
+            f"{', '.join(str(r['N']) for r in d['horizons'])}; lower --error-from-horizon or add horizons"
+        )
+
     def figures(self, section: Section, ctx: Context) -> list[str]:
         rows = section.details["horizons"]
         series = {
@@ -158,7 +165,8 @@ class PolicyErrorCheck(Check):
 
 
 def summary_row(r: dict) -> dict:
-    """The table row of one horizon: every interval with its n, the tail, relative error, certificate."""
+    """The table row of one horizon: every interval with its n, the tail, relative error, certificate;
+    ``passed`` None ("-") for a horizon below the gate that passed (reported, not gated)."""
     ex = r["exceedance"]
     row = {
         "N": r["N"],
@@ -176,4 +184,4 @@ def summary_row(r: dict) -> dict:
     }
     if r["guarantee"] is not None:
         row["guarantee"] = certificate_text(r["guarantee"])
-    return {**row, "passed": r["passed"]}
+    return {**row, "passed": None if r["threshold"] is None and r["passed"] else r["passed"]}

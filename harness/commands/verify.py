@@ -1,6 +1,7 @@
 """``harness verify``: parses its options into :func:`harness.verification.verify` and prints.
 
-Exit codes: 0 all checks pass, 1 a check fails, 2 bad input (found before any work starts).
+Exit codes: 0 all checks pass, 1 a check fails or checked nothing (its gate judged no row), 2 bad
+input (found before any work starts).
 ``harness verify --dataset PATH --bellman`` (no ``--policy``) checks the dataset itself.
 """
 
@@ -13,26 +14,32 @@ import click
 
 from harness.checks import Section, Threshold, all_thresholds, registered
 from harness.cliutil import MAX_PROCESSES, BadInput, parse_key_values, problem_option
-from harness.report import format_table
+from harness.report import VERDICTS, format_table
 from harness.stats import Guarantee
-from harness.verification import Settings
+from harness.verification import RESERVED, Settings
 from harness.verification import verify as run_verify
 
 DEFAULT = Settings()
-THRESHOLDS: list[Threshold] = list(all_thresholds().values())
+#: this command's own parameters besides the settings: no threshold option may take their names
+OWN = frozenset({"policy_spec", "bellman", "tol", "extra_thresholds", "no_mpc_cache"})
+#: every registered check's thresholds but one that takes an option's name (verify refuses that check)
+THRESHOLDS: list[Threshold] = [t for t in all_thresholds().values() if t.name not in RESERVED | OWN]
 
 
 def with_thresholds(command):
-    """Every registered check's thresholds as options, declared once in the check."""
+    """Every registered check's thresholds as options, declared once in the check (with its range)."""
     for t in reversed(THRESHOLDS):
+        text = f"{t.help} Range: {t.range_text}." if t.range_text else t.help
         command = click.option(
-            t.flag, *t.aliases, t.name, type=t.type, default=t.default, show_default=True, help=t.help
+            t.flag, *t.aliases, t.name, type=t.type, default=t.default, show_default=True, help=text
         )(command)
     return command
 
 
 def echo_section(name: str, section: Section) -> None:
-    click.echo(f"\n== {name}: {'PASS' if section.passed else 'FAIL'} ==")
+    click.echo(f"\n== {name}: {VERDICTS[section.verdict]} ==")
+    if section.vacuous is not None:
+        click.echo(f"checked nothing: {section.vacuous}")
     click.echo(format_table(section.summary))
 
 
@@ -147,7 +154,9 @@ def verify(ctx: click.Context, policy_spec, dataset, checks, out, bellman, tol, 
     closed-loop cost L (nominal and mismatched plants) and control bounds.
 
     Writes OUT/report.json, OUT/report.md and figures, prints a PASS/FAIL table per check.
-    Exit codes: 0 all checks pass, 1 a check fails, 2 bad input.
+    Exit codes: 0 all checks pass, 1 a check fails or CHECKED NOTHING (it passed, but its gate
+    judged no row: e.g. every horizon below --error-from-horizon, every --cycles below
+    --cost-from-cycles; lower the gate's start or add rows), 2 bad input.
 
     Without --policy, `--dataset PATH --bellman [--samples K] [--tol T]` re-solves the tail
     problems along the dataset's own optimal trajectories.
@@ -193,5 +202,7 @@ def verify(ctx: click.Context, policy_spec, dataset, checks, out, bellman, tol, 
         progress=not quiet,
         **options,
     )
-    click.echo(f"\nverify: {'PASS' if report.passed else 'FAIL'} (report: {out / 'report.md'})")
+    empty = [name for name, section in report.sections.items() if section.verdict == "vacuous"]
+    nothing = f"; checked nothing: {', '.join(empty)}" if empty else ""
+    click.echo(f"\nverify: {VERDICTS[report.verdict]} (report: {out / 'report.md'}{nothing})")
     sys.exit(0 if report.passed else 1)
