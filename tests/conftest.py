@@ -27,3 +27,18 @@ def _own_mpc_cache(tmp_path_factory, monkeypatch):
     """Every test gets its own empty exact-MPC closed-loop cache: no test reuses another's (or the
     user's ~/.cache) closed loops, so each solves what it claims to solve."""
     monkeypatch.setenv("RMPC_HARNESS_CACHE", str(tmp_path_factory.mktemp("mpc-cache")))
+
+
+@pytest.fixture
+def solved(monkeypatch):
+    """The cycle counts each batch of exact-MPC closed loops was solved for, in this test."""
+    import harness.checks.closed_loop as closed_loop_module
+
+    calls, real = [], closed_loop_module.mpc_runs
+
+    def counted(*args, **kwargs):
+        calls.append(sorted(args[5]))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(closed_loop_module, "mpc_runs", counted)
+    return calls

@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-import harness.checks.closed_loop as closed_loop_module
 from harness import verify
 from harness.cli import main
 from harness.dataset import closed_loops
@@ -19,19 +18,6 @@ from harness.problems import get_problem
 OTHER = "tests.policies_for_tests:full_throttle"
 SECOND = "solver:ipopt"
 SETTINGS = {"cycles": [3, 5], "steps": 12, "initial_states": 2, "workers": 1, "progress": False}
-
-
-@pytest.fixture
-def solved(monkeypatch):
-    """The cycle counts each batch of exact-MPC closed loops was solved for, in this test."""
-    calls, real = [], closed_loop_module.mpc_runs
-
-    def counted(*args, **kwargs):
-        calls.append(sorted(args[5]))
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(closed_loop_module, "mpc_runs", counted)
-    return calls
 
 
 def run(out: Path, policy: str = OTHER, problem: str = "double_integrator", **settings):

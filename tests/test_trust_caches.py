@@ -17,27 +17,13 @@ import pyarrow.parquet as pq
 import pytest
 from click.testing import CliRunner
 
-import harness.checks.closed_loop as closed_loop_module
 from harness import verify
 from harness.cli import main
 from harness.dataset import DatasetError, build_dataset, check_dataset, closed_loops, load_dataset
 from harness.problems import get_problem
 from harness.sampling import parse_reference
 from harness.simulation import closed_loop_cost, reference_values
-
-
-def cli(*args):
-    return CliRunner().invoke(main, ["-q", *map(str, args)])
-
-
-def one_line_error(res, code=2):
-    """Exit ``code``, no traceback, a single ``Error: ...`` line."""
-    assert res.exit_code == code, (res.exit_code, res.output, res.exception)
-    assert res.exception is None or isinstance(res.exception, SystemExit), res.exception
-    lines = res.output.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("Error: "), res.output
-    return lines[0]
-
+from tests.test_trust_data import cli, one_line_error
 
 # -- closed-loop cache entries, made without solving ------------------------------------------------
 PB = get_problem("double_integrator")
@@ -289,18 +275,6 @@ def test_non_finite_closed_loops_are_not_stored(tmp_path):
     cache.save(spec, C + 1, r, runs)
     manifest = closed_loops.read_manifest(cache.entry(spec))
     assert list(manifest["parts"]) == [closed_loops.part_name(C)]
-
-
-@pytest.fixture
-def solved(monkeypatch):
-    calls, real = [], closed_loop_module.mpc_runs
-
-    def counted(*args, **kwargs):
-        calls.append(sorted(args[5]))
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(closed_loop_module, "mpc_runs", counted)
-    return calls
 
 
 @pytest.mark.parametrize("states", ["scaled", "nan"])

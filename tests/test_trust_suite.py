@@ -24,6 +24,7 @@ from harness.leaderboard import policy_row, write_leaderboard
 from harness.pipeline import Run, Stage
 from harness.suite import PROFILES, execute, plan, publish
 from tests.test_suite import fake_call
+from tests.test_trust_cli import one_error_line
 
 COMMITTED = Path(__file__).resolve().parents[1] / "reports" / "suite"
 
@@ -31,14 +32,6 @@ COMMITTED = Path(__file__).resolve().parents[1] / "reports" / "suite"
 def cli(*args):
     return CliRunner().invoke(main, [str(a) for a in args])
 
-
-def one_error_line(res, *needles):
-    """Exit 2 and a single ``Error: ...`` line naming every needle: no traceback."""
-    assert res.exit_code == 2, (res.output, res.exception)
-    assert isinstance(res.exception, SystemExit), res.exception
-    lines = res.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("Error: "), res.stderr
-    assert all(n in lines[0] for n in needles), lines[0]
 
 
 def suite_run(out: Path, profile: str = "tiny") -> Path:
