@@ -87,6 +87,33 @@ def writable_file(path: Path, what: str = "output file", ours: Callable[[Path], 
         )
 
 
+def linked_part(root: Path, path: Path) -> Path | None:
+    """The first of the folders below ``root`` down to ``path`` (itself included) that exists and is
+    a symbolic link, or None. ``root`` is the output the user named; what the harness makes inside
+    it is never reached through a link (a planted one would send the writes to the user's files)."""
+    rel = Path(os.path.relpath(path, root))
+    for i in range(1, len(rel.parts) + 1):
+        part = Path(root).joinpath(*rel.parts[:i])
+        if part.is_symlink():
+            return part
+    return None
+
+
+def make_folder(root: Path, folder: Path, what: str = "output folder") -> Path:
+    """Make ``folder`` (``root`` or inside it) and the folders between; :class:`OutputError` with one
+    line, before anything is made, when one below ``root`` is a link (:func:`linked_part`) or a
+    file is in the way."""
+    root, folder = Path(root), Path(folder)
+    link = linked_part(root, folder)
+    if link is not None:
+        raise OutputError(f"{what} {link} is a symbolic link; the harness does not write through one")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise OutputError(f"{what} {folder}: cannot make it ({err.strerror or err})") from None
+    return folder
+
+
 def write_atomic(path: Path, data: bytes) -> None:
     """Replace ``path`` by ``data`` so that a crash leaves either the old or the new file, never half.
 

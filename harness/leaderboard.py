@@ -21,7 +21,7 @@ from scipy.stats import spearmanr
 from harness.checks.closed_loop import MAX_COST_RATIO, within_gate
 from harness.checks.policy_error import ERROR_FROM, MAX_ERROR
 from harness.errors import HarnessError
-from harness.io import InputError, read_json, read_jsonl, strict_json, write_text_atomic
+from harness.io import InputError, make_folder, read_json, read_jsonl, strict_json, write_text_atomic
 from harness.pipeline import RunError, read_record
 from harness.problems import Problem
 from harness.report import format_table, pyplot, save_figure, verify_status
@@ -30,6 +30,66 @@ from harness.suite import CHECKS, KIND, POLICIES, record_problems, slug
 
 #: the speed claim of the paper (RMPC over 5x faster than ipopt)
 SPEED_CLAIM = 5.0
+
+
+def _number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _count(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+NUMBER, COUNT = (_number, "a number"), (_count, "an integer")
+#: every value the leaderboard reads from a verify report (its tables and figures), by where it is:
+#: a key ending in ``!`` must be there, one ending in ``?`` may be null; ``[x]`` is a list of x
+VERIFY_TYPES: dict[str, Any] = {
+    "thresholds": {ERROR_FROM.name: NUMBER},
+    "checks": {
+        "policy_error": {"horizons": [{"N!": COUNT, "e!": NUMBER}]},
+        "bellman": {"horizons": [{"cost_gap_mean!": NUMBER}]},
+        "closed_loop": {
+            "cycles": [
+                {
+                    "c!": COUNT,
+                    "ratio!?": NUMBER,
+                    "L_policy_mean!": NUMBER,
+                    "ratio_ci?": {"low?": NUMBER, "high?": NUMBER},
+                }
+            ]
+        },
+        "constraints": {
+            "closed_loop?": {"policy!": {"share!?": NUMBER, "share_ucb95!?": NUMBER}},
+            "open_loop?": {"policy!": {"share!?": NUMBER}},
+        },
+    },
+}
+#: likewise for the last record of a training log
+LOG_TYPES: dict[str, Any] = {"wall_s?": NUMBER, "iteration?": COUNT}
+
+
+def wrong_type(value: Any, types: Any, where: str = "") -> str | None:
+    """Where ``value`` first differs from ``types`` (:data:`VERIFY_TYPES`'s form), or None."""
+    if isinstance(types, dict):
+        if not isinstance(value, dict):
+            return f"{where or 'the file'} is not an object"
+        for key, inner in types.items():
+            name = key.rstrip("!?")
+            if name not in value:
+                if "!" in key:
+                    return f"{where}.{name} is missing".lstrip(".")
+                continue
+            if value[name] is None and "?" in key:
+                continue
+            if why := wrong_type(value[name], inner, f"{where}.{name}".lstrip(".")):
+                return why
+        return None
+    if isinstance(types, list):
+        if not isinstance(value, list):
+            return f"{where} is not a list"
+        return next((w for i, v in enumerate(value) if (w := wrong_type(v, types[0], f"{where}[{i}]"))), None)
+    test, what = types
+    return None if test(value) else f"{where} is {str(value)[:30]!r}, expected {what}"
 
 
 def _stage_state(record: dict[str, Any], name: str, failed: dict[str, str]) -> str | None:
@@ -57,6 +117,8 @@ def training_summary(path: Path) -> dict[str, Any]:
     if bad:
         return {"train_note": f"damaged training log (line {bad[0]}: {bad[1]})"}
     last = records[-1][1] if records else {}
+    if why := wrong_type(last, LOG_TYPES):
+        return {"train_note": f"damaged training log (line {records[-1][0]}: {why})"}
     return {"train_s": last.get("wall_s"), "iterations": last.get("iteration")} if last else {}
 
 
@@ -81,6 +143,8 @@ def policy_row(out: Path, spec: str, policy: str, record: dict[str, Any], failed
         row["status"] = f"damaged verify report ({err})"
         return row
     status = verify_status(verify, CHECKS.split(","))
+    if not status.startswith("damaged") and (why := wrong_type(verify, VERIFY_TYPES)):
+        status = f"damaged verify report ({why})"
     if not status.startswith("damaged"):
         try:
             row.update(verify_numbers(verify, verify["checks"]))
@@ -412,8 +476,7 @@ def stage_rows(record: dict[str, Any]) -> list[dict[str, Any]]:
 def write_leaderboard(out: Path) -> Path:
     """``out/leaderboard.md``, ``leaderboard.json`` and ``figures/`` from the run's files alone."""
     record, tables, scaling = read_board(out)
-    figures = out / "figures"
-    figures.mkdir(parents=True, exist_ok=True)
+    figures = make_folder(out, out / "figures", "figures folder")
     made = [
         ("e_N against N", plot_errors(tables, figures / "errors.png")),
         ("Closed-loop L ratio against c", plot_ratios(tables, figures / "cost_ratio.png")),

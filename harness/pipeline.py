@@ -11,8 +11,9 @@ so a ``run.json`` committed from another machine (or another checkout) is shown 
 committed reference run and rerun, unless the caller asks to reuse it.
 
 ``run.json`` is data: :func:`read_record` checks the type of every field it knows before anything
-uses one, and a rerun removes only the files the stage's record lists as its own (see
-:meth:`Run.run`), never a file a user put there.
+uses one, and a rerun removes only the files the stage's record lists as its own, each only while
+it is still the file the stage made (its size, mtime and SHA-256, :func:`fingerprint`; see
+:meth:`Run.run`), never a file a user put there, and no stage writes through a linked folder.
 """
 
 from __future__ import annotations
@@ -36,7 +37,16 @@ from pathlib import Path, PurePosixPath
 from typing import Any
 
 from harness.errors import HarnessError
-from harness.io import InputError, read_json, strict_json, versions, writable_dir, write_text_atomic
+from harness.io import (
+    InputError,
+    OutputError,
+    linked_part,
+    read_json,
+    strict_json,
+    versions,
+    writable_dir,
+    write_text_atomic,
+)
 from harness.report import cpu_name
 
 
@@ -68,6 +78,20 @@ def _text_map(v: Any) -> bool:
     return isinstance(v, dict) and all(isinstance(x, str) for x in v.values())
 
 
+def _fingerprints(v: Any) -> bool:
+    """A stage's outputs: path -> :func:`fingerprint`, or (an older harness's) a plain list of paths."""
+    if isinstance(v, list):
+        return _texts(v)
+    return isinstance(v, dict) and all(
+        isinstance(f, dict)
+        and set(f) == {"size", "mtime_ns", "sha256"}
+        and _integer(f["size"])
+        and _integer(f["mtime_ns"])
+        and _text(f["sha256"])
+        for f in v.values()
+    )
+
+
 def _machine(v: Any) -> bool:
     return (
         isinstance(v, dict) and _text(v.get("cpu", "")) and (v.get("cores") is None or _integer(v["cores"]))
@@ -96,7 +120,7 @@ STAGE_FIELDS: dict[str, tuple[Callable[[Any], bool], str]] = {
     "inputs": (_text_map, "an object of strings"),
     "seconds": (_seconds, "a number of seconds"),
     "returncode": (_integer, "an integer"),
-    "outputs": (_texts, "a list of strings"),
+    "outputs": (_fingerprints, 'an object of {"size", "mtime_ns", "sha256"} by path'),
 }
 
 
@@ -235,18 +259,35 @@ def _real_folders(out: Path, rel: PurePosixPath) -> bool:
     return True
 
 
-def remove_recorded(out: Path, owned: list[PurePosixPath], outputs: list[str]) -> None:
-    """Remove the files a stage's record lists (``outputs``, relative to ``out``), and the folders
-    that leaves empty. An entry outside ``owned``, or reached through a link, is not removed: a
-    record is a data file, and may not choose what is deleted."""
-    for entry in outputs:
+def fingerprint(path: Path) -> dict[str, Any] | None:
+    """What a stage's output was when the stage finished: size, mtime (ns) and SHA-256 of its bytes
+    (of its target's name, for a link); None when nothing is there. Size and mtime alone could be
+    copied from a user's file into a record; its SHA-256 needs its content, and the outputs are
+    read anyway to key the stages that use them."""
+    try:
+        st = path.lstat()
+        data = os.readlink(path).encode() if stat.S_ISLNK(st.st_mode) else path.read_bytes()
+    except (FileNotFoundError, IsADirectoryError):
+        return None
+    return {"size": st.st_size, "mtime_ns": st.st_mtime_ns, "sha256": hashlib.sha256(data).hexdigest()}
+
+
+def remove_recorded(out: Path, owned: list[PurePosixPath], outputs: dict[str, Any] | list[str]) -> None:
+    """Remove the files a stage's record lists (``outputs``: path relative to ``out`` ->
+    :func:`fingerprint`) that are still what the stage made, and the folders that leaves empty. An
+    entry outside ``owned``, reached through a link, or whose file changed since (a user's file, an
+    edit), is not removed: a record is a data file, and may not choose what is deleted. A plain
+    list (an older harness's record, no fingerprints) removes nothing."""
+    if not isinstance(outputs, dict):
+        return
+    for entry, recorded in outputs.items():
         rel = PurePosixPath(entry)
         root = next((o for o in owned if rel == o or o in rel.parents), None)
         if rel.is_absolute() or ".." in rel.parts or root is None or not _real_folders(out, rel):
             continue
         path = out.joinpath(*rel.parts)
         try:
-            if stat.S_ISDIR(path.lstat().st_mode):
+            if stat.S_ISDIR(path.lstat().st_mode) or fingerprint(path) != recorded:
                 continue
             path.unlink()
         except FileNotFoundError:
@@ -357,6 +398,13 @@ class Run:
         outside = [str(p) for p, r in zip(stage.owned, rel, strict=True) if r.parts[:1] in (("..",), ())]
         if outside:
             raise RunError(f"stage {stage.name} writes {outside[0]}, which is not inside {self.out}")
+        for path in stage.owned:
+            link = linked_part(self.out, path)
+            if link is not None:
+                raise OutputError(
+                    f"stage {stage.name} writes under {link}, a symbolic link; the harness does not "
+                    "write through one (remove it or choose another --out)"
+                )
         return rel
 
     def files(self, stage: Stage) -> dict[str, Identity]:
@@ -373,7 +421,9 @@ class Run:
         removed; any other file under its owned paths (a user's, or one from a run recorded by an
         older harness, which kept no list) is left where it is and named in the log, and the
         command writes beside it. Afterwards (whatever its exit code), ``outputs`` lists every file
-        under the owned paths that the command created or replaced: what a rerun may remove. A
+        under the owned paths that the command created or replaced, with its :func:`fingerprint`:
+        what a rerun may remove, while it is unchanged. An owned path under a linked folder of the
+        run is :class:`~harness.io.OutputError` before anything runs. A
         stage killed before that (SIGKILL, power cut) lists nothing, so its partial files stay.
         """
         owned = self.owned(stage)
@@ -417,7 +467,8 @@ class Run:
         finally:
             after = self.files(stage)
             with self.lock:
-                rec["outputs"] = sorted(p for p, i in after.items() if before.get(p) != i)
+                made = sorted(p for p, i in after.items() if before.get(p) != i)
+                rec["outputs"] = {p: f for p in made if (f := fingerprint(self.out / p)) is not None}
                 self.save()
         with self.lock:
             rec.update(seconds=round(time.monotonic() - start, 1), returncode=code)

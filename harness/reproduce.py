@@ -22,7 +22,7 @@ import numpy as np
 
 from harness.checks.closed_loop import MAX_COST_RATIO, within_gate
 from harness.checks.policy_error import ERROR_FROM, MAX_ERROR
-from harness.io import InputError, read_json, read_jsonl, strict_json, write_text_atomic
+from harness.io import InputError, make_folder, read_json, read_jsonl, strict_json, write_text_atomic
 from harness.pipeline import RunError, Stage, read_record
 from harness.problems import get_problem
 from harness.report import check_verdicts, format_table, mean_ci, pyplot, save_figure, verify_status
@@ -512,8 +512,7 @@ def write_report(p: Profile, out: Path, record: dict[str, Any], outcome: dict[st
     """Gather the stages' outputs into ``out/report.md`` (claims first, then every verify check) and
     ``out/figures``, from files only: ``record`` is the run's ``run.json``, ``outcome`` what this
     invocation did per stage ("ran", "reused"; a stage not in it is shown as not run)."""
-    figures = out / "figures"
-    figures.mkdir(parents=True, exist_ok=True)
+    figures = make_folder(out, out / "figures", "figures folder")
     files = read_run(out)
     paper, balanced, verify, rows = files.paper, files.balanced, files.verify, files.claims
     policy = verify.get("header", {}).get("policy", "?")

@@ -201,7 +201,10 @@ def plan(
     workers: int | None = None,
     scheduler: str | None = None,
 ) -> Plan:
-    """Every stage of a profile (restricted to ``problems`` and ``policies`` when given), in order."""
+    """Every stage of a profile (restricted to ``problems`` and ``policies`` when given), in order.
+    ``out`` is made absolute: a stage's command may run in another folder (bench runs its tests
+    from the repository, a Dask worker from its own)."""
+    out = Path(os.path.abspath(out))
     result = Plan(out, p, tuple(problems or p.problems), tuple(policies or POLICIES))
     solve = ["--scheduler", scheduler] if scheduler else (["--workers", str(workers)] if workers else [])
     for spec in result.problems:
@@ -411,6 +414,8 @@ def execute(
     """
     failed: dict[str, str] = {}
     record_problems(run.record, run.path)
+    for s in the_plan.stages:  # a linked folder in any stage's way is refused before one runs
+        run.owned(s.stage)
     with run.lock:  # a run in parts (--problems) adds to what earlier parts covered
         for key, names in (("problems", the_plan.problems), ("policies", the_plan.policies)):
             run.record[key] = list(dict.fromkeys([*run.record.get(key, []), *names]))
@@ -477,6 +482,8 @@ def _run_file(out: Path, path: Path, what: str) -> bytes:
     /etc/passwd, say) nor reached through one out of the run; :class:`RunError` otherwise."""
     if path.is_symlink():
         raise RunError(f"{what} {path} is a symbolic link; publish ships only the run's own files")
+    if path.is_file() and path.stat().st_nlink > 1:
+        raise RunError(f"{what} {path} has other hard links; publish ships only the run's own files")
     if not path.resolve().is_relative_to(out.resolve()):
         raise RunError(f"{what} {path} is outside the run directory {out}")
     if not path.is_file():
@@ -488,16 +495,27 @@ def _run_file(out: Path, path: Path, what: str) -> bytes:
 
 
 def _published(path: Path) -> dict[str, Any] | None:
-    """The manifest an earlier publish wrote at ``path``, or None when the file is not one."""
+    """The manifest an earlier publish wrote at ``path``, or None when the file is not one: an object
+    of at least one entry, each with every field :func:`publish` writes (``{}`` is anyone's)."""
     try:
         manifest = read_json(path)
     except InputError:
         return None
-    entries = isinstance(manifest, dict) and all(
-        isinstance(e, dict) and isinstance(e.get("problem"), str) and isinstance(e.get("command"), str)
-        for e in manifest.values()
+    entries = (
+        isinstance(manifest, dict)
+        and bool(manifest)
+        and all(
+            isinstance(e, dict)
+            and set(e) == set(MANIFEST_FIELDS)
+            and all(isinstance(e[k], str) for k in MANIFEST_FIELDS if k != "seconds")
+            for e in manifest.values()
+        )
     )
     return manifest if entries else None
+
+
+#: the fields of each entry of ``suite-policies.json``
+MANIFEST_FIELDS = ("problem", "command", "finished", "seconds", "source")
 
 
 def _same_bytes(path: Path, data: bytes) -> bool:
@@ -514,10 +532,13 @@ def publish(out: Path, dest: Path, skip: tuple[str, ...] = ("vehicle",)) -> list
 
     Everything is checked before anything is written: the record's types and problems (registered
     ones only), each shipped file (a regular file of the run, not a link, not missing), and each
-    destination, which may replace only what an earlier publish wrote (listed in its manifest, or
-    byte for byte the file being shipped). Each file is written atomically (a link at the
-    destination is replaced, never written through), the manifest last.
+    destination, which may replace only what an earlier publish wrote (listed in its manifest and
+    still a checkpoint or a training log, or byte for byte the file being shipped); a file of the
+    run with other hard links (possibly to a file outside it) is not shipped. Each file is written
+    atomically (a link at the destination is replaced, never written through), the manifest last.
     """
+    from policies.runs import _is_checkpoint, _is_log  # torch: only when publishing
+
     path = out / "run.json"
     record = read_record(path)
     if not record:
@@ -539,9 +560,17 @@ def publish(out: Path, dest: Path, skip: tuple[str, ...] = ("vehicle",)) -> list
             (target, _run_file(out, ckpt, "checkpoint")),
             (target.with_suffix(".jsonl"), _run_file(out, ckpt.with_suffix(".jsonl"), "training log")),
         ]
-        for file, data in pair:
-            mine = name in earlier
-            writable_file(file, "published file", ours=lambda p, d=data, mine=mine: mine or _same_bytes(p, d))
+        for (file, data), kind in zip(pair, (_is_checkpoint, _is_log), strict=True):
+            # listed by an earlier publish and still a file of its kind, or the very bytes shipped
+            listed = name in earlier
+            writable_file(
+                file,
+                "published file",
+                ours=lambda p, d=data, listed=listed, kind=kind: (
+                    listed and (p.is_symlink() or kind(p))  # a link is replaced, never written through
+                )
+                or _same_bytes(p, d),
+            )
         files += pair
         manifest[name] = {
             "problem": spec,

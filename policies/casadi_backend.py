@@ -42,18 +42,28 @@ first, ``'a'`` = 0; strings are an int32 length and the bytes; a function is def
 This is a scan of the stream, not a full parser: anything it does not recognise is
 refused, and the opt-in is the way to load such a file on purpose.
 
-Loading does not evaluate anything, so after the scan one more check runs on the loaded
-function before it is ever called (:func:`writing_function`): no function in its graph (it and
-every function it calls, at any depth) may set the options that write files, or print, each
-time it is evaluated: ``dump_in``/``dump_out`` write its inputs/outputs as files into
-``dump_dir`` (in ``dump_format``), ``print_in``/``print_out`` print them. A harness export
-never sets them; such a file is refused (``allow_native`` skips this check too).
+Nothing a file sets may write files or print when the function runs; a harness export sets
+none of these options, and a file that does is refused (``allow_native`` skips this check too).
+CasADi's options of that kind (from ``Function.print_options``; the tests check that this list
+covers every ``dump*``/``print*``/``verbose``/trace option that survives serialization):
+
+* ``verbose`` (prints as the file is loaded and at every evaluation) and ``print_time`` (prints
+  timings after every evaluation) are flags in each function's header, which CasADi cannot change
+  after construction: :func:`printing_function` reads them from the stream before it is loaded;
+* ``dump_in``/``dump_out``/``dump_trace`` write inputs, outputs and instruction traces as files
+  into ``dump_dir`` (in ``dump_format``), ``print_in``/``print_out``/``print_instructions``
+  print them (``print_canonical`` chooses how): loading evaluates nothing, so after loading
+  :func:`writing_function` checks them on every function in the graph (it and every function it
+  calls, at any depth) before it is ever called;
+* ``dump`` (write the function itself on its first evaluation) is not serialized, so a file
+  cannot set it.
 """
 
 from __future__ import annotations
 
 import re
 import struct
+from collections.abc import Iterator
 from pathlib import Path
 
 import casadi
@@ -118,12 +128,19 @@ class _Reader:
             raise ValueError("bad sparsity")
 
 
-def _jit_fields(data: bytes, pos: int) -> tuple[int, bytes]:
-    """``(jit flag, jit_serialize)`` of the MX/SX function whose class name ends at ``pos``."""
+#: the flags each function header stores, in order (ProtoFunction's options)
+HEADER_FLAGS = ("verbose", "print_time", "record_time", "regularity_check", "error_on_fail")
+#: the header flags that make a function print (when loaded or evaluated)
+PRINTING_FLAGS = ("verbose", "print_time")
+
+
+def _header(data: bytes, pos: int) -> tuple[bytes, bytes, int, bytes]:
+    """``(name, HEADER_FLAGS values, jit flag, jit_serialize)`` of the MX/SX function whose class
+    name ends at ``pos``."""
     r = _Reader(data, pos)
     r.int32()  # ProtoFunction version
-    r.string()  # name
-    r.take(5)  # verbose, print_time, record_time, regularity_check, error_on_fail
+    name = r.string()
+    flags = r.take(len(HEADER_FLAGS))
     r.int32()  # FunctionInternal version
     for _ in range(2):  # is_diff_in, is_diff_out
         r.take(r.count())
@@ -135,11 +152,35 @@ def _jit_fields(data: bytes, pos: int) -> tuple[int, bytes]:
             r.string()
     jit = r.take(1)[0]
     r.take(1)  # jit_cleanup
-    return jit, r.string()
+    return name, flags, jit, r.string()
 
 
 class UnreadableStream(ValueError):
     """A stream the scan cannot follow (no CasADi header, truncated): never handed to CasADi."""
+
+
+def _functions(stream: bytes) -> Iterator[tuple[bytes, tuple[bytes, bytes, int, bytes] | None]]:
+    """Every function definition in a decoded stream: its class name and, for an MX/SX function,
+    its :func:`_header` (None for other classes)."""
+    for m in _FUNCTION.finditer(stream):
+        end = m.end() + m.group(1)[0]
+        name = stream[m.end() : end]
+        if not _IDENT.fullmatch(name):
+            continue
+        if name not in SAFE_CLASSES:
+            yield name, None
+            continue
+        try:
+            yield name, _header(stream, end)
+        except (ValueError, struct.error):
+            raise UnreadableStream(f"the header of a {name.decode()} is truncated or malformed") from None
+
+
+def _decoded(data: bytes) -> bytes:
+    stream = decode(data)
+    if len(stream) < 17 or struct.unpack_from("<q", stream)[0] != _CHECK:
+        raise UnreadableStream("no CasADi serialization header")
+    return stream
 
 
 def scan_casadi(data: bytes) -> str | None:
@@ -147,23 +188,13 @@ def scan_casadi(data: bytes) -> str | None:
 
     Raises :class:`UnreadableStream` for a file that is not a CasADi stream this scan can read.
     """
-    stream = decode(data)
-    if len(stream) < 17 or struct.unpack_from("<q", stream)[0] != _CHECK:
-        raise UnreadableStream("no CasADi serialization header")
+    stream = _decoded(data)
     if stream[16] != 0:
         return "is a debug-mode CasADi stream, which this scan does not read"
-    for m in _FUNCTION.finditer(stream):
-        end = m.end() + m.group(1)[0]
-        name = stream[m.end() : end]
-        if not _IDENT.fullmatch(name):
-            continue
-        if name not in SAFE_CLASSES:
+    for name, header in _functions(stream):
+        if header is None:
             return f"defines a function of class {name.decode()} (only MXFunction and SXFunction are read)"
-        try:
-            jit, how = _jit_fields(stream, end)
-        except (ValueError, struct.error):
-            raise UnreadableStream(f"the header of a {name.decode()} is truncated or malformed") from None
-        if jit != 0 or how != b"source":
+        if header[2] != 0 or header[3] != b"source":
             return "has a JIT-compiled function (option jit / jit_serialize)"
     for m in _PLUGIN.finditer(stream):
         end = m.end() + m.group(1)[0]
@@ -185,32 +216,61 @@ def scan_casadi(data: bytes) -> str | None:
     return None
 
 
-#: the options a function evaluates quietly with (no files, no printing): what an export has
+#: the options CasADi can reset after loading that write files or print, and their quiet defaults
 QUIET_OPTIONS = (
     ("dump_in", False),
     ("dump_out", False),
+    ("dump_trace", False),
     ("dump_dir", "."),
     ("dump_format", "mtx"),
     ("print_in", False),
     ("print_out", False),
+    ("print_instructions", False),
+    ("print_canonical", False),
 )
 
 
-def writing_function(function: casadi.Function) -> str | None:
-    """The name of the first function in ``function``'s graph that writes files or prints when it
-    is evaluated (:data:`QUIET_OPTIONS` not at their defaults), or None.
+def printing_function(data: bytes) -> tuple[str, list[str]] | None:
+    """The first function in a scanned stream (:func:`scan_casadi`) with a :data:`PRINTING_FLAGS`
+    flag set, and those flags, or None: read from the stream, since ``verbose`` prints while loading.
+    """
+    for _, header in _functions(_decoded(data)):
+        if header is not None:
+            name, flags = header[0], header[1]
+            on = [flag for flag, value in zip(HEADER_FLAGS, flags, strict=True) if value]
+            on = [flag for flag in on if flag in PRINTING_FLAGS]
+            if on:
+                return name.decode(errors="replace"), on
+    return None
 
-    CasADi has no getter for options: each function's own options are set to the quiet values
-    and its stream compared with the one before, which differs exactly when the file set one.
-    Callers are checked before their callees, so a difference is the checked function's own.
+
+def writing_function(function: casadi.Function) -> tuple[str, list[str]] | None:
+    """The first function in ``function``'s graph that writes files or prints when it is evaluated
+    (:data:`QUIET_OPTIONS` not at their defaults), and those options, or None.
+
+    CasADi has no getter for options: each option is set to its quiet value and the function's
+    stream compared with the one before, which differs exactly when the file set it. Callers are
+    checked before their callees, so a difference is the checked function's own.
     """
     for f in [function, *function.find_functions()]:
-        before = f.serialize()
+        changed = []
         for name, value in QUIET_OPTIONS:
+            before = f.serialize()
             f.change_option(name, value)
-        if f.serialize() != before:
-            return f.name()
+            if f.serialize() != before:
+                changed.append(name)
+        if changed:
+            return f.name(), changed
     return None
+
+
+def _refuse_noisy(path: Path, found: tuple[str, list[str]] | None) -> None:
+    if found is not None:
+        name, options = found
+        raise PolicyError(
+            f"{path}: function {name!r} sets {', '.join(options)}, so it would write files or print each "
+            f"time it is evaluated; refused (use casadi:{path},{ALLOW_NATIVE} only for a file you trust)"
+        )
 
 
 class CasadiPolicy:
@@ -233,17 +293,13 @@ class CasadiPolicy:
                     f"{path} {why}; refused because loading it could run native code "
                     f"(use casadi:{path},{ALLOW_NATIVE} only for a file you trust)"
                 )
+            _refuse_noisy(path, printing_function(data))
         try:
             self.function = casadi.Function.load(str(path))
         except RuntimeError as err:
             raise PolicyError(f"{path} is not a loadable CasADi Function: {err}".splitlines()[0]) from None
-        writer = None if allow_native else writing_function(self.function)
-        if writer is not None:
-            options = ", ".join(name for name, _ in QUIET_OPTIONS)
-            raise PolicyError(
-                f"{path}: function {writer!r} sets one of {options}, so it would write files or print each "
-                f"time it is evaluated; refused (use casadi:{path},{ALLOW_NATIVE} only for a file you trust)"
-            )
+        if not allow_native:
+            _refuse_noisy(path, writing_function(self.function))
         self.max_cycles = meta["cycles"]
         pb = self.problem
         expected = [(pb.n_x, 1), (self.max_cycles * pb.n_r, 1)]

@@ -134,7 +134,7 @@ def option_value(param: click.Parameter) -> st.SearchStrategy[str]:
     hostile = _hostile(param)
     if not plausible:
         return hostile
-    return st.integers(0, 2).flatmap(lambda i: hostile if i == 0 else st.sampled_from(plausible))
+    return st.integers(0, 2).flatmap(lambda i: hostile if i == 2 else st.sampled_from(plausible))
 
 
 def _hostile(param: click.Parameter) -> st.SearchStrategy[str]:
@@ -175,7 +175,7 @@ def invocation(draw) -> list[str]:
         if flag in OUTPUT_OPTIONS:
             value = draw(st.sampled_from(["outputs/o", "outputs/o/", "ds", "points.jsonl", "nowhere/x/y"]))
         extra += [flag, value]
-    if draw(st.integers(0, 4)) == 0:
+    if draw(st.integers(0, 4)) == 4:  # not 0: hypothesis draws the low end more often
         extra.insert(draw(st.integers(0, len(extra))), draw(texts))  # a stray token
     if name.startswith("problems"):
         extra += draw(st.lists(PARAMETER_SPECS, max_size=2))

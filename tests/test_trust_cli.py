@@ -130,7 +130,8 @@ def test_check_point_and_the_solver_raise_domain_errors_for_any_bad_input(vehicl
 
 
 # -- 3. JSON output is standard JSON: a cost that overflows is null --------------------------
-def test_json_output_writes_null_for_an_overflowing_cost(tmp_path):
+def test_json_output_writes_null_for_an_overflowing_cost(tmp_path, monkeypatch):
+    monkeypatch.setattr("harness.problems.base.INPUT_SCALE", float("inf"))  # let absurd refs reach a solver
     x0 = ",".join(map(str, X0))
     res = run("solve", "--x0", x0, "--ref", "1e300,1e300", "--json")
     assert res.exit_code == 1, (res.output, res.exception)

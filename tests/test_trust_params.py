@@ -19,6 +19,7 @@ from hypothesis import strategies as st
 
 from harness.cli import main
 from harness.problems import BUILTIN, Params, Problem, ProblemError, get_problem, problem_from_stored
+from harness.problems.base import INPUT_SCALE, exact
 from tests.test_trust_cli import one_error_line, strict_loads
 
 X0 = "0.5,0.02,-0.1,0.05"
@@ -60,7 +61,7 @@ OUT_OF_RANGE = [
 
 @pytest.mark.parametrize("spec, name", OUT_OF_RANGE)
 def test_an_out_of_range_parameter_is_refused_by_the_spec_parser(spec, name):
-    value = f"{float(spec.rpartition('=')[2]):g}"
+    value = exact(float(spec.rpartition("=")[2]))
     with pytest.raises(ProblemError, match=rf"parameter {name} must be .*, got {re.escape(value)}$") as info:
         get_problem(spec)
     assert "\n" not in str(info.value)
@@ -122,7 +123,7 @@ def test_bounds_that_cross_are_refused(spec, message):
 def test_params_built_directly_are_validated_too():
     from harness.problems import VehicleParams
 
-    with pytest.raises(ProblemError, match="parameter mass must be > 0, got -1"):
+    with pytest.raises(ProblemError, match=re.escape("parameter mass must be >= 1 and <= 1e+06, got -1")):
         VehicleParams(mass=-1)
     with pytest.raises(ProblemError, match="parameter mass must be a number"):
         VehicleParams(mass="heavy")
@@ -130,7 +131,7 @@ def test_params_built_directly_are_validated_too():
 
 def test_a_stored_spec_out_of_range_is_refused_with_its_source():
     spec = {"name": "vehicle", "params": {"dt": 0.0}}
-    with pytest.raises(ProblemError, match=r"dataset\.json: .*parameter dt must be > 0"):
+    with pytest.raises(ProblemError, match=r"dataset\.json: .*parameter dt must be >= 0.0001"):
         problem_from_stored(spec, source="dataset.json")
 
 
@@ -170,16 +171,16 @@ def test_problems_json_lists_every_parameter_with_its_range():
     res = run("problems", "--json", "vehicle", RANGED)
     assert res.exit_code == 0, res.output
     vehicle, ranged = (strict_loads(line) for line in res.output.splitlines())
-    assert vehicle["parameters"]["dt"] == {"value": 0.05, "range": "> 0"}
+    assert vehicle["parameters"]["dt"] == {"value": 0.05, "range": ">= 0.0001 and <= 1"}
     assert ranged["parameters"]["gain"] == {"value": 2.0, "range": ">= 1 and < 10"}
 
 
 @pytest.mark.parametrize(
     "plant, message",
     [
-        ("vehicle:mass=-1", "parameter mass must be > 0"),
+        ("vehicle:mass=-1", "parameter mass must be >= 1"),
         ("rk4:substeps=1000000000", "substeps must be"),
-        ("rk4:substeps=2,dt=0", "parameter dt must be > 0"),
+        ("rk4:substeps=2,dt=0", "parameter dt must be >= 0.0001"),
     ],
 )
 def test_plant_specs_reuse_the_parameter_ranges_and_cap_substeps(vehicle, plant, message):
@@ -444,3 +445,111 @@ def test_any_parameter_spec_is_a_problem_or_one_line_and_its_listing_is_strict_j
         assert len({k for k, _ in pairs}) == len(pairs)  # never a key given twice
     else:
         one_error_line(res)
+
+
+# -- physical ranges, exact values in messages, sane input magnitudes ---------------------------
+NONSENSE = [
+    ("vehicle:dt=1e6", "dt"),
+    ("vehicle:dt=1e-320", "dt"),
+    ("double_integrator:dt=1e-320", "dt"),
+    ("vehicle:vx=1e-300", "vx"),
+    ("vehicle:mass=1e12", "mass"),
+    ("vehicle:mu=50", "mu"),
+    ("lq:vx=1e-300", "vx"),
+    ("cartpole:l=1e9", "l"),
+    ("chain:m=1e-300", "m"),
+    ("cstr:t_step=1e3", "t_step"),
+    ("cstr:T_R_max=1e6", "T_R_max"),
+    ("quadrotor:g=1e-300", "g"),
+]
+
+
+@pytest.mark.parametrize("spec, name", NONSENSE)
+def test_physically_meaningless_parameters_are_refused(spec, name):
+    one_error_line(
+        solve(spec) if spec.startswith(("vehicle", "lq")) else run("problems", spec),
+        f"parameter {name} must be",
+    )
+
+
+@pytest.mark.parametrize("name", sorted(BUILTIN))
+def test_every_builtin_parameter_has_a_closed_range_with_both_ends(name):
+    for key, bounds in get_problem(name).params.ranges().items():
+        assert math.isfinite(bounds.low) and math.isfinite(bounds.high), (name, key, bounds)
+        assert bounds.low_included and bounds.high_included, (name, key, bounds)
+        assert bounds.contains(bounds.low) and bounds.contains(bounds.high), (name, key, bounds)
+    get_problem(f"{name}:dt=1e-4" if name != "cstr" else "cstr:t_step=1e-4")  # a bound kept, not refused
+
+
+def test_the_repository_specs_stay_valid():
+    for spec in [
+        "vehicle:mass=1650,mu=0.8",
+        "lq:mass=1700",
+        "lq:mass=1650,mu=0.8",
+        "chain:masses=20",
+        "double_integrator:u_max=0.01,v_max=0.1",
+        "double_integrator:dt=0.2",
+    ]:
+        get_problem(spec)
+    for name in BUILTIN:
+        pb = get_problem(name)
+        if pb.plant_perturbation:
+            pb.with_params(**pb.plant_perturbation)
+
+
+@pytest.mark.parametrize(
+    "spec, shown",
+    [
+        ("chain:masses=3.0000001", "got 3.0000001"),
+        ("vehicle:dt=1e-320", "got 1e-320"),
+        ("quadrotor:thrust_min=20.0000001,thrust_max=20", "thrust_min = 20.0000001 and thrust_max = 20"),
+    ],
+)
+def test_a_refused_value_is_shown_exactly_as_given(spec, shown):
+    res = run("problems", spec)
+    one_error_line(res, shown)
+    assert f"{shown}\n" in res.output or res.output.rstrip().endswith(shown)
+
+
+@pytest.mark.parametrize(
+    "x0, ref, message",
+    [
+        ("0,0,0,0", "1e308", "reference value 1e+308 is beyond"),
+        ("0,0,0,0", "0.3,-5e6", "reference value -5e+06 is beyond"),
+        ("1e9,0,0,0", "0.3", "x0 value 1e+09 for y is beyond"),
+        ("0,0,0,-1e300", "0.3", "x0 value -1e+300 for omega is beyond"),
+    ],
+)
+def test_solve_refuses_an_absurd_x0_or_reference_before_solving(x0, ref, message):
+    one_error_line(solve("lq", x0, ref), message)
+
+
+def test_the_sane_magnitude_itself_is_accepted():
+    lq = get_problem("lq")
+    limit = INPUT_SCALE * max(1.0, abs(lq.ref_low), abs(lq.ref_high))
+    lq.check_input([0, 0, 0, 0], [limit], 1)
+    with pytest.raises(ProblemError, match="beyond the sane magnitude"):
+        lq.check_input([0, 0, 0, 0], [limit * 1.01], 1)
+
+
+def test_a_points_file_with_an_absurd_value_is_refused(tmp_path):
+    from harness.dataset.points import read_points
+    from harness.dataset.schema import DatasetError
+
+    path = tmp_path / "points.jsonl"
+    path.write_text('{"x0": [0, 0, 0, 0], "ref": [0.3]}\n{"x0": [0, 0, 0, 0], "ref": [1e308]}\n')
+    with pytest.raises(DatasetError, match=r"points\.jsonl:2: reference value 1e\+308 is beyond"):
+        read_points(path, get_problem("lq"), 1)
+    res = run("solve", "--problem", "lq", "--input", path, "--json")
+    assert res.exit_code != 0 and "reference value 1e+308 is beyond" in res.output
+    assert "Invalid_Number" not in res.output
+
+
+def test_a_nested_reference_is_the_horizon_by_n_r_layout():
+    """``[[0.3]]`` is one reference of one value, the ``(R, n_r)`` layout stored points use."""
+    lq = get_problem("lq")
+    assert lq.check_input([0, 0, 0, 0], [[0.3]], 1)[1].shape == (1, 1)
+    with pytest.raises(ProblemError, match="horizon 2 needs 2 reference values"):
+        lq.check_input([0, 0, 0, 0], [[0.3]], 2)
+    with pytest.raises(ProblemError, match="references of 1 value"):
+        lq.check_input([0, 0, 0, 0], [[0.3, 0.4]], 1)

@@ -9,6 +9,7 @@ Where a planted library could run, the harness runs in a subprocess (see
 import json
 import math
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -434,3 +435,101 @@ def test_a_dataset_counts_nan_rows_as_failures(tmp_path):
     part = read_manifest(tmp_path / "d")["parts"]["parts/part-00000.parquet"]
     assert part["failures"] == part["rows"] == 1, summary
     assert not load_dataset(tmp_path / "d", problem=NanSideSlip()).success[1].any()
+
+
+# -- casadi: every option that writes files or prints -------------------------------------------
+#: options a file may set that make CasADi write files into the working directory or print
+NOISY = ["dump_trace", "print_instructions", "print_time", "verbose", "print_out", "print_canonical"]
+
+
+def _noisy_file(tmp_path: Path, option: str, nested: bool) -> Path:
+    """A ``casadi:`` policy file that sets ``option`` (default ``dump_dir``, so files land in the
+    working directory) on its top function or on a nested SX function."""
+    lq = get_problem("lq")
+    path = tmp_path / f"{option}-{nested}.casadi"
+    if nested:
+        xs = casadi.SX.sym("x", lq.n_x)
+        leaf = casadi.Function("leaf", [xs], [casadi.exp(xs[0])], {option: True, "never_inline": True})
+        f = shaped_function(lq, CYCLES, lambda x0: leaf(x0))
+    else:
+        f = shaped_function(lq, CYCLES, lambda x0: casadi.sin(x0[0]))
+        f = casadi.Function("top", f.mx_in(), f.call(f.mx_in()), ["x0", "ref"], ["u"], {option: True})
+    f.save(str(path))
+    write_sidecar(path, lq, CYCLES)
+    return path
+
+
+@pytest.mark.parametrize("nested", [False, True], ids=["top", "nested"])
+@pytest.mark.parametrize("option", NOISY)
+def test_casadi_policies_that_would_print_or_trace_are_refused(tmp_path, monkeypatch, capfd, option, nested):
+    path = _noisy_file(tmp_path, option, nested)
+    run = tmp_path / "cwd"
+    run.mkdir()
+    monkeypatch.chdir(run)
+    lq = get_problem("lq")
+    capfd.readouterr()
+    with pytest.raises(PolicyError, match=option) as err:
+        policy = load_policy(f"casadi:{path}")
+        policy.controls(np.zeros((2, lq.n_x)), np.zeros((2, CYCLES, lq.n_r)))
+    assert "\n" not in str(err.value)
+    assert not list(run.iterdir()), "the policy wrote files"
+    out, errors = capfd.readouterr()
+    assert not out and not errors, "the policy printed"
+
+
+@pytest.mark.parametrize("option", ["dump_trace", "print_instructions", "print_time", "verbose"])
+def test_a_noisy_file_really_writes_or_prints_without_the_check(tmp_path, monkeypatch, capfd, option):
+    """The planted defect is real: CasADi itself writes a trace into the working directory or prints."""
+    path = _noisy_file(tmp_path, option, nested=True)
+    monkeypatch.chdir(tmp_path)
+    before = set(tmp_path.iterdir())
+    capfd.readouterr()
+    casadi.Function.load(str(path))(np.zeros(4), np.zeros(CYCLES))
+    out, errors = capfd.readouterr()
+    assert set(tmp_path.iterdir()) != before or out or errors
+
+
+def test_an_exported_policy_is_not_refused_as_noisy(tmp_path):
+    """The positive control: a file that sets no such option loads and evaluates."""
+    lq = get_problem("lq")
+    path = tmp_path / "quiet.casadi"
+    shaped_function(lq, CYCLES, lambda x0: casadi.sin(x0[0])).save(str(path))
+    write_sidecar(path, lq, CYCLES)
+    policy = load_policy(f"casadi:{path}")
+    assert policy.controls(np.zeros((1, lq.n_x)), np.zeros((1, CYCLES, lq.n_r))).shape == (1, CYCLES, lq.n_u)
+
+
+def _function_options(kind: type) -> list[tuple[str, str]]:
+    """CasADi's own list of a Function's options: ``(name, type)`` pairs from ``print_options``."""
+    import contextlib
+    import io
+
+    x = kind.sym("x")
+    text = io.StringIO()
+    with contextlib.redirect_stdout(text):
+        casadi.Function("f", [x], [2 * x]).print_options()
+    return re.findall(r'> "(\w+)"\s+\[(\w+)\]', text.getvalue())
+
+
+@pytest.mark.parametrize("kind", [casadi.MX, casadi.SX], ids=["MX", "SX"])
+def test_every_casadi_option_that_writes_or_prints_is_checked(kind):
+    """Each option CasADi lists whose name says it dumps, prints, traces or is verbose is either
+    checked, or is not kept by serialization (so a file cannot set it)."""
+    from policies.casadi_backend import PRINTING_FLAGS, QUIET_OPTIONS
+
+    checked = {name for name, _ in QUIET_OPTIONS} | set(PRINTING_FLAGS)
+    noisy = [
+        (name, kind_)
+        for name, kind_ in _function_options(kind)
+        if re.search(r"^(dump|print|verbose)|trace|log|file|output", name)
+    ]
+    assert {"dump_trace", "print_instructions", "dump_in", "print_time"} <= {name for name, _ in noisy}
+    x = kind.sym("x")
+    plain = casadi.Function("f", [x], [2 * x]).serialize()
+    for name, kind_ in noisy:
+        if name in checked:
+            continue
+        values = {"OT_BOOL": [True, False], "OT_STRING": ["other"], "OT_INT": [7], "OT_DOUBLE": [0.5]}[kind_]
+        for value in values:
+            f = casadi.Function("f", [x], [2 * x], {name: value})
+            assert f.serialize() == plain, f"option {name} survives serialization but is not checked"

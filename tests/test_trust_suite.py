@@ -33,7 +33,6 @@ def cli(*args):
     return CliRunner().invoke(main, [str(a) for a in args])
 
 
-
 def suite_run(out: Path, profile: str = "tiny") -> Path:
     """A finished suite run of the rmpc-balanced policy with fake stages (each writes its outputs),
     and the training logs the fake does not write."""
@@ -245,7 +244,7 @@ def test_a_stage_file_the_user_owns_is_kept(tmp_path):
         call=lambda c: seen.append(ckpt.read_text()) or 0,
     )
     assert seen == ["my checkpoint"] and ckpt.read_text() == "my checkpoint"
-    assert json.loads((out / "run.json").read_text())["stages"]["train"]["outputs"] == []
+    assert json.loads((out / "run.json").read_text())["stages"]["train"]["outputs"] == {}
 
 
 def test_a_planted_outputs_list_removes_nothing_outside_the_stage_or_through_a_link(tmp_path):
@@ -261,17 +260,25 @@ def test_a_planted_outputs_list_removes_nothing_outside_the_stage_or_through_a_l
     other = out / "q" / "notes.txt"
     other.parent.mkdir()
     other.write_text("precious")
-    planted = [
-        "../victim.txt",
-        "p/dataset/../../../victim.txt",
-        str(victim),
-        "p/dataset/dataset.json",
-        "q/notes.txt",
-    ]
+    from harness.pipeline import fingerprint
+
+    planted = {  # each with the identity of the file it names: only where it is keeps it
+        "../victim.txt": fingerprint(victim),
+        "p/dataset/../../../victim.txt": fingerprint(victim),
+        str(victim): fingerprint(victim),
+        "p/dataset/dataset.json": fingerprint(user_dir / "dataset.json"),
+        "q/notes.txt": fingerprint(other),
+    }
     record = {"profile": "t", "stages": {"data": {"command": "old", "outputs": planted}}}
     (out / "run.json").write_text(json.dumps(record))
-    stage = Stage("data", ["new"], [], owned=[out / "p" / "dataset"])
-    Run(out, {"profile": "t"}).run(stage, echo=lambda s: None, call=lambda c: 0)
+    (out / "r").mkdir()
+    for owned in (out / "r", out / "p" / "r"):  # a real folder, then one through the linked p/dataset
+        stage = Stage("data", ["new"], [], owned=[owned])
+        Run(out, {"profile": "t"}).run(stage, echo=lambda s: None, call=lambda c: 0)
+        (out / "run.json").write_text(json.dumps(record))
+    with pytest.raises(HarnessError, match="symbolic link"):
+        stage = Stage("data", ["new"], [], owned=[out / "p" / "dataset"])
+        Run(out, {"profile": "t"}).run(stage, echo=lambda s: None, call=lambda c: 0)
     assert victim.read_text() == (user_dir / "dataset.json").read_text() == other.read_text() == "precious"
 
 
@@ -455,3 +462,208 @@ def test_reproduce_report_only_with_a_damaged_training_log_is_one_line(tmp_path)
     (out / "run.json").write_text(json.dumps({"profile": "tiny", "stages": {}}))
     (out / "train" / "rmpc-paper.jsonl").write_text('{"iteration": 1}\n{\n')
     one_error_line(cli("reproduce", "--report-only", "--out", out), "rmpc-paper.jsonl:2")
+
+
+# -- a folder the harness makes inside an output is never a planted link ------------------
+def test_suite_report_refuses_a_linked_figures_folder_before_writing(tmp_path):
+    copy = committed_copy(tmp_path)
+    shutil.rmtree(copy / "figures", ignore_errors=True)
+    mine = tmp_path / "my-figures"
+    mine.mkdir()
+    (mine / "errors.png").write_text("my own plot")
+    (copy / "figures").symlink_to(mine)
+    (copy / "leaderboard.md").unlink(missing_ok=True)
+    one_error_line(cli("suite", "report", "--out", copy), "figures", "symbolic link")
+    assert (mine / "errors.png").read_text() == "my own plot" and [p.name for p in mine.iterdir()] == [
+        "errors.png"
+    ]
+    assert not (copy / "leaderboard.md").exists()
+
+
+@pytest.mark.parametrize("link", ["p", "p/verify", "p/verify/mlp"])
+def test_a_stage_never_writes_through_a_linked_folder_of_the_run(tmp_path, link):
+    out, mine = tmp_path / "out", tmp_path / "mine"
+    mine.mkdir()
+    (out / link).parent.mkdir(parents=True, exist_ok=True)
+    (out / link).symlink_to(mine)
+    report = out / "p" / "verify" / "mlp" / "report.json"
+    ran: list = []
+    with pytest.raises(HarnessError, match="symbolic link"):
+        Run(out, {"profile": "t"}).run(
+            Stage("verify", ["a"], [report], owned=[report.parent]), echo=lambda s: None, call=ran.append
+        )
+    assert ran == [] and list(mine.iterdir()) == []
+
+
+def test_suite_run_refuses_a_linked_stage_folder_before_any_stage(tmp_path):
+    out, mine = tmp_path / "suite", tmp_path / "mine"
+    mine.mkdir()
+    (out / "double_integrator").mkdir(parents=True)
+    (out / "double_integrator" / "timing").symlink_to(mine)
+    the_plan = plan(PROFILES["tiny"], out, policies=("rmpc-balanced",))
+    calls: list = []
+    with pytest.raises(HarnessError, match="timing"):
+        execute(
+            Run(out, {"profile": "tiny"}), the_plan, echo=lambda s: None, local=fake_call({}, calls, the_plan)
+        )
+    assert calls == [] and list(mine.iterdir()) == []
+
+
+def test_make_folder_refuses_a_link_below_the_root_and_a_file_in_the_way(tmp_path):
+    from harness.io import OutputError, make_folder
+
+    (tmp_path / "real").mkdir()
+    (tmp_path / "root").symlink_to(tmp_path / "real")  # the root itself is the user's choice
+    assert make_folder(tmp_path / "root", tmp_path / "root" / "a" / "b") == tmp_path / "root" / "a" / "b"
+    (tmp_path / "real" / "link").symlink_to(tmp_path)
+    (tmp_path / "real" / "file").write_text("x")
+    for bad in ("link/c", "file/c"):
+        with pytest.raises(OutputError):
+            make_folder(tmp_path / "root", tmp_path / "root" / bad)
+
+
+# -- a rerun removes a recorded output only while it is the file the stage made -----------
+def test_a_users_file_appended_to_the_recorded_outputs_is_kept(tmp_path):
+    out = tmp_path / "out"
+    data = out / "p" / "dataset"
+    made = data / "dataset.json"
+    Run(out, {"profile": "t"}).run(
+        Stage("data", ["a"], [made], owned=[data]), echo=lambda s: None, call=_writes(made)
+    )
+    mine = data / "thesis.txt"
+    mine.write_text("four years of work")
+    record = json.loads((out / "run.json").read_text())
+    outputs = record["stages"]["data"]["outputs"]
+    planted = dict(outputs[0] if isinstance(outputs, list) else next(iter(outputs.values())))
+    if isinstance(outputs, list):
+        outputs.append("p/dataset/thesis.txt")
+    else:  # a copied identity of the stage's own file does not match the user's
+        outputs["p/dataset/thesis.txt"] = planted
+    (out / "run.json").write_text(json.dumps(record))
+    seen: list = []
+    Run(out, {"profile": "t"}).run(
+        Stage("data", ["b"], [made], owned=[data]), echo=lambda s: None, call=_writes(made, seen=seen)
+    )
+    assert mine.read_text() == "four years of work" and seen == [[]]
+
+
+def test_a_changed_output_and_an_old_format_list_are_not_removed(tmp_path):
+    out = tmp_path / "out"
+    data = out / "p" / "dataset"
+    made = data / "dataset.json"
+    stage = Stage("data", ["a"], [made], owned=[data])
+    Run(out, {"profile": "t"}).run(stage, echo=lambda s: None, call=_writes(made))
+    made.write_text("edited by the user since")
+    seen: list = []
+    stage = Stage("data", ["b"], [made], owned=[data])
+    Run(out, {"profile": "t"}).run(
+        stage, echo=lambda s: None, call=lambda c: seen.append(made.read_text()) or 0
+    )
+    assert seen == ["edited by the user since"]
+    record = json.loads((out / "run.json").read_text())
+    record["stages"]["data"]["outputs"] = ["p/dataset/dataset.json"]  # a plain list: no identities
+    (out / "run.json").write_text(json.dumps(record))
+    Run(out, {"profile": "t"}).run(
+        Stage("data", ["c"], [made], owned=[data]), echo=lambda s: None, call=lambda c: 0
+    )
+    assert made.read_text() == "edited by the user since"
+
+
+# -- publish: a manifest of ours, an existing file of its kind, no multiply-linked file -----
+def test_publish_never_overwrites_an_empty_object_named_like_its_manifest(tmp_path):
+    out, dest = suite_run(tmp_path / "suite"), tmp_path / "dest"
+    dest.mkdir()
+    (dest / "suite-policies.json").write_text("{}")
+    one_error_line(
+        cli("suite", "publish", "--out", out, "--dest", dest), "suite-policies.json", "not written"
+    )
+    assert (dest / "suite-policies.json").read_text() == "{}" and len(list(dest.iterdir())) == 1
+
+
+@pytest.mark.parametrize("name", ["double_integrator-rmpc.pt", "double_integrator-rmpc.jsonl"])
+def test_publish_never_overwrites_a_listed_file_that_is_not_a_checkpoint_or_log(tmp_path, name):
+    out, dest = suite_run(tmp_path / "suite"), tmp_path / "dest"
+    publish(out, dest)
+    (dest / name).write_text("my own work, not a checkpoint nor a log")
+    shipped = out / "double_integrator/train" / name.replace("double_integrator-rmpc", "rmpc-balanced")
+    shipped.write_text('{"iteration": 2}\n')  # a new run of it: its bytes are not the user's
+    one_error_line(cli("suite", "publish", "--out", out, "--dest", dest), name, "not written")
+    assert (dest / name).read_text() == "my own work, not a checkpoint nor a log"
+
+
+def test_publish_refuses_a_hard_link_to_a_file_outside_the_run(tmp_path):
+    import os
+
+    out, dest = suite_run(tmp_path / "suite"), tmp_path / "dest"
+    secret = tmp_path / "secret.pt"
+    secret.write_text("not for shipping")
+    ckpt = out / "double_integrator/train/rmpc-balanced.pt"
+    ckpt.unlink()
+    os.link(secret, ckpt)
+    one_error_line(cli("suite", "publish", "--out", out, "--dest", dest), "rmpc-balanced.pt", "link")
+    assert not dest.exists()
+
+
+# -- a relative --out: every stage's paths are absolute -------------------------------------
+def test_a_relative_out_gives_stage_commands_absolute_paths(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    the_plan = plan(PROFILES["quick"], Path("s_del"), policies=("rmpc-balanced", "mlp"))
+    the_plan.profile = PROFILES["full"]  # the scaling stages too
+    the_plan.stages += __import__("harness.suite").suite.chain_scaling(
+        PROFILES["full"], the_plan.out, the_plan.policies
+    )
+    for s in the_plan.stages:
+        for arg in s.stage.args:
+            for part in arg.replace("=", ":").split(":"):
+                if "s_del" in part:
+                    assert Path(part).is_absolute() and part.startswith(str(tmp_path)), (s.stage.name, arg)
+
+
+# -- a verify report or training log of the wrong types deeper inside is a damaged row --------
+DEEP_DAMAGE = {
+    "e is a string": lambda r: r["checks"]["policy_error"]["horizons"][0].update(e="x"),
+    "N is a string": lambda r: r["checks"]["policy_error"]["horizons"][0].update(N="5"),
+    "a share is a string": lambda r: r["checks"]["constraints"].update(
+        skipped=False,
+        closed_loop={"policy": {"share": "x", "share_ucb95": 0.1}},
+        open_loop={"policy": {"share": 0}},
+    ),
+    "a cycle's ratio is a string": lambda r: r["checks"]["closed_loop"]["cycles"][0].update(ratio="x"),
+    "a ratio CI is a list of strings": lambda r: r["checks"]["closed_loop"]["cycles"][-1].update(
+        ratio_ci=["a"]
+    ),
+    "a gap is an object": lambda r: r["checks"]["bellman"]["horizons"][0].update(cost_gap_mean={}),
+    "the gate threshold is a string": lambda r: r.setdefault("thresholds", {}).update(error_from_horizon="5"),
+}
+
+
+@pytest.mark.parametrize("damage", DEEP_DAMAGE.values(), ids=DEEP_DAMAGE.keys())
+def test_suite_report_shows_a_report_of_the_wrong_types_inside_as_damaged(tmp_path, damage):
+    copy = committed_copy(tmp_path)
+    path = copy / "vehicle" / "verify" / "mlp" / "report.json"
+    report = json.loads(path.read_text())
+    damage(report)
+    path.write_text(json.dumps(report))
+    res = cli("suite", "report", "--out", copy)
+    assert res.exit_code == 0, res.output
+    vehicle = next(
+        t
+        for t in json.loads((copy / "leaderboard.json").read_text())["problems"]
+        if t["problem"] == "vehicle"
+    )
+    row = next(r for r in vehicle["policies"] if r["method"] == "mlp")
+    assert row["status"].startswith("damaged verify report"), row["status"]
+
+
+def test_suite_report_shows_a_training_log_of_the_wrong_types_as_damaged(tmp_path):
+    copy = committed_copy(tmp_path)
+    (copy / "vehicle" / "train" / "mlp.jsonl").write_text('{"iteration": 3, "wall_s": "x"}\n')
+    res = cli("suite", "report", "--out", copy)
+    assert res.exit_code == 0, res.output
+    vehicle = next(
+        t
+        for t in json.loads((copy / "leaderboard.json").read_text())["problems"]
+        if t["problem"] == "vehicle"
+    )
+    row = next(r for r in vehicle["policies"] if r["method"] == "mlp")
+    assert "damaged training log" in row["train_note"], row

@@ -100,9 +100,12 @@ def test_the_entry_points_run_in_an_empty_folder(installed):
     assert {json.loads(line)["name"] for line in listed} >= {"vehicle", "cstr", "quadrotor"}
     run([harness, "-q", "build-dataset", "--problem", "vehicle", "--samples", "3", "--horizons", "1-3",
          "--sampler", "vehicle-lane-change", "--workers", "1", "--out", "data"], work)  # fmt: skip
+    # the plumbing from a wheel is under test, not the policy: the gate judges these three horizons loosely
     run([harness, "-q", "verify", "--policy", "rmpc:pretrained/vehicle", "--dataset", "data", "--checks",
-         "policy_error", "--out", "report", "--no-mpc-cache"], work)  # fmt: skip
-    assert json.loads((work / "report" / "report.json").read_text())["complete"]
+         "policy_error", "--error-from-horizon", "1", "--max-error", "1", "--out", "report",
+         "--no-mpc-cache"], work)  # fmt: skip
+    report = json.loads((work / "report" / "report.json").read_text())
+    assert report["complete"] and report["passed"] is True
 
 
 def test_the_shipped_benchmark_suite_runs_from_the_wheel(installed):

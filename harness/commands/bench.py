@@ -15,7 +15,7 @@ import click
 from harness import latency
 from harness.bench_report import load_run, load_warning, tail_stats, write_report
 from harness.cliutil import BadInput
-from harness.io import strict_json, writable_dir, write_text_atomic
+from harness.io import make_folder, strict_json, writable_dir, write_text_atomic
 
 #: the timing suite, shipped in the package (so `harness bench` works from a wheel)
 SUITE = Path(__file__).resolve().parents[1] / "benchmarks"
@@ -134,7 +134,7 @@ def bench(ctx, report, quick, name, select, problems, policies, from_json, out_d
         writable_dir(json_path.parent, "--out")
         if json_path.is_dir():
             raise BadInput(f"--out {out_dir}: {json_path} is a directory")
-        json_path.parent.mkdir(parents=True, exist_ok=True)
+        make_folder(out_dir, json_path.parent, "--out")
         load_before = list(os.getloadavg())
         busy = load_warning({"cpu_count": os.cpu_count(), "load_average_before": load_before})
         if busy:

@@ -131,7 +131,7 @@ def solve(problem, solver, solver_options, x0, ref, horizons, input_path, as_jso
     if not ref_v:
         raise BadInput("--ref needs at least one value")
     hs = wanted or [len(ref_v)]
-    pb.check_point(x0_v, ref_v, max(hs))  # every horizon is checked before the first solve
+    pb.check_input(x0_v, ref_v, max(hs))  # every horizon is checked before the first solve
     records = [solve_record(pb, slv, x0_v, ref_v, n, multistart, seed) for n in hs]
     if as_json:
         click.echo(strict_json(records))
@@ -162,7 +162,7 @@ def _solve_batch(pb: Problem, slv: Any, path: Path, wanted: list[int] | None, st
             hs = _line_horizons(obj, ref, wanted)
             if not hs or hs[0] < 1:
                 raise ProblemError("ref needs at least one value")
-            pb.check_point(x0, ref, hs[-1])  # all of the line's horizons, before its first solve
+            pb.check_input(x0, ref, hs[-1])  # all of the line's horizons, before its first solve
             records = []
             for n in hs:
                 record = solve_record(pb, slv, x0, ref, n, starts, seed)

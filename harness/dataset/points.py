@@ -64,11 +64,11 @@ def iter_point_lines(
             if need_ref:
                 if "x0" not in obj or "ref" not in obj:
                     raise ProblemError("needs keys x0 and ref")
-                x0, ref = problem.check_point(obj["x0"], obj["ref"], max_horizon)
+                x0, ref = problem.check_input(obj["x0"], obj["ref"], max_horizon)
             else:
                 if "x0" not in obj:
                     raise ProblemError("needs key x0")
-                x0, ref = problem.check_point(obj["x0"], np.zeros((0, problem.n_r)), 0)
+                x0, ref = problem.check_input(obj["x0"], np.zeros((0, problem.n_r)), 0)
         except (ProblemError, TypeError, ValueError) as err:
             yield number, None, str(err)
             continue

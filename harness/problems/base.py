@@ -34,6 +34,16 @@ class ProblemError(HarnessError):
     """A problem spec, parameter or input that cannot be used."""
 
 
+def exact(value: float) -> str:
+    """The shorter of ``:g`` and ``repr`` that is still the same number: ``1e+09``, ``1e-320``,
+    ``3.0000001`` (never ``3``, as ``:g`` alone would write it)."""
+    value = float(value)
+    short = f"{value:g}"
+    if not math.isfinite(value) or (float(short) == value and len(short) <= len(repr(value))):
+        return short
+    return repr(value)
+
+
 @dataclasses.dataclass(frozen=True)
 class Range:
     """Where a parameter is valid: between ``low`` and ``high``, each bound included or not; an
@@ -54,9 +64,9 @@ class Range:
         """``"> 0"``, ``">= 1 and < 10"``, ``"an integer >= 3 and <= 40"``, ``"finite"``."""
         sides = []
         if self.low > -math.inf:
-            sides.append(f"{'>=' if self.low_included else '>'} {self.low:g}")
+            sides.append(f"{'>=' if self.low_included else '>'} {exact(self.low)}")
         if self.high < math.inf:
-            sides.append(f"{'<=' if self.high_included else '<'} {self.high:g}")
+            sides.append(f"{'<=' if self.high_included else '<'} {exact(self.high)}")
         text = " and ".join(sides)
         if self.integer:
             return f"an integer {text}".rstrip()
@@ -76,6 +86,14 @@ def param(
 
     ``gt``/``ge`` is the lower bound (excluded/included), ``lt``/``le`` the upper one; a size
     (``integer=True``) needs an upper bound, so that no spec can ask for unbounded memory.
+
+    Every built-in problem gives each parameter a closed range with both ends where its model
+    means something, so no spec solves nonsense to "optimal": a sampling period in [1e-4, 1] s
+    (the CSTR's, in hours, from 0.36 s to 6 min); a speed that is divided by at least 1 m/s;
+    masses, lengths, stiffnesses and bounds within about three decades either side of the
+    default; weights from 0 (or a small positive floor where the problem must stay strictly
+    convex) to 1e3 times the default; a friction coefficient at most 2. Defaults and every
+    value the repository's specs use lie inside.
     """
     if (gt is not None and ge is not None) or (lt is not None and le is not None):
         raise TypeError("param: give at most one lower bound (gt or ge) and one upper bound (lt or le)")
@@ -115,12 +133,12 @@ class Params:
                 raise ProblemError(f"parameter {name} must be a number, got {value!r}")
             if not ranges[name].contains(value):
                 finite = "" if math.isfinite(value) or ranges[name] == ANY_FINITE else "finite and "
-                raise ProblemError(f"parameter {name} must be {finite}{ranges[name]}, got {value:g}")
+                raise ProblemError(f"parameter {name} must be {finite}{ranges[name]}, got {exact(value)}")
         for low, high in self.ordered:
             if not getattr(self, low) < getattr(self, high):
                 raise ProblemError(
-                    f"need {low} < {high}, got {low} = {getattr(self, low):g} and {high} = "
-                    f"{getattr(self, high):g}"
+                    f"need {low} < {high}, got {low} = {exact(getattr(self, low))} and {high} = "
+                    f"{exact(getattr(self, high))}"
                 )
 
     @classmethod
@@ -482,6 +500,34 @@ class Problem(ABC):
             raise ProblemError("reference values must be finite")
         return x0, ref
 
+    def check_input(self, x0: Any, ref: Any, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`check_point` for a point a user gives (command line, points file), which must
+        also be of a sane size: each ``|x0_j|`` at most :data:`INPUT_SCALE` times the larger of
+        1 and the x0 box's bounds for that state, each reference value at most INPUT_SCALE times
+        the larger of 1 and the reference range's bounds. A value far beyond (``--ref 1e308``)
+        is an input error, not a solver that ends in NaN."""
+        x0, ref = self.check_point(x0, ref, horizon)
+        low, high = np.asarray(self.x0_low, dtype=float), np.asarray(self.x0_high, dtype=float)
+        x_limit = INPUT_SCALE * np.maximum(1.0, np.maximum(np.abs(low), np.abs(high)))
+        far = np.flatnonzero(np.abs(x0) > x_limit)
+        if far.size:
+            j = int(far[0])
+            raise ProblemError(
+                f"x0 value {exact(x0[j])} for {self.state_names[j]} is beyond the sane magnitude "
+                f"{exact(x_limit[j])} ({exact(INPUT_SCALE)} x the x0 box)"
+            )
+        r_limit = INPUT_SCALE * max(1.0, abs(float(self.ref_low)), abs(float(self.ref_high)))
+        beyond = ref[np.abs(ref) > r_limit]
+        if beyond.size:
+            raise ProblemError(
+                f"reference value {exact(beyond[0])} is beyond the sane magnitude {exact(r_limit)} "
+                f"({exact(INPUT_SCALE)} x the reference range)"
+            )
+        return x0, ref
+
+
+#: how far beyond the x0 box and the reference range a user's point may go (:meth:`Problem.check_input`)
+INPUT_SCALE = 1e3
 
 INTEGRATORS = ("euler", "rk4")
 #: the most integration steps per sampling period a model or plant may ask for (bounded memory:

@@ -32,17 +32,17 @@ from harness.problems.base import ContinuousTimeProblem, Params, param
 class CartPoleParams(Params):
     """The accelerations divide by ``m_cart + m sin^2(theta)`` and by ``l``: ``m_cart, l > 0``."""
 
-    m_cart: float = param(1.0, gt=0)  # cart mass [kg]
-    m: float = param(0.1, ge=0)  # pole (ball) mass [kg]
-    g: float = param(9.81, ge=0)  # [m/s^2]
-    l: float = param(0.8, gt=0)  # rod length [m]
-    F_max: float = param(80.0, gt=0)  # |F| <= F_max [N]
-    dt: float = param(0.05, gt=0)  # sampling period [s]
-    w_p: float = param(1e3, ge=0)
-    w_theta: float = param(1e3, ge=0)
-    w_v: float = param(1e-2, ge=0)
-    w_omega: float = param(1e-2, ge=0)
-    w_u: float = param(1e-2, ge=0)
+    m_cart: float = param(1.0, ge=1e-3, le=1e3)  # cart mass [kg]
+    m: float = param(0.1, ge=0, le=100)  # pole (ball) mass [kg]
+    g: float = param(9.81, ge=0, le=100)  # [m/s^2]
+    l: float = param(0.8, ge=1e-3, le=1e3)  # rod length [m]
+    F_max: float = param(80.0, ge=0.1, le=1e5)  # |F| <= F_max [N]
+    dt: float = param(0.05, ge=1e-4, le=1)  # sampling period [s]
+    w_p: float = param(1e3, ge=0, le=1e6)
+    w_theta: float = param(1e3, ge=0, le=1e6)
+    w_v: float = param(1e-2, ge=0, le=10)
+    w_omega: float = param(1e-2, ge=0, le=10)
+    w_u: float = param(1e-2, ge=0, le=10)
 
 
 class CartPole(ContinuousTimeProblem):

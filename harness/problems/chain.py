@@ -52,14 +52,14 @@ class ChainParams(Params):
     keep away from zero at rest."""
 
     masses: float = param(3.0, ge=3, le=MAX_MASSES, integer=True)  # n, the fixed ball and the end included
-    m: float = param(0.033, gt=0)  # mass of each ball [kg]
-    D: float = param(1.0, gt=0)  # spring constant [N/m]
-    L: float = param(0.033, gt=0)  # rest length of each spring [m]
-    g: float = param(9.81, ge=0)  # [m/s^2]
-    stretch: float = param(6.0, gt=0)  # the end's target is at x = stretch * L * (n - 1)
-    dt: float = param(0.2, gt=0)  # sampling period [s]
-    u_max: float = param(1.0, gt=0)  # |u_j| <= u_max [m/s]
-    w_u: float = param(0.01, ge=0)  # control weight
+    m: float = param(0.033, ge=1e-5, le=100)  # mass of each ball [kg]
+    D: float = param(1.0, ge=1e-3, le=1e3)  # spring constant [N/m]
+    L: float = param(0.033, ge=1e-5, le=100)  # rest length of each spring [m]
+    g: float = param(9.81, ge=0, le=100)  # [m/s^2]
+    stretch: float = param(6.0, ge=1e-3, le=1e3)  # the end's target is at x = stretch * L * (n - 1)
+    dt: float = param(0.2, ge=1e-4, le=1)  # sampling period [s]
+    u_max: float = param(1.0, ge=1e-3, le=1e3)  # |u_j| <= u_max [m/s]
+    w_u: float = param(0.01, ge=0, le=10)  # control weight
 
 
 #: half-width of the default x0 box around the rest state: positions [m] (links stay longer

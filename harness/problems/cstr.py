@@ -53,15 +53,16 @@ SECONDS_PER_HOUR = 3600.0
 KJ_PER_MJ = 1000.0
 
 
-#: absolute zero [degC]: the Arrhenius rates divide by ``T_R + 273.15``
-ABSOLUTE_ZERO = -273.15
+#: the temperatures the model is meant for [degC]: the Arrhenius rates divide by ``T_R + 273.15``
+#: (absolute zero is far below), and a liquid-phase reactor does not run at a thousand degrees
+T_LOWEST, T_HIGHEST = -100.0, 1000.0
 
 
 @dataclasses.dataclass(frozen=True)
 class CSTRParams(Params):
     """Rates, enthalpies and temperatures as do-mpc has them; the heat balances divide by
     ``Rou Cp V_R`` and ``m_k Cp_k`` (> 0), the Arrhenius terms by the absolute temperature
-    (temperature bounds above absolute zero), and the utility and the constraints by the width
+    (temperatures from -100 to 1000 degC), and the utility and the constraints by the width
     of each input and state box (bounds that do not cross)."""
 
     ordered = (
@@ -73,40 +74,40 @@ class CSTRParams(Params):
         ("T_K_min", "T_K_max"),
     )
 
-    K0_ab: float = param(1.287e12, ge=0)  # [1/h]
-    K0_bc: float = param(1.287e12, ge=0)  # [1/h]
-    K0_ad: float = param(9.043e9, ge=0)  # [l/(mol h)]
-    E_A_ab: float = param(9758.3, ge=0)  # activation energy over R [K]
-    E_A_bc: float = param(9758.3, ge=0)  # [K]
-    E_A_ad: float = param(8560.0, ge=0)  # [K]
-    H_R_ab: float = param(4.2)  # reaction enthalpy [kJ/mol A]
-    H_R_bc: float = param(-11.0)  # [kJ/mol B] exothermic
-    H_R_ad: float = param(-41.85)  # [kJ/mol A] exothermic
-    Rou: float = param(0.9342, gt=0)  # density [kg/l]
-    Cp: float = param(3.01, gt=0)  # heat capacity [kJ/(kg K)]
-    Cp_k: float = param(2.0, gt=0)  # coolant heat capacity [kJ/(kg K)]
-    A_R: float = param(0.215, ge=0)  # reactor wall area [m^2]
-    V_R: float = param(10.01, gt=0)  # reactor volume [l]
-    m_k: float = param(5.0, gt=0)  # coolant mass [kg]
-    T_in: float = param(130.0, gt=ABSOLUTE_ZERO)  # inflow temperature [degC]
-    K_w: float = param(4032.0, ge=0)  # heat transfer coefficient [kJ/(h m^2 K)]
-    C_A0: float = param(5.1, ge=0)  # feed concentration of A, (5.7 + 4.5) / 2 [mol/l]
-    alpha: float = param(1.0, ge=0)  # uncertain factor on E_A_ad (nominal)
-    beta: float = param(1.0, ge=0)  # uncertain factor on K0_ab (nominal)
-    t_step: float = param(0.005, gt=0)  # sampling period [h] (do-mpc's t_step; dt = 18 s)
-    F_min: float = param(5.0, ge=0)  # [1/h]
-    F_max: float = param(100.0, gt=0)
-    Q_min: float = param(-8500.0)  # [kJ/h]
-    Q_max: float = param(0.0)
-    C_a_min: float = param(0.1, ge=0)  # [mol/l]
-    C_a_max: float = param(2.0, gt=0)
-    C_b_min: float = param(0.1, ge=0)
-    C_b_max: float = param(2.0, gt=0)
-    T_R_min: float = param(50.0, gt=ABSOLUTE_ZERO)  # [degC]
-    T_R_max: float = param(140.0, gt=ABSOLUTE_ZERO)
-    T_K_min: float = param(50.0, gt=ABSOLUTE_ZERO)
-    T_K_max: float = param(140.0, gt=ABSOLUTE_ZERO)
-    w_u: float = param(1e-2, ge=0)  # input regularisation, per input range squared
+    K0_ab: float = param(1.287e12, ge=0, le=1e15)  # [1/h]
+    K0_bc: float = param(1.287e12, ge=0, le=1e15)  # [1/h]
+    K0_ad: float = param(9.043e9, ge=0, le=1e13)  # [l/(mol h)]
+    E_A_ab: float = param(9758.3, ge=0, le=1e7)  # activation energy over R [K]
+    E_A_bc: float = param(9758.3, ge=0, le=1e7)  # [K]
+    E_A_ad: float = param(8560.0, ge=0, le=1e7)  # [K]
+    H_R_ab: float = param(4.2, ge=-1e4, le=1e4)  # reaction enthalpy [kJ/mol A]
+    H_R_bc: float = param(-11.0, ge=-1e4, le=1e4)  # [kJ/mol B] exothermic
+    H_R_ad: float = param(-41.85, ge=-1e4, le=1e4)  # [kJ/mol A] exothermic
+    Rou: float = param(0.9342, ge=1e-3, le=1e3)  # density [kg/l]
+    Cp: float = param(3.01, ge=1e-3, le=1e3)  # heat capacity [kJ/(kg K)]
+    Cp_k: float = param(2.0, ge=1e-3, le=1e3)  # coolant heat capacity [kJ/(kg K)]
+    A_R: float = param(0.215, ge=0, le=215)  # reactor wall area [m^2]
+    V_R: float = param(10.01, ge=0.01, le=1e4)  # reactor volume [l]
+    m_k: float = param(5.0, ge=5e-3, le=5e3)  # coolant mass [kg]
+    T_in: float = param(130.0, ge=T_LOWEST, le=T_HIGHEST)  # inflow temperature [degC]
+    K_w: float = param(4032.0, ge=0, le=4e6)  # heat transfer coefficient [kJ/(h m^2 K)]
+    C_A0: float = param(5.1, ge=0, le=100)  # feed concentration of A, (5.7 + 4.5) / 2 [mol/l]
+    alpha: float = param(1.0, ge=0, le=10)  # uncertain factor on E_A_ad (nominal)
+    beta: float = param(1.0, ge=0, le=10)  # uncertain factor on K0_ab (nominal)
+    t_step: float = param(0.005, ge=1e-4, le=0.1)  # sampling period [h] (do-mpc's t_step; dt = 18 s)
+    F_min: float = param(5.0, ge=0, le=1e5)  # [1/h]
+    F_max: float = param(100.0, ge=0.1, le=1e5)
+    Q_min: float = param(-8500.0, ge=-1e7, le=1e7)  # [kJ/h]
+    Q_max: float = param(0.0, ge=-1e7, le=1e7)
+    C_a_min: float = param(0.1, ge=0, le=100)  # [mol/l]
+    C_a_max: float = param(2.0, ge=1e-3, le=100)
+    C_b_min: float = param(0.1, ge=0, le=100)
+    C_b_max: float = param(2.0, ge=1e-3, le=100)
+    T_R_min: float = param(50.0, ge=T_LOWEST, le=T_HIGHEST)  # [degC]
+    T_R_max: float = param(140.0, ge=T_LOWEST, le=T_HIGHEST)
+    T_K_min: float = param(50.0, ge=T_LOWEST, le=T_HIGHEST)
+    T_K_max: float = param(140.0, ge=T_LOWEST, le=T_HIGHEST)
+    w_u: float = param(1e-2, ge=0, le=10)  # input regularisation, per input range squared
 
 
 #: the bounded states, in order, as (name, lower bound field, upper bound field)

@@ -27,11 +27,11 @@ from harness.problems.condensing import prediction_matrices
 class DoubleIntegratorParams(Params):
     """``w_u > 0`` keeps the QP oracle strictly convex; ``v_max > 0`` leaves a feasible set."""
 
-    dt: float = param(0.1, gt=0)  # [s]
-    u_max: float = param(1.0, gt=0)  # |u| <= u_max [m/s^2]
-    v_max: float = param(1.0, gt=0)  # |v_i| <= v_max [m/s]
-    w_v: float = param(0.1, ge=0)
-    w_u: float = param(0.01, gt=0)
+    dt: float = param(0.1, ge=1e-4, le=1)  # [s]
+    u_max: float = param(1.0, ge=1e-3, le=1e3)  # |u| <= u_max [m/s^2]
+    v_max: float = param(1.0, ge=1e-3, le=1e3)  # |v_i| <= v_max [m/s]
+    w_v: float = param(0.1, ge=0, le=100)
+    w_u: float = param(0.01, ge=1e-5, le=10)
 
 
 class DoubleIntegrator(Problem):

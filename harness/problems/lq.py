@@ -27,8 +27,8 @@ class LQParams(VehicleParams):
     solves ``H U = -g`` with ``H = Gamma' Q Gamma + w_u I``, positive definite for any w_u > 0
     (``Gamma' Q Gamma`` alone may be singular)."""
 
-    u_max: float = param(10.0, gt=0)
-    w_u: float = param(10.0, gt=0)
+    u_max: float = param(10.0, ge=1e-3, le=1e4)
+    w_u: float = param(10.0, ge=1e-3, le=1e4)
 
 
 class LinearVehicle(Vehicle):

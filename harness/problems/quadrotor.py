@@ -49,17 +49,17 @@ class QuadrotorParams(Params):
 
     ordered = (("thrust_min", "thrust_max"),)
 
-    g: float = param(9.8066, gt=0)  # [m/s^2]
-    dt: float = param(0.1, gt=0)  # sampling period [s]
-    thrust_min: float = param(2.0, ge=0)  # bounds of the mass-normalised collective thrust g T [m/s^2]
-    thrust_max: float = param(20.0, gt=0)
-    rate_xy_max: float = param(3.0, gt=0)  # roll and pitch rate bound [rad/s]
-    rate_z_max: float = param(1.0, gt=0)  # yaw rate bound [rad/s]
-    w_z: float = param(2.5, ge=0)  # weights relative to the horizontal position's (see the module docstring)
-    w_q: float = param(0.25, ge=0)
-    w_v: float = param(0.05, ge=0)
-    w_T: float = param(5e-4 * 9.8066**2, ge=0)  # on (T - 1)^2: rpg's 0.1 / 200 on (g T - g)^2
-    w_w: float = param(5e-4, ge=0)  # on |w|^2
+    g: float = param(9.8066, ge=0.1, le=100)  # [m/s^2]
+    dt: float = param(0.1, ge=1e-4, le=1)  # sampling period [s]
+    thrust_min: float = param(2.0, ge=0, le=1e3)  # bounds of the mass-normalised thrust g T [m/s^2]
+    thrust_max: float = param(20.0, ge=0.02, le=1e4)
+    rate_xy_max: float = param(3.0, ge=1e-3, le=1e3)  # roll and pitch rate bound [rad/s]
+    rate_z_max: float = param(1.0, ge=1e-3, le=1e3)  # yaw rate bound [rad/s]
+    w_z: float = param(2.5, ge=0, le=2.5e3)  # relative to the horizontal position's (module docstring)
+    w_q: float = param(0.25, ge=0, le=250)
+    w_v: float = param(0.05, ge=0, le=50)
+    w_T: float = param(5e-4 * 9.8066**2, ge=0, le=50)  # on (T - 1)^2: rpg's 0.1 / 200 on (g T - g)^2
+    w_w: float = param(5e-4, ge=0, le=0.5)  # on |w|^2
 
 
 class Quadrotor(ContinuousTimeProblem):

@@ -20,21 +20,22 @@ from harness.problems.base import ContinuousTimeProblem, Params, param
 @dataclasses.dataclass(frozen=True)
 class VehicleParams(Params):
     """Slip angles divide by ``vx`` and the Fiala force by ``mu m g`` and the stiffnesses, the
-    axle loads by ``a + b``: those are all > 0, like the sampling period and the steering bound."""
+    axle loads by ``a + b``: those are all > 0, like the sampling period and the steering bound;
+    the dynamic bicycle model means nothing below walking pace (``vx >= 1 m/s``)."""
 
-    vx: float = param(16.0, gt=0)  # longitudinal speed [m/s]
-    mass: float = param(1500.0, gt=0)  # [kg]
-    a: float = param(1.14, gt=0)  # CG to front axle [m]
-    b: float = param(1.40, gt=0)  # CG to rear axle [m]
-    Iz: float = param(2420.0, gt=0)  # yaw inertia [kg m^2]
-    mu: float = param(1.0, gt=0)  # tire-road friction
-    g: float = param(9.81, gt=0)  # [m/s^2]
-    Cf: float = param(88000.0, gt=0)  # front cornering stiffness [N/rad]
-    Cr: float = param(94000.0, gt=0)  # rear cornering stiffness [N/rad]
-    dt: float = param(0.05, gt=0)  # sampling period [s] (20 Hz)
-    u_max: float = param(0.2, gt=0)  # steering bound [rad]
-    w_u: float = param(10.0, ge=0)  # control weight in the utility
-    w_omega: float = param(1.0, ge=0)  # yaw-rate weight in the utility
+    vx: float = param(16.0, ge=1, le=100)  # longitudinal speed [m/s]
+    mass: float = param(1500.0, ge=1, le=1e6)  # [kg]
+    a: float = param(1.14, ge=0.01, le=10)  # CG to front axle [m]
+    b: float = param(1.40, ge=0.01, le=10)  # CG to rear axle [m]
+    Iz: float = param(2420.0, ge=1, le=1e7)  # yaw inertia [kg m^2]
+    mu: float = param(1.0, ge=0.01, le=2)  # tire-road friction
+    g: float = param(9.81, ge=0.1, le=100)  # [m/s^2]
+    Cf: float = param(88000.0, ge=10, le=1e8)  # front cornering stiffness [N/rad]
+    Cr: float = param(94000.0, ge=10, le=1e8)  # rear cornering stiffness [N/rad]
+    dt: float = param(0.05, ge=1e-4, le=1)  # sampling period [s] (20 Hz)
+    u_max: float = param(0.2, ge=1e-3, le=1)  # steering bound [rad]
+    w_u: float = param(10.0, ge=0, le=1e4)  # control weight in the utility
+    w_omega: float = param(1.0, ge=0, le=1e3)  # yaw-rate weight in the utility
 
 
 def tracking_utility(p: VehicleParams, x_next: Any, r: Any, u: Any, ops: Ops) -> Any:
