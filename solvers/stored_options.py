@@ -5,10 +5,17 @@ and ``verify --dataset D --bellman`` re-solves with them. A file must not make a
 library (ipopt's ``hsllib``, ``linear_solver=ma27``), write or read a file of its choosing
 (``output_file``, ``option_file_name``, ``dump_dir``), compile code (``jit``, ``compiler``,
 acados' ``ext_fun_compile_flags``) or call back into anything. So a stored option must be on
-its solver's allow-list below: tolerances, iteration and time limits, algorithmic strategies
-and print levels (to the terminal), each with the kind of value it takes (a finite number, a
-boolean or one of a few names). Anything else is refused by name, including every option of a
-solver that is not built in (its options cannot be judged).
+its solver's allow-list below: tolerances, iteration limits, algorithmic strategies and print
+levels (to the terminal), each with the values it takes: a :class:`Range` from the solver's
+documentation (so a value the solver would refuse is refused when the file is checked, not in the
+middle of a re-solve), a boolean or one of a few names. Anything else is refused by name, including
+every option of a solver that is not built in (its options cannot be judged).
+
+Limits on time (ipopt's ``max_cpu_time`` and ``max_wall_time``, bonmin's ``time_limit``, qpOASES'
+``CPUtime``) are not on the lists: where a solve stops then depends on the machine's speed and
+load, so a stored value would make the same file pass on one machine and fail on another. For the
+same reason of data choosing a verdict, bonmin's ``cutoff`` and ``cutoff_decr`` (which prune nodes
+by objective value, so can cut off the optimum) are not either.
 
 Options typed on a command line (``--solver-option``, ``--mpc-option``, ``solver:NAME,k=v``) are
 the user's own and are not limited here; ``build-dataset`` checks its options with
@@ -19,65 +26,97 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, NamedTuple
 
 from solvers import ACADOS_SOLVERS
 from solvers.base import SolverError
 from solvers.options import parse_option_value
 
-#: the kinds of value an allowed option takes (anything else is a set of allowed names)
-NUMBER, BOOL = "a finite number", "a boolean"
+BOOL = "a boolean"
+
+
+class Range(NamedTuple):
+    """The numbers an option takes: ``lo`` to ``hi``, each end excluded when its ``*_open`` is set,
+    and only whole numbers when ``integer``."""
+
+    lo: float
+    hi: float
+    integer: bool = False
+    lo_open: bool = False
+    hi_open: bool = False
+
+    def admits(self, value: Any) -> bool:
+        """Whether ``value`` (as parsed from JSON or a string) is a number in this range."""
+        if isinstance(value, bool) or not isinstance(value, int if self.integer else (int, float)):
+            return False
+        if not math.isfinite(value):
+            return False
+        above = value > self.lo if self.lo_open else value >= self.lo
+        below = value < self.hi if self.hi_open else value <= self.hi
+        return above and below
+
+    def __str__(self) -> str:
+        kind = "an integer" if self.integer else "a number"
+        return (
+            f"{kind} in {'(' if self.lo_open else '['}{self.lo:g}, {self.hi:g}{')' if self.hi_open else ']'}"
+        )
+
+
+#: iteration counts and the like; cap keeps a file from asking for an unbounded re-solve
+COUNT = Range(0, 10**6, integer=True)
+#: ipopt's (and FATROP's) print levels
+LEVEL = Range(0, 12, integer=True)
+FLAG = Range(0, 1, integer=True)
+#: tolerances, pushes, initial values: positive and below the solvers' "infinity"
+POSITIVE = Range(0, 1e10, lo_open=True, hi_open=True)
+NONNEGATIVE = Range(0, 1e10, hi_open=True)
+#: ipopt's bound fractions: (0, 0.5]
+FRACTION = Range(0, 0.5, lo_open=True)
+UNIT = Range(0, 1, lo_open=True, hi_open=True)
 YES_NO = frozenset({"yes", "no"})
 
 #: Ipopt's own options (bare, ``ipopt.KEY`` or ``{"ipopt": {KEY: ...}}``); bonmin reads them too
 IPOPT: dict[str, Any] = {
-    **dict.fromkeys(
-        (
-            "tol",
-            "max_iter",
-            "max_cpu_time",
-            "max_wall_time",
-            "dual_inf_tol",
-            "constr_viol_tol",
-            "compl_inf_tol",
-            "acceptable_tol",
-            "acceptable_iter",
-            "acceptable_dual_inf_tol",
-            "acceptable_constr_viol_tol",
-            "acceptable_compl_inf_tol",
-            "acceptable_obj_change_tol",
-            "diverging_iterates_tol",
-            "bound_relax_factor",
-            "bound_push",
-            "bound_frac",
-            "slack_bound_push",
-            "slack_bound_frac",
-            "bound_mult_init_val",
-            "constr_mult_init_max",
-            "mu_init",
-            "mu_min",
-            "mu_max",
-            "mu_target",
-            "mu_linear_decrease_factor",
-            "mu_superlinear_decrease_power",
-            "nlp_scaling_max_gradient",
-            "obj_scaling_factor",
-            "warm_start_bound_push",
-            "warm_start_bound_frac",
-            "warm_start_slack_bound_push",
-            "warm_start_slack_bound_frac",
-            "warm_start_mult_bound_push",
-            "max_soc",
-            "watchdog_shortened_iter_trigger",
-            "tiny_step_tol",
-            "limited_memory_max_history",
-            "print_level",
-            "print_frequency_iter",
-            "mumps_mem_percent",
-            "mumps_pivtol",
-        ),
-        NUMBER,
-    ),
+    "tol": POSITIVE,
+    "max_iter": COUNT,
+    "dual_inf_tol": POSITIVE,
+    "constr_viol_tol": POSITIVE,
+    "compl_inf_tol": POSITIVE,
+    "acceptable_tol": POSITIVE,
+    "acceptable_iter": COUNT,
+    "acceptable_dual_inf_tol": POSITIVE,
+    "acceptable_constr_viol_tol": POSITIVE,
+    "acceptable_compl_inf_tol": POSITIVE,
+    "acceptable_obj_change_tol": NONNEGATIVE,
+    "diverging_iterates_tol": POSITIVE,
+    "bound_relax_factor": NONNEGATIVE,
+    "bound_push": POSITIVE,
+    "bound_frac": FRACTION,
+    "slack_bound_push": POSITIVE,
+    "slack_bound_frac": FRACTION,
+    "bound_mult_init_val": POSITIVE,
+    "constr_mult_init_max": NONNEGATIVE,
+    "mu_init": POSITIVE,
+    "mu_min": POSITIVE,
+    "mu_max": POSITIVE,
+    "mu_target": NONNEGATIVE,
+    "mu_linear_decrease_factor": UNIT,
+    "mu_superlinear_decrease_power": Range(1, 2, lo_open=True, hi_open=True),
+    "nlp_scaling_max_gradient": POSITIVE,
+    "obj_scaling_factor": POSITIVE,  # a negative one would turn the minimisation into a maximisation
+    "warm_start_bound_push": POSITIVE,
+    "warm_start_bound_frac": FRACTION,
+    "warm_start_slack_bound_push": POSITIVE,
+    "warm_start_slack_bound_frac": FRACTION,
+    "warm_start_mult_bound_push": POSITIVE,
+    "max_soc": COUNT,
+    "watchdog_shortened_iter_trigger": COUNT,
+    "tiny_step_tol": NONNEGATIVE,
+    "limited_memory_max_history": COUNT,
+    "print_level": LEVEL,
+    "print_frequency_iter": Range(1, 10**6, integer=True),
+    "mumps_mem_percent": COUNT,
+    "mumps_pivtol": Range(0, 1),
     **dict.fromkeys(
         (
             "sb",
@@ -109,53 +148,40 @@ IPOPT: dict[str, Any] = {
 #: Bonmin's own options, besides the Ipopt ones it passes to its NLP solves
 BONMIN: dict[str, Any] = {
     **IPOPT,
-    **dict.fromkeys(
-        (
-            "bb_log_level",
-            "nlp_log_level",
-            "lp_log_level",
-            "milp_log_level",
-            "oa_log_level",
-            "fp_log_level",
-            "time_limit",
-            "node_limit",
-            "iteration_limit",
-            "solution_limit",
-            "allowable_gap",
-            "allowable_fraction_gap",
-            "integer_tolerance",
-            "cutoff",
-            "cutoff_decr",
-            "num_cut_passes",
-        ),
-        NUMBER,
-    ),
+    "bb_log_level": Range(0, 5, integer=True),
+    "nlp_log_level": Range(0, 2, integer=True),
+    "lp_log_level": Range(0, 4, integer=True),
+    "milp_log_level": Range(0, 4, integer=True),
+    "oa_log_level": Range(0, 2, integer=True),
+    "fp_log_level": Range(0, 2, integer=True),
+    "node_limit": COUNT,
+    "iteration_limit": COUNT,
+    "solution_limit": COUNT,
+    "allowable_gap": NONNEGATIVE,
+    "allowable_fraction_gap": NONNEGATIVE,
+    "integer_tolerance": FRACTION,
+    "num_cut_passes": COUNT,
     "algorithm": frozenset({"B-BB", "B-OA", "B-QG", "B-Hyb", "B-Ecp", "B-iFP"}),
     "node_comparison": frozenset({"best-bound", "depth-first", "breadth-first", "dynamic", "best-guess"}),
     "variable_selection": frozenset({"most-fractional", "strong-branching", "reliability-branching"}),
 }
 #: FATROP's own options (bare, ``fatrop.KEY`` or ``{"fatrop": {KEY: ...}}``)
 FATROP: dict[str, Any] = {
-    **dict.fromkeys(
-        (
-            "tol",
-            "acceptable_tol",
-            "acceptable_iter",
-            "max_iter",
-            "max_watchdog_steps",
-            "print_level",
-            "mu_init",
-            "bound_push",
-            "bound_frac",
-            "warm_start_mult_bound_push",
-            "max_soc",
-            "lammax",
-            "kappa_d",
-            "smax",
-            "recalc_y_feas_tol",
-        ),
-        NUMBER,
-    ),
+    "tol": POSITIVE,
+    "acceptable_tol": POSITIVE,
+    "acceptable_iter": COUNT,
+    "max_iter": COUNT,
+    "max_watchdog_steps": COUNT,
+    "print_level": LEVEL,
+    "mu_init": POSITIVE,
+    "bound_push": POSITIVE,
+    "bound_frac": FRACTION,
+    "warm_start_mult_bound_push": POSITIVE,
+    "max_soc": COUNT,
+    "lammax": POSITIVE,
+    "kappa_d": NONNEGATIVE,
+    "smax": POSITIVE,
+    "recalc_y_feas_tol": POSITIVE,
     **dict.fromkeys(
         (
             "warm_start_init_point",
@@ -173,8 +199,8 @@ _NLPSOL: dict[str, Any] = dict.fromkeys(
 )
 _CONVEXIFY: dict[str, Any] = {
     "convexify_strategy": frozenset({"none", "regularize", "eigen-reflect", "eigen-clip"}),
-    "convexify_margin": NUMBER,
-    "max_iter_eig": NUMBER,
+    "convexify_margin": NONNEGATIVE,
+    "max_iter_eig": COUNT,
 }
 #: QP solvers sqpmethod may be given by a file (shipped with CasADi), and their options
 QPSOL = frozenset({"qrqp", "qpoases"})
@@ -191,31 +217,30 @@ QP_OPTIONS: dict[str, Any] = {
         ),
         BOOL,
     ),
-    **dict.fromkeys(("max_iter", "constr_viol_tol", "dual_inf_tol", "min_lam", "nWSR", "CPUtime"), NUMBER),
+    "max_iter": COUNT,
+    "constr_viol_tol": POSITIVE,
+    "dual_inf_tol": POSITIVE,
+    "min_lam": NONNEGATIVE,
+    "nWSR": COUNT,
     "printLevel": frozenset({"none", "low", "medium", "high", "tabular", "debug_iter"}),
 }
 #: sqpmethod's options (all top level: sqpmethod has no prefix of its own)
 SQPMETHOD: dict[str, Any] = {
     **_NLPSOL,
     **_CONVEXIFY,
-    **dict.fromkeys(
-        (
-            "max_iter",
-            "min_iter",
-            "max_iter_ls",
-            "tol_pr",
-            "tol_du",
-            "min_step_size",
-            "beta",
-            "c1",
-            "lbfgs_memory",
-            "merit_memory",
-            "gamma_0",
-            "gamma_max",
-            "gamma_1_min",
-        ),
-        NUMBER,
-    ),
+    "max_iter": COUNT,
+    "min_iter": COUNT,
+    "max_iter_ls": COUNT,
+    "tol_pr": POSITIVE,
+    "tol_du": POSITIVE,
+    "min_step_size": POSITIVE,
+    "beta": UNIT,
+    "c1": UNIT,
+    "lbfgs_memory": COUNT,
+    "merit_memory": Range(1, 10**6, integer=True),
+    "gamma_0": POSITIVE,
+    "gamma_max": POSITIVE,
+    "gamma_1_min": POSITIVE,
     **dict.fromkeys(
         (
             "print_header",
@@ -239,7 +264,7 @@ CASADI: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
         {
             **_NLPSOL,
             "convexify_strategy": _CONVEXIFY["convexify_strategy"],
-            "convexify_margin": NUMBER,
+            "convexify_margin": _CONVEXIFY["convexify_margin"],
             "structure_detection": frozenset({"auto", "manual", "none"}),
         },
         FATROP,
@@ -248,42 +273,37 @@ CASADI: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
 }
 #: acados' solver options (``AcadosOcpOptions``); the QP solvers are the ones its runtime holds
 ACADOS: dict[str, Any] = {
-    **dict.fromkeys(
-        (
-            "tol",
-            "max_iter",
-            "nlp_solver_max_iter",
-            "nlp_solver_tol_stat",
-            "nlp_solver_tol_eq",
-            "nlp_solver_tol_ineq",
-            "nlp_solver_tol_comp",
-            "nlp_solver_step_length",
-            "nlp_solver_ext_qp_res",
-            "qp_tol",
-            "qp_solver_iter_max",
-            "qp_solver_tol_stat",
-            "qp_solver_tol_eq",
-            "qp_solver_tol_ineq",
-            "qp_solver_tol_comp",
-            "qp_solver_cond_N",
-            "qp_solver_cond_ric_alg",
-            "qp_solver_ric_alg",
-            "qp_solver_warm_start",
-            "levenberg_marquardt",
-            "alpha_min",
-            "alpha_reduction",
-            "eps_sufficient_descent",
-            "line_search_use_sufficient_descent",
-            "globalization_use_SOC",
-            "full_step_dual",
-            "exact_hess_cost",
-            "exact_hess_dyn",
-            "exact_hess_constr",
-            "ext_cost_num_hess",
-            "print_level",
-        ),
-        NUMBER,
-    ),
+    "tol": POSITIVE,
+    "max_iter": COUNT,
+    "nlp_solver_max_iter": COUNT,
+    "nlp_solver_tol_stat": POSITIVE,
+    "nlp_solver_tol_eq": POSITIVE,
+    "nlp_solver_tol_ineq": POSITIVE,
+    "nlp_solver_tol_comp": POSITIVE,
+    "nlp_solver_step_length": Range(0, 1, lo_open=True),
+    "nlp_solver_ext_qp_res": FLAG,
+    "qp_tol": POSITIVE,
+    "qp_solver_iter_max": Range(1, 10**6, integer=True),
+    "qp_solver_tol_stat": POSITIVE,
+    "qp_solver_tol_eq": POSITIVE,
+    "qp_solver_tol_ineq": POSITIVE,
+    "qp_solver_tol_comp": POSITIVE,
+    "qp_solver_cond_N": COUNT,
+    "qp_solver_cond_ric_alg": FLAG,
+    "qp_solver_ric_alg": FLAG,
+    "qp_solver_warm_start": Range(0, 2, integer=True),
+    "levenberg_marquardt": NONNEGATIVE,
+    "alpha_min": Range(0, 1, lo_open=True),
+    "alpha_reduction": UNIT,
+    "eps_sufficient_descent": UNIT,
+    "line_search_use_sufficient_descent": FLAG,
+    "globalization_use_SOC": FLAG,
+    "full_step_dual": FLAG,
+    "exact_hess_cost": FLAG,
+    "exact_hess_dyn": FLAG,
+    "exact_hess_constr": FLAG,
+    "ext_cost_num_hess": FLAG,
+    "print_level": COUNT,
     "qp_solver": frozenset({"FULL_CONDENSING_QPOASES", "PARTIAL_CONDENSING_HPIPM", "FULL_CONDENSING_HPIPM"}),
     "hessian_approx": frozenset({"EXACT", "GAUSS_NEWTON"}),
     "regularize_method": frozenset({"NO_REGULARIZE", "MIRROR", "PROJECT", "PROJECT_REDUC_HESS", "CONVEXIFY"}),
@@ -344,8 +364,8 @@ def _judge(solver: str, key: str, value: Any, allowed: Mapping[str, Any]) -> str
                 return why
         return None
     value = parse_option_value(value) if isinstance(value, str) else value
-    if kind == NUMBER:
-        ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if isinstance(kind, Range):
+        ok = kind.admits(value)
     elif kind == BOOL:
         ok = isinstance(value, bool) or (isinstance(value, int) and value in (0, 1))
     else:

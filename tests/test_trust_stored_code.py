@@ -533,3 +533,60 @@ def test_every_casadi_option_that_writes_or_prints_is_checked(kind):
         for value in values:
             f = casadi.Function("f", [x], [2 * x], {name: value})
             assert f.serialize() == plain, f"option {name} survives serialization but is not checked"
+
+
+# -- stored option values ------------------------------------------------------------------------
+#: (options a file stores, the option the refusal must name): out of the solver's documented range,
+#: or a limit whose effect depends on the machine the re-solve runs on
+OUT_OF_RANGE = [
+    ({"max_iter": -5}, "max_iter"),
+    ({"print_level": 1e9}, "print_level"),
+    ({"max_cpu_time": 1e-300}, "max_cpu_time"),
+]
+
+
+@pytest.mark.parametrize(("options", "named"), OUT_OF_RANGE)
+def test_dataset_check_refuses_stored_option_values_a_solver_would_refuse(
+    lq_dataset, tmp_path, options, named
+):
+    edited = with_stored_options(lq_dataset, tmp_path, "ipopt", options)
+    res = CliRunner().invoke(main, ["dataset", "check", str(edited)])
+    assert res.exit_code == 2, res.output
+    (line,) = res.output.strip().splitlines()
+    assert line.startswith("Error: ") and f"'{named}'" in line, line
+
+
+@pytest.mark.parametrize(
+    ("solver", "options", "named"),
+    [
+        ("ipopt", {"max_iter": 2.5}, "max_iter"),
+        ("ipopt", {"max_iter": 10**7}, "max_iter"),
+        ("ipopt", {"ipopt": {"print_level": 13}}, "ipopt.print_level"),
+        ("ipopt", {"tol": 0}, "tol"),
+        ("ipopt", {"tol": 1e10}, "tol"),
+        ("ipopt", {"ipopt.bound_frac": 0.7}, "ipopt.bound_frac"),
+        ("ipopt", {"max_wall_time": 1.0}, "max_wall_time"),
+        ("ipopt", {"obj_scaling_factor": -1.0}, "obj_scaling_factor"),
+        ("bonmin", {"bonmin.time_limit": 1.0}, "bonmin.time_limit"),
+        ("bonmin", {"bonmin.cutoff": -1e9}, "bonmin.cutoff"),
+        ("fatrop", {"fatrop.max_iter": -1}, "fatrop.max_iter"),
+        ("sqpmethod", {"qpsol": "qpoases", "qpsol_options": {"CPUtime": 1e-9}}, "qpsol_options.CPUtime"),
+        ("sqpmethod", {"qpsol_options": {"nWSR": -3}}, "qpsol_options.nWSR"),
+        ("acados", {"nlp_solver_max_iter": -1}, "nlp_solver_max_iter"),
+        ("acados-rti", {"qp_solver_tol_stat": -1e-6}, "qp_solver_tol_stat"),
+    ],
+)
+def test_stored_option_values_outside_their_range_are_refused_by_name(solver, options, named):
+    from solvers.stored_options import stored_options_problem
+
+    why = stored_options_problem(solver, options)
+    assert why is not None and f"'{named}'" in why and "\n" not in why, why
+
+
+def test_dataset_check_passes_stored_option_values_in_range(lq_dataset, tmp_path):
+    """The positive control for the range checks: usual values still make a usable dataset."""
+    edited = with_stored_options(
+        lq_dataset, tmp_path, "ipopt", {"tol": 1e-8, "max_iter": 100, "print_level": 0}
+    )
+    res = CliRunner().invoke(main, ["dataset", "check", str(edited)])
+    assert res.exit_code == 0, res.output
