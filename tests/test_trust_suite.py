@@ -365,11 +365,12 @@ def test_verify_status_passes_only_a_complete_report_whose_every_check_passed():
     assert verify_status(_report(1)) != "passed"  # JSON 1 is not true
 
 
-def test_suite_report_shows_an_incomplete_committed_report_as_incomplete(tmp_path):
-    copy = committed_copy(tmp_path)
-    path = copy / "vehicle" / "verify" / "mlp" / "report.json"  # passes every gate when intact
+def _vehicle_mlp_row_after(copy, edit):
+    """The leaderboard row of the vehicle's mlp (it passes every gate when intact) after ``edit`` of
+    its verify report, from a ``suite report`` that must still succeed."""
+    path = copy / "vehicle" / "verify" / "mlp" / "report.json"
     report = json.loads(path.read_text())
-    report.update(complete=False, passed=False, checks={"bounds": report["checks"]["bounds"]})
+    edit(report)
     path.write_text(json.dumps(report))
     res = cli("suite", "report", "--out", copy)
     assert res.exit_code == 0, res.output
@@ -378,7 +379,15 @@ def test_suite_report_shows_an_incomplete_committed_report_as_incomplete(tmp_pat
         for t in json.loads((copy / "leaderboard.json").read_text())["problems"]
         if t["problem"] == "vehicle"
     )
-    row = next(r for r in vehicle["policies"] if r["method"] == "mlp")
+    return next(r for r in vehicle["policies"] if r["method"] == "mlp")
+
+
+def test_suite_report_shows_an_incomplete_committed_report_as_incomplete(tmp_path):
+    copy = committed_copy(tmp_path)
+    def cut(report):
+        report.update(complete=False, passed=False, checks={"bounds": report["checks"]["bounds"]})
+
+    row = _vehicle_mlp_row_after(copy, cut)
     assert row["status"].startswith("incomplete verify report")
     assert "**mlp** (6 problems)" in (copy / "leaderboard.md").read_text()
     assert "every verify gate on none" in (copy / "leaderboard.md").read_text()
@@ -639,19 +648,7 @@ DEEP_DAMAGE = {
 
 @pytest.mark.parametrize("damage", DEEP_DAMAGE.values(), ids=DEEP_DAMAGE.keys())
 def test_suite_report_shows_a_report_of_the_wrong_types_inside_as_damaged(tmp_path, damage):
-    copy = committed_copy(tmp_path)
-    path = copy / "vehicle" / "verify" / "mlp" / "report.json"
-    report = json.loads(path.read_text())
-    damage(report)
-    path.write_text(json.dumps(report))
-    res = cli("suite", "report", "--out", copy)
-    assert res.exit_code == 0, res.output
-    vehicle = next(
-        t
-        for t in json.loads((copy / "leaderboard.json").read_text())["problems"]
-        if t["problem"] == "vehicle"
-    )
-    row = next(r for r in vehicle["policies"] if r["method"] == "mlp")
+    row = _vehicle_mlp_row_after(committed_copy(tmp_path), damage)
     assert row["status"].startswith("damaged verify report"), row["status"]
 
 
