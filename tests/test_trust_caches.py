@@ -82,7 +82,7 @@ def recomputed_cost(r):
     return edit
 
 
-# -- 8. `dataset cache clear` deletes only what the harness wrote -------------------------------------
+# -- `dataset cache clear` deletes only what the harness wrote -------------------------------------
 
 
 @pytest.fixture
@@ -153,7 +153,7 @@ def test_a_cache_root_that_is_a_file_or_a_symlink_is_one_line(tmp_path, command)
     assert closed_loops.entries(tmp_path / "real")  # nothing deleted through the links
 
 
-# -- 16. `dataset cache list` lists the good entries and reports the bad ones -----------------------
+# -- `dataset cache list` lists the good entries and reports the bad ones -----------------------
 
 
 def test_cache_list_reports_a_malformed_entry_and_lists_the_rest(cache_root):
@@ -172,7 +172,7 @@ def test_cache_list_reports_a_malformed_entry_and_lists_the_rest(cache_root):
     assert [e["key"] for e in json.loads(listed)] == [real.name]
 
 
-# -- 15. `dataset info` of an entry with damaged part metadata --------------------------------------
+# -- `dataset info` of an entry with damaged part metadata --------------------------------------
 
 
 @pytest.mark.parametrize(
@@ -190,7 +190,7 @@ def test_info_of_an_entry_with_damaged_part_metadata_is_one_line(tmp_path, field
     assert field in caplog.text
 
 
-# -- 14. a closed-loop part is used only if its states follow from its controls -------------------
+# -- a closed-loop part is used only if its states follow from its controls -------------------
 
 
 def test_an_intact_part_is_used(tmp_path):
@@ -302,7 +302,7 @@ def test_verify_solves_a_tampered_part_again_and_gets_the_true_cost(tmp_path, so
     assert rows(second) == rows(first)
 
 
-# -- 14. `dataset check` refuses what load (and so verify) refuses ----------------------------------
+# -- `dataset check` refuses what load (and so verify) refuses ----------------------------------
 PART0, PART1 = "parts/part-00000.parquet", "parts/part-00001.parquet"
 
 
@@ -401,7 +401,7 @@ def test_a_row_of_a_part_rewritten_with_its_hash_is_refused(data):
     assert any(p.startswith(PART0) and "dynamics" in p for p in check_dataset(data))
 
 
-# -- 14/15. `bench --from-json` refuses a damaged entry ----------------------------------------------
+# -- `bench --from-json` refuses a damaged entry ----------------------------------------------
 
 
 def entry(name="solver-ipopt", median=2e-3, kind="solver", **info):
