@@ -4,8 +4,9 @@ reports, latency benchmarks): one table per problem, one claims table, figures, 
 Nothing here runs a solver or a policy: every number is read from a file the run wrote, and a
 stage that failed or did not run is a row that says so, not a missing row. The files are data:
 ``run.json`` is type-checked and names registered problems only, a verify report counts as
-passed only when it is complete and says so in full, and figures are written as verify writes
-its own (never through a link).
+passed only when it is complete and says so in full (a check reported, not gated, is shown apart:
+neither a pass nor a failure), and figures are written as verify writes its own (never through a
+link).
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from harness.errors import HarnessError
 from harness.io import InputError, make_folder, read_json, read_jsonl, strict_json, write_text_atomic
 from harness.pipeline import RunError, read_record
 from harness.problems import Problem
-from harness.report import format_table, pyplot, save_figure, verify_status
+from harness.report import SCHEMA, format_table, pyplot, reported_checks, save_figure, verify_status
 from harness.reproduce import check_readme as check_markers
 from harness.suite import CHECKS, KIND, POLICIES, record_problems, slug
 
@@ -59,7 +60,26 @@ VERIFY_TYPES: dict[str, Any] = {
             ]
         },
         "constraints": {
-            "closed_loop?": {"policy!": {"share!?": NUMBER, "share_ucb95!?": NUMBER}},
+            "closed_loop?": {
+                "policy!": {
+                    "step_share!?": NUMBER,
+                    "trajectory_share!?": NUMBER,
+                    "trajectory_ucb95!?": NUMBER,
+                }
+            },
+            "open_loop?": {"policy!": {"step_share!?": NUMBER}},
+        },
+    },
+}
+#: likewise for a report of the schema before (``harness.verify/1``, the committed suite runs): its
+#: constraint tallies are read per step only (its bound treated a trajectory's steps as independent
+#: trials, which they are not: it is not shown)
+VERIFY_TYPES_V1: dict[str, Any] = {
+    **VERIFY_TYPES,
+    "checks": {
+        **VERIFY_TYPES["checks"],
+        "constraints": {
+            "closed_loop?": {"policy!": {"share!?": NUMBER}},
             "open_loop?": {"policy!": {"share!?": NUMBER}},
         },
     },
@@ -143,15 +163,29 @@ def policy_row(out: Path, spec: str, policy: str, record: dict[str, Any], failed
         row["status"] = f"damaged verify report ({err})"
         return row
     status = verify_status(verify, CHECKS.split(","))
-    if not status.startswith("damaged") and (why := wrong_type(verify, VERIFY_TYPES)):
-        status = f"damaged verify report ({why})"
+    if not status.startswith("damaged"):  # an object with checks, so its schema can be read
+        types = VERIFY_TYPES if verify.get("schema") == SCHEMA else VERIFY_TYPES_V1
+        if why := wrong_type(verify, types):
+            status = f"damaged verify report ({why})"
     if not status.startswith("damaged"):
         try:
             row.update(verify_numbers(verify, verify["checks"]))
         except (KeyError, TypeError, AttributeError, ValueError) as err:
             status = f"damaged verify report ({type(err).__name__}: {err})"
+    if not status.startswith("damaged") and (reported := reported_checks(verify["checks"])):
+        row["reported"] = reported
     row["status"] = status
     return row
+
+
+def outcome(row: dict[str, Any]) -> str:
+    """A policy row's verify status as the summary counts it: ``passed`` (every gated check passed,
+    whatever was reported beside), ``reported`` (nothing failed, but no check was gated: neither a
+    pass nor a failure) or ``failing`` (anything else: a failure, a damaged or missing report...)."""
+    status = row.get("status") or ""
+    if status == "passed" or status.startswith("passed; "):
+        return "passed"
+    return "reported" if status.startswith("reported, not gated") else "failing"
 
 
 def verify_numbers(verify: dict[str, Any], checks: dict[str, Any]) -> dict[str, Any]:
@@ -177,8 +211,11 @@ def verify_numbers(verify: dict[str, Any], checks: dict[str, Any]) -> dict[str, 
         row["constraints"] = "none declared"
     elif cons.get("closed_loop"):
         closed, opened = cons["closed_loop"]["policy"], cons["open_loop"]["policy"]
-        row["violation_share"], row["violation_ub95"] = closed["share"], closed["share_ucb95"]
-        row["open_loop_violation_share"] = opened["share"]
+        step = "step_share" if verify.get("schema") == SCHEMA else "share"  # an older report: steps only
+        row["violation_share"], row["open_loop_violation_share"] = closed[step], opened[step]
+        if step == "step_share":
+            row["violation_state_share"] = closed["trajectory_share"]
+            row["violation_state_ub95"] = closed["trajectory_ucb95"]
     return row
 
 
@@ -265,7 +302,7 @@ def _num(v: Any, fmt: str = ".3g") -> str:
 def table_lines(t: dict[str, Any]) -> list[str]:
     """One problem's table in Markdown, failing policies first."""
     rows = []
-    order = sorted(t["policies"], key=lambda r: r.get("status") == "passed")
+    order = sorted(t["policies"], key=lambda r: outcome(r) == "passed")
     for r in order:
         ci = r.get("L_ratio_ci") or [None, None]
         rows.append(
@@ -277,8 +314,10 @@ def table_lines(t: dict[str, Any]) -> list[str]:
                 "Bellman gap V/V*-1 (worst N)": _pct(r.get("bellman_gap_worst_N")),
                 "L ratio at c_max [95% CI]": f"{_num(r.get('L_ratio'), '.4f')} [{_num(ci[0], '.4f')}, "
                 f"{_num(ci[1], '.4f')}] (c={r.get('c_max', '—')})",
-                "violations: closed loop (95% ub); open loop": f"{_pct(r.get('violation_share'))} "
-                f"({_pct(r.get('violation_ub95'))}); {_pct(r.get('open_loop_violation_share'))}"
+                "violations: closed-loop states (95% ub); steps closed, open": (
+                    f"{_pct(r.get('violation_state_share'))} ({_pct(r.get('violation_state_ub95'))}); "
+                    f"{_pct(r.get('violation_share'))}, {_pct(r.get('open_loop_violation_share'))}"
+                )
                 if "violation_share" in r
                 else r.get("constraints", "—"),
                 "train s (it)": r.get("train_note")
@@ -487,14 +526,20 @@ def write_leaderboard(out: Path) -> Path:
         f"`{t['problem']}` {r['method']}: {r['status']}"
         for t in tables
         for r in t["policies"]
-        if r.get("status") != "passed"
+        if outcome(r) == "failing"
+    ]
+    reported = [
+        f"`{t['problem']}` {r['method']}: {', '.join(r['reported'])}"
+        for t in tables
+        for r in t["policies"]
+        if r.get("reported")
     ]
     machine = record.get("machine", {})
     lines = [
         f"# Suite leaderboard ({record.get('profile', '?')} profile)",
         "",
         LEADERBOARD_START,
-        *summary_lines(tables, rows, failing),
+        *summary_lines(tables, rows, failing, reported),
         LEADERBOARD_END,
         "",
         "## Per problem",
@@ -504,8 +549,12 @@ def write_leaderboard(out: Path) -> Path:
         "faster than the fastest certified exact solver and acados SQP-RTI in the same benchmark run. "
         "`certified`: the share of the timed points whose solution passes the KKT certificate "
         "(solvers/certificate.py); only a solver certified on every point can be the fastest exact one. "
-        "RTI is one SQP iteration per step, not a solve. The violation column is the policy's: closed-loop "
-        "steps over a path constraint (95% Clopper-Pearson upper bound), then open-loop rollout steps.",
+        "RTI is one SQP iteration per step, not a solve. The violation column is the policy's: the share "
+        "of closed-loop initial states whose trajectory (at some c) crosses a path constraint, with its "
+        "one-sided 95% Clopper-Pearson upper bound (the initial states are the i.i.d. trials; the steps "
+        "of one trajectory are not independent), then the shares of closed-loop and open-loop rollout "
+        "steps that cross one (descriptive, no bound). A report made before the bound was per initial "
+        "state shows — for it.",
         "",
     ]
     for t in tables:
@@ -544,7 +593,7 @@ def method_summary(tables: list[dict[str, Any]]) -> list[str]:
             for p, r in rows
             if r.get("L_ratio") is not None and within_gate(r["L_ratio"] - 1, max_ratio, "two-sided")
         ]
-        every = [p for p, r in rows if r.get("status") == "passed"]
+        every = [p for p, r in rows if outcome(r) == "passed"]
         fast = [r["x_fastest_exact"] for _, r in rows if r.get("x_fastest_exact")]
         speed = (
             f"batch-1 latency {min(fast):.1f}x to {max(fast):.1f}x faster than the fastest certified exact "
@@ -564,14 +613,18 @@ def _listed(problems: list[str]) -> str:
     return f"{len(problems)} ({', '.join(problems)})" if problems else "none"
 
 
-def summary_lines(tables: list[dict[str, Any]], rows: list[dict[str, Any]], failing: list[str]) -> list[str]:
-    """What the README repeats: per policy where it met the gates, what failed, the claims table."""
+def summary_lines(
+    tables: list[dict[str, Any]], rows: list[dict[str, Any]], failing: list[str], reported: list[str]
+) -> list[str]:
+    """What the README repeats: per policy where it met the gates, what failed, what was reported but
+    not gated (neither a pass nor a failure), the claims table."""
     return [
         "## Summary",
         "",
         *(method_summary(tables) or ["No policy was verified in this run."]),
         "",
         *(["Failing: " + "; ".join(failing) + ".", ""] if failing else []),
+        *([f"Reported, not gated (not a pass, not a failure): {'; '.join(reported)}.", ""] * bool(reported)),
         "## The paper's claims per problem",
         "",
         format_table(rows, markdown=True) if rows else "No RMPC policy was verified in this run.",

@@ -12,7 +12,6 @@ from __future__ import annotations
 import datetime
 import io
 import json
-import math
 import platform
 from collections.abc import Sequence
 from pathlib import Path
@@ -22,10 +21,17 @@ import numpy as np
 
 from harness.io import package_versions, strict_json, write_atomic, write_text_atomic
 
-#: report.json ``schema`` value; bump when a documented key changes meaning
-SCHEMA = "harness.verify/1"
+#: report.json ``schema`` value; bump when a documented key changes meaning (2: the ``reported``
+#: verdict, and the constraints section's bound over initial states instead of steps)
+SCHEMA = "harness.verify/2"
 #: a verdict (report.json's ``verdict`` key, of the run and of each check) as people read it
-VERDICTS = {"pass": "PASS", "fail": "FAIL", "vacuous": "CHECKED NOTHING", "incomplete": "INCOMPLETE"}
+VERDICTS = {
+    "pass": "PASS",
+    "fail": "FAIL",
+    "vacuous": "CHECKED NOTHING",
+    "reported": "REPORTED, NOT GATED",
+    "incomplete": "INCOMPLETE",
+}
 _VERSIONED = ("rmpc-harness", "numpy", "scipy", "casadi", "torch", "matplotlib")
 
 
@@ -46,21 +52,6 @@ def save_figure(fig: Any, path: Path, dpi: int) -> str:
     pyplot().close(fig)
     write_atomic(Path(path), buffer.getvalue())
     return Path(path).name
-
-
-def mean_ci(values: np.ndarray, level: float = 0.95) -> tuple[float, float, float]:
-    """Mean and Student-t confidence interval; a single value or no spread gives a zero-width one."""
-    from scipy import stats
-
-    v = np.asarray(values, dtype=float).reshape(-1)
-    if v.size == 0:
-        return math.nan, math.nan, math.nan
-    mean = float(v.mean())
-    sem = float(stats.sem(v)) if v.size > 1 else 0.0
-    if not np.isfinite(sem) or sem == 0.0:
-        return mean, mean, mean
-    lo, hi = stats.t.interval(level, df=v.size - 1, loc=mean, scale=sem)
-    return mean, float(lo), float(hi)
 
 
 def cpu_name() -> str:
@@ -110,12 +101,19 @@ def format_table(rows: Sequence[dict[str, Any]], markdown: bool = False) -> str:
     )
 
 
+def reported_checks(checks: dict[str, Any]) -> list[str]:
+    """The checks of a report whose verdict is ``reported`` (reported, not gated)."""
+    return [name for name, section in checks.items() if section.get("verdict") == "reported"]
+
+
 def verify_status(report: Any, planned: Sequence[str] = ()) -> str:
     """A verify report (``report.json`` as read, any shape) in one phrase: ``passed`` only when it is
     complete (``complete`` the JSON true, each of ``planned`` among its checks) and its ``passed``
-    and every check's are the JSON true; else ``failed: CHECKS``, ``incomplete verify report
+    and every gated check's are the JSON true; else ``failed: CHECKS``, ``incomplete verify report
     (...)`` or ``damaged verify report (...)``. Whatever a report adds (a gate that checked
-    nothing, say), anything short of that full pass is never shown as one."""
+    nothing, say), anything short of that full pass is never shown as one. A check reported, not
+    gated, is neither: ``passed; reported, not gated: CHECKS`` beside a pass, ``reported, not
+    gated: CHECKS (no check was gated)`` when nothing else ran, appended to a failure."""
     checks = report.get("checks") if isinstance(report, dict) else None
     if not isinstance(checks, dict) or not checks or not all(isinstance(v, dict) for v in checks.values()):
         return "damaged verify report (no checks in it)"
@@ -130,10 +128,22 @@ def verify_status(report: Any, planned: Sequence[str] = ()) -> str:
     if not report["complete"] or missing:
         gone = f"; {', '.join(missing)} missing" if missing else ""
         return f"incomplete verify report (only {', '.join(checks)} ran{gone})"
-    failed = [k for k, v in checks.items() if not v["passed"]]
+    reported = reported_checks(checks)
+    claimed = [k for k in reported if checks[k]["passed"]]
+    if claimed:
+        return f"damaged verify report ({', '.join(claimed)}: passed, but reported, not gated)"
+    failed = [k for k, v in checks.items() if not v["passed"] and k not in reported]
+    note = f"reported, not gated: {', '.join(reported)}" if reported else ""
     if report["passed"]:
-        return f"damaged verify report (passed, but {', '.join(failed)} failed)" if failed else "passed"
-    return "failed: " + (", ".join(failed) or "the report is not passed, though no check is marked failed")
+        if failed:
+            return f"damaged verify report (passed, but {', '.join(failed)} failed)"
+        if len(reported) == len(checks):
+            return "damaged verify report (passed, but no check was gated)"
+        return "; ".join(["passed", *([note] if note else [])])
+    if len(reported) == len(checks):
+        return f"{note} (no check was gated)"
+    failures = ", ".join(failed) or "the report is not passed, though no check is marked failed"
+    return "; ".join([f"failed: {failures}", *([note] if note else [])])
 
 
 #: summary columns that name a row: its plant or budget profile, then its c or N
@@ -142,22 +152,29 @@ _GROUP_KEYS, _AT_KEYS = ("plant", "profile"), ("c", "N")
 
 def check_verdicts(report: dict[str, Any]) -> list[dict[str, Any]]:
     """Every check of a verify report (its ``report.json`` as a dict) with its verdict, failures
-    first and otherwise in run order, and what failed: a report that lists only what held hides the
-    run's failures."""
+    first, then checks reported, not gated (``verdict`` the text REPORTED, NOT GATED: neither a pass
+    nor a failure), then passes, each in run order, and what failed: a report that lists only what
+    held hides the run's failures."""
     rows = []
+    reported = reported_checks(report["checks"])
     for name, section in report["checks"].items():
         summary = section.get("summary") or []
         failed = [row for row in summary if any(value is False for value in row.values())]
         vacuous = section.get("vacuous")
+        what = f"checked nothing: {vacuous}" if vacuous else failures_text(failed) or "-"
+        if name in reported:
+            what = f"reported, not gated: {section.get('reported')}"
         rows.append(
             {
                 "check": name,
-                "verdict": section.get("passed") is True,  # the JSON true only: "no" is not a pass
+                # the JSON true only: "no" is not a pass
+                "verdict": VERDICTS["reported"] if name in reported else section.get("passed") is True,
                 "failing rows": f"{len(failed)} of {len(summary)}",
-                "what failed": f"checked nothing: {vacuous}" if vacuous else failures_text(failed) or "-",
+                "what failed": what,
             }
         )
-    return sorted(rows, key=lambda row: row["verdict"])  # a stable sort: run order within each verdict
+    rank = {False: 0, VERDICTS["reported"]: 1, True: 2}
+    return sorted(rows, key=lambda row: rank[row["verdict"]])  # stable: run order within each verdict
 
 
 def failures_text(rows: Sequence[dict[str, Any]]) -> str:
@@ -254,9 +271,11 @@ def _verdict(part: dict[str, Any]) -> str:
 def render_markdown(report: dict[str, Any]) -> str:
     """The human-readable report: header, then one section per check with its table and figures."""
     head = report["header"]
+    reported = reported_checks(report["checks"])
     lines = [
         f"# Verification report: {_verdict(report)}",
         "",
+        *([f"- reported, not gated (not a pass, not a failure): {', '.join(reported)}"] if reported else []),
         f"- policy: `{head.get('policy')}`",
         f"- dataset: `{head.get('dataset')}` (hash `{head.get('dataset_hash')}`)",
         f"- problem: `{json.dumps(head.get('problem'))}`",
@@ -269,6 +288,8 @@ def render_markdown(report: dict[str, Any]) -> str:
         lines += [f"## {name}: {_verdict(section)}", ""]
         if section.get("vacuous"):
             lines += [f"**Checked nothing** (not a pass): {section['vacuous']}.", ""]
+        if name in reported:
+            lines += [f"**Reported, not gated** (not a pass, not a failure): {section.get('reported')}.", ""]
         if section.get("description"):
             lines += [section["description"], ""]
         lines += [format_table(section["summary"], markdown=True), ""]

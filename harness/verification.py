@@ -4,7 +4,9 @@ Is a policy a faithful and safe approximation of N-step MPC, for every N? Every 
 resolved and validated first (:class:`~harness.checks.base.VerifyError`, nothing has run),
 then the checks run in report order, and ``report.json``/``report.md`` are written before the
 first and rewritten after each one, so a later failure loses nothing. A check whose gate judged no
-row has the verdict ``vacuous`` (:func:`harness.checks.base.settle`): the run does not pass.
+row has the verdict ``vacuous`` (:func:`harness.checks.base.settle`): the run does not pass. One
+whose gate is off is ``reported`` (reported, not gated): neither a pass nor a failure, so the run
+passes when every gated check passed, but not when no check was gated.
 ``harness verify`` only parses its options into this.
 """
 
@@ -59,7 +61,8 @@ class Settings:
     mpc_solver: str = "ipopt"
     mpc_options: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     #: where exact-MPC closed loops are kept and reused (:mod:`harness.dataset.closed_loops`):
-    #: True the default root (``$RMPC_HARNESS_CACHE`` or ``~/.cache/rmpc-harness``), a path, or
+    #: True the default root (``$RMPC_HARNESS_CACHE``, else the platform's user cache dir:
+    #: ``$XDG_CACHE_HOME/rmpc-harness`` on Linux), a path, or
     #: False to solve every closed loop and keep none
     mpc_cache: bool | str | Path = True
     workers: int | None = None
@@ -95,20 +98,24 @@ class Report:
 
     @property
     def passed(self) -> bool:
-        """Every planned check ran and passed (an incomplete report never passes, nor one with a check
-        that checked nothing)."""
-        return self.complete and all(s.passed for s in self.sections.values())
+        """Every gated check passed: all planned checks ran, each passed or is reported, not gated, and
+        at least one passed (an incomplete report never passes, nor one with a check that checked
+        nothing, nor one whose every check was only reported)."""
+        return self.verdict == "pass"
 
     @property
     def verdict(self) -> str:
         """``pass``; ``fail`` (a check failed); ``incomplete`` (not every check ran, none failed);
-        ``vacuous`` (all ran, none failed, but at least one checked nothing)."""
+        ``vacuous`` (all ran, none failed, but at least one checked nothing); ``reported`` (all ran,
+        none failed or checked nothing, but none was gated: every one is reported, not gated)."""
         verdicts = {s.verdict for s in self.sections.values()}
         if "fail" in verdicts:
             return "fail"
         if not self.complete:
             return "incomplete"
-        return "vacuous" if "vacuous" in verdicts else "pass"
+        if "vacuous" in verdicts:
+            return "vacuous"
+        return "pass" if "pass" in verdicts else "reported"
 
     def as_dict(self) -> dict[str, Any]:
         return {

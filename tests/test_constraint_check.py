@@ -58,17 +58,20 @@ def test_full_throttle_fails_exact_mpc_beside_it_passes(di_data, tmp_path, mpc_c
     assert not section.passed and not report.passed
     for mode in POLICY_ROWS:
         policy, mpc = rows[mode, False], rows[mode, True]
-        assert policy["passed"] is False and policy["share_ucb95"] > policy["share"] > 0
+        assert policy["passed"] is False and policy["step_share"] > 0
+        assert policy["trajectory_ucb95"] >= policy["trajectory_share"] > 0
         assert policy["max h[v <= v_max]"] > 0.1
-        assert mpc["violating"] == 0 and mpc["passed"] is None  # shown beside, not gated
+        assert mpc["violating_steps"] == 0 and mpc["passed"] is None  # shown beside, not gated
         assert max(v for k, v in mpc.items() if k.startswith("max h")) <= 1e-6
     # the counts are the closed form's, not merely positive
     d = section.details
     v0 = np.array(report.sections["closed_loop"].details["initial_states"])[:, 1]
     assert d["closed_loop"]["policy"]["steps"] == len(CYCLES) * STATES * STEPS
-    assert d["closed_loop"]["policy"]["violating"] == len(CYCLES) * throttle_violations(v0, STEPS)
+    assert d["closed_loop"]["policy"]["violating_steps"] == len(CYCLES) * throttle_violations(v0, STEPS)
     x0 = load_dataset(di_data).x0
-    assert d["open_loop"]["policy"]["violating"] == sum(throttle_violations(x0[:, 1], n) for n in HORIZONS)
+    assert d["open_loop"]["policy"]["violating_steps"] == sum(
+        throttle_violations(x0[:, 1], n) for n in HORIZONS
+    )
     assert d["open_loop"]["policy"]["steps"] == len(x0) * sum(HORIZONS)
     # exact MPC was solved once per c (by closed_loop) and reused here
     assert sorted(c for call in mpc_calls for c in call) == CYCLES
@@ -81,7 +84,7 @@ def test_exact_mpc_policy_passes_on_the_active_limit(di_data, tmp_path, mpc_call
     report = run("solver:ipopt", di_data, tmp_path, cycles=[4], steps=15, initial_states=2)
     section = report.sections["constraints"]
     assert section.passed and report.passed
-    assert all(row["violating"] == 0 and row["steps"] > 0 for row in section.summary)
+    assert all(row["violating_steps"] == 0 and row["steps"] > 0 for row in section.summary)
     assert [row["passed"] for row in section.summary] == [True, None, True, None]
     # zero violations is not for want of trying: the optimum rides |v| = 1 in both modes
     for mode in POLICY_ROWS:
@@ -93,17 +96,17 @@ def test_exact_mpc_policy_passes_on_the_active_limit(di_data, tmp_path, mpc_call
 
 def test_tally_counts_tolerance_and_nonfinite_steps():
     h = np.array([[1e-6, -1.0], [2e-6, -1.0], [np.nan, -1.0], [-0.5, -0.2]])
-    t = tally(h, ("a", "b"), 1e-6)
-    assert (t["steps"], t["violating"], t["nonfinite"]) == (4, 2, 1)  # h = tol is within tolerance
-    assert t["share"] == 0.5 and t["share_ucb95"] == clopper_pearson_upper(2, 4)
+    t = tally(h, ("a", "b"), 1e-6)  # one step per initial state
+    assert (t["steps"], t["violating_steps"], t["nonfinite"]) == (4, 2, 1)  # h = tol is within tolerance
+    assert t["step_share"] == 0.5 and t["trajectory_ucb95"] == clopper_pearson_upper(2, 4)
     assert t["max_h"] == {"a": 2e-6, "b": -0.2}  # over the finite steps
-    assert t["guarantee"] is None and t["share_upper"] == clopper_pearson_upper(2, 4, 0.95)
+    assert t["guarantee"] is None and t["trajectory_upper"] == clopper_pearson_upper(2, 4, 0.95)
 
 
 def test_tally_bound_at_guarantee_delta_and_the_guarantee_use_the_constraint_tolerance():
-    h = np.array([[0.5e-6], [2e-6]] + [[-1.0]] * 98)  # one violation beyond tol = 1e-6 in 100 steps
+    h = np.array([[0.5e-6], [2e-6]] + [[-1.0]] * 98)  # one violation beyond tol = 1e-6 in 100 states
     t = tally(h, ("a",), 1e-6, delta=0.1, guarantee=Guarantee(eps=1.0, mu=0.05, delta=0.05))
-    assert t["confidence"] == 0.9 and t["share_upper"] == clopper_pearson_upper(1, 100, 0.9)
+    assert t["confidence"] == 0.9 and t["trajectory_upper"] == clopper_pearson_upper(1, 100, 0.9)
     g = t["guarantee"]
     assert (g["eps"], g["n"], g["k"]) == (1e-6, 100, 1)  # the guarantee's own eps = 1 would count 0
     assert g["certified"] == (clopper_pearson_upper(1, 100, 0.95) <= 0.05)

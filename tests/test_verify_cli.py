@@ -52,7 +52,7 @@ def test_exact_lq_policy_passes_every_check(lq_data, tmp_path):
     assert result.exit_code == 0, result.output
     assert "== policy_error: PASS ==" in result.output and "verify: PASS" in result.output
     report = json.loads((out / "report.json").read_text())
-    assert report["passed"] and report["complete"] and report["schema"] == "harness.verify/1"
+    assert report["passed"] and report["complete"] and report["schema"] == "harness.verify/2"
     assert list(report["checks"]) == [
         "policy_error",
         "bellman",

@@ -7,7 +7,9 @@ them from there) and ``run(context) -> Section``, which only computes. ``figures
 
 A section that passes although its gate judged no row (every horizon below the gate's first N, a
 plugin's empty table...) checked nothing: :func:`settle` gives it the verdict ``vacuous``, which is
-not a pass, for every check alike.
+not a pass, for every check alike. A section whose gate is off (falsify without
+``max_worst_error``) or that has none says why in :attr:`Section.reported`: if nothing it gates
+regardless failed, its verdict is ``reported`` ("reported, not gated"), neither a pass nor a failure.
 """
 
 from __future__ import annotations
@@ -112,6 +114,9 @@ class Section:
     figures: list[str] = dataclasses.field(default_factory=list)
     #: why the gate judged nothing, set by :func:`settle` (the verdict is then ``vacuous``)
     vacuous: str | None = None
+    #: why the section is reported, not gated (its gate is off, or it has none), set by the check: a
+    #: section that passed then has the verdict ``reported``, one that failed still fails (:func:`settle`)
+    reported: str | None = None
 
     @property
     def judged_rows(self) -> int:
@@ -121,15 +126,18 @@ class Section:
 
     @property
     def verdict(self) -> str:
-        """``pass``, ``fail``, or ``vacuous``: it passed, but its gate checked nothing (not a pass)."""
+        """``pass``, ``fail``, ``vacuous`` (it passed, but its gate checked nothing: not a pass) or
+        ``reported`` (nothing failed, but its gate is off: neither a pass nor a failure)."""
         if self.vacuous is not None:
             return "vacuous"
+        if self.reported is not None:
+            return "reported"
         return "pass" if self.passed else "fail"
 
     def as_dict(self) -> dict[str, Any]:
-        """The report.json section: ``passed``, ``verdict`` (and ``vacuous``, why, when it checked
-        nothing), ``description``, the details, ``summary``, ``figures``."""
-        why = {"vacuous": self.vacuous} if self.vacuous is not None else {}
+        """The report.json section: ``passed``, ``verdict`` (and ``vacuous`` or ``reported``, why, when
+        it checked nothing or gated nothing), ``description``, the details, ``summary``, ``figures``."""
+        why = {key: value for key in ("vacuous", "reported") if (value := getattr(self, key)) is not None}
         return {
             "passed": bool(self.passed),
             "verdict": self.verdict,
@@ -180,6 +188,15 @@ class Context:
     def progress(self) -> bool:
         return bool(self.settings.progress)
 
+    @property
+    def dataset_sampler(self) -> dict[str, Any] | None:
+        """The sampler spec the dataset's points were drawn with (its manifest's ``spec.sampler``);
+        None without a dataset or for one built from a points file."""
+        manifest = (self.data.manifest or {}) if self.data is not None else {}
+        spec = manifest.get("spec")
+        sampler = spec.get("sampler") if isinstance(spec, dict) else None
+        return sampler if isinstance(sampler, dict) else None
+
 
 class Check:
     """Base class of a check; subclasses set the class attributes and implement :meth:`run`."""
@@ -209,11 +226,23 @@ class Check:
         return f"none of its {len(section.summary)} summary row(s) has a PASS/FAIL verdict"
 
 
+def _judge(check: Check, section: Section, ctx: Context) -> None:
+    """The verdict of a section as :meth:`Check.run` returned it: a failure fails, gated or not (a
+    reported section's non-finite output); a pass of a section reported, not gated, is no pass
+    (``reported``); a pass whose gate judged no row is none either (``vacuous``)."""
+    if not section.passed:
+        section.reported = None
+    elif section.reported is not None:
+        section.passed = False
+    elif section.judged_rows == 0:
+        section.passed, section.vacuous = False, check.nothing_checked(section, ctx)
+
+
 def settle(check: Check, section: Any, ctx: Context) -> Section:
-    """``section`` as the report keeps it: what ``run`` returned must be a :class:`Section` of the
-    documented types (:class:`VerifyError` otherwise: a plugin returning None), and a pass whose gate
-    judged no row (:attr:`Section.judged_rows` 0), here or in a section nested in its details (one
-    per plant), is no pass: its verdict becomes ``vacuous``, with the check's reason."""
+    """``section`` as the report keeps it (called once, on what ``run`` returned): it must be a
+    :class:`Section` of the documented types (:class:`VerifyError` otherwise: a plugin returning
+    None); then :func:`_judge` gives it and each section nested in its details (one per plant) its
+    verdict: a pass that judged no row is ``vacuous``, one reported, not gated, is ``reported``."""
     what = f"check {check.name!r}: run() returned"
     if not isinstance(section, Section):
         raise VerifyError(f"{what} {type(section).__name__}, not a harness.checks.base.Section")
@@ -223,13 +252,14 @@ def settle(check: Check, section: Any, ctx: Context) -> Section:
         raise VerifyError(f"{what} a Section whose summary is not a list of dicts (one per table row)")
     if not isinstance(section.details, dict):
         raise VerifyError(f"{what} a Section whose details are {type(section.details).__name__}, not a dict")
+    if section.reported is not None and not isinstance(section.reported, str):
+        raise VerifyError(f"{what} a Section whose reported is {type(section.reported).__name__}, not text")
     section.passed = bool(section.passed)
-    if section.passed and section.judged_rows == 0:
-        section.passed, section.vacuous = False, check.nothing_checked(section, ctx)
+    _judge(check, section, ctx)
     for value in section.details.values():
         for sub in value.values() if isinstance(value, dict) else [value]:
-            if isinstance(sub, Section) and sub.passed and sub.judged_rows == 0:
-                sub.passed, sub.vacuous = False, check.nothing_checked(sub, ctx)
+            if isinstance(sub, Section):
+                _judge(check, sub, ctx)
     return section
 
 

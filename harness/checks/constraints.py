@@ -9,11 +9,15 @@ Two modes, each for the policy and for exact MPC, every state reached by the mod
   taken from :attr:`~harness.checks.base.Context.mpc_closed_loops` when that check solved them;
   failed MPC solves are applied, counted and checked).
 
-A step violates when ``max_j h_j > constraint_tol`` (a non-finite ``h`` is a violation). Per mode and
-controller: steps n, violating steps k, k/n, the one-sided 95% Clopper-Pearson upper bound on the
-violation probability (steps taken as independent trials) and the largest ``h_j`` per constraint.
-The gate is the policy's share (``<= max_violation_share``, default 0); MPC's rows are shown beside
-it, not gated. Control bounds are the bounds check's job.
+A step violates when ``max_j h_j > constraint_tol`` (a non-finite ``h`` is a violation), a trajectory
+when any of its steps does. The independent trials are the initial states (drawn i.i.d.), not the
+steps: the steps of one trajectory are strongly correlated. So per mode and controller: the
+initial states n, those whose trajectory violates (at any N, or any c, of the run) k, k/n and the
+one-sided 95% Clopper-Pearson upper bound on the probability that an initial state drawn from the
+same distribution gives a violating trajectory; beside it, descriptive and with no bound, the steps,
+violating steps and their share; and the largest ``h_j`` per constraint. The gate is the policy's
+share of violating steps (``<= max_violation_share``, default 0: no violation at all); MPC's rows are
+shown beside it, not gated. Control bounds are the bounds check's job.
 """
 
 from __future__ import annotations
@@ -50,7 +54,7 @@ MAX_VIOLATION_SHARE = Threshold(
     low=0,
     high=1,
 )
-#: confidence level of the one-sided upper bound on the violation probability
+#: confidence level of the one-sided upper bound on the share of violating trajectories
 LEVEL = 0.95
 NO_CONSTRAINTS = "no path constraints: the problem declares none, nothing to check"
 
@@ -67,24 +71,44 @@ def tally(
     tol: float,
     delta: float = 1 - LEVEL,
     guarantee: Guarantee | None = None,
+    units: np.ndarray | None = None,
 ) -> dict[str, Any]:
-    """Counts of constraint values ``h (..., n_h)`` (one row a step): steps, violating steps (max_j h_j
-    > tol, or a non-finite h), their share and its 95% upper bound, the upper bound at 1 - ``delta``,
-    the ``guarantee`` verdict on violations (its eps is not used: a violation is max_j h_j > tol), and
-    the largest h_j per name."""
-    rows = np.asarray(h, dtype=float).reshape(-1, len(names))
+    """Violations in constraint values ``h (K, ..., n_h)``, one row of ``n_h`` a step, each step on the
+    trajectory of one initial state: ``h``'s first index, or ``units`` (one id per step, in ``h``'s
+    order) when rollouts of several lengths are pooled. A step violates when max_j h_j > ``tol`` (or
+    h is not finite), a trajectory when one of its steps does.
+
+    Per initial state, the i.i.d. trials: ``trajectories`` n, ``violating_trajectories`` k,
+    ``trajectory_share`` k/n, ``trajectory_ucb95`` (one-sided 95% Clopper-Pearson upper bound on
+    the probability that a drawn initial state gives a violating trajectory), ``trajectory_upper``
+    (the same at ``confidence`` 1 - ``delta``) and the ``guarantee`` verdict on them (its eps is not
+    used). Per step, descriptive (the steps of one trajectory are correlated: no bound): ``steps``,
+    ``violating_steps``, ``step_share``, ``nonfinite``. And the largest h_j per name."""
+    h = np.asarray(h, dtype=float)
+    rows = h.reshape(-1, len(names))
+    if units is None:
+        units = np.repeat(np.arange(h.shape[0]), rows.shape[0] // h.shape[0] if h.shape[0] else 0)
+    units = np.asarray(units).reshape(-1)
+    if units.size != rows.shape[0]:
+        raise ValueError(f"tally needs an initial state per step, got {units.size} for {rows.shape[0]} steps")
     finite = np.all(np.isfinite(rows), axis=1)
     worst = worst_h(rows, len(names))
-    ex = exceedance(worst, tol, delta)
-    n, k = ex["n"], ex["k"]
+    ids, where = np.unique(units, return_inverse=True)
+    per_state = np.full(ids.size, -np.inf)
+    np.maximum.at(per_state, where, worst)  # a trajectory is as bad as its worst step
+    ex = exceedance(per_state, tol, delta)
+    steps, violating = worst.size, int(np.sum(~(worst <= tol)))
     return {
-        "steps": n,
-        "violating": k,
-        "share": ex["share"],
-        "share_ucb95": clopper_pearson_upper(k, n, LEVEL),
-        "share_upper": ex["upper"],
+        "trajectories": ex["n"],
+        "violating_trajectories": ex["k"],
+        "trajectory_share": ex["share"],
+        "trajectory_ucb95": clopper_pearson_upper(ex["k"], ex["n"], LEVEL),
+        "trajectory_upper": ex["upper"],
         "confidence": ex["confidence"],
-        "guarantee": certify(worst, guarantee, eps=tol) if guarantee is not None else None,
+        "guarantee": certify(per_state, guarantee, eps=tol) if guarantee is not None else None,
+        "steps": steps,
+        "violating_steps": violating,
+        "step_share": violating / steps if steps else float("nan"),
         "nonfinite": int(np.sum(~finite)),
         "max_h": {
             name: float(np.max(rows[finite, j])) if finite.any() else float("nan")
@@ -127,19 +151,22 @@ class ConstraintCheck(Check):
         for mode, runs in (("open loop", open_loop), ("closed loop", closed_loop)):
             for who in ("policy", "mpc"):
                 t = runs[who]
-                ok = bool(t["steps"] and t["share"] <= gate) if who == "policy" else None
+                ok = bool(t["steps"] and t["step_share"] <= gate) if who == "policy" else None
+                n = t["trajectories"]
                 rows.append(
                     {
                         "mode": mode,
                         "controller": ctx.policy.name if who == "policy" else f"MPC {runs['mpc_solver']}",
-                        **{k: t[k] for k in ("steps", "violating", "share", "share_ucb95", "nonfinite")},
-                        # the bound at 1 - guarantee_delta, unless that is share_ucb95 again
+                        **{k: t[k] for k in ("trajectories", "violating_trajectories", "trajectory_share")},
+                        "trajectory_ucb95": t["trajectory_ucb95"],
+                        # the bound at 1 - guarantee_delta, unless that is trajectory_ucb95 again
                         **(
-                            {f"share_ub{t['confidence']:.3g}": f"{t['share_upper']:.3g} (n={t['steps']})"}
+                            {f"trajectory_ub{t['confidence']:.3g}": f"{t['trajectory_upper']:.3g} (n={n})"}
                             if not math.isclose(t["confidence"], LEVEL)
                             else {}
                         ),
                         **({"guarantee": certificate_text(t["guarantee"])} if t["guarantee"] else {}),
+                        **{k: t[k] for k in ("steps", "violating_steps", "step_share", "nonfinite")},
                         "mpc_failed": runs["mpc_failed"] if who == "mpc" else None,
                         **{f"max h[{name}]": v for name, v in t["max_h"].items()},
                         "passed": ok,
@@ -166,15 +193,16 @@ class ConstraintCheck(Check):
         """Every N: the policy's shrinking-horizon rollout and the stored optima, on the model."""
         pb, data, names = ctx.problem, ctx.data, ctx.problem.constraint_names
         delta = ctx.thresholds[GUARANTEE_DELTA.name]
-        h_policy, h_mpc, per_horizon = [], [], []
+        h_policy, h_mpc, mpc_samples, per_horizon = [], [], [], []
         for n in bar(ctx.horizons, desc="constraints (open loop)", unit="N", progress=ctx.progress):
             u = shrinking_horizon_rollout(ctx.policy, data.x0, data.ref, n)
             solved = data.success[n]
             u_star = data.u[n][solved]
             hp = pb.path_constraints(pb.rollout(data.x0, u), u)
             hm = pb.path_constraints(pb.rollout(data.x0[solved], u_star), u_star)
-            h_policy.append(hp.reshape(-1, pb.n_h))
-            h_mpc.append(hm.reshape(-1, pb.n_h))
+            h_policy.append(hp)  # (samples, n, n_h): every sample's rollout
+            h_mpc.append(hm.reshape(-1, pb.n_h))  # the solved samples' only: pooled by sample below
+            mpc_samples.append(np.repeat(np.nonzero(solved)[0], n))
             per_horizon.append(
                 {
                     "N": n,
@@ -183,10 +211,12 @@ class ConstraintCheck(Check):
                     "mpc_failed": int(np.sum(~solved)),
                 }
             )
+        g = ctx.settings.guarantee
         return {
             "mpc_solver": data.solver,
-            "policy": tally(np.concatenate(h_policy), names, tol, delta, ctx.settings.guarantee),
-            "mpc": tally(np.concatenate(h_mpc), names, tol, delta, ctx.settings.guarantee),
+            # per sample: its rollouts at every N of the run, one trajectory (violating if any does)
+            "policy": tally(np.concatenate(h_policy, axis=1), names, tol, delta, g),
+            "mpc": tally(np.concatenate(h_mpc), names, tol, delta, g, units=np.concatenate(mpc_samples)),
             "mpc_failed": sum(row["mpc_failed"] for row in per_horizon),
             "horizons": per_horizon,
         }
@@ -201,13 +231,15 @@ class ConstraintCheck(Check):
         x0 = np.asarray(ctx.x0, dtype=float)
         x_pol, u_pol = policy_runs(ctx.policy, parse_plant("model", pb), x0, r, steps, cycles, ctx.progress)
         x_mpc, u_mpc, failures = mpc_loops(ctx, "model", r, cycles)
-        hp, hm = pb.path_constraints(x_pol, u_pol), pb.path_constraints(x_mpc, u_mpc)
+        hp, hm = pb.path_constraints(x_pol, u_pol), pb.path_constraints(x_mpc, u_mpc)  # (C, K, steps, n_h)
+        g = ctx.settings.guarantee
         return {
             "mpc_solver": ctx.settings.mpc_solver,
             "mpc_source": mpc_sources(ctx, "model", cycles, before),
             "steps_per_run": steps,
-            "policy": tally(hp, names, tol, delta, ctx.settings.guarantee),
-            "mpc": tally(hm, names, tol, delta, ctx.settings.guarantee),
+            # per initial state: its closed loops at every c (violating if any does)
+            "policy": tally(np.moveaxis(hp, 1, 0), names, tol, delta, g),
+            "mpc": tally(np.moveaxis(hm, 1, 0), names, tol, delta, g),
             "mpc_failed": int(failures.sum()),
             "cycles": [
                 {
@@ -245,20 +277,37 @@ class ConstraintCheck(Check):
         d = section.details
         if d["skipped"]:
             return f"Passes: {d['skipped']}."
+        cycles, horizons = ", ".join(map(str, ctx.cycles)), ", ".join(map(str, ctx.horizons))
+        states = (
+            f"initial states drawn as those of {ctx.settings.initial_states_file} were (if i.i.d.)"
+            if ctx.settings.initial_states_file
+            else "initial states drawn from the problem's sampler"
+        )
+        points = (
+            "the points drawn from the dataset's sampler"
+            if ctx.dataset_sampler
+            else "points drawn as the dataset's were (a points file: if i.i.d.)"
+        )
         return (
             f"Path constraints h_j(x_i, u_(i-1)) <= 0 ({', '.join(d['constraint_names'])}) at every step, on "
             "the model: open loop = the policy's shrinking-horizon rollouts and the dataset's optimal "
-            f"sequences from its x0 for N = {', '.join(map(str, ctx.horizons))}; closed loop = the "
+            f"sequences from its x0 for N = {horizons}; closed loop = the "
             f"closed_loop runs ({len(ctx.x0)} initial states x {ctx.settings.steps} steps x c = "
-            f"{', '.join(map(str, ctx.cycles))}; MPC {sources_text(d['closed_loop']['mpc_source'])}). "
+            f"{cycles}; MPC {sources_text(d['closed_loop']['mpc_source'])}). "
             f"A step violates when max_j h_j > {d['constraint_tol']:g} (non-finite h counts as a "
-            "violation). share_ucb95 is "
-            "the one-sided 95% Clopper-Pearson upper bound on the violation probability, treating steps "
-            "as independent trials (steps of one trajectory are correlated: read it as indicative). "
-            f"Passes when each of the policy's shares <= {d['max_violation_share']:g}; MPC's rows are shown "
-            "for comparison, not gated (mpc_failed: open loop, samples without a certified optimum, not "
-            "checked; closed loop, uncertified solves, applied and checked). max h[...] is the largest "
-            "h_j seen (> 0: violated by that much). share_ub<1 - guarantee_delta> is the same bound at "
-            "confidence 1 - guarantee_delta, with its n."
+            "violation), a trajectory when one of its steps does. The trials are the initial states "
+            "(i.i.d.), not the steps, which are correlated along a trajectory: trajectories counts "
+            "initial states (open loop: dataset samples, each with its rollouts at every N; closed "
+            "loop: initial states, each with its loops at every c), violating_trajectories those with "
+            "a violation, and trajectory_ucb95 is their share's one-sided 95% Clopper-Pearson upper "
+            f"bound: with 95% confidence at most trajectory_ucb95 of the {states} give a closed loop "
+            f"(at some c = {cycles}) that violates a path constraint, and open loop, at most that "
+            f"share of {points} give a rollout (at some N = {horizons}) that does. steps, "
+            "violating_steps and step_share describe the steps, with no bound. "
+            f"Passes when each of the policy's step shares <= {d['max_violation_share']:g}; MPC's rows are "
+            "shown for comparison, not gated (mpc_failed: open loop, samples without a certified "
+            "optimum, not checked; closed loop, uncertified solves, applied and checked). max h[...] is "
+            "the largest h_j seen (> 0: violated by that much). trajectory_ub<1 - guarantee_delta> is "
+            "the same bound at confidence 1 - guarantee_delta, with its n."
             + guarantee_description(d["guarantee"] and {**d["guarantee"], "eps": d["constraint_tol"]})
         )

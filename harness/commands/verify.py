@@ -1,7 +1,8 @@
 """``harness verify``: parses its options into :func:`harness.verification.verify` and prints.
 
-Exit codes: 0 all checks pass, 1 a check fails or checked nothing (its gate judged no row), 2 bad
-input (found before any work starts).
+Exit codes: 0 every gated check passes, 1 a check fails, checked nothing (its gate judged no row) or
+no check was gated (each one reported, not gated: its gate is off), 2 bad input (found before any
+work starts).
 ``harness verify --dataset PATH --bellman`` (no ``--policy``) checks the dataset itself.
 """
 
@@ -40,6 +41,8 @@ def echo_section(name: str, section: Section) -> None:
     click.echo(f"\n== {name}: {VERDICTS[section.verdict]} ==")
     if section.vacuous is not None:
         click.echo(f"checked nothing: {section.vacuous}")
+    if section.reported is not None:
+        click.echo(f"reported, not gated (neither a pass nor a failure): {section.reported}")
     click.echo(format_table(section.summary))
 
 
@@ -107,8 +110,9 @@ def echo_section(name: str, section: Section) -> None:
 @click.option(
     "--mpc-cache",
     metavar="DIR",
-    help="Keep exact-MPC closed loops here and reuse identical ones (default: $RMPC_HARNESS_CACHE "
-    "or ~/.cache/rmpc-harness; `harness dataset cache` lists and clears it).",
+    help="Keep exact-MPC closed loops here and reuse identical ones (default: $RMPC_HARNESS_CACHE, "
+    "else the platform's user cache dir ($XDG_CACHE_HOME/rmpc-harness on Linux); `harness dataset "
+    "cache` lists and clears it).",
 )
 @click.option(
     "--no-mpc-cache", is_flag=True, help="Solve every exact-MPC closed loop again and store none."
@@ -154,9 +158,12 @@ def verify(ctx: click.Context, policy_spec, dataset, checks, out, bellman, tol, 
     closed-loop cost L (nominal and mismatched plants) and control bounds.
 
     Writes OUT/report.json, OUT/report.md and figures, prints a PASS/FAIL table per check.
-    Exit codes: 0 all checks pass, 1 a check fails or CHECKED NOTHING (it passed, but its gate
-    judged no row: e.g. every horizon below --error-from-horizon, every --cycles below
-    --cost-from-cycles; lower the gate's start or add rows), 2 bad input.
+    A check whose gate is off (falsify without --max-worst-error) is REPORTED, NOT GATED: neither
+    a pass nor a failure (a non-finite policy output still fails it).
+    Exit codes: 0 every gated check passes, 1 a check fails, CHECKED NOTHING (it passed, but its
+    gate judged no row: e.g. every horizon below --error-from-horizon, every --cycles below
+    --cost-from-cycles; lower the gate's start or add rows) or no check was gated (every one
+    REPORTED, NOT GATED: turn a gate on), 2 bad input.
 
     Without --policy, `--dataset PATH --bellman [--samples K] [--tol T]` re-solves the tail
     problems along the dataset's own optimal trajectories.
@@ -202,7 +209,10 @@ def verify(ctx: click.Context, policy_spec, dataset, checks, out, bellman, tol, 
         progress=not quiet,
         **options,
     )
-    empty = [name for name, section in report.sections.items() if section.verdict == "vacuous"]
-    nothing = f"; checked nothing: {', '.join(empty)}" if empty else ""
-    click.echo(f"\nverify: {VERDICTS[report.verdict]} (report: {out / 'report.md'}{nothing})")
+    notes = [
+        f"; {words}: {', '.join(names)}"
+        for verdict, words in (("vacuous", "checked nothing"), ("reported", "reported, not gated"))
+        if (names := [name for name, section in report.sections.items() if section.verdict == verdict])
+    ]
+    click.echo(f"\nverify: {VERDICTS[report.verdict]} (report: {out / 'report.md'}{''.join(notes)})")
     sys.exit(0 if report.passed else 1)
