@@ -36,6 +36,9 @@ TARGET_BACKEND = "native"
 PER_N_KINDS = ("solver", "rti", "wrapper", "wall", "policy")
 #: the closed-loop benchmark's controllers compared by the RTI claim
 RTI_CONTROLLER, RMPC_CONTROLLER = "acados-rti", "rmpc native"
+#: the problem the closed loop and the per-N tables time (``harness/benchmarks/conftest.py``): a
+#: per-problem latency row of this problem times the same RTI step
+BENCH_PROBLEM = "vehicle"
 
 
 class BenchReportError(HarnessError):
@@ -326,29 +329,67 @@ def closed_loop(timings: list[Timing]) -> list[dict[str, Any]]:
     return out
 
 
-def rti_claim(timings: list[Timing]) -> dict[str, Any] | None:
-    """RMPC (native) against acados SQP-RTI in the same closed-loop run, at N = c = 15.
+def rti_steps(timings: list[Timing], n: int, closed_loop_row: dict[str, Any]) -> list[dict[str, Any]]:
+    """Every timing of one SQP-RTI step at N = ``n`` in the run, fastest first: ``source``,
+    ``median_s``, ``p99_s`` (None when the benchmark kept none). The closed loop's step (``Solver.solve``
+    warm-started), the per-N step (the generated solver's call alone) and its ``Solver.solve`` call,
+    and the per-problem latency benchmark's step on :data:`BENCH_PROBLEM`."""
+    steps = [
+        {
+            "source": "the closed-loop step (Solver.solve)",
+            "median_s": closed_loop_row["median_s"],
+            "p99_s": closed_loop_row["p99_s"],
+        }
+    ]
+    for t in timings:
+        if t.n != n or t.backend != RTI_CONTROLLER:
+            continue
+        if t.kind == "rti":
+            source = "the per-N step, the solver's call alone"
+        elif t.kind == "wrapper":
+            source = "the per-N step through Solver.solve"
+        elif (
+            t.kind == "problem_latency"
+            and t.info.get("role") == "rti"
+            and t.info.get("problem") == BENCH_PROBLEM
+        ):
+            source = f"the per-problem latency benchmark's step on {BENCH_PROBLEM}"
+        else:
+            continue
+        steps.append({"source": f"{source}, `{t.name}`", "median_s": t.median, "p99_s": t.p99})
+    return sorted(steps, key=lambda step: step["median_s"])
 
-    ``speed_ratio`` = RTI's median time per step / RMPC's; ``L_excess`` = L_RMPC / L_RTI - 1.
-    Held when RMPC is faster (ratio > 1) and ``L_excess <= MAX_COST_RATIO.default`` (one-sided,
-    as the closed-loop claim: a lower L than RTI's is not a failure).
+
+def rti_claim(timings: list[Timing]) -> dict[str, Any] | None:
+    """RMPC (native) against acados SQP-RTI in the same run, at N = c = 15.
+
+    RTI's time per step is the fastest of :func:`rti_steps` (``rti_source`` names it, ``rti_steps``
+    holds them all): a speed claim is measured against the baseline at its best. RMPC's is its
+    closed-loop step, the loop whose L is compared. ``speed_ratio`` = RTI's median / RMPC's;
+    ``L_excess`` = L_RMPC / L_RTI - 1. Held when RMPC is faster (ratio > 1) and
+    ``L_excess <= MAX_COST_RATIO.default`` (one-sided, as the closed-loop claim: a lower L than RTI's
+    is not a failure).
     """
     rows = {r["controller"]: r for r in closed_loop(timings)}
-    rti, rmpc = rows.get(RTI_CONTROLLER), rows.get(RMPC_CONTROLLER)
-    if rti is None or rmpc is None:
+    loop, rmpc = rows.get(RTI_CONTROLLER), rows.get(RMPC_CONTROLLER)
+    if loop is None or rmpc is None:
         return None
+    steps = rti_steps(timings, rmpc["N"], loop)
+    fastest = steps[0]
     threshold = MAX_COST_RATIO.default
-    ratio = rti["median_s"] / rmpc["median_s"]
-    excess = rmpc["L"] / rti["L"] - 1 if rti["L"] > 0 else float("nan")
+    ratio = fastest["median_s"] / rmpc["median_s"]
+    excess = rmpc["L"] / loop["L"] - 1 if loop["L"] > 0 else float("nan")
     faster, as_good = ratio > 1, bool(excess <= threshold)
     return {
         "N": rmpc["N"],
-        "rti_step_s": rti["median_s"],
+        "rti_step_s": fastest["median_s"],
+        "rti_source": fastest["source"],
+        "rti_steps": steps,
         "rmpc_step_s": rmpc["median_s"],
-        "rti_p99_s": rti["p99_s"],
+        "rti_p99_s": fastest["p99_s"],
         "rmpc_p99_s": rmpc["p99_s"],
         "speed_ratio": ratio,
-        "L_rti": rti["L"],
+        "L_rti": loop["L"],
         "L_rmpc": rmpc["L"],
         "L_excess": excess,
         "threshold": threshold,
@@ -359,10 +400,18 @@ def rti_claim(timings: list[Timing]) -> dict[str, Any] | None:
 
 
 def rti_claim_text(claim: dict[str, Any]) -> str:
-    """The RTI claim's numbers in one line (the reproduce claims table and timing.md)."""
+    """The RTI claim's numbers in one line (the reproduce claims table and timing.md): which RTI timing
+    it used, the others beside it, and RMPC's closed-loop step."""
+    others = "; ".join(
+        f"{step['source']}: {_us(step['median_s'])} us"
+        for step in claim["rti_steps"]
+        if step["source"] != claim["rti_source"]
+    )
     return (
-        f"RTI {_us(claim['rti_step_s'])} us/step vs RMPC {_us(claim['rmpc_step_s'])} us/step (median; p99 "
-        f"{_us(claim['rti_p99_s'])} vs {_us(claim['rmpc_p99_s'])}): speed ratio RTI / RMPC "
+        f"RTI {_us(claim['rti_step_s'])} us/step, the fastest of the run's RTI timings at N = {claim['N']} "
+        f"(used: {claim['rti_source']}{'; also ' + others if others else ''}) vs RMPC "
+        f"{_us(claim['rmpc_step_s'])} us/step in the closed loop (median; p99 "
+        f"{_us(claim['rti_p99_s']) or 'n/a'} vs {_us(claim['rmpc_p99_s'])}): speed ratio RTI / RMPC "
         f"{claim['speed_ratio']:,.2f}x; "
         f"L_RMPC/L_RTI - 1 = {claim['L_excess']:+.2%} (threshold {claim['threshold']:.0%})"
     )

@@ -1,5 +1,5 @@
 """Small I/O mechanisms every part of the harness shares: atomic writes, JSON Lines, strict JSON,
-versions.
+versions, the cache root.
 
 One place, so that every file the harness writes survives a crash the same way, every
 JSON Lines input is read with the same per-line errors, and every result records the
@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import platformdirs
 
 from harness.errors import HarnessError
 
@@ -250,3 +251,10 @@ def _finite_or_none(obj: Any) -> Any:
 def strict_json(obj: Any, **dumps_kwargs: Any) -> str:
     """``json.dumps`` that writes standard JSON: NaN and +-inf become null (never ``Infinity``)."""
     return json.dumps(_finite_or_none(obj), allow_nan=False, **dumps_kwargs)
+
+
+def user_cache_root() -> Path:
+    """The harness's folder in the platform's user cache directory (platformdirs:
+    ``$XDG_CACHE_HOME/rmpc-harness`` on Linux, ``~/.cache/rmpc-harness`` when that is unset): the one
+    default root of the closed-loop, acados and native caches (each has its own override variable)."""
+    return Path(platformdirs.user_cache_dir("rmpc-harness", appauthor=False))

@@ -25,8 +25,9 @@ from harness.checks.policy_error import ERROR_FROM, MAX_ERROR
 from harness.io import InputError, make_folder, read_json, read_jsonl, strict_json, write_text_atomic
 from harness.pipeline import RunError, Stage, read_record
 from harness.problems import get_problem
-from harness.report import check_verdicts, format_table, mean_ci, pyplot, save_figure, verify_status
+from harness.report import check_verdicts, format_table, pyplot, save_figure, verify_status
 from harness.sampling import SAMPLERS
+from harness.stats import bootstrap_ci
 from policies.loaders import PRETRAINED as SHIPPED_POLICIES
 
 PRETRAINED = SHIPPED_POLICIES / "vehicle-rmpc.pt"
@@ -186,7 +187,12 @@ def read_training_log(path: Path) -> list[dict[str, Any]]:
 
 
 def training_curves(records: list[dict[str, Any]]) -> dict[str, Any]:
-    """e_N over iterations per run -> per N: iterations, mean and 95% band over runs."""
+    """e_N over iterations per run -> per N: iterations, mean and 95% band over runs.
+
+    The band is :func:`harness.stats.bootstrap_ci`'s (Cox's lognormal interval for a few runs): e_N is
+    positive and skewed, and a Student-t band over a few runs went below zero. A run without an e_N
+    (a diverged run's null) leaves that iteration without a mean and a band, never a mean of the rest.
+    """
     by_run: dict[int, list[dict[str, Any]]] = {}
     for rec in records:
         if "e_N" in rec:
@@ -202,16 +208,20 @@ def training_curves(records: list[dict[str, Any]]) -> dict[str, Any]:
     for n in horizons:
         # a null e_N (a diverged run's log) is NaN here, not an object array
         at = [np.array([run[k]["e_N"][str(n)] for run in runs], dtype=float) for k in range(length)]
-        stats = [mean_ci(e) for e in at]
-        curves[n] = {"mean": [s[0] for s in stats], "lo": [s[1] for s in stats], "hi": [s[2] for s in stats]}
+        bands = [bootstrap_ci(e) if np.all(np.isfinite(e)) else None for e in at]
+        curves[n] = {
+            "mean": [float(np.mean(e)) for e in at],
+            "lo": [math.nan if b is None or b["low"] is None else b["low"] for b in bands],
+            "hi": [math.nan if b is None or b["high"] is None else b["high"] for b in bands],
+        }
     return {"iterations": iterations, "wall_s": wall, "runs": len(runs), "curves": curves}
 
 
 def plot_training(curves: dict[str, Any], path: Path, title: str) -> str | None:
     """e_N against iterations, one line per N (a subset), the 95% band over runs shaded.
 
-    Log axis; a band's lower edge below 1e-4 (a t interval over few runs can go negative)
-    is drawn at 1e-4, so the band stays visible without pretending a negative error.
+    Log axis; a band's lower edge below 1e-4 (Cox's interval over two or three runs can reach
+    orders of magnitude below the curves) is drawn at 1e-4, so the curves keep the axis.
     """
     if not curves:
         return None
@@ -379,8 +389,9 @@ RTI_CLAIM = "RMPC (native) against acados SQP-RTI at c = N = 15"
 
 
 def rti_row(rti: dict[str, Any] | None) -> dict[str, Any]:
-    """The RTI claim from the bench run's closed loop (:func:`harness.bench_report.rti_claim`):
-    held when RMPC's step is faster and its L at most ``MAX_COST_RATIO.default`` above RTI's."""
+    """The RTI claim from the bench run (:func:`harness.bench_report.rti_claim`: the fastest of its RTI
+    timings, named): held when RMPC's step is faster and its L at most ``MAX_COST_RATIO.default``
+    above RTI's."""
     from harness.bench_report import rti_claim_text
 
     if rti is None:
@@ -391,7 +402,7 @@ def rti_row(rti: dict[str, Any] | None) -> dict[str, Any]:
         }
     return {
         "claim": RTI_CLAIM,
-        "measured": f"closed loop, median time per step: {rti_claim_text(rti)}",
+        "measured": f"median time per step: {rti_claim_text(rti)}",
         "verdict": _verdict(rti["held"]),
     }
 

@@ -7,7 +7,8 @@
   confidence 1 - delta and, if not, the smallest sample size that would (:func:`samples_needed`
   documents what is computed).
 * :func:`bootstrap_ci`, :func:`ratio_ci`: intervals for positive, skewed quantities (closed-loop
-  costs) by bootstrap BCa, never a symmetric Student-t interval that can cross zero.
+  costs, errors, training curves) by bootstrap BCa; a symmetric Student-t interval only where it stays
+  inside the samples' range, as a bootstrap's does (so never below zero for a positive quantity).
 """
 
 from __future__ import annotations
@@ -198,20 +199,30 @@ def _interval(estimate: float, low: float, high: float, n: int, method: str) -> 
     return {"estimate": float(estimate), "low": bounds[0], "high": bounds[1], "n": int(n), "method": method}
 
 
-def _small_sample_mean(v: np.ndarray, confidence: float) -> dict[str, Any]:
+def _small_sample_mean(v: np.ndarray, confidence: float, seed: int) -> dict[str, Any]:
     """Fewer than MIN_BOOTSTRAP samples: Cox's interval for a lognormal mean when all are positive
     (``exp(m + s^2/2 +- t sqrt(s^2/n + s^4/(2(n-1))))`` on ``log v``: positive, skewed like the data),
-    else Student-t."""
+    else :func:`_student_t_in_range`."""
     n = v.size
-    t = stats.t.ppf(0.5 + confidence / 2, df=n - 1)
     if np.all(v > 0):
+        t = stats.t.ppf(0.5 + confidence / 2, df=n - 1)
         y = np.log(v)
         m, s2 = y.mean(), y.var(ddof=1)
         half = t * math.sqrt(s2 / n + s2**2 / (2 * (n - 1)))
         centre = m + s2 / 2
         return _interval(v.mean(), math.exp(centre - half), math.exp(centre + half), n, "cox-lognormal")
-    sem = v.std(ddof=1) / math.sqrt(n)
-    return _interval(v.mean(), v.mean() - t * sem, v.mean() + t * sem, n, "student-t")
+    return _student_t_in_range(v, confidence, seed)
+
+
+def _student_t_in_range(v: np.ndarray, confidence: float, seed: int) -> dict[str, Any]:
+    """The mean's Student-t interval while it stays inside ``[min(v), max(v)]``; else the percentile
+    bootstrap, which never leaves it: a symmetric interval reaching past the samples (below zero for
+    errors or costs) is a skewed sample the t approximation does not fit."""
+    n, estimate = v.size, float(v.mean())
+    lo, hi = stats.t.interval(confidence, df=n - 1, loc=estimate, scale=stats.sem(v))
+    if v.min() <= lo and hi <= v.max():
+        return _interval(estimate, lo, hi, n, "student-t")
+    return _bootstrap((v,), np.mean, estimate, n, confidence, seed, "percentile")
 
 
 def bootstrap_ci(
@@ -224,8 +235,9 @@ def bootstrap_ci(
 
     BCa bootstrap (``scipy.stats.bootstrap``) for MIN_BOOTSTRAP <= n <= MAX_BOOTSTRAP. Fallbacks,
     named in ``method``: n = 0 -> NaN ("no samples"); no spread -> zero width ("constant"); for the
-    mean, n < MIN_BOOTSTRAP -> :func:`_small_sample_mean`, n > MAX_BOOTSTRAP -> Student-t; another
-    statistic with n < MIN_BOOTSTRAP -> NaN ("too few samples").
+    mean, n < MIN_BOOTSTRAP -> :func:`_small_sample_mean`, n > MAX_BOOTSTRAP -> Student-t inside the
+    samples' range, else the percentile bootstrap (:func:`_student_t_in_range`); another statistic
+    with n < MIN_BOOTSTRAP -> NaN ("too few samples"). Every interval but Cox's lies in the samples' range.
     """
     v = np.asarray(values, dtype=float).reshape(-1)
     v = v[np.isfinite(v)]
@@ -238,32 +250,35 @@ def bootstrap_ci(
     is_mean = statistic is np.mean
     if n < MIN_BOOTSTRAP:
         if is_mean and n >= 2:
-            return _small_sample_mean(v, confidence)
+            return _small_sample_mean(v, confidence, seed)
         return _interval(estimate, math.nan, math.nan, n, "too few samples")
     if n > MAX_BOOTSTRAP and is_mean:
-        lo, hi = stats.t.interval(confidence, df=n - 1, loc=estimate, scale=stats.sem(v))
-        return _interval(estimate, lo, hi, n, "student-t")
-    return _bca((v,), lambda x, axis=-1: statistic(x, axis=axis), estimate, n, confidence, seed)
+        return _student_t_in_range(v, confidence, seed)
+    return _bootstrap((v,), lambda x, axis=-1: statistic(x, axis=axis), estimate, n, confidence, seed)
 
 
-def _bca(
+def _bootstrap(
     data: tuple[np.ndarray, ...],
     statistic: Callable[..., Any],
     estimate: float,
     n: int,
     confidence: float,
     seed: int,
+    method: str = "BCa",
 ) -> dict[str, Any]:
+    """``scipy.stats.bootstrap`` by ``method`` (BCa, or percentile: no O(n^2) jackknife), resampled
+    in batches of at most ~1e7 values."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # a degenerate jackknife gives NaN, handled below
         res = stats.bootstrap(
             data, statistic, paired=len(data) > 1, vectorized=True, confidence_level=confidence,
-            n_resamples=BOOTSTRAP_RESAMPLES, method="BCa", random_state=np.random.default_rng(seed),
+            n_resamples=BOOTSTRAP_RESAMPLES, batch=max(1, 10**7 // n), method=method,
+            random_state=np.random.default_rng(seed),
         )  # fmt: skip
     lo, hi = res.confidence_interval
     if not (np.isfinite(lo) and np.isfinite(hi)):
         return _interval(estimate, math.nan, math.nan, n, "bootstrap degenerate")
-    return _interval(estimate, lo, hi, n, "bca")
+    return _interval(estimate, lo, hi, n, method.lower())
 
 
 def ratio_ci(
@@ -288,7 +303,7 @@ def ratio_ci(
     def ratio(x: np.ndarray, y: np.ndarray, axis: int = -1) -> np.ndarray:
         return np.mean(x, axis=axis) / np.mean(y, axis=axis)
 
-    return _bca((a, b), ratio, estimate, n, confidence, seed)
+    return _bootstrap((a, b), ratio, estimate, n, confidence, seed)
 
 
 def interval_text(ci: dict[str, Any]) -> str:

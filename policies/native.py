@@ -13,7 +13,7 @@ allowed), computed in double from float32 ``mid`` and ``half`` and then clamped 
 bounds rounded inward (:func:`output_block`), so a control is never outside the box.
 
 The kernel is generated per architecture, built once into a cache directory
-(``$RMPC_NATIVE_CACHE``, default ``~/.cache/rmpc-harness/native``), and every
+(``$RMPC_NATIVE_CACHE``, default ``native/`` under :func:`harness.io.user_cache_root`), and every
 :class:`NativeRMPC` checks itself against the torch policy before it is used: a
 kernel that disagrees by more than ``1e-5 max(1, (u_max - u_min) / 2)`` (float32 rounding
 grows with the size of the controls) raises :class:`NativeError`.
@@ -33,6 +33,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from harness.io import user_cache_root
 from policies.base import PolicyError, check_inputs
 
 if TYPE_CHECKING:
@@ -59,7 +60,9 @@ class NativeError(PolicyError):
 
 
 def cache_dir() -> Path:
-    return Path(os.environ.get("RMPC_NATIVE_CACHE", Path.home() / ".cache" / "rmpc-harness" / "native"))
+    """``$RMPC_NATIVE_CACHE``, else ``native/`` under :func:`harness.io.user_cache_root`."""
+    env = os.environ.get("RMPC_NATIVE_CACHE")
+    return Path(env).expanduser() if env else user_cache_root() / "native"
 
 
 def _layout(sizes: dict[str, int], head: list[tuple[int, int]]) -> dict[str, int]:

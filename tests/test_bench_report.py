@@ -218,13 +218,13 @@ def test_closed_loop_table_and_the_rti_claim(tmp_path):
     meta, timings = load_run(_write(tmp_path / "s.json", synthetic()))
     rows = {r["controller"]: r for r in closed_loop(timings)}
     assert rows["rmpc native"]["L_ratio"] == pytest.approx(1.03) and rows["ipopt"]["L_ratio"] == 1.0
-    claim = rti_claim(timings)
-    assert claim["speed_ratio"] == pytest.approx(15.0) and claim["L_excess"] == pytest.approx(0.03)
+    claim = rti_claim(timings)  # RTI at its fastest: the per-N step (60 us), not the closed loop's 300 us
+    assert claim["speed_ratio"] == pytest.approx(3.0) and claim["L_excess"] == pytest.approx(0.03)
     assert claim["threshold"] == MAX_COST_RATIO.default and claim["held"]
     md = markdown(meta, timings, "s.json", None)
     assert "## Closed loop at N = c = 15" in md
     assert "| rmpc native | 20.0 | 40.0 | 80.0 | 150.0x | 10.3 | 1.0300 | 0 |" in md
-    assert "speed ratio RTI / RMPC 15.00x; L_RMPC/L_RTI - 1 = +3.00% (threshold 5%): **held**" in md
+    assert "speed ratio RTI / RMPC 3.00x; L_RMPC/L_RTI - 1 = +3.00% (threshold 5%): **held**" in md
     # L more than the threshold above RTI's: not held, however fast
     worse = rti_claim(load_run(_write(tmp_path / "w.json", synthetic(rmpc_L=10.6)))[1])
     assert worse["faster"] and not worse["within"] and not worse["held"]
@@ -232,7 +232,7 @@ def test_closed_loop_table_and_the_rti_claim(tmp_path):
     # slower than RTI: not held, however good its L (a lower L than RTI's is fine)
     slow = rti_claim(load_run(_write(tmp_path / "x.json", synthetic(rmpc_L=9.0, rmpc_step_us=400)))[1])
     assert slow["within"] and not slow["faster"] and not slow["held"]
-    assert slow["speed_ratio"] == pytest.approx(0.75)
+    assert slow["speed_ratio"] == pytest.approx(0.15)
     # without the closed-loop benchmark there is no claim
     assert rti_claim([t for t in timings if t.kind != "closed_loop"]) is None
 
@@ -258,7 +258,7 @@ def test_reproduce_reads_the_same_numbers_from_the_bench_json(tmp_path):
     assert numbers["vs_ipopt"] == {"rmpc native": pytest.approx(200.0)}
     assert numbers["fastest_exact"]["solver"] == "acados (warm)"
     assert numbers["fastest_exact"]["ratios"] == {"rmpc native": pytest.approx(40.0)}
-    assert numbers["rti"]["held"] and numbers["rti"]["speed_ratio"] == pytest.approx(15.0)
+    assert numbers["rti"]["held"] and numbers["rti"]["speed_ratio"] == pytest.approx(3.0)
     rows = {r["claim"]: r for r in claims({}, {}, numbers["vs_ipopt"], numbers)}
     assert rows[RTI_CLAIM]["verdict"] == "held"
 

@@ -8,7 +8,6 @@ import pytest
 from harness import verify
 from harness.checks.bounds import BoundsMonitor, bounds_section
 from harness.dataset import DatasetArrays
-from harness.report import mean_ci
 from harness.sampling import make_sampler
 from harness.simulation import shrinking_horizon_rollout
 from policies import load_policy
@@ -191,12 +190,3 @@ def test_bounds_tolerance_and_nothing_seen(lq, data):
     edge.controls(data.x0, data.ref[:, :1])
     assert check_bounds(edge)["passed"]
     assert not check_bounds(BoundsMonitor(Broken(lq, 0.0)))["passed"]  # no controls checked: no evidence
-
-
-def test_mean_ci_is_a_t_interval():
-    mean, lo, hi = mean_ci(np.array([0.0, 2.0]))
-    assert (mean, lo, hi) == pytest.approx((1.0, 1 - 12.7062047, 1 + 12.7062047))
-    assert mean_ci(np.full(5, 3.0)) == (3.0, 3.0, 3.0)
-    rng = np.random.default_rng(0)
-    covered = [lo <= 0 <= hi for _, lo, hi in (mean_ci(rng.normal(size=10)) for _ in range(1000))]
-    assert 0.925 < np.mean(covered) < 0.975

@@ -126,6 +126,8 @@ def test_claims_verdicts_follow_the_numbers():
 def test_rti_and_fastest_exact_claims_follow_the_numbers():
     rti = {
         "N": 15, "rti_step_s": 300e-6, "rmpc_step_s": 20e-6, "rti_p99_s": 900e-6, "rmpc_p99_s": 40e-6,
+        "rti_source": "the closed-loop step (Solver.solve)",
+        "rti_steps": [{"source": "the closed-loop step (Solver.solve)", "median_s": 300e-6, "p99_s": 900e-6}],
         "speed_ratio": 15.0, "L_rti": 10.0, "L_rmpc": 10.3, "L_excess": 0.03, "threshold": 0.05,
         "faster": True, "within": True, "held": True,
     }  # fmt: skip
