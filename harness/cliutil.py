@@ -44,3 +44,27 @@ def parse_key_values(items: tuple[str, ...], what: str) -> dict[str, str]:
         return parse_pairs(items)
     except ProblemError as err:
         raise BadInput(f"{what}: {err}") from None
+
+
+def starts_options(fn: Callable) -> Callable:
+    """``--starts`` and ``--random-starts``, as ``solve`` and ``build-dataset`` take them."""
+    from solvers.starts import MAX_RANDOM_STARTS, START_MODES
+
+    fn = click.option(
+        "--random-starts",
+        type=click.IntRange(0, MAX_RANDOM_STARTS),
+        default=0,
+        show_default=True,
+        help="Uniform random control sequences tried after the structured starts (bounded controls only).",
+    )(fn)
+    return click.option(
+        "--starts",
+        "start_mode",
+        type=click.Choice(START_MODES),
+        default="default",
+        show_default=True,
+        help="all: solve from every structured start (warm, cold, constant controls at the bounds, "
+        "centre and quarter levels, single shooting from each) and keep the best certified; first: "
+        "keep the first certified (the others are retries); default: all, unless the problem is "
+        "declared convex.",
+    )(fn)

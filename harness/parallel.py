@@ -20,7 +20,7 @@ from typing import Any
 
 from harness.errors import HarnessError
 from harness.problems import Problem, get_problem
-from solvers import Solver, get_solver
+from solvers import Solver, Starts, get_solver
 
 
 class SchedulerError(HarnessError, ConnectionError):
@@ -103,11 +103,21 @@ def cached_problem(problem_spec: str | dict[str, Any] | Problem) -> Problem:
     return _PROBLEMS[key]
 
 
-def cached_solver(problem_spec: dict[str, Any], solver: str, options: dict[str, Any] | None = None) -> Solver:
-    """The solver for ``(problem, solver, options)`` built once per process (NLPs are costly)."""
-    key = json.dumps([problem_spec, solver, options or {}], sort_keys=True)
+def cached_solver(
+    problem_spec: dict[str, Any],
+    solver: str,
+    options: dict[str, Any] | None = None,
+    starts: dict[str, Any] | None = None,
+) -> Solver:
+    """The solver for ``(problem, solver, options)`` built once per process (NLPs are costly).
+
+    ``starts`` is a :class:`solvers.Starts` as a dict (JSON: tasks carry it); None: the
+    problem's default starts."""
+    key = json.dumps([problem_spec, solver, options or {}, starts], sort_keys=True)
     if key not in _SOLVERS:
-        _SOLVERS[key] = get_solver(solver, cached_problem(problem_spec), options)
+        pb = cached_problem(problem_spec)
+        chosen = "default" if starts is None else Starts(**starts)
+        _SOLVERS[key] = get_solver(solver, pb, options, chosen)
     return _SOLVERS[key]
 
 

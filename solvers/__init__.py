@@ -18,6 +18,7 @@ from typing import Any
 from harness.problems import Problem
 from solvers.base import Solution, Solver, SolverError
 from solvers.casadi_nlp import PLUGIN_DEFAULTS, CasadiSolver
+from solvers.starts import MultistartSolver, Starts
 
 #: Solvers in :mod:`solvers.acados` by registered name (imported only by their factory).
 ACADOS_SOLVERS = {"acados": "AcadosSolver", "acados-rti": "AcadosRtiSolver"}
@@ -55,15 +56,33 @@ def solver_status() -> dict[str, str | None]:
     return {name: acados_reason if name in ACADOS_SOLVERS else None for name in available_solvers()}
 
 
-def get_solver(name: str, problem: Problem, options: dict[str, Any] | None = None) -> Solver:
+def get_solver(
+    name: str,
+    problem: Problem,
+    options: dict[str, Any] | None = None,
+    starts: Starts | None | str = "default",
+) -> Solver:
     """The solver ``name`` for ``problem``; every solution it returns carries the harness's own
-    optimality certificate (:mod:`solvers.certificate`), whatever the backend."""
+    optimality certificate (:mod:`solvers.certificate`), whatever the backend.
+
+    An exact solver solves from the structured ``starts`` of :mod:`solvers.starts` (``"default"``:
+    :meth:`Starts.default`, every start on a problem not declared convex) and returns the best
+    certified solution; ``None`` is one solve from the given start (what a timing measures).
+    A real-time solver (one iteration per call) always makes one.
+    """
     from solvers.certificate import CertifiedSolver
 
     factories = available_solvers()
     if name not in factories:
         raise SolverError(f"unknown solver {name!r}; available: {', '.join(sorted(factories))}")
-    return CertifiedSolver(factories[name](problem, dict(options or {})), problem)
+    certified = CertifiedSolver(factories[name](problem, dict(options or {})), problem)
+    if starts == "default":
+        starts = Starts.default(problem)
+    if starts is None or not getattr(certified, "exact", True):
+        return certified
+    if not isinstance(starts, Starts):
+        raise SolverError(f"starts must be a Starts, None or 'default', got {starts!r}")
+    return MultistartSolver(certified, problem, starts)
 
 
 __all__ = [
@@ -71,6 +90,7 @@ __all__ = [
     "Solution",
     "Solver",
     "SolverError",
+    "Starts",
     "available_solvers",
     "get_solver",
     "solver_status",

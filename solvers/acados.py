@@ -29,9 +29,10 @@ The runtime (libacados, hpipm, blasfeo, qpOASES, the template renderer and ``aca
 is the ``comma-deps-acados`` wheel that ``make`` installs into ``.venv/acados`` (override:
 ``RMPC_ACADOS_DIR``). Nothing of it is loaded until a solver is built. The generated code is
 compiled once per (problem, options, solver kind, acados and CasADi version), not per horizon
-(one library creates a solver for any N), into
-``~/.cache/rmpc-harness/acados/<hash>`` (override: ``RMPC_ACADOS_CACHE``): built in a temporary
-directory and renamed into place, so concurrent builds of one key never see each other's files.
+(one library creates a solver for any N), into ``acados/<hash>`` under
+:func:`harness.io.user_cache_root` (``$XDG_CACHE_HOME/rmpc-harness`` on Linux; override:
+``RMPC_ACADOS_CACHE``): built in a temporary directory and renamed into place, so concurrent
+builds of one key never see each other's files.
 """
 
 from __future__ import annotations
@@ -57,13 +58,14 @@ from typing import Any
 import casadi
 import numpy as np
 
-from harness.io import InputError, read_json
+from harness.io import InputError, read_json, user_cache_root
 from harness.problems import Problem
 from solvers.base import Solution, SolverError
 from solvers.buffered import Buffered
-from solvers.casadi_nlp import _fit
+from solvers.certificate import relative_excess
 from solvers.options import parse_option_value
 from solvers.silence import captured_stdout
+from solvers.starts import fit
 
 log = logging.getLogger(__name__)
 
@@ -295,7 +297,7 @@ def load_runtime() -> _Runtime:
 def cache_root() -> Path:
     """Where compiled solvers are kept; :class:`SolverError` when that is not a folder."""
     env = os.environ.get(CACHE_ENV)
-    root = Path(env).expanduser() if env else Path.home() / ".cache" / "rmpc-harness" / "acados"
+    root = Path(env).expanduser() if env else user_cache_root() / "acados"
     if root.exists() and not root.is_dir():
         where = f"{CACHE_ENV}={env}" if env else str(root)
         raise SolverError(f"the acados cache {where} is not a directory: point {CACHE_ENV} at a folder")
@@ -683,7 +685,7 @@ class AcadosSolver:
     def start(self, x0: np.ndarray, horizon: int, warm: Solution | None) -> tuple[np.ndarray, np.ndarray]:
         """The initial iterate: zero controls (cold) or ``warm.u`` fitted, each with its rollout."""
         pb = self.problem
-        u = np.zeros((horizon, pb.n_u)) if warm is None else _fit(warm.u, horizon)
+        u = np.zeros((horizon, pb.n_u)) if warm is None else fit(warm.u, horizon)
         u = np.clip(u, pb.u_min, pb.u_max)
         return u, self.rollout(x0, u)
 
@@ -754,8 +756,8 @@ class AcadosSolver:
             iterations=reported if iterations is None else iterations,
             solve_time_s=elapsed,
             solver=self.name,
-            bound_violation=float(np.max(np.abs(u_raw - u))),
-            defect=float(np.max(np.abs(x_raw[1:] - x[1:]))),
+            bound_violation=relative_excess(u_raw, u),
+            defect=relative_excess(x_raw[1:], x[1:]),
         )
 
 

@@ -21,8 +21,11 @@ class Solution:
     ``cost`` is ``V = sum_i l(x_i, r_i, u_{i-1})`` of the returned (bounded) controls.
     ``success`` is the solver's own word; a failed solve keeps its last iterate.
     ``bound_violation`` is how far the raw iterate left ``[u_min, u_max]`` before clipping and
-    ``defect`` how far its states left the rollout of its controls. ``certificate`` is the
-    harness's own verdict (:mod:`solvers.certificate`), attached by :func:`solvers.get_solver`.
+    ``defect`` how far its states left the rollout of its controls, each relative to what it
+    left (over ``max(1, |bound|)`` and ``max(1, |x|)``: :func:`solvers.certificate.relative_excess`,
+    whose tolerance is the certificate's primal one). ``certificate`` is the
+    harness's own verdict (:mod:`solvers.certificate`), attached by :func:`solvers.get_solver`,
+    and ``search`` how the starts of :mod:`solvers.starts` found it (None: one solve).
     """
 
     u: np.ndarray
@@ -36,6 +39,7 @@ class Solution:
     bound_violation: float = 0.0
     defect: float = 0.0
     certificate: Any = None
+    search: Any = None
 
     @property
     def horizon(self) -> int:
@@ -61,6 +65,7 @@ class Solution:
             "success": bool(self.success),
             "verdict": self.verdict,
             **(self.certificate.residuals() if self.certificate is not None else {}),
+            **(self.search.as_dict() if self.search is not None else {}),
             "iterations": int(self.iterations),
             "solve_time_s": float(self.solve_time_s),
             "solver": self.solver,

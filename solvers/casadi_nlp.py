@@ -19,8 +19,10 @@ import numpy as np
 from harness.problems import Problem
 from solvers.base import Solution, SolverError
 from solvers.buffered import Buffered
+from solvers.certificate import primal_scale, relative_excess
 from solvers.options import parse_option_value
 from solvers.silence import captured_stdout
+from solvers.starts import fit
 
 _QUIET_QP = {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False}
 
@@ -38,7 +40,7 @@ PLUGIN_DEFAULTS: dict[str, dict[str, Any]] = {
         "bonmin.nlp_log_level": 0,
         "bonmin.bound_relax_factor": 0.0,
     },
-    # fatrop has no bound_relax_factor: its ~1e-8 excursions are clipped and reported.
+    # fatrop has no bound_relax_factor option: its NLP's bounds are narrowed instead (FATROP_RELAX).
     "fatrop": {"structure_detection": "auto", "fatrop.print_level": 0, "fatrop.tol": 1e-10},
     "sqpmethod": {
         "convexify_strategy": "eigen-reflect",
@@ -52,6 +54,12 @@ PLUGIN_DEFAULTS: dict[str, dict[str, Any]] = {
         "max_iter": 200,
     },
 }
+#: fatrop widens every finite inequality bound ``b`` by this times ``max(1, |b|)`` (ipopt's default
+#: ``bound_relax_factor``, fixed in fatrop): its NLP gets the bounds narrowed by as much, so it
+#: solves within the problem's own. Clipping its iterate instead would move saturated controls
+#: (8e-7 N on the cart-pole's 80 N) and, re-rolled through an unstable model, cost the returned
+#: controls their stationarity.
+FATROP_RELAX = 1e-8
 #: nlpsol options common to every plugin (passed at the top level, never prefixed).
 _GENERIC_OPTIONS = {"print_time", "expand", "error_on_fail", "verbose", "bound_consistency"}
 
@@ -156,7 +164,11 @@ class CasadiSolver:
             )
         except RuntimeError as err:
             raise SolverError(f"{self.name}: bad options {self.user_options}: {_last_line(err)}") from None
-        self._nlps[horizon] = (fn, {k: np.array(v) for k, v in bounds.items()})
+        arrays = {k: np.array(v) for k, v in bounds.items()}
+        if self.name == "fatrop":
+            for low, high in (("lbx", "ubx"), ("lbg", "ubg")):
+                arrays[low], arrays[high] = narrowed(arrays[low], arrays[high], FATROP_RELAX)
+        self._nlps[horizon] = (fn, arrays)
         self._buffered[horizon] = BufferedNLP(fn)
         return self._nlps[horizon]
 
@@ -185,7 +197,7 @@ class CasadiSolver:
         x0, ref = pb.check_point(x0, ref, horizon)
         _, bounds = self._nlp(horizon)
         fn = self._buffered[horizon]
-        u_guess = np.zeros((horizon, pb.n_u)) if warm is None else _fit(warm.u, horizon)
+        u_guess = np.zeros((horizon, pb.n_u)) if warm is None else fit(warm.u, horizon)
         w0 = self.initial_guess(x0, np.clip(u_guess, pb.u_min, pb.u_max))
         args = {
             "x0": w0,
@@ -216,9 +228,9 @@ class CasadiSolver:
         w = w.reshape(horizon, pb.n_u + pb.n_x)
         u_raw = w[:, : pb.n_u]
         u = np.clip(u_raw, pb.u_min, pb.u_max)
-        violation = float(np.max(np.abs(u_raw - u)))
+        violation = relative_excess(u_raw, u)
         x = self.rollout(x0, u)
-        defect = float(np.max(np.abs(w[:, pb.n_u :] - x[1:])))
+        defect = relative_excess(w[:, pb.n_u :], x[1:])
         return Solution(
             u=u,
             x=x,
@@ -233,12 +245,13 @@ class CasadiSolver:
         )
 
 
-def _fit(u: np.ndarray, horizon: int) -> np.ndarray:
-    """A warm-start control sequence cut or padded (repeating the last) to ``horizon``."""
-    u = np.asarray(u, dtype=float)
-    if u.shape[0] >= horizon:
-        return u[:horizon]
-    return np.concatenate([u, np.repeat(u[-1:], horizon - u.shape[0], axis=0)])
+def narrowed(low: np.ndarray, high: np.ndarray, relax: float) -> tuple[np.ndarray, np.ndarray]:
+    """``[low, high]`` with each end moved inward by ``relax * max(1, |end|)`` (an infinite end stays
+    infinite; an interval narrower than both moves, such as an equality, stays as it is): what a
+    solver that widens every bound by as much needs to solve within ``[low, high]``."""
+    up, down = (relax * primal_scale(np.where(np.isfinite(end), end, 0.0)) for end in (low, high))
+    keep = high - low < up + down
+    return np.where(keep, low, low + up), np.where(keep, high, high - down)
 
 
 def _bonmin_iterations(printed: str) -> int:

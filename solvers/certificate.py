@@ -14,11 +14,16 @@ multipliers are not needed and every backend is judged alike. In control units s
 range (``z = u / (u_max - u_min)``) and the cost by ``max(1, V)``, from the returned point:
 
 - ``primal_infeasibility``: how far the solver's raw iterate left the bounds, its states left
-  the rollout of its controls, or the rollout broke a path constraint (0 for a feasible point);
+  the rollout of its controls, or the rollout broke a path constraint (0 for a feasible point),
+  each on its own scale (:func:`primal_scale`: ``max(1, |value|)``, as ipopt and fatrop scale
+  their own bound relaxation): a bound's overshoot over ``max(1, |bound|)``, a state's defect
+  over ``max(1, |x|)`` of the rollout, ``h_j`` over ``max(1, |Problem.constraint_scale[j]|)``.
+  So 8e-7 N beyond a bound of 80 N is 1e-8 (certified) and 8e-7 beyond a bound of 1 or 0.01
+  is 8e-7 (not): the tolerance is relative above 1, absolute below;
 - ``stationarity``: the largest component of the scaled Lagrangian gradient, the relative cost
   a full-range move of control i would gain to first order (a bound counts as active within
-  ``ACTIVE`` of the range, a path constraint within ``ACTIVE_H`` of zero; multipliers have the
-  sign the constraint allows);
+  ``ACTIVE`` of the range, a path constraint within ``ACTIVE_H`` of zero on its scale;
+  multipliers have the sign the constraint allows);
 - ``complementarity``: the largest multiplier times its constraint's distance from zero.
 
 A point with any value that is not a finite number (its controls, the solver's states, cost,
@@ -44,14 +49,27 @@ from scipy.optimize import nnls
 from solvers.buffered import Buffered
 
 VERDICTS = ("optimal", "uncertified", "infeasible", "solver_failed")
-#: residual -> largest value a certified optimum may have
+#: residual -> largest value a certified optimum may have (primal infeasibility on each
+#: quantity's :func:`primal_scale`)
 TOLERANCES = {"primal_infeasibility": 1e-7, "stationarity": 1e-6, "complementarity": 1e-6}
 #: a control within this share of its range from a bound counts as at the bound, and a path
-#: constraint with ``h >= -ACTIVE_H`` as active. Wide on purpose: an interior-point solver stops
-#: ``mu / multiplier`` short of a weakly active bound (1.7e-6 on the double integrator at
-#: ipopt's tol 1e-10); the complementarity residual (multiplier x distance) is what must be small.
+#: constraint with ``h >= -ACTIVE_H`` (on its scale) as active. Wide on purpose: an interior-point
+#: solver stops ``mu / multiplier`` short of a weakly active bound (1.7e-6 on the double integrator
+#: at ipopt's tol 1e-10); the complementarity residual (multiplier x distance) is what must be small.
 ACTIVE = 1e-5
 ACTIVE_H = 1e-5
+
+
+def primal_scale(value: Any) -> np.ndarray:
+    """The scale a primal excursion from ``value`` is judged on: ``max(1, |value|)`` per component."""
+    return np.maximum(1.0, np.abs(value))
+
+
+def relative_excess(raw: np.ndarray, kept: np.ndarray) -> float:
+    """How far a solver's raw iterate left what the harness keeps of it (the bounds it is clipped
+    into, the rollout of its controls): the largest ``|raw - kept|`` over ``primal_scale(kept)``,
+    NaN when either is. Every backend reports its excursions through this one definition."""
+    return float(np.max(np.abs(np.asarray(raw) - kept) / primal_scale(kept), initial=0.0))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -113,7 +131,8 @@ class Certifier:
         """Residuals of the controls ``u (N, n_u)`` (inside the bounds) from ``x0`` with ``ref``.
 
         ``raw_excess`` and ``defect`` are how far the solver's own iterate left the bounds and
-        the rollout before the harness clipped and re-rolled it.
+        the rollout before the harness clipped and re-rolled it, already relative
+        (:func:`relative_excess`); ``h`` is judged here over its :func:`primal_scale`.
         """
         pb = self.problem
         horizon = u.shape[0]
@@ -130,7 +149,8 @@ class Certifier:
         at_lower = above <= ACTIVE * span
         at_upper = below <= ACTIVE * span
         distance = np.where(at_lower, above, 0.0) + np.where(at_upper, below, 0.0)
-        h = np.reshape(h, -1)
+        h_scale = np.tile(primal_scale(pb.constraint_scale), horizon)  # h is stacked by step
+        h = np.reshape(h, -1) / h_scale
         infeasible = float(np.max([raw_excess, defect, np.max(h, initial=0.0)]))
         active_h = np.flatnonzero(h >= -ACTIVE_H)
         if not active_h.size:  # box only: the multipliers in closed form
@@ -147,8 +167,9 @@ class Certifier:
         sign = np.where(at_lower.reshape(-1)[box], -1.0, 1.0)  # d(u_min - u)/du = -1, d(u - u_max)/du = 1
         columns = np.zeros((gs.size, box.size))
         columns[box, np.arange(box.size)] = sign
-        # dh/dz; its multipliers are in relative cost per unit of h
+        # d(h / its scale)/dz; its multipliers are in relative cost per unit of the scaled h
         path = np.reshape(jac_t, (-1, gs.size)).T[:, active_h] * np.tile(span, horizon)[:, None]
+        path /= h_scale[active_h]
         a = np.hstack([columns, path])
         lam, _ = nnls(a, -gs)
         stationarity = float(np.max(np.abs(gs + a @ lam)))
@@ -203,38 +224,3 @@ class CertifiedSolver:
         )
         return dataclasses.replace(sol, certificate=cert)
 
-
-#: a multistart optimum this much (relative) below the solution's cost flags it as not global
-MULTISTART_TOL = 1e-6
-
-
-@dataclasses.dataclass(frozen=True)
-class Multistart:
-    """The global-optimality probe of one solution: the best of ``starts`` random feasible starts."""
-
-    starts: int
-    best_cost: float
-    gap: float  # (cost - best) / max(1, |best|); > MULTISTART_TOL flags the solution
-    flagged: bool
-
-
-def multistart(
-    solver: Any, sol: Any, x0: np.ndarray, ref: np.ndarray, starts: int, seed: int = 0
-) -> Multistart:
-    """Re-solve from ``starts`` random controls in the box (each rolled out: a feasible start).
-
-    Only certified optima among the re-solves count. The vehicle with Fiala tyres is nonconvex,
-    so a certified (local) optimum can still be beaten: this says whether one was found.
-    """
-    pb = solver.certifier.problem if hasattr(solver, "certifier") else solver.problem
-    rng = np.random.default_rng(seed)
-    costs = [sol.cost] if sol.certified else []
-    for _ in range(starts):
-        guess = rng.uniform(pb.u_min, pb.u_max, size=sol.u.shape)
-        warm = dataclasses.replace(sol, u=guess, success=False, status="guess", certificate=None)
-        other = solver.solve(x0, ref, sol.horizon, warm)
-        if other.certified and np.isfinite(other.cost):
-            costs.append(other.cost)
-    best = min(costs) if costs else float("nan")
-    gap = (sol.cost - best) / max(1.0, abs(best)) if costs else float("nan")
-    return Multistart(starts, float(best), float(gap), bool(not np.isfinite(gap) or gap > MULTISTART_TOL))

@@ -3,7 +3,7 @@ compiled-solver cache across processes, and a missing runtime reported instead o
 path constraints against the double integrator's QP oracle, a terminal cost against ipopt, and
 an infeasible problem reported as a status.
 
-The solvers here use the default cache (``~/.cache/rmpc-harness/acados``): one compiled
+The solvers here use the default cache (``acados/`` under the user cache folder): one compiled
 library per solver kind serves every horizon, so a cold cache costs two builds (a few seconds
 each) and a warm one nothing. The cache test builds in its own temporary directory.
 """
@@ -55,7 +55,7 @@ pytestmark = pytest.mark.skipif(
 
 @pytest.fixture(scope="module")
 def acados(vehicle):
-    return get_solver("acados", vehicle)
+    return get_solver("acados", vehicle, starts=None)  # the backend: one solve per call
 
 
 @pytest.fixture(scope="module")
@@ -126,7 +126,7 @@ def test_bad_input_and_options_are_solver_errors(vehicle, acados):
 
 @pytest.mark.slow
 def test_failed_solve_is_reported_as_failed(vehicle):
-    sol = get_solver("acados", vehicle, {"max_iter": "1"}).solve(
+    sol = get_solver("acados", vehicle, {"max_iter": "1"}, starts=None).solve(
         np.array([1.5, 0.1, 0.4, 0.3]), -np.ones(15), 15
     )
     assert not sol.success and sol.status == "max_iter" and sol.iterations == 1

@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import math
 import os
 
 import numpy as np
@@ -234,8 +235,9 @@ def test_failed_solves_are_kept_counted_retried_and_nan(tmp_path):
 
 
 def test_retry_recovers_from_another_guess(vehicle):
-    from solvers import CasadiSolver
+    from solvers import CasadiSolver, Starts
     from solvers.certificate import CertifiedSolver
+    from solvers.starts import MultistartSolver
 
     class FailsCold:
         """Its cold starts end off the optimum: the retry from another guess must be kept."""
@@ -252,14 +254,16 @@ def test_retry_recovers_from_another_guess(vehicle):
                 sol = dataclasses.replace(sol, u=u, success=False, status="made_to_fail")
             return sol
 
-    solver = CertifiedSolver(FailsCold(), vehicle)
-    sol, retried, seconds = ds.solve_with_retry(solver, vehicle, np.zeros(4), np.ones((3, 1)), 3, None)
-    assert retried and sol.certified and sol.status == "Solve_Succeeded" and seconds > sol.solve_time_s
+    solver = MultistartSolver(CertifiedSolver(FailsCold(), vehicle), vehicle, Starts(exhaustive=False))
+    (sol,) = ds.solve_point(solver, vehicle, np.zeros(4), np.ones((3, 1)), [3]).values()
+    assert sol.search.tried == 2 and sol.search.start != "cold" and math.isnan(sol.search.gap)
+    assert sol.certified and sol.status == "Solve_Succeeded"
 
 
 def test_a_false_failure_is_kept_as_optimal_without_a_retry(vehicle):
-    from solvers import CasadiSolver
+    from solvers import CasadiSolver, Starts
     from solvers.certificate import CertifiedSolver
+    from solvers.starts import MultistartSolver
 
     class SaysFailed:
         name = "says-failed"
@@ -272,9 +276,9 @@ def test_a_false_failure_is_kept_as_optimal_without_a_retry(vehicle):
                 self.inner.solve(x0, ref, n, warm), success=False, status="made_to_fail"
             )
 
-    solver = CertifiedSolver(SaysFailed(), vehicle)
-    sol, retried, _ = ds.solve_with_retry(solver, vehicle, np.zeros(4), np.ones((3, 1)), 3, None)
-    assert not retried and not sol.success and sol.verdict == "optimal"
+    solver = MultistartSolver(CertifiedSolver(SaysFailed(), vehicle), vehicle, Starts(exhaustive=False))
+    (sol,) = ds.solve_point(solver, vehicle, np.zeros(4), np.ones((3, 1)), [3]).values()
+    assert sol.search.tried == 1 and not sol.success and sol.verdict == "optimal"
 
 
 def test_points_file(tmp_path, lq):

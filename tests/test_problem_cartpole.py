@@ -1,9 +1,10 @@
 """cartpole against renderings of its own: energy and momentum by hand, the upright linearisation
 derived on paper, acados' weights, the solvers against each other, closed loops and a dataset.
 
-A strict xfail records the solver defect this problem exposes (it fails loudly once fixed):
-fatrop's relaxed force bound costs it the certificate. CasADi's sqpmethod cannot convexify this
-NLP's Hessian, so the problem runs it without convexification (``CartPole.solver_options``)."""
+fatrop widens the force bound by 1e-8 of it (8e-7 N), which clipped and re-rolled through the
+unstable pendulum cost its saturated solutions the certificate: its NLP gets the bound narrowed
+by as much, and it is certified where it agrees with ipopt. CasADi's sqpmethod cannot convexify
+this NLP's Hessian, so the problem runs it without convexification (``CartPole.solver_options``)."""
 
 import math
 
@@ -147,14 +148,18 @@ def test_ipopt_and_fatrop_agree(cartpole, points, ipopt, fatrop):
         assert abs(a.u[0, 0] - b.u[0, 0]) <= 1e-6
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="fatrop relaxes |F| <= 80 by 1e-8 of the bound (8e-7 N); the harness clips the control "
-    "and re-rolls the unstable pendulum, and the clipped point misses the certificate",
-)
-def test_fatrop_solutions_are_certified(cartpole, points, fatrop):
+def test_fatrop_is_certified_where_it_agrees_with_ipopt(cartpole, points, ipopt, fatrop):
+    """Three of the four points saturate |F| <= 80 (the points where the clipped fatrop solutions
+    were not certified); every one is the same optimum as ipopt's and certified."""
     x0, ref = points
-    assert all(fatrop.solve(x0[i], ref[i], cartpole.N_max).certified for i in range(len(x0)))
+    saturated = 0
+    for i in range(len(x0)):
+        a = ipopt.solve(x0[i], ref[i], cartpole.N_max)
+        b = fatrop.solve(x0[i], ref[i], cartpole.N_max)
+        assert abs(b.cost - a.cost) <= 1e-9 * max(1.0, abs(a.cost)), (a.cost, b.cost)
+        assert a.certified and b.certified, (a.certificate, b.certificate)
+        saturated += np.any(np.abs(b.u) >= 80 * (1 - 1e-9))
+    assert saturated == 3
 
 
 def test_sqpmethod_agrees_with_ipopt(cartpole, points, ipopt):

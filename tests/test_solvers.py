@@ -17,7 +17,8 @@ def lq_solvers(lq):
 
 @pytest.fixture(scope="module")
 def vehicle_solvers(vehicle):
-    return {name: get_solver(name, vehicle) for name in SOLVERS}
+    """One solve per call (the backends compared, not the multistart of :mod:`solvers.starts`)."""
+    return {name: get_solver(name, vehicle, starts=None) for name in SOLVERS}
 
 
 @pytest.mark.parametrize("name", SOLVERS)
@@ -64,9 +65,9 @@ def test_controls_stay_in_bounds(name, vehicle, vehicle_solvers):
     assert sol.success
     assert np.all(np.abs(sol.u) <= 0.2)
     assert np.isclose(np.abs(sol.u).max(), 0.2)  # the bound is active here
-    # ipopt and bonmin run with bound_relax_factor=0; fatrop and sqpmethod may step ~1e-8
-    # outside, which is clipped and reported.
-    assert sol.bound_violation < (1e-12 if name in ("ipopt", "bonmin") else 1e-7)
+    # ipopt and bonmin run with bound_relax_factor=0, fatrop within bounds narrowed by its own
+    # widening; sqpmethod may step ~1e-8 outside, which is clipped and reported.
+    assert sol.bound_violation < (1e-7 if name == "sqpmethod" else 1e-12)
 
 
 def test_bonmin_prints_nothing(vehicle, capfd):

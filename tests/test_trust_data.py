@@ -394,6 +394,7 @@ def test_build_json_is_strict(monkeypatch, tmp_path):
 
     summary = {
         "failures": {"ipopt": {}},
+        "local_optima": {"ipopt": 0},
         "solve_time_s": float("nan"),
         "median_solve_time_s": {"a": float("-inf")},
     }

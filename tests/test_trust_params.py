@@ -412,9 +412,9 @@ def test_problems_json_is_strict_json_for_unbounded_controls():
     assert res.output.count("\n") == 1
 
 
-def test_multistart_on_an_unbounded_control_is_one_line():
-    res = solve("tests.test_trust_params:Unbounded", "0.5", "0.3", "--multistart", "2")
-    one_error_line(res, "--multistart", "unbounded control")
+def test_random_starts_on_an_unbounded_control_is_one_line():
+    res = solve("tests.test_trust_params:Unbounded", "0.5", "0.3", "--random-starts", "2")
+    one_error_line(res, "--random-starts", "unbounded control")
 
 
 def test_problems_json_of_every_builtin_is_strict_json():

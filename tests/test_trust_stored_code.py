@@ -512,9 +512,10 @@ def _function_options(kind: type) -> list[tuple[str, str]]:
 
 
 @pytest.mark.parametrize("kind", [casadi.MX, casadi.SX], ids=["MX", "SX"])
-def test_every_casadi_option_that_writes_or_prints_is_checked(kind):
+def test_every_casadi_option_that_writes_or_prints_is_checked(kind, tmp_path, monkeypatch):
     """Each option CasADi lists whose name says it dumps, prints, traces or is verbose is either
     checked, or is not kept by serialization (so a file cannot set it)."""
+    monkeypatch.chdir(tmp_path)  # building a Function with a dump option writes f.casadi here
     from policies.casadi_backend import PRINTING_FLAGS, QUIET_OPTIONS
 
     checked = {name for name, _ in QUIET_OPTIONS} | set(PRINTING_FLAGS)

@@ -117,7 +117,8 @@ def make_controller(bench_problem, pretrained):
                 reason = solver_status()[name]
                 if reason is not None:
                     pytest.skip(reason)
-                raw = get_solver(name, bench_problem).solver  # the backend, without the certificate
+                # the backend, without the certificate and with one start per step
+                raw = get_solver(name, bench_problem, starts=None).solver
                 built[name] = (lambda: MPCController(raw), raw)
         return built[name]
 

@@ -10,7 +10,7 @@ the 2-worker case competes with them for the second core: read it with ``load_av
 
 ``extra_info`` (``kind="dataset_throughput"``, one entry per worker count):
 
-- ``workers``, ``rows``, ``solves`` (solver calls: rows plus retries), ``rounds``;
+- ``workers``, ``rows``, ``solves`` (solver calls: every start of every row), ``rounds``;
 - ``wall_s``: the median round's wall time, ``rounds_wall_s`` every round's;
 - ``rows_per_s``: rows / ``wall_s``; ``solves_per_s_per_core``: solves / (``wall_s`` x workers);
 - ``solver_share``: time inside the NLP solves (``solve_time_s`` of the rows, both attempts)
@@ -20,6 +20,13 @@ the 2-worker case competes with them for the second core: read it with ``load_av
 - ``speedup_vs_1_worker`` (2 workers, when the 1-worker case ran earlier in the same session):
   ``rows_per_s`` over the 1-worker case's;
 - ``cold_wall_s``; ``load_average``: ``os.getloadavg()`` after the timed rounds; ``note``.
+
+The cost of the structured starts (``kind="multistart_cost"``): the same build in one process
+with the problem's default starts (every one, the vehicle being nonconvex) and with
+``--starts first`` (the first certified start, the others retries: what a build did with one
+start), alternating, :data:`ROUNDS` rounds each; ``extra_info`` has each mode's median
+``wall_s`` and ``solves``, ``cost_ratio`` (default over first) and ``improved_rows`` (labels
+the extra starts made better than the first start's).
 """
 
 from __future__ import annotations
@@ -35,6 +42,7 @@ import pytest
 from harness.dataset import build_dataset
 from harness.parallel import InlineExecutor, cached_solver, executor
 from harness.problems import get_problem
+from solvers import Starts
 from solvers.casadi_nlp import CasadiSolver
 
 SAMPLES, DISABLED_SAMPLES, HORIZONS, PART, ROUNDS = 8, 4, range(1, 16), 2, 5
@@ -105,7 +113,7 @@ def test_dataset_throughput(benchmark, tmp_path, monkeypatch, workers):
     load = list(os.getloadavg())
     wall, summary, calls = sorted(results, key=lambda r: r[0])[(len(results) - 1) // 2]  # the median
     assert summary["rows"] == samples * len(HORIZONS) and summary["complete"]
-    solves = summary["rows"] + summary["retried"]
+    solves = summary["starts"]
     rows_per_s = summary["rows"] / wall
     info = {
         "kind": "dataset_throughput",
@@ -128,3 +136,42 @@ def test_dataset_throughput(benchmark, tmp_path, monkeypatch, workers):
     elif 1 in _ROWS_PER_S:
         info["speedup_vs_1_worker"] = rows_per_s / _ROWS_PER_S[1]
     benchmark.extra_info.update(info)
+
+
+def test_multistart_cost(benchmark, tmp_path):
+    samples = DISABLED_SAMPLES if benchmark.disabled else SAMPLES
+    pb = get_problem(PROBLEM)
+    spec = {
+        "problem": PROBLEM,
+        "horizons": HORIZONS,
+        "part_size": PART,
+        "progress": False,
+        "samples": samples,
+    }
+    modes = {"default": Starts.default(pb), "first": Starts.of_mode(pb, "first")}
+    timings: dict[str, list[tuple[float, dict]]] = {m: [] for m in modes}
+    with executor(1) as pool:
+        for mode, starts in modes.items():  # warm-up: every NLP and shooting NLP built
+            build_dataset(tmp_path / f"warm-{mode}", pool=pool, starts=starts, **spec)
+
+        def build():
+            for mode, starts in modes.items():
+                start = time.perf_counter()
+                summary = build_dataset(tmp_path / f"{mode}{next(_runs)}", pool=pool, starts=starts, **spec)
+                timings[mode].append((time.perf_counter() - start, summary))
+
+        benchmark.pedantic(build, rounds=1 if benchmark.disabled else ROUNDS, iterations=1)
+    median = {m: sorted(r, key=lambda t: t[0])[(len(r) - 1) // 2] for m, r in timings.items()}
+    assert all(s["rows"] == samples * len(HORIZONS) and s["complete"] for _, s in median.values())
+    benchmark.extra_info.update(
+        {
+            "kind": "multistart_cost",
+            "problem": PROBLEM,
+            "rows": median["default"][1]["rows"],
+            **{f"{m}_wall_s": w for m, (w, _) in median.items()},
+            **{f"{m}_solves": s["starts"] for m, (_, s) in median.items()},
+            "cost_ratio": median["default"][0] / median["first"][0],
+            "improved_rows": median["default"][1]["improved_by_starts"][SOLVER]["rows"],
+            "load_average": list(os.getloadavg()),
+        }
+    )

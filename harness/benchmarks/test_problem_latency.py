@@ -92,7 +92,7 @@ def build_solver(problem: Problem, name: str) -> Any:
     if reason is not None:
         return reason
     try:
-        solver = get_solver(name, problem)
+        solver = get_solver(name, problem, starts=None)  # one solve from one start: what is timed
         if name.startswith("acados"):
             solver.solver.prepare([problem.N_max])
         else:

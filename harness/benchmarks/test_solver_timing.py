@@ -75,7 +75,7 @@ def closed_loop_step(ipopt, x0: np.ndarray, ref: np.ndarray, horizon: int) -> li
 @pytest.fixture(scope="module")
 def timed_problems(bench_problem, bench_points):
     """Per N: the problems one closed-loop step in, their warm starts and ipopt's optimum."""
-    ipopt = get_solver("ipopt", bench_problem)
+    ipopt = get_solver("ipopt", bench_problem, starts=None)
     return {horizon: closed_loop_step(ipopt, *bench_points, horizon) for horizon in HORIZONS}
 
 
@@ -90,7 +90,7 @@ def solver_cache(bench_problem):
         if reason is not None:
             pytest.skip(reason)
         if name not in cache:
-            cache[name] = get_solver(name, bench_problem)
+            cache[name] = get_solver(name, bench_problem, starts=None)  # one solve per call: timed
         return cache[name]
 
     return get

@@ -255,7 +255,9 @@ def run_profile(
     fixed_run.missed = fixed_run.elapsed_s > budgets_s
 
     levels = _mpc_levels(budgets_s)
-    solvers = {i: get_solver("ipopt", problem, {"max_cpu_time": float(t)}) for i, t in enumerate(levels)}
+    # a time budget bounds one solve: no multistart at the budgeted levels
+    solvers = {i: get_solver("ipopt", problem, {"max_cpu_time": float(t)}, None)
+               for i, t in enumerate(levels)}  # fmt: skip
     exact = get_solver("ipopt", problem)
     state: dict[str, Any] = {"warm": None, "timeouts": 0, "gap": []}
 

@@ -20,6 +20,7 @@ from harness.parallel import cached_solver, executor, run_tasks
 from harness.problems import get_problem
 from harness.progress import bar
 from solvers import SolverError
+from solvers.starts import horizon_inconsistencies
 from solvers.stored_options import check_stored_options
 
 #: samples per task sent to a worker
@@ -75,8 +76,10 @@ def check_dataset_bellman(
     """Per horizon the largest tail deviations over the first ``samples`` samples (all if None).
 
     A tail is flagged when a deviation exceeds ``tol`` or its solve fails; a stored row
-    whose own solve failed is flagged once (``i = 0``, status ``failed in dataset``).
-    ``passed`` means nothing was flagged.
+    whose own solve failed is flagged once (``i = 0``, status ``failed in dataset``), and so
+    is a certified row that is a local optimum: flagged so by its build, or beaten by a
+    neighbouring horizon's solution (:func:`solvers.starts.horizon_inconsistencies`; these
+    are counted as ``local_optima`` per horizon). ``passed`` means nothing was flagged.
     """
     take = len(data.sample_id) if samples is None else min(int(samples), len(data.sample_id))
     spec = data.manifest["spec"]
@@ -88,6 +91,7 @@ def check_dataset_bellman(
         for k in range(take):
             sid = int(data.sample_id[k])
             if not data.success[n][k]:
+                local = n in data.local_optimum and data.local_optimum[n][k]
                 flagged.append(
                     {
                         "sample_id": sid,
@@ -95,7 +99,7 @@ def check_dataset_bellman(
                         "i": 0,
                         "u_dev": None,
                         "v_dev": None,
-                        "status": "failed in dataset",
+                        "status": "local optimum in dataset" if local else "failed in dataset",
                     }
                 )
             elif n > 1:
@@ -129,6 +133,20 @@ def check_dataset_bellman(
         for _, part in run_tasks(ex, check_tails, tasks):
             records += part
             shown.update(len(part))
+    # a label a neighbouring horizon's solution beats is a local optimum, whatever its tails say
+    sub = {n: data.u[n][:take] for n in data.horizons}
+    costs = {n: data.cost[n][:take] for n in data.horizons}
+    for inc in horizon_inconsistencies(data.problem, data.x0[:take], data.ref[:take], sub, costs):
+        flagged.append(
+            {
+                "sample_id": int(data.sample_id[inc.index]),
+                "horizon": inc.horizon,
+                "i": 0,
+                "u_dev": None,
+                "v_dev": float(inc.cost - inc.bound),
+                "status": f"local optimum: the N={inc.source} solution costs {inc.gap:.1e} less",
+            }
+        )
     horizons = []
     for n in data.horizons:
         mine = [r for r in records if r["horizon"] == n]
@@ -141,6 +159,9 @@ def check_dataset_bellman(
                 "max_u_dev": _largest([r["u_dev"] for r in mine if math.isfinite(r["u_dev"])]),
                 "max_v_dev": _largest([r["v_dev"] for r in mine if math.isfinite(r["v_dev"])]),
                 "flagged": len(bad) + failed_rows,
+                "local_optima": sum(
+                    1 for f in flagged if f["horizon"] == n and f["status"].startswith("local optimum")
+                ),
                 "checked": len(mine),
             }
         )

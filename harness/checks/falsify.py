@@ -26,7 +26,10 @@ sampled initial states.
 
 The counterexamples (worst per N, and the closed loop's worst x0) go to
 ``falsify_counterexamples.jsonl`` in the format ``build-dataset --points`` and ``verify
---initial-states-file`` read. Gate: ``max_worst_error`` (0, the default: off, report only).
+--initial-states-file`` read. Gate: ``max_worst_error`` (0, the default: off). With the gate off the
+section is reported, not gated (:attr:`~harness.checks.base.Section.reported`): whatever error it
+finds is neither a pass nor a failure; a non-finite policy output fails it all the same. The
+closed-loop search is always reported, not gated.
 """
 
 from __future__ import annotations
@@ -45,7 +48,7 @@ from harness.checks.base import Check, Context, Section, Threshold, VerifyError
 from harness.checks.closed_loop import validate_closed_loop
 from harness.io import write_atomic
 from harness.parallel import cached_solver
-from harness.problems import Problem, get_problem
+from harness.problems import Problem
 from harness.report import pyplot, save_figure
 from harness.sampling import FAMILIES, Sampler, _range, make_sampler
 from harness.simulation import (
@@ -70,8 +73,9 @@ LOOPS = Threshold(
     high=MAX_LOOPS,
 )  # fmt: skip
 MAX_WORST_ERROR = Threshold(
-    "max_worst_error", 0.0, "falsify: largest allowed worst normalised error found, per N (0: off).", low=0
-)
+    "max_worst_error", 0.0,
+    "falsify: largest allowed worst normalised error found, per N (0: off, reported, not gated).", low=0,
+)  # fmt: skip
 #: the file of counterexamples under ``--out``
 POINTS_FILE = "falsify_counterexamples.jsonl"
 #: CMA-ES's initial step size in the unit box, and the objective of a candidate that is no counterexample
@@ -142,11 +146,8 @@ def solve_u0(
     ref: np.ndarray,
     n: int,
 ) -> tuple[np.ndarray, bool]:
-    """``u0*^N(x0, ref)`` and whether it is certified (a task for a worker; a build's solve and retry)."""
-    from harness.dataset.worker import solve_with_retry
-
-    sol, _, _ = solve_with_retry(cached_solver(problem_spec, solver, options), get_problem(problem_spec),
-                                 x0, ref, n, None)  # fmt: skip
+    """``u0*^N(x0, ref)`` and whether it is certified (a task for a worker; from a build's starts)."""
+    sol = cached_solver(problem_spec, solver, options).solve(x0, ref, n)
     return np.asarray(sol.u[0], dtype=float), bool(sol.certified)
 
 
@@ -394,8 +395,7 @@ class FalsifyCheck(Check):
     @staticmethod
     def sampler(ctx: Context, n_ref: int) -> Sampler:
         """The dataset's own sampler when it was sampled (not built from points), else the problem's."""
-        spec = (ctx.data.manifest.get("sampler") if ctx.data is not None else None) or None
-        return make_sampler(ctx.problem, spec if isinstance(spec, dict) else None, n_ref)
+        return make_sampler(ctx.problem, ctx.dataset_sampler, n_ref)
 
     def run(self, ctx: Context) -> Section:
         t, s = ctx.thresholds, ctx.settings
@@ -413,8 +413,10 @@ class FalsifyCheck(Check):
         summary = []
         for row in rows:
             found, rnd = row["search"], row["random"]
-            ok = found["nonfinite_policy_outputs"] == 0 and (gate == 0 or found["worst_error"] <= gate)
-            row["passed"] = bool(ok and not (gate and math.isnan(found["worst_error"])))
+            finite = found["nonfinite_policy_outputs"] == 0
+            # a NaN worst error fails the gate (NaN <= gate is false); with it off the error is reported only
+            gated = bool(finite and found["worst_error"] <= gate)
+            row["passed"] = gated if gate else (None if finite else False)
             summary.append({
                 "N": row["N"], "worst_found": found["worst_error"], "worst_random": rnd["worst_error"],
                 "found/random": found["worst_error"] / rnd["worst_error"] if rnd["worst_error"] > 0 else None,
@@ -429,9 +431,11 @@ class FalsifyCheck(Check):
                 "worst_random": closed["random"]["worst_ratio"], "solves": closed["search"]["loops"],
                 "where_x0": [round(v, 4) for v in closed["search"]["worst_x0"] or []], "passed": None,
             })  # fmt: skip
+        off = "max_worst_error is 0 (off): the worst errors found are shown, not judged (set it to gate them)"
         return Section(
-            passed=all(row["passed"] for row in rows),
+            passed=all(row["passed"] is not False for row in rows),
             summary=summary,
+            reported=None if gate else off,
             details={
                 "optimiser": "CMA-ES (pycma), bounds [0, 1] by BoundTransform, random restarts",
                 "sigma0": SIGMA0,
@@ -485,12 +489,17 @@ class FalsifyCheck(Check):
         d = section.details
         ref = (f"reference parameters {', '.join(d['search_dims']['reference'])}" if d["searches_reference"]
                else "x0 only (the reference family has no parameters: one sampled reference)")  # fmt: skip
-        gate = f"worst_found <= {d['max_worst_error']:g}" if d["max_worst_error"] else "off (report only)"
+        gate = (
+            f"worst_found <= {d['max_worst_error']:g} per N"
+            if d["max_worst_error"]
+            else "off (max_worst_error 0): reported, not gated, whatever it found"
+        )
         return (
             f"CMA-ES with random restarts maximises max_j |pi^N_j - u0*^N_j| / (u_max_j - u_min_j) over the "
             f"sampler's x0 box and {ref}, {d['budget']} exact {d['mpc_solver']} solves per N (uncertified "
             "solves are no counterexample: counted as search/random); worst_random is the worst of as "
             "many sampler draws; abs_found is unnormalised. Gate: "
-            f"{gate}. Counterexamples: {d['points_file']} (build-dataset --points, verify "
+            f"{gate}; a non-finite policy output fails, gated or not; the closed-loop search is "
+            f"reported, not gated. Counterexamples: {d['points_file']} (build-dataset --points, verify "
             "--initial-states-file)."
         )

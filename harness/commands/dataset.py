@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from harness.cliutil import MAX_PROCESSES, parse_key_values, problem_option
+from harness.cliutil import MAX_PROCESSES, parse_key_values, problem_option, starts_options
 from harness.dataset import build_dataset, check_dataset, closed_loops, describe, format_summary
 from harness.io import strict_json
 from harness.ranges import parse_int_list
@@ -36,7 +36,14 @@ from harness.ranges import parse_int_list
 @click.option(
     "--samples", type=click.IntRange(min=1), help="Sampled points (default 1000; not with --points)."
 )
-@click.option("--seed", type=int, default=0, show_default=True, help="Sample i depends only on (seed, i).")
+@click.option(
+    "--seed",
+    type=int,
+    default=0,
+    show_default=True,
+    help="Sample i depends only on (seed, i); seeds the random starts.",
+)
+@starts_options
 @click.option(
     "--sampler",
     type=click.Path(path_type=Path),
@@ -72,6 +79,8 @@ def build_dataset_cmd(
     horizons,
     samples,
     seed,
+    random_starts,
+    start_mode,
     sampler,
     points,
     part_size,
@@ -83,11 +92,18 @@ def build_dataset_cmd(
     """Solve every sample for every horizon and store the full optimal sequences.
 
     Resumable: rerun the same command after a crash or kill and it continues where it
-    stopped; a different spec on the same --out is refused. Failed solves are retried
-    once from another initial guess and kept with their status.
+    stopped; a different spec on the same --out is refused.
 
-    Exit codes: 0 built and every solve succeeded, 1 built with failed solves (kept and
-    counted in the summary), 2 bad input.
+    Each label is the best certified (locally optimal) solution from structured starts: the
+    previous horizon's optimum, the cold start, constant controls at the bounds, centre and
+    quarter levels and single shooting from each (on a problem declared convex these are
+    retries only, tried until one is certified), then --random-starts draws. A label that a
+    neighbouring horizon's solution, cut or extended to its N, beats is re-solved from it;
+    if that does not help, the row is flagged as a local optimum and left out of training
+    and scoring. Rows record the starts tried, the winner and its gap over the first start.
+
+    Exit codes: 0 built, every solve certified and no local optimum found, 1 built with failed
+    solves or local optima (kept and counted in the summary), 2 bad input.
     """
     summary = build_dataset(
         out,
@@ -103,9 +119,10 @@ def build_dataset_cmd(
         workers=workers,
         scheduler=scheduler,
         progress=not (ctx.obj or {}).get("quiet", False),
+        starts=(start_mode, random_starts),
     )
     click.echo(strict_json(summary) if as_json else format_summary(summary))
-    sys.exit(1 if any(summary["failures"].values()) else 0)
+    sys.exit(1 if any(summary["failures"].values()) or any(summary["local_optima"].values()) else 0)
 
 
 @click.group("dataset")
@@ -151,10 +168,14 @@ def check(path: Path, problem: str | None) -> None:
     run); registered problems need nothing. A closed-loop cache entry gets the check a verify
     does before using it: hashes, and every closed loop re-simulated through its plant.
 
-    Exit codes: 0 intact and usable, 1 a part is missing, corrupt or inconsistent, the build
-    is incomplete, or the problem cannot be loaded (not registered here, or an import path not
-    named with --problem), 2 PATH is not a dataset (no, a malformed or a self-contradicting
-    dataset.json).
+    An intact dataset is then checked for local optima: for the same point, V_N <= J_N(the
+    first N controls of the next horizon's solution) and V_M <= J_M(the previous horizon's
+    solution extended by its last control); a certified row that violates either is listed.
+
+    Exit codes: 0 intact, usable and no local optimum found, 1 a part is missing, corrupt or
+    inconsistent, a local optimum was found, the build is incomplete, or the problem cannot be
+    loaded (not registered here, or an import path not named with --problem), 2 PATH is not a
+    dataset (no, a malformed or a self-contradicting dataset.json).
     """
     if closed_loops.is_entry(path):
         problems = closed_loops.check_entry(path, problem=problem)
@@ -173,7 +194,8 @@ CACHE_DIR = click.option(
     "--dir",
     "root",
     type=click.Path(path_type=Path),
-    help="Cache root (default: $RMPC_HARNESS_CACHE or ~/.cache/rmpc-harness, as verify's --mpc-cache).",
+    help="Cache root (default: $RMPC_HARNESS_CACHE, else the platform's user cache dir "
+    "($XDG_CACHE_HOME/rmpc-harness on Linux), as verify's --mpc-cache).",
 )
 
 

@@ -23,9 +23,19 @@ verdict        string                     the harness's: optimal, uncertified, i
                                           solver_failed (:mod:`solvers.certificate`)
 primal_infeasibility, stationarity, complementarity
                double                     the certificate's residuals (NaN: no solution)
-retried        bool                       the first attempt was not certified; retried once
-iterations     int32                      solver iterations (of the kept attempt)
-solve_time_s   double                     time inside solver calls, both attempts
+retried        bool                       the first start was not certified; others were tried
+starts         int32                      starts tried (:mod:`solvers.starts`: the previous
+                                          horizon's optimum, cold, constant levels, single
+                                          shooting, then neighbouring horizons' solutions)
+start          string                     the start that gave the kept solution
+start_gap      double                     (V_first - V) / max(1, |V|): how much the kept
+                                          solution beat the first start (NaN: the first start
+                                          was not certified)
+local_optimum  bool                       certified, but a neighbouring horizon's solution cut
+                                          or extended to N costs less (the re-solve from it did
+                                          not do better): loads treat the row as failed
+iterations     int32                      solver iterations (summed over the starts)
+solve_time_s   double                     time inside solver calls, every start
 =============  =========================  ==================================================
 
 Parts are written by the client only, atomically (temporary name, fsync, rename), and the
@@ -52,7 +62,7 @@ from harness.dataset.store import (
     read_manifest,
     validate_manifest,
 )
-from harness.dataset.worker import solve_part, solve_with_retry
+from harness.dataset.worker import solve_part, solve_point
 
 __all__ = [
     "DEFAULT_PART_SIZE",
@@ -75,6 +85,6 @@ __all__ = [
     "read_points",
     "schema",
     "solve_part",
-    "solve_with_retry",
+    "solve_point",
     "validate_manifest",
 ]

@@ -8,6 +8,7 @@ exactly the rows of an uninterrupted build.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 from collections.abc import Iterable, Sequence
@@ -31,6 +32,7 @@ from harness.parallel import cached_problem, cached_solver, executor, run_tasks
 from harness.problems import Problem
 from harness.progress import bar as progress_bar
 from harness.sampling import make_sampler
+from solvers import Starts
 from solvers.options import parse_option_value
 from solvers.stored_options import check_stored_options
 
@@ -54,6 +56,7 @@ def build_dataset(
     scheduler: str | None = None,
     progress: bool = True,
     pool: Executor | None = None,
+    starts: Starts | tuple[str, int] | None = None,
 ) -> dict[str, Any]:
     """Build (or resume) a dataset at ``out``; returns :func:`describe` of the result.
 
@@ -61,6 +64,9 @@ def build_dataset(
     path, or ``None`` for the problem's default) or the ``points`` JSON Lines file.
     ``pool`` runs the parts on an executor that is already up (from :func:`executor`,
     so several builds share the workers and their built solvers) instead of a new one.
+    Each label is the best certified solution from the structured ``starts``
+    (:class:`solvers.Starts`, or ``(mode, random draws)`` as ``--starts`` and ``--random-starts``
+    say; None: the problem's default), the draws seeded by ``seed``.
     Raises :class:`DatasetError`, ``ProblemError`` or ``SolverError`` on bad input before
     any solve starts.
     """
@@ -76,7 +82,14 @@ def build_dataset(
     }
     for name in solvers:  # the manifest stores them, and a manifest may only hold harmless ones
         check_stored_options(name, options, "a dataset stores its solver options in dataset.json: ")
-    built = {name: cached_solver(pb.spec, name, options) for name in solvers}  # bad ones fail now
+    if starts is None:
+        starts = Starts.default(pb)
+    elif not isinstance(starts, Starts):
+        starts = Starts.of_mode(pb, starts[0], starts[1], seed)
+    if starts.random and not (np.all(np.isfinite(pb.u_min)) and np.all(np.isfinite(pb.u_max))):
+        raise DatasetError(f"random starts draw in the control box; {pb.name!r} has an unbounded control")
+    chosen = dataclasses.asdict(starts)
+    built = {name: cached_solver(pb.spec, name, options, chosen) for name in solvers}  # bad ones fail now
     inexact = [name for name, s in built.items() if not getattr(s, "exact", True)]
     if inexact:
         raise DatasetError(
@@ -95,6 +108,7 @@ def build_dataset(
                 "horizons": horizons,
                 **source,
                 "part_size": int(part_size),
+                "starts": starts.spec(),
             },
             default=str,
         )
@@ -116,6 +130,7 @@ def build_dataset(
                 k: {
                     "problem": pb.spec,
                     "solvers": [(n, options) for n in solvers],
+                    "starts": chosen,
                     "horizons": horizons,
                     **where.part(lo, hi),
                 }

@@ -50,21 +50,23 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from harness.dataset.schema import DatasetError
-from harness.dataset.store import read_part
+from harness.dataset.store import read_parquet, read_part
 from harness.errors import HarnessError
-from harness.io import InputError, package_versions, read_json, write_atomic
+from harness.io import InputError, package_versions, read_json, user_cache_root, write_atomic
 from harness.parallel import cached_problem
 from harness.plants import Plant, parse_plant
 from harness.problems import Problem, ProblemError, parse_stored_spec, problem_from_stored
 from harness.sampling import parse_reference
 from harness.simulation import closed_loop_cost, reference_values, simulate
+from solvers import Starts
 
 log = logging.getLogger(__name__)
 
 MANIFEST = "closed-loops.json"
 FORMAT = "rmpc-harness-closed-loops/1"
-#: bump when the closed loop's semantics change (warm start, conventions, what a failure is)
-SIMULATOR = 1
+#: bump when the closed loop's semantics change (warm start, conventions, what a failure is);
+#: 2: each step solves from the structured starts after the shifted previous solution
+SIMULATOR = 2
 #: packages whose version can change an exact-MPC result
 SOLVER_PACKAGES = ("rmpc-harness", "numpy", "scipy", "casadi")
 #: the cache's location unless ``--mpc-cache`` names one
@@ -92,9 +94,10 @@ SCHEMA = pa.schema(
 
 
 def default_root() -> Path:
-    """``$RMPC_HARNESS_CACHE``, else ``~/.cache/rmpc-harness`` (where acados' generated code goes too)."""
+    """``$RMPC_HARNESS_CACHE``, else :func:`harness.io.user_cache_root` (the platform's user cache
+    directory, where acados' generated code and the native kernels go too)."""
     env = os.environ.get(ENV)
-    return Path(env).expanduser() if env else Path.home() / ".cache" / "rmpc-harness"
+    return Path(env).expanduser() if env else user_cache_root()
 
 
 def closed_loops_dir(root: Path) -> Path:
@@ -142,6 +145,7 @@ def closed_loop_spec(
         "solver": solver,
         "options": options,
         "simulator": SIMULATOR,
+        "starts": Starts.default(cached_problem(problem_spec)).spec(),
         "versions": solver_versions(solver),
     }
 
@@ -296,7 +300,7 @@ def _locked(entry: Path) -> Iterator[None]:
 def _decode(data: bytes, k_states: int, steps: int, n_x: int, n_u: int) -> Runs | str:
     """A part's runs, or why they cannot be used (columns, rows, lengths)."""
     try:
-        table = pq.read_table(pa.BufferReader(data))
+        table = read_parquet(data)
     except (OSError, pa.ArrowException) as err:
         return f"not a readable Parquet file ({str(err).splitlines()[0]})"
     if not table.schema.remove_metadata().equals(SCHEMA) or table.num_rows != k_states:

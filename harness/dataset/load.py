@@ -5,6 +5,7 @@ and the problem), and the summary that ``harness dataset info`` and the end of a
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import Counter
 from dataclasses import dataclass
@@ -14,7 +15,6 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
-import pyarrow.parquet as pq
 
 from harness.dataset.schema import DatasetError, schema
 from harness.dataset.store import (
@@ -23,13 +23,18 @@ from harness.dataset.store import (
     part_name,
     problem_status,
     read_manifest,
+    read_parquet,
     read_part,
 )
 from harness.problems import Problem, ProblemError, problem_from_stored
 from solvers.certificate import TOLERANCES
+from solvers.starts import GAP_TOL, horizon_inconsistencies
 
 #: the columns the summary reads
-SUMMARY_COLUMNS = ["horizon", "solver", "status", "success", "verdict", "retried", "solve_time_s"]
+SUMMARY_COLUMNS = [
+    "horizon", "solver", "status", "success", "verdict", "retried", "starts", "start_gap",
+    "local_optimum", "solve_time_s",
+]  # fmt: skip
 #: missing or damaged parts the text summary names one by one
 SHOWN = 5
 
@@ -57,7 +62,7 @@ def dataset_problems(
         data, why = read_part(path, name, info)
         if why is None:
             try:
-                table = pq.read_table(pa.BufferReader(data))
+                table = read_parquet(data)
             except (OSError, pa.ArrowException) as err:
                 why = f"not a readable Parquet file ({_first_line(err)})"
         if why is None and not table.schema.remove_metadata().equals(expected):
@@ -199,7 +204,7 @@ def _summary_part(path: Path, name: str, info: dict[str, Any]) -> tuple[pa.Table
     if reason is not None:
         return None, reason
     try:
-        table = pq.read_table(pa.BufferReader(data), columns=SUMMARY_COLUMNS)
+        table = read_parquet(data, columns=SUMMARY_COLUMNS)
     except (OSError, pa.ArrowException) as err:
         return None, f"not a readable Parquet file ({_first_line(err)})"
     if not table.schema.remove_metadata().equals(_select(SUMMARY_COLUMNS)) or table.num_rows != info["rows"]:
@@ -240,6 +245,8 @@ def describe(path: str | Path, problem: str | Problem | None = None) -> dict[str
     status = np.asarray(table["status"].to_pylist(), dtype=object)
     seconds = table["solve_time_s"].to_numpy()
     retried = table["retried"].to_numpy(zero_copy_only=False)
+    gap = table["start_gap"].to_numpy(zero_copy_only=False)
+    local = table["local_optimum"].to_numpy(zero_copy_only=False)
     median = {
         name: {
             int(n): float(np.median(seconds[(solver == name) & (horizon == n)]))
@@ -266,12 +273,26 @@ def describe(path: str | Path, problem: str | Problem | None = None) -> dict[str
             for pick in [(solver == name) & ~certified]
         },
         "false_failures": {name: int(np.sum((solver == name) & certified & ~said)) for name in solvers},
+        "local_optima": {name: int(np.sum((solver == name) & certified & local)) for name in solvers},
+        "improved_by_starts": {
+            name: {"rows": int(np.sum(pick)), "largest_gap": float(np.max(gap[pick])) if pick.any() else None}
+            for name in solvers
+            for pick in [(solver == name) & certified & (np.nan_to_num(gap) > GAP_TOL)]
+        },
         "retried": int(retried.sum()),
+        "starts": int(table["starts"].to_numpy().sum()),
+        "starts_spec": spec["starts"],
         "recovered": int((retried & certified).sum()),
         "solve_time_s": float(seconds.sum()),
         "median_solve_time_s": median,
         "content_hash": content_hash(manifest),
     }
+
+
+def _starts_text(spec: dict[str, Any]) -> str:
+    """What ``spec.starts`` means, in words."""
+    text = "every structured start" if spec["exhaustive"] else "the starts tried until one was certified"
+    return text + (f" and {spec['random']} random ones" if spec["random"] else "")
 
 
 def format_summary(summary: dict[str, Any]) -> str:
@@ -302,6 +323,7 @@ def format_summary(summary: dict[str, Any]) -> str:
         *([f"NOTE      {summary['problem_error']}"] if summary.get("problem_error") else []),
         f"rows      {summary['rows']} ({summary['samples']} samples x {len(summary['horizons'])} horizons "
         f"x {len(summary['solvers'])} solver(s): {', '.join(summary['solvers'])})",
+        f"labels    certified locally optimal: the best of {_starts_text(summary['starts_spec'])} per row",
     ]
     for name, by_status in summary["failures"].items():
         text = ", ".join(f"{s} {c}" for s, c in sorted(by_status.items())) or "none"
@@ -309,9 +331,25 @@ def format_summary(summary: dict[str, Any]) -> str:
         if summary["false_failures"][name]:
             lines.append(
                 f"certified {name}: {summary['false_failures'][name]} solve(s) the solver called failed are "
-                "certified optima (kept as optimal)"
+                "certified locally optimal (kept as optimal)"
             )
-    lines.append(f"retried   {summary['retried']} ({summary['recovered']} recovered)")
+    for name, count in summary["local_optima"].items():
+        better = summary["improved_by_starts"][name]
+        lines.append(
+            f"local optima {name}: {count} certified row(s) beaten by a neighbouring horizon's solution "
+            "(not used for training or scoring)"
+            if count
+            else f"local optima {name}: none found"
+        )
+        if better["rows"]:
+            lines.append(
+                f"starts    {name}: {better['rows']} label(s) better than their first start's local optimum "
+                f"(by up to {better['largest_gap']:.2e} relative)"
+            )
+    lines.append(
+        f"retried   {summary['retried']} ({summary['recovered']} recovered); "
+        f"{summary['starts']} starts solved"
+    )
     lines.append(f"solver time {summary['solve_time_s']:.2f} s; hash {summary['content_hash'][:16]}")
     lines.append("median solve time [ms] per horizon:")
     lines.append("  N " + "".join(f"{name:>12}" for name in summary["solvers"]))
@@ -338,6 +376,8 @@ class DatasetArrays:
     x: dict[int, np.ndarray]
     cost: dict[int, np.ndarray]
     success: dict[int, np.ndarray]
+    #: N -> certified rows flagged as local optima (excluded from ``success`` unless kept)
+    local_optimum: dict[int, np.ndarray] = dataclasses.field(default_factory=dict)
 
     def u0(self) -> dict[int, np.ndarray]:
         """N -> first optimal controls ``(S, n_u)`` (NaN where the solve failed)."""
@@ -394,17 +434,44 @@ def check_dataset(path: str | Path, problem: Any = None) -> list[str]:
         status = []
     except ProblemError as err:
         pb, status = None, [f"problem: {err}"]
-    return dataset_problems(path, manifest, pb)[0] + status
+    problems, tables = dataset_problems(path, manifest, pb)
+    if problems or pb is None:
+        return problems + status
+    return [f"local optimum: {line}" for line in local_optima(path, manifest, pb, pa.concat_tables(tables))]
 
 
-def _arrays(path: Path, manifest: dict, pb: Problem, solver: str, table: pa.Table) -> DatasetArrays:
-    """The validated rows of one solver as arrays (failed solves NaN)."""
+def local_optima(path: Path, manifest: dict, pb: Problem, table: pa.Table) -> list[str]:
+    """Every certified row a neighbouring horizon's solution beats (recomputed from the rows, not
+    read from their ``local_optimum`` flag), one line each."""
+    lines = []
+    for name in [s["name"] for s in manifest["spec"]["solvers"]]:
+        mine = table.filter(pc.equal(table["solver"], name)).sort_by(
+            [("horizon", "ascending"), ("sample_id", "ascending")]
+        )
+        data = _arrays(path, manifest, pb, name, mine, keep_local=True)
+        for inc in horizon_inconsistencies(pb, data.x0, data.ref, data.u, data.cost):
+            lines.append(
+                f"sample {int(data.sample_id[inc.index])}, horizon {inc.horizon}, solver {name!r}: V = "
+                f"{inc.cost:.9g} but the horizon-{inc.source} solution gives {inc.bound:.9g} "
+                f"(gap {inc.gap:.2e}); rebuild the dataset to re-solve from it"
+            )
+    return lines
+
+
+def _arrays(
+    path: Path, manifest: dict, pb: Problem, solver: str, table: pa.Table, keep_local: bool = False
+) -> DatasetArrays:
+    """The validated rows of one solver as arrays: failed solves NaN, and (unless ``keep_local``)
+    rows flagged as local optima too."""
     horizons = manifest["spec"]["horizons"]
     ids = np.unique(table["sample_id"].to_numpy())
-    u, x, cost, success = {}, {}, {}, {}
+    u, x, cost, success, local = {}, {}, {}, {}, {}
     for n in horizons:
         rows = table.filter(pc.equal(table["horizon"], n))
         ok = pc.equal(rows["verdict"], "optimal").to_numpy(zero_copy_only=False)
+        local[n] = ok & rows["local_optimum"].to_numpy(zero_copy_only=False)
+        if not keep_local:  # a certified label another horizon's solution beats is a wrong label
+            ok &= ~local[n]
         bad = np.where(ok, 1.0, math.nan)
         u[n] = _lists(rows, "u", (n, pb.n_u)) * bad[:, None, None]
         x[n] = _lists(rows, "x", (n + 1, pb.n_x)) * bad[:, None, None]
@@ -414,4 +481,4 @@ def _arrays(path: Path, manifest: dict, pb: Problem, solver: str, table: pa.Tabl
             x0 = _lists(rows, "x0", (pb.n_x,))
         if n == horizons[-1]:
             ref = _lists(rows, "ref", (n, pb.n_r))
-    return DatasetArrays(path, manifest, pb, solver, ids, x0, ref, list(horizons), u, x, cost, success)
+    return DatasetArrays(path, manifest, pb, solver, ids, x0, ref, list(horizons), u, x, cost, success, local)

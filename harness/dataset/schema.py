@@ -37,6 +37,10 @@ def schema(with_point_id: bool = False) -> pa.Schema:
         pa.field("stationarity", pa.float64()),
         pa.field("complementarity", pa.float64()),
         pa.field("retried", pa.bool_()),
+        pa.field("starts", pa.int32()),
+        pa.field("start", pa.string()),
+        pa.field("start_gap", pa.float64()),
+        pa.field("local_optimum", pa.bool_()),
         pa.field("iterations", pa.int32()),
         pa.field("solve_time_s", pa.float64()),
     ]

@@ -27,15 +27,32 @@ import pyarrow.parquet as pq
 from harness.dataset.schema import DatasetError, schema
 from harness.io import InputError, read_json, versions, write_atomic
 from harness.problems import ProblemError, parse_stored_spec, problem_from_stored
+from solvers.starts import LEVELS, MAX_RANDOM_STARTS
 from solvers.stored_options import stored_options_problem
 
 log = logging.getLogger(__name__)
 
 MANIFEST = "dataset.json"
-#: /2: every row carries its optimality certificate (verdict and residuals)
-FORMAT = "rmpc-harness-dataset/2"
+#: /2: every row carries its optimality certificate (verdict and residuals); /3: and how its
+#: starts found it (``spec.starts``, the ``starts``, ``start`` and ``start_gap`` columns)
+FORMAT = "rmpc-harness-dataset/3"
 #: parts live in their own folder so that ``pandas.read_parquet(DIR / "parts")`` and friends read it
 PARTS = "parts"
+
+
+def starts_problem(starts: Any) -> str | None:
+    """Why a stored ``spec.starts`` is not the :meth:`solvers.Starts.spec` of a build (None: it is)."""
+    if not isinstance(starts, dict) or set(starts) != {"exhaustive", "random", "seed", "levels"}:
+        return "must be {exhaustive, random, seed, levels}"
+    if not isinstance(starts["exhaustive"], bool):
+        return "exhaustive must be true or false"
+    if not _is_int(starts["random"], 0) or starts["random"] > MAX_RANDOM_STARTS:
+        return f"random must be an integer in 0..{MAX_RANDOM_STARTS}"
+    if not _is_int(starts["seed"], -(2**63)):
+        return "seed must be an integer"
+    if starts["levels"] != list(LEVELS):
+        return f"levels {starts['levels']!r} are not this harness's {list(LEVELS)}"
+    return None
 
 
 def part_name(k: int) -> str:
@@ -92,9 +109,12 @@ def _manifest_problem(m: Any) -> str | None:
     spec = m.get("spec")
     if not isinstance(spec, dict):
         return f"spec must be an object, got {_kind(spec)}"
-    for key in ("problem", "solvers", "horizons", "part_size"):
+    for key in ("problem", "solvers", "horizons", "part_size", "starts"):
         if key not in spec:
             return f"spec.{key} is missing"
+    why = starts_problem(spec["starts"])
+    if why:
+        return f"spec.starts: {why}"
     try:
         parse_stored_spec(spec["problem"], "spec.problem")
     except ProblemError as err:
@@ -279,7 +299,7 @@ def reconcile(out: Path, manifest: dict[str, Any], expected: dict[int, tuple[int
             del parts[name]
         elif file.exists():
             try:
-                table = pq.read_table(file)
+                table = read_parquet(file.read_bytes())
                 ids = table["sample_id"].to_numpy()
                 fits = (
                     table.schema.remove_metadata().equals(part_schema)
@@ -313,6 +333,17 @@ def read_part(path: Path, name: str, info: dict[str, Any]) -> tuple[bytes | None
     if digest != info["sha256"]:
         return None, f"sha256 {digest[:12]}... does not match the manifest's {info['sha256'][:12]}..."
     return data, None
+
+
+def read_parquet(data: bytes, columns: list[str] | None = None) -> pa.Table:
+    """A Parquet file's bytes decoded on the calling thread: the one way parts are read.
+
+    ``pq.read_table`` scans on Arrow's thread pool, which can drop its last reference to the bytes
+    after the call returned; that needs the GIL, and at interpreter exit it aborts the process
+    ("terminate called without an active exception"). Parts are small; one thread reads them fast.
+    """
+    with pq.ParquetFile(pa.BufferReader(data)) as file:
+        return file.read(columns=columns, use_threads=False)
 
 
 def incomplete(manifest: dict[str, Any]) -> list[str]:

@@ -193,6 +193,9 @@ class Problem(ABC):
     #: solver options this problem needs by default, per solver name (the user's options win);
     #: e.g. sqpmethod without Hessian convexification where CasADi's eigen-reflect fails
     solver_options: dict[str, dict[str, Any]] = {}
+    #: True only when every N-step problem is convex, so a certified optimum is the optimum; a
+    #: problem that does not say so gets the structured multistart of :mod:`solvers.starts`
+    convex: bool = False
     #: Box the default sampler draws ``x0`` from; also used to normalise inputs.
     x0_low: np.ndarray
     x0_high: np.ndarray
@@ -229,6 +232,13 @@ class Problem(ABC):
     @property
     def n_h(self) -> int:
         return len(self.constraint_names)
+
+    @property
+    def constraint_scale(self) -> np.ndarray:
+        """The size of what each ``h_j`` compares (``v_max`` in ``v - v_max <= 0``), shape ``(n_h,)``:
+        the certificate judges ``h_j`` over ``max(1, |scale_j|)``. Ones (absolute) unless a problem
+        says otherwise; a constraint written in units of its own range (the CSTR's) needs nothing."""
+        return np.ones(self.n_h)
 
     @property
     def has_terminal_cost(self) -> bool:
@@ -374,11 +384,11 @@ class Problem(ABC):
         """Raise :class:`ProblemError` unless what the problem declares agrees with itself.
 
         Sizes are positive integers; names are strings, and names and units have one entry per
-        state, control and reference; the x0 box, the control bounds, the reference range and
-        ``dt`` are numbers of the declared shapes (x0 box, ``dt`` and reference range finite, no
-        NaN bound, lower <= upper); and ``step``, ``utility``, ``constraints`` and
-        ``terminal_cost`` give values of their declared shapes at one point (the middle of the
-        x0 box, the control nearest 0).
+        state, control and reference; the x0 box, the control bounds, the reference range,
+        ``constraint_scale`` and ``dt`` are numbers of the declared shapes (x0 box, ``dt``,
+        reference range and constraint scale finite, no NaN bound, lower <= upper); and
+        ``step``, ``utility``, ``constraints`` and ``terminal_cost`` give values of their declared
+        shapes at one point (the middle of the x0 box, the control nearest 0).
         The problem loaders call this, so a class of one's own that is inconsistent is one
         error line, not a traceback deep inside a solver.
         """
@@ -417,6 +427,8 @@ class Problem(ABC):
             raise ProblemError(
                 f"ref_low and ref_high must be finite with ref_low <= ref_high, got {r_low} and {r_high}"
             )
+        if not np.all(np.isfinite(self._vector("constraint_scale", self.n_h))):
+            raise ProblemError(f"constraint_scale must be finite, got {self.constraint_scale}")
         dt = self._vector("dt", None)
         if not (np.isfinite(dt) and dt > 0):
             raise ProblemError(f"dt (the sampling period) must be a finite number > 0, got {dt}")

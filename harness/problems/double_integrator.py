@@ -36,6 +36,8 @@ class DoubleIntegratorParams(Params):
 
 class DoubleIntegrator(Problem):
     name = "double_integrator"
+    #: a strictly convex QP (linear dynamics and constraints, quadratic cost)
+    convex = True
     n_x = 2
     n_u = 1
     state_names = ("p", "v")
@@ -74,6 +76,11 @@ class DoubleIntegrator(Problem):
     def constraints(self, x_next: Any, u: Any, ops: Ops) -> Any:
         _, v = ops.split(x_next)
         return ops.join([v - self.params.v_max, -v - self.params.v_max])
+
+    @property
+    def constraint_scale(self) -> np.ndarray:
+        """Both sides compare a speed with ``v_max``."""
+        return np.full(2, self.params.v_max)
 
     # -- the oracle ------------------------------------------------------------------------
     def qp(self, horizon: int) -> dict[str, np.ndarray]:

@@ -37,6 +37,8 @@ class LinearVehicle(Vehicle):
     name = "lq"
     source = "the vehicle linearised at the origin (small angles, linear tires); closed-form oracle"
     params_type = LQParams
+    #: linear dynamics, quadratic cost, box bounds: a convex QP
+    convex = True
 
     @cached_property
     def continuous_matrices(self) -> tuple[np.ndarray, np.ndarray]:
