@@ -144,6 +144,7 @@ class Certifier:
             return dict.fromkeys(TOLERANCES, float("nan"))
         u_min, u_max = pb.u_min, pb.u_max  # properties: each read builds its arrays again
         span = u_max - u_min
+        span = np.where(np.isfinite(span), span, 1.0)  # an unbounded input: judged in its own unit
         scale = span / max(1.0, abs(value))
         above, below = u - u_min, u_max - u
         at_lower = above <= ACTIVE * span

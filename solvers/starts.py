@@ -169,7 +169,10 @@ class MultistartSolver:
         candidates = [("cold", cold), *constant_starts(pb, horizon)]
         spec = self.starts_spec
         if spec.random and np.all(np.isfinite(pb.u_min)) and np.all(np.isfinite(pb.u_max)):
-            rng = np.random.default_rng([spec.seed, horizon, *np.asarray(x0, dtype=float).view(np.uint64)])
+            # any integer seed (a negative one too), the horizon and the point's bits
+            rng = np.random.default_rng(
+                [spec.seed % 2**64, horizon, *np.asarray(x0, dtype=float).view(np.uint64)]
+            )
             size = (horizon, pb.n_u)
             candidates += [
                 (f"random{j}", rng.uniform(pb.u_min, pb.u_max, size=size)) for j in range(spec.random)
@@ -184,18 +187,28 @@ class MultistartSolver:
 
     def solve(self, x0: np.ndarray, ref: np.ndarray, horizon: int, warm: Solution | None = None) -> Solution:
         first = self.solver.solve(x0, ref, horizon, warm)  # checks the point and horizon first
+        x0, ref = self.problem.check_point(x0, ref, horizon)  # the arrays, as the solver read them
         tried: list[tuple[str, Solution]] = []
         for name, start in self.starts(x0, horizon, warm):
             tried.append((name, first if not tried else self.solver.solve(x0, ref, horizon, start)))
             if not self.starts_spec.exhaustive and tried[-1][1].certified:
                 return best_of(tried)
         if self.starts_spec.exhaustive:
-            for name, u in constant_starts(self.problem, horizon):
-                found, cost = self._shooting.solve(np.asarray(x0, dtype=float), ref, u)
+            for name, u in _distinct(constant_starts(self.problem, horizon)):
+                found, cost = self._shooting.solve(x0, ref, u)
                 if cost >= _least(tried) - GAP_TOL * max(1.0, abs(cost)):
                     continue  # single shooting's own optimum is no better: polishing it cannot win
                 tried.append((f"shooting {name}", self.solver.solve(x0, ref, horizon, guess(found))))
         return best_of(tried)
+
+
+def _distinct(starts: list[tuple[str, np.ndarray]]) -> list[tuple[str, np.ndarray]]:
+    """The starts with their repeats left out (an unbounded input has one level, not five)."""
+    out: list[tuple[str, np.ndarray]] = []
+    for name, u in starts:
+        if not any(np.array_equal(u, seen) for _, seen in out):
+            out.append((name, u))
+    return out
 
 
 def _least(tried: list[tuple[str, Solution]]) -> float:

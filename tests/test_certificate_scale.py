@@ -9,7 +9,7 @@ import pytest
 from harness.problems import ProblemError, get_problem
 from harness.problems.double_integrator import DoubleIntegrator
 from harness.sampling import make_sampler
-from solvers import available_solvers
+from solvers import available_solvers, get_solver
 from solvers.casadi_nlp import CasadiSolver
 from solvers.certificate import TOLERANCES, CertifiedSolver, Certifier
 
@@ -154,3 +154,23 @@ def test_a_constraint_scale_that_is_no_scale_is_refused(scale, message):
 
     with pytest.raises(ProblemError, match=message):
         Declared().validate()
+
+
+@pytest.mark.parametrize("free", ["both", "lower"])
+def test_an_unbounded_control_is_certified_in_its_own_unit(free):
+    """An infinite bound is no active bound: the optimum of an unbounded input is certified (the
+    range used to scale its gradient would be inf, and inf * 0 is NaN, never certified)."""
+    import warnings
+
+    vehicle = get_problem("vehicle")
+
+    class Free(type(vehicle)):
+        name = "free"
+        u_max = property(lambda self: np.array([np.inf]) if free == "both" else np.array([0.2]))
+        u_min = property(lambda self: np.array([-np.inf]))
+
+    pb = Free()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no 'invalid value' from the residuals either
+        sol = get_solver("ipopt", pb).solve(np.array([0.5, 0.02, -0.1, 0.05]), np.full((3, 1), 0.3), 3)
+    assert sol.certified and np.isfinite(sol.certificate.stationarity)

@@ -90,7 +90,8 @@ def test_exact_policy_passes_the_gate_and_points_round_trip(lq, tmp_path):
         assert 0 <= row["search"]["worst_error"] < 1e-6 and row["random"]["worst_error"] < 1e-6
     assert (out / "falsify.png").stat().st_size > 0 and section.figures == ["falsify.png"]
     points = read_points(out / POINTS_FILE, lq, lq.N_max)
-    assert np.allclose(points.x0, [r["search"]["worst_x0"] for r in rows])
+    # the worst of each arm per N, search first
+    assert np.allclose(points.x0, [r[arm]["worst_x0"] for r in rows for arm in ("search", "random")])
     data = out / "data"
     build_dataset(data, "lq", horizons=[2, 5], points=out / POINTS_FILE, workers=1, progress=False)
     arrays = load_dataset(data)

@@ -9,6 +9,7 @@ single-shooting ipopt and by the problem's own numpy cost.
 
 import dataclasses
 import json
+from pathlib import Path
 
 import casadi
 import numpy as np
@@ -225,3 +226,71 @@ def test_a_stored_spec_with_other_starts_is_refused(tmp_path, lq):
     path.write_text(json.dumps(manifest))
     res = CliRunner().invoke(main, ["dataset", "check", str(tmp_path / "d")])
     assert res.exit_code == 2 and "spec.starts" in res.output
+
+
+def _edit_part(path, edit):
+    """Rewrite part 0 with ``edit(rows)`` applied (metadata kept) and its hash in the manifest."""
+    import hashlib
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from harness.dataset.store import MANIFEST, part_name
+
+    file = path / part_name(0)
+    table = pq.read_table(file)
+    rows = table.to_pylist()
+    edit(rows)
+    pq.write_table(pa.Table.from_pylist(rows, schema=table.schema), file)
+    manifest = json.loads((path / MANIFEST).read_text())
+    manifest["parts"][part_name(0)]["sha256"] = hashlib.sha256(file.read_bytes()).hexdigest()
+    (path / MANIFEST).write_text(json.dumps(manifest))
+
+
+@pytest.fixture
+def lq_copy(tmp_path_factory, tmp_path):
+    import shutil
+
+    built = tmp_path_factory.getbasetemp() / "lq-starts"
+    if not built.exists():
+        build_dataset(built, problem="lq", samples=3, horizons=[1, 2], workers=1, progress=False)
+    return Path(shutil.copytree(built, tmp_path / "d"))
+
+
+def test_a_manifest_that_claims_other_starts_than_its_parts_is_refused(lq_copy):
+    from harness.dataset.store import MANIFEST
+
+    manifest = json.loads((lq_copy / MANIFEST).read_text())
+    manifest["spec"]["starts"]["exhaustive"] = True  # lq is convex: its rows were found with retries
+    (lq_copy / MANIFEST).write_text(json.dumps(manifest))
+    (line,) = check_dataset(lq_copy)
+    assert "its rows were found from starts" in line and '"exhaustive": false' in line
+
+
+@pytest.mark.parametrize(
+    "column, value, said",
+    [
+        ("starts", -500, "fewer than spec.starts allows"),
+        ("start", "", "does not name the start"),
+        ("start_gap", float("inf"), "infinite or negative"),
+        ("start_gap", -3.0, "infinite or negative"),
+    ],
+)
+def test_a_row_s_record_of_its_starts_is_validated(lq_copy, column, value, said):
+    _edit_part(lq_copy, lambda rows: rows[0].update({column: value}))
+    (line,) = check_dataset(lq_copy)
+    assert said in line
+    with pytest.raises(Exception, match=said):
+        load_dataset(lq_copy)
+
+
+def test_a_local_optimum_flag_no_neighbour_supports_is_reported(lq_copy):
+    _edit_part(lq_copy, lambda rows: rows[1].update({"local_optimum": True}))
+    (line,) = check_dataset(lq_copy)
+    assert "flagged as a local optimum, but no neighbouring horizon's solution beats it" in line
+
+
+def test_a_load_leaves_out_a_label_a_neighbouring_horizon_beats(one_start_data):
+    data = load_dataset(one_start_data)  # its flags say nothing: the load finds it itself
+    assert not data.success[11][0] and data.local_optimum[11][0] and np.isnan(data.cost[11][0])
+    assert data.success[12][0]

@@ -243,3 +243,16 @@ def test_falsify_searches_the_sampler_the_dataset_was_drawn_with(tmp_path):
     assert section.details["sampler"]["x0"] == box["x0"]
     worst = np.array(section.details["horizons"][0]["search"]["worst_x0"])
     assert np.all((worst >= box["x0"]["low"]) & (worst <= box["x0"]["high"]))
+
+
+def test_falsify_gates_the_worst_of_the_search_and_the_random_samples():
+    from harness.checks.falsify import row_passed
+
+    def arm(error, nonfinite=0):
+        return {"worst_error": error, "nonfinite_policy_outputs": nonfinite}
+
+    assert row_passed(arm(0.5), arm(0.4), 0.6) is True
+    assert row_passed(arm(0.53), arm(0.9997), 0.6) is False  # the search missed what random found
+    assert row_passed(arm(0.5), arm(float("nan")), 0.6) is False
+    assert row_passed(arm(0.5), arm(0.4, nonfinite=1), 0.6) is False
+    assert row_passed(arm(0.9), arm(0.9), 0) is None and row_passed(arm(0.1), arm(0.1, 1), 0) is False

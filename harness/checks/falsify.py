@@ -24,9 +24,10 @@ Closed loop (``falsify_loops`` > 0): CMA-ES over the x0 box maximises ``L_policy
 largest ``--cycles`` c, ``--steps`` steps, the run's ``--reference`` and MPC solver, beside as many
 sampled initial states.
 
-The counterexamples (worst per N, and the closed loop's worst x0) go to
+The counterexamples (the worst of each arm per N, and the closed loop's worst x0) go to
 ``falsify_counterexamples.jsonl`` in the format ``build-dataset --points`` and ``verify
---initial-states-file`` read. Gate: ``max_worst_error`` (0, the default: off). With the gate off the
+--initial-states-file`` read. Gate: the worst error of either arm per N ``<= max_worst_error``
+(0, the default: off). With the gate off the
 section is reported, not gated (:attr:`~harness.checks.base.Section.reported`): whatever error it
 finds is neither a pass nor a failure; a non-finite policy output fails it all the same. The
 closed-loop search is always reported, not gated.
@@ -353,15 +354,27 @@ def closed_loop_search(ctx: Context, loops: int, seed: int) -> dict[str, Any]:
     return {"c": c, "steps": steps, "search": arm(record, search_s), "random": arm(rand, random_s)}
 
 
+def row_passed(found: dict[str, Any], rnd: dict[str, Any], gate: float) -> bool | None:
+    """One N's verdict: the worst certified error of either arm (a random sample the search missed
+    is a counterexample too) within ``gate``; a NaN fails (NaN <= gate is false), and so does a
+    non-finite policy output, gated or not; with the gate off (0) None: reported, not gated."""
+    finite = found["nonfinite_policy_outputs"] == 0 and rnd["nonfinite_policy_outputs"] == 0
+    if not gate:
+        return None if finite else False
+    worst = float(np.max([found["worst_error"], rnd["worst_error"]]))  # NaN if either is
+    return bool(finite and worst <= gate)
+
+
 def write_points(
     path: Any, rows: list[dict[str, Any]], closed: dict[str, Any] | None, ref: np.ndarray
 ) -> None:
     """The counterexamples as points (``x0``, ``ref``, ``id``, what was found there); the closed loop's
     worst x0 gets the first row's reference (``verify --initial-states-file`` reads ``x0`` only)."""
     lines = [
-        {"id": f"falsify-N{row['N']}", "horizon": row["N"], "x0": row["search"]["worst_x0"],
-         "ref": row["search"]["worst_ref"], "error": row["search"]["worst_error"]}
-        for row in rows if row["search"]["worst_x0"] is not None
+        {"id": f"falsify-N{row['N']}{suffix}", "horizon": row["N"], "x0": row[arm]["worst_x0"],
+         "ref": row[arm]["worst_ref"], "error": row[arm]["worst_error"]}
+        for row in rows for arm, suffix in (("search", ""), ("random", "-random"))
+        if row[arm]["worst_x0"] is not None
     ]  # fmt: skip
     if closed is not None and closed["search"]["worst_x0"] is not None:
         lines.append({"id": f"falsify-closed-loop-c{closed['c']}", "x0": closed["search"]["worst_x0"],
@@ -413,10 +426,7 @@ class FalsifyCheck(Check):
         summary = []
         for row in rows:
             found, rnd = row["search"], row["random"]
-            finite = found["nonfinite_policy_outputs"] == 0
-            # a NaN worst error fails the gate (NaN <= gate is false); with it off the error is reported only
-            gated = bool(finite and found["worst_error"] <= gate)
-            row["passed"] = gated if gate else (None if finite else False)
+            row["passed"] = row_passed(found, rnd, gate)
             summary.append({
                 "N": row["N"], "worst_found": found["worst_error"], "worst_random": rnd["worst_error"],
                 "found/random": found["worst_error"] / rnd["worst_error"] if rnd["worst_error"] > 0 else None,
@@ -490,7 +500,7 @@ class FalsifyCheck(Check):
         ref = (f"reference parameters {', '.join(d['search_dims']['reference'])}" if d["searches_reference"]
                else "x0 only (the reference family has no parameters: one sampled reference)")  # fmt: skip
         gate = (
-            f"worst_found <= {d['max_worst_error']:g} per N"
+            f"max(worst_found, worst_random) <= {d['max_worst_error']:g} per N"
             if d["max_worst_error"]
             else "off (max_worst_error 0): reported, not gated, whatever it found"
         )

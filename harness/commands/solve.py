@@ -58,7 +58,12 @@ def print_table(records: list[dict[str, Any]]) -> None:
         )
     click.echo(
         "optimal = certified locally optimal (KKT residuals within tolerance)"
-        + ("; the best of the starts tried, gap = how much it beat the first start" if searched else "")
+        + (
+            "; the best of the starts tried (iter and time summed over them), gap = how much it beat "
+            "the first start"
+            if searched
+            else ""
+        )
     )
 
 

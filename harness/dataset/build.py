@@ -25,7 +25,7 @@ from harness.dataset import store
 from harness.dataset.load import describe
 from harness.dataset.points import Points, read_points
 from harness.dataset.schema import DatasetError, schema
-from harness.dataset.store import part_name, part_summary, sha256_file
+from harness.dataset.store import STARTS_KEY, part_name, part_summary, sha256_file, starts_text
 from harness.dataset.worker import solve_part
 from harness.io import write_atomic
 from harness.parallel import cached_problem, cached_solver, executor, run_tasks
@@ -193,7 +193,8 @@ def _save_part(
 ) -> None:
     """Part k atomically, then the manifest that lists it (a kill between the two is reconciled)."""
     sink = pa.BufferOutputStream()
-    pq.write_table(table, sink)
+    # the part says how its rows were found: a manifest edited to claim other starts disagrees
+    pq.write_table(table.replace_schema_metadata({STARTS_KEY: starts_text(manifest["spec"]["starts"])}), sink)
     data = sink.getvalue().to_pybytes()
     write_atomic(out / part_name(k), data)
     digest = hashlib.sha256(data).hexdigest()

@@ -18,6 +18,7 @@ import pyarrow.compute as pc
 
 from harness.dataset.schema import DatasetError, schema
 from harness.dataset.store import (
+    STARTS_KEY,
     content_hash,
     incomplete,
     part_name,
@@ -25,10 +26,11 @@ from harness.dataset.store import (
     read_manifest,
     read_parquet,
     read_part,
+    starts_text,
 )
 from harness.problems import Problem, ProblemError, problem_from_stored
 from solvers.certificate import TOLERANCES
-from solvers.starts import GAP_TOL, horizon_inconsistencies
+from solvers.starts import GAP_TOL, TIE_TOL, horizon_inconsistencies
 
 #: the columns the summary reads
 SUMMARY_COLUMNS = [
@@ -67,7 +69,7 @@ def dataset_problems(
                 why = f"not a readable Parquet file ({_first_line(err)})"
         if why is None and not table.schema.remove_metadata().equals(expected):
             why = "does not have the dataset's columns and types"
-        why = why or _rows_problem(table, info, manifest["spec"])
+        why = why or _rows_problem(table, info, manifest["spec"]) or _search_problem(table, manifest["spec"])
         if why:
             problems.append(f"{name}: {why}")
         else:
@@ -105,6 +107,32 @@ def _rows_problem(table: pa.Table, info: dict[str, Any], spec: dict[str, Any]) -
     failures = int(pc.sum(pc.not_equal(table["verdict"], "optimal").cast(pa.int64())).as_py() or 0)
     if failures != info["failures"]:
         return f"holds {failures} failed rows, but the manifest's failures say {info['failures']}"
+    return None
+
+
+def _search_problem(table: pa.Table, spec: dict[str, Any]) -> str | None:
+    """Why a part's record of how its rows were found is not the spec's or not possible: the starts
+    it was built from (its metadata), and each row's ``starts`` (>= 1, and >= 1 + the random draws
+    of an exhaustive search), ``start`` (named), ``start_gap`` (NaN, or finite and not below
+    -:data:`~solvers.starts.TIE_TOL`) and ``local_optimum`` (only on a certified row)."""
+    stored = (table.schema.metadata or {}).get(STARTS_KEY)
+    if stored != starts_text(spec["starts"]):
+        said = "no record" if stored is None else stored.decode(errors="replace")
+        claimed = starts_text(spec["starts"]).decode()
+        return f"its rows were found from starts {said}, but spec.starts says {claimed}"
+    starts = table["starts"].to_numpy()
+    least = 1 + (spec["starts"]["random"] if spec["starts"]["exhaustive"] else 0)
+    if np.any(starts < least):
+        return f"a row records {int(starts.min())} starts, fewer than spec.starts allows ({least})"
+    names = table["start"].to_pylist()
+    if any(not isinstance(n, str) or not n for n in names):
+        return "a row does not name the start that found it"
+    gap = table["start_gap"].to_numpy(zero_copy_only=False)
+    if np.any(np.isinf(gap) | (gap < -TIE_TOL)):
+        return "a row's start_gap is infinite or negative (the kept solution is the best of its starts)"
+    local = table["local_optimum"].to_numpy(zero_copy_only=False)
+    if np.any(local & ~pc.equal(table["verdict"], "optimal").to_numpy(zero_copy_only=False)):
+        return "a row that is not certified is flagged as a local optimum"
     return None
 
 
@@ -449,12 +477,23 @@ def local_optima(path: Path, manifest: dict, pb: Problem, table: pa.Table) -> li
             [("horizon", "ascending"), ("sample_id", "ascending")]
         )
         data = _arrays(path, manifest, pb, name, mine, keep_local=True)
-        for inc in horizon_inconsistencies(pb, data.x0, data.ref, data.u, data.cost):
+        found = horizon_inconsistencies(pb, data.x0, data.ref, data.u, data.cost)
+        beaten = {(inc.index, inc.horizon) for inc in found}
+        part = manifest["spec"]["part_size"]
+        for inc in found:
+            sid = int(data.sample_id[inc.index])
             lines.append(
-                f"sample {int(data.sample_id[inc.index])}, horizon {inc.horizon}, solver {name!r}: V = "
-                f"{inc.cost:.9g} but the horizon-{inc.source} solution gives {inc.bound:.9g} "
-                f"(gap {inc.gap:.2e}); rebuild the dataset to re-solve from it"
+                f"sample {sid}, horizon {inc.horizon}, solver {name!r}: V = {inc.cost:.9g} but the "
+                f"horizon-{inc.source} solution gives {inc.bound:.9g} (gap {inc.gap:.2e}); delete "
+                f"{part_name(sid // part)} and rerun the build to re-solve it"
             )
+        for n, flags in data.local_optimum.items():
+            for k in np.flatnonzero(flags):
+                if (int(k), n) not in beaten:
+                    lines.append(
+                        f"sample {int(data.sample_id[k])}, horizon {n}, solver {name!r}: flagged as a local "
+                        "optimum, but no neighbouring horizon's solution beats it"
+                    )
     return lines
 
 
@@ -462,23 +501,27 @@ def _arrays(
     path: Path, manifest: dict, pb: Problem, solver: str, table: pa.Table, keep_local: bool = False
 ) -> DatasetArrays:
     """The validated rows of one solver as arrays: failed solves NaN, and (unless ``keep_local``)
-    rows flagged as local optima too."""
+    local optima too: rows flagged so, and rows a neighbouring horizon's solution beats (computed
+    here as well: a label is only used if it is no worse than its neighbours say)."""
     horizons = manifest["spec"]["horizons"]
     ids = np.unique(table["sample_id"].to_numpy())
     u, x, cost, success, local = {}, {}, {}, {}, {}
     for n in horizons:
         rows = table.filter(pc.equal(table["horizon"], n))
-        ok = pc.equal(rows["verdict"], "optimal").to_numpy(zero_copy_only=False)
-        local[n] = ok & rows["local_optimum"].to_numpy(zero_copy_only=False)
-        if not keep_local:  # a certified label another horizon's solution beats is a wrong label
-            ok &= ~local[n]
-        bad = np.where(ok, 1.0, math.nan)
+        success[n] = pc.equal(rows["verdict"], "optimal").to_numpy(zero_copy_only=False)
+        local[n] = success[n] & rows["local_optimum"].to_numpy(zero_copy_only=False)
+        bad = np.where(success[n], 1.0, math.nan)
         u[n] = _lists(rows, "u", (n, pb.n_u)) * bad[:, None, None]
         x[n] = _lists(rows, "x", (n + 1, pb.n_x)) * bad[:, None, None]
         cost[n] = rows["cost"].to_numpy() * bad
-        success[n] = ok
         if n == horizons[0]:
             x0 = _lists(rows, "x0", (pb.n_x,))
         if n == horizons[-1]:
             ref = _lists(rows, "ref", (n, pb.n_r))
+    if not keep_local:  # a certified label another horizon's solution beats is a wrong label
+        for inc in horizon_inconsistencies(pb, x0, ref, u, cost):
+            local[inc.horizon][inc.index] = True
+        for n in horizons:
+            success[n] = success[n] & ~local[n]
+            u[n][local[n]], x[n][local[n]], cost[n][local[n]] = math.nan, math.nan, math.nan
     return DatasetArrays(path, manifest, pb, solver, ids, x0, ref, list(horizons), u, x, cost, success, local)

@@ -40,6 +40,15 @@ FORMAT = "rmpc-harness-dataset/3"
 PARTS = "parts"
 
 
+#: the part files' schema metadata key holding the starts their rows were found from
+STARTS_KEY = b"rmpc-harness.starts"
+
+
+def starts_text(starts: dict[str, Any]) -> bytes:
+    """``spec.starts`` as a part's metadata stores it."""
+    return json.dumps(starts, sort_keys=True).encode()
+
+
 def starts_problem(starts: Any) -> str | None:
     """Why a stored ``spec.starts`` is not the :meth:`solvers.Starts.spec` of a build (None: it is)."""
     if not isinstance(starts, dict) or set(starts) != {"exhaustive", "random", "seed", "levels"}:
