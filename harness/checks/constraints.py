@@ -307,7 +307,7 @@ class ConstraintCheck(Check):
             f"Passes when each of the policy's step shares <= {d['max_violation_share']:g}; MPC's rows are "
             "shown for comparison, not gated (mpc_failed: open loop, samples without a certified "
             "optimum, not checked; closed loop, uncertified solves, applied and checked). max h[...] is "
-            "the largest h_j seen (> 0: violated by that much). trajectory_ub<1 - guarantee_delta> is "
-            "the same bound at confidence 1 - guarantee_delta, with its n."
+            "the largest h_j seen (> 0: violated by that much). trajectory_ub<1 - guarantee_delta> (a column "
+            "only when guarantee_delta is not 0.05) is the same bound at that confidence, with its n."
             + guarantee_description(d["guarantee"] and {**d["guarantee"], "eps": d["constraint_tol"]})
         )
