@@ -9,3 +9,7 @@ from __future__ import annotations
 
 class HarnessError(ValueError):
     """Bad input or a file that cannot be used: the CLI prints one line and exits 2."""
+
+
+class VerifyError(HarnessError):
+    """Bad input to a verify run (unknown check, mismatched problems, bad files...): nothing ran."""

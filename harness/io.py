@@ -1,22 +1,18 @@
 """Small I/O mechanisms every part of the harness shares: atomic writes, JSON Lines, strict JSON,
-versions, the cache root.
+the cache root.
 
 One place, so that every file the harness writes survives a crash the same way, every
-JSON Lines input is read with the same per-line errors, and every result records the
-same package versions. Nothing here imports click: the library raises :class:`InputError`
-and the command line turns it into its own error.
+JSON Lines input is read with the same per-line errors. Nothing here imports click: the library
+raises :class:`InputError` and the command line turns it into its own error.
 """
 
 from __future__ import annotations
 
-import functools
 import json
 import math
 import os
-import platform
 import tempfile
-from collections.abc import Callable, Iterable, Iterator
-from importlib.metadata import PackageNotFoundError, version
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -24,9 +20,6 @@ import numpy as np
 import platformdirs
 
 from harness.errors import HarnessError
-
-#: the packages a result depends on, recorded in dataset manifests, checkpoints and run.json
-VERSIONED = ("rmpc-harness", "numpy", "scipy", "casadi", "torch", "pyarrow", "onnxruntime", "matplotlib")
 
 
 def _umask() -> int:
@@ -205,28 +198,6 @@ def read_jsonl(path: Path) -> Iterator[tuple[int, dict[str, Any] | None, str | N
             yield number, None, "expected a JSON object"
             continue
         yield number, obj, None
-
-
-def package_versions(names: Iterable[str]) -> dict[str, str]:
-    """``{name: version}``; a package that is not installed says so instead of failing."""
-    out = {}
-    for name in names:
-        try:
-            out[name] = version(name)
-        except PackageNotFoundError:
-            out[name] = "not installed"
-    return out
-
-
-def versions() -> dict[str, str]:
-    """Python and :data:`VERSIONED`: what a result (dataset, checkpoint, run) was made with."""
-    return dict(_versions())
-
-
-@functools.cache
-def _versions() -> tuple[tuple[str, str], ...]:
-    """Looked up once per process (the loaded packages do not change; each build paid 20-70 ms)."""
-    return tuple({"python": platform.python_version(), **package_versions(VERSIONED)}.items())
 
 
 def _finite_or_none(obj: Any) -> Any:

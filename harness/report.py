@@ -19,7 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from harness.io import package_versions, strict_json, write_atomic, write_text_atomic
+from harness.io import strict_json, write_atomic, write_text_atomic
+from harness.machine import cpu_name, versions
 
 #: report.json ``schema`` value; bump when a documented key changes meaning (2: the ``reported``
 #: verdict, and the constraints section's bound over initial states instead of steps)
@@ -32,7 +33,6 @@ VERDICTS = {
     "reported": "REPORTED, NOT GATED",
     "incomplete": "INCOMPLETE",
 }
-_VERSIONED = ("rmpc-harness", "numpy", "scipy", "casadi", "torch", "matplotlib")
 
 
 def pyplot() -> Any:
@@ -54,21 +54,11 @@ def save_figure(fig: Any, path: Path, dpi: int) -> str:
     return Path(path).name
 
 
-def cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def header(**fields: Any) -> dict[str, Any]:
     """Report header: the caller's fields plus versions, date (UTC), CPU and Python."""
     return {
         **fields,
-        "versions": package_versions(_VERSIONED),
+        "versions": versions(),
         "python": platform.python_version(),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "cpu": cpu_name(),

@@ -22,7 +22,8 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
-from harness.checks.base import Threshold, VerifyError
+from harness.errors import VerifyError
+from harness.thresholds import Threshold
 
 #: below this many samples BCa is unreliable (and scipy's jackknife may degenerate): the fallback is used
 MIN_BOOTSTRAP = 10

@@ -23,11 +23,12 @@ import numpy as np
 
 from harness.checks import Check, Context, Section, VerifyError, all_thresholds, resolve_checks
 from harness.checks.base import finish
-from harness.checks.bounds import BOUND_TOL, BoundsMonitor
+from harness.checks.bounds import BOUND_TOL
+from harness.checks.monitor import BoundsMonitor
 from harness.dataset.build import MAX_HORIZON
-from harness.dataset.closed_loops import ClosedLoopCache, default_root
 from harness.errors import HarnessError
 from harness.io import strict_json, writable_dir
+from harness.mpc_cache import ClosedLoopCache, default_root
 from harness.parallel import InlineExecutor, executor
 from harness.problems import Problem, get_problem
 from harness.ranges import MAX_VALUES, parse_int_list
@@ -60,7 +61,7 @@ class Settings:
     plants: tuple[str, ...] = ()
     mpc_solver: str = "ipopt"
     mpc_options: Mapping[str, Any] = dataclasses.field(default_factory=dict)
-    #: where exact-MPC closed loops are kept and reused (:mod:`harness.dataset.closed_loops`):
+    #: where exact-MPC closed loops are kept and reused (:mod:`harness.mpc_cache`):
     #: True the default root (``$RMPC_HARNESS_CACHE``, else the platform's user cache dir:
     #: ``$XDG_CACHE_HOME/rmpc-harness`` on Linux), a path, or
     #: False to solve every closed loop and keep none

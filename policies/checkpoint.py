@@ -37,7 +37,7 @@ from typing import Any
 import torch
 
 from harness.io import loads, write_atomic
-from harness.io import versions as versions  # re-exported: the versions a checkpoint records
+from harness.machine import versions as versions  # re-exported: the versions a checkpoint records
 from policies.base import PolicyError
 
 FORMAT = "rmpc-harness-checkpoint/1"

@@ -34,6 +34,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from harness.io import user_cache_root
+from harness.machine import cpu_name
 from policies.base import PolicyError, check_inputs
 
 if TYPE_CHECKING:
@@ -247,21 +248,12 @@ void rmpc_controls(const float *P, float *W, const double *x0, const double *ref
 """
 
 
-def _cpu_model() -> str:
-    try:
-        return next(
-            ln for ln in Path("/proc/cpuinfo").read_text().splitlines() if ln.startswith("model name")
-        )
-    except (OSError, StopIteration):
-        return ""
-
-
 def build_library(source: str, compiler: str | None = None) -> Path:
     """Compile ``source`` once into the cache (keyed by source, flags and CPU: ``-march=native``)."""
     cc = compiler or os.environ.get("CC", "cc")
     if shutil.which(cc) is None:
         raise NativeError(f"no C compiler {cc!r} found (set CC)")
-    key = hashlib.sha256("\n".join([source, cc, *CFLAGS, *LDFLAGS, _cpu_model()]).encode()).hexdigest()[:20]
+    key = hashlib.sha256("\n".join([source, cc, *CFLAGS, *LDFLAGS, cpu_name()]).encode()).hexdigest()[:20]
     target = cache_dir() / f"rmpc_{key}.so"
     if target.exists():
         return target

@@ -60,11 +60,11 @@ import numpy as np
 
 from harness.io import InputError, read_json, user_cache_root
 from harness.problems import Problem
+from harness.silence import captured_stdout
 from solvers.base import Solution, SolverError
 from solvers.buffered import Buffered
 from solvers.certificate import relative_excess
 from solvers.options import parse_option_value
-from solvers.silence import captured_stdout
 from solvers.starts import fit
 
 log = logging.getLogger(__name__)

@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from harness.bench_report import (
-    Timing,
+from harness.checks.closed_loop import MAX_COST_RATIO
+from harness.cli import main
+from harness.commands.bench import drop_raw_timings
+from harness.timing.report import (
     closed_loop,
-    load_run,
     markdown,
     overhead_split,
     per_horizon,
@@ -22,9 +23,7 @@ from harness.bench_report import (
     target_verdict,
     write_report,
 )
-from harness.checks.closed_loop import MAX_COST_RATIO
-from harness.cli import main
-from harness.commands.bench import drop_raw_timings
+from harness.timing.runs import Timing, load_run
 
 
 def run(*args):
@@ -252,18 +251,19 @@ def test_a_busy_machine_is_warned_about_at_the_top(tmp_path):
 
 
 def test_reproduce_reads_the_same_numbers_from_the_bench_json(tmp_path):
-    from harness.reproduce import RTI_CLAIM, bench_numbers, claims
+    from harness.experiments.claims import RTI as RTI_CLAIM
+    from harness.experiments.reproduce import bench_numbers, claim_rows
 
     numbers = bench_numbers(_write(tmp_path / "s.json", synthetic()))
     assert numbers["vs_ipopt"] == {"rmpc native": pytest.approx(200.0)}
     assert numbers["fastest_exact"]["solver"] == "acados (warm)"
     assert numbers["fastest_exact"]["ratios"] == {"rmpc native": pytest.approx(40.0)}
     assert numbers["rti"]["held"] and numbers["rti"]["speed_ratio"] == pytest.approx(3.0)
-    rows = {r["claim"]: r for r in claims({}, {}, numbers["vs_ipopt"], numbers)}
+    rows = {r["claim"]: r for r in claim_rows({}, {}, numbers)}
     assert rows[RTI_CLAIM]["verdict"] == "held"
 
 
-# -- issue 15: the targets table and the scaling sweeps ---------------------------------------
+# -- the performance targets table and the scaling sweeps ---------------------------------------
 def entry(name, wall=1.0, **info):
     """A benchmark of one round (a sweep, a training run) with ``extra_info`` = ``info``."""
     stats = {"median": wall, "q1": wall, "q3": wall, "min": wall, "max": wall, "rounds": 1}
@@ -275,8 +275,8 @@ def scaling(sweep, sizes, seconds):
                  load_average=[0.5, 0.5, 0.5])  # fmt: skip
 
 
-def issue15(**changes):
-    """Every issue 15 kind; targets 1, 3a and 4b met, 2 (results differ), 3b and 4a (share) missed."""
+def every_target_kind(**changes):
+    """Every target kind; targets 1, 3a and 4b met, 2 (results differ), 3b and 4a (share) missed."""
     sweeps = [
         scaling("dataset_samples", [4, 8, 16], [0.5, 1.0, 2.0]),  # slope 1
         scaling("verify_states", [1, 2, 4], [2.0, 2.0 * 2**0.5, 4.0]),  # slope 0.5
@@ -323,7 +323,7 @@ def issue15(**changes):
 
 
 def test_loglog_fit_recovers_a_power_law():
-    from harness.bench_targets import loglog_fit
+    from harness.timing.runs import loglog_fit
 
     slope, intercept = loglog_fit([1, 2, 4, 8], [3 * n**0.7 for n in (1, 2, 4, 8)])
     assert slope == pytest.approx(0.7) and np.exp(intercept) == pytest.approx(3.0)
@@ -334,11 +334,11 @@ def test_loglog_fit_recovers_a_power_law():
         loglog_fit([1, 2], [1.0, 0.0])
 
 
-def test_issue_targets_missed_rows_first_with_their_reasons(tmp_path):
-    from harness.bench_targets import issue_targets
+def test_target_rows_missed_rows_first_with_their_reasons(tmp_path):
+    from harness.timing.targets import target_rows
 
-    _, timings = load_run(_write(tmp_path / "i.json", issue15()))
-    rows = issue_targets(timings)
+    _, timings = load_run(_write(tmp_path / "i.json", every_target_kind()))
+    rows = target_rows(timings)
     status = {r["number"]: r["status"] for r in rows}
     assert status == {"1": "met", "2": "MISSED", "3a": "met", "3b": "MISSED", "4a": "MISSED", "4b": "met",
                       "5": "met"}  # fmt: skip
@@ -366,15 +366,15 @@ def test_issue_targets_missed_rows_first_with_their_reasons(tmp_path):
     )
     # the same run with a slower cache and a faster 2-worker build: those verdicts flip
     slow = entry("cache", kind="verify_cache", first_s=60.0, second_s=20.0, speedup=3.0, identical=True)
-    _, timings = load_run(_write(tmp_path / "s.json", issue15(cache=[slow])))
-    (row,) = [r for r in issue_targets(timings) if r["number"] == "1"]
+    _, timings = load_run(_write(tmp_path / "s.json", every_target_kind(cache=[slow])))
+    (row,) = [r for r in target_rows(timings) if r["number"] == "1"]
     assert row["status"] == "MISSED" and row["reason"] == "speed-up 3.00x < 5x"
 
 
 def test_timing_md_has_the_targets_levers_scaling_and_figures(tmp_path):
-    md_path, _, _ = write_report(_write(tmp_path / "i.json", issue15()), tmp_path / "out")
+    md_path, _, _ = write_report(_write(tmp_path / "i.json", every_target_kind()), tmp_path / "out")
     md = md_path.read_text()
-    assert "## Issue 15 targets" in md and "Warning" not in md
+    assert "## Performance targets" in md and "Warning" not in md
     assert md.index("**MISSED**: 0.880 < 0.9") < md.index("| 1 | exact-MPC closed-loop cache")
     assert "| 3a | time to max e_N <= 1% (N = 1..15, held-out vehicle points) | 80.00 s |" in md
     assert "- **torch.compile**: no gain (0.97x)" in md
@@ -390,7 +390,7 @@ def test_timing_md_has_the_targets_levers_scaling_and_figures(tmp_path):
             f"(scaling-{name}.png)" in md and (tmp_path / "out" / f"scaling-{name}.png").stat().st_size > 1000
         )
     assert "(time-to-accuracy.png)" in md and (tmp_path / "out" / "time-to-accuracy.png").exists()
-    assert "## Other benchmarks" not in md  # every issue 15 kind has its own section
+    assert "## Other benchmarks" not in md  # every target kind has its own section
 
 
 def test_absent_kinds_are_not_measured_and_a_busy_run_is_flagged(tmp_path):
@@ -407,16 +407,17 @@ def test_absent_kinds_are_not_measured_and_a_busy_run_is_flagged(tmp_path):
     assert "Sweeps dataset_samples, verify_states, train_batch, train_width: not measured in this run." in md
 
 
-def test_a_malformed_issue15_entry_is_exit_2(tmp_path):
-    bad = issue15(cache=[entry("cache", kind="verify_cache", first_s=1.0, speedup=2.0, identical=True)])
+def test_a_malformed_target_entry_is_exit_2(tmp_path):
+    cache = entry("cache", kind="verify_cache", first_s=1.0, speedup=2.0, identical=True)
+    bad = every_target_kind(cache=[cache])
     result = run("--from-json", str(_write(tmp_path / "bad.json", bad)), "--out", str(tmp_path))
     assert result.exit_code == 2 and "cache (kind verify_cache) lacks second_s" in result.output
-    bad = issue15()
+    bad = every_target_kind()
     bad["benchmarks"][0]["extra_info"]["seconds"] = [1.0]
     result = run("--from-json", str(_write(tmp_path / "bad2.json", bad)), "--out", str(tmp_path))
     assert result.exit_code == 2 and "must be lists of the same length" in result.output
     assert len(result.output.strip().splitlines()) == 1
-    bad = issue15()
+    bad = every_target_kind()
     next(b for b in bad["benchmarks"] if b["name"] == "tta[recommended]")["extra_info"]["curve"] = [
         [1.0, 2, 3]
     ]

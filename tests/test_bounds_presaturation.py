@@ -3,7 +3,8 @@ construction; an unsquashed policy's pass is evidence and gets no such row."""
 
 import numpy as np
 
-from harness.checks.bounds import BoundsMonitor, bounds_section
+from harness.checks.bounds import bounds_section
+from harness.checks.monitor import BoundsMonitor
 from harness.problems import get_problem
 
 

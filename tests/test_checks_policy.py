@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from harness import verify
-from harness.checks.bounds import BoundsMonitor, bounds_section
+from harness.checks.bounds import bounds_section
+from harness.checks.monitor import BoundsMonitor
 from harness.dataset import DatasetArrays
 from harness.sampling import make_sampler
 from harness.simulation import shrinking_horizon_rollout

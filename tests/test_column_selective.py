@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from harness.checks.bounds import BoundsMonitor
+from harness.checks.monitor import BoundsMonitor
 from harness.problems import get_problem
 from harness.simulation import PolicyController, model_step, simulate
 from policies import load_policy

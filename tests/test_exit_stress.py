@@ -17,7 +17,8 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import pytest
 
-from harness.dataset import build_dataset, closed_loops, store
+from harness import mpc_cache
+from harness.dataset import build_dataset, store
 from harness.problems import get_problem
 
 HARNESS = [sys.executable, "-m", "harness"]
@@ -68,7 +69,7 @@ READS = textwrap.dedent(
     import json, os, sys, threading
     import numpy as np
     import pyarrow as pa, pyarrow.parquet as pq
-    from harness.dataset import build_dataset, check_dataset, closed_loops, describe, load_dataset
+    from harness.dataset import build_dataset, check_dataset, describe, load_dataset
     from harness.parallel import cached_problem, cached_solver
 
     data, unlisted, cache, part = sys.argv[1:5]
@@ -80,8 +81,8 @@ READS = textwrap.dedent(
     assert check_dataset(data) == []
     load_dataset(data)
     build_dataset(unlisted, problem="lq", samples=2, horizons=[1], part_size=1, workers=1, progress=False)
-    spec = closed_loops.closed_loop_spec(pb.spec, "model", np.zeros((1, pb.n_x)), "ref", 2, "ipopt", {})
-    runs = closed_loops.ClosedLoopCache(cache).load(spec, 1, np.zeros((3, 1)), pb.n_x, pb.n_u)
+    spec = mpc_cache.closed_loop_spec(pb.spec, "model", np.zeros((1, pb.n_x)), "ref", 2, "ipopt", {})
+    runs = mpc_cache.ClosedLoopCache(cache).load(spec, 1, np.zeros((3, 1)), pb.n_x, pb.n_u)
     assert runs is not None
     after = threads()
     pq.read_table(pa.BufferReader(open(part, "rb").read()))  # the control: Arrow's pool starts
@@ -99,11 +100,11 @@ def test_reading_parts_starts_no_arrow_pool_thread_that_could_outlive_the_comman
     del manifest["parts"][store.part_name(1)]  # written, not yet listed: a resume adopts it
     store.write_manifest(unlisted, manifest)
     pb = get_problem("double_integrator")
-    spec = closed_loops.closed_loop_spec(pb.spec, "model", np.zeros((1, pb.n_x)), "ref", 2, "ipopt", {})
-    runs = closed_loops.Runs(
+    spec = mpc_cache.closed_loop_spec(pb.spec, "model", np.zeros((1, pb.n_x)), "ref", 2, "ipopt", {})
+    runs = mpc_cache.Runs(
         np.zeros((1, 3, pb.n_x)), np.zeros((1, 2, pb.n_u)), np.zeros(1), np.zeros(1, int), [["optimal"] * 2]
     )
-    closed_loops.ClosedLoopCache(tmp_path / "cache").save(spec, 1, np.zeros((3, 1)), runs)
+    mpc_cache.ClosedLoopCache(tmp_path / "cache").save(spec, 1, np.zeros((3, 1)), runs)
     part = data / store.part_name(0)
     args = [str(data), str(unlisted), str(tmp_path / "cache"), str(part)]
     proc = subprocess.run([sys.executable, "-c", READS, *args], capture_output=True, text=True, timeout=300)

@@ -4,7 +4,8 @@ import os
 
 import pytest
 
-from harness.io import InputError, read_jsonl, versions, write_atomic, write_text_atomic
+from harness.io import InputError, read_jsonl, write_atomic, write_text_atomic
+from harness.machine import versions
 
 
 def test_write_atomic_replaces_the_file_and_leaves_no_temporary(tmp_path):

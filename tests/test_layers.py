@@ -1,4 +1,5 @@
-"""Import direction: only the command-line layer may use click (or ``harness.cliutil``).
+"""Import direction: each layer imports only the layers below it, no modules import each other in a
+circle, and only the command-line layer may use click (or ``harness.cliutil``).
 
 The sources are parsed with ``ast``, not imported, so an optional dependency or a slow
 import cannot hide an offender.
@@ -12,9 +13,9 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("harness", "solvers", "policies")
 #: the command-line layer: the only modules allowed to import click or harness.cliutil
-CLI_LAYER = ("harness/cli.py", "harness/cliutil.py", "harness/commands/", "harness/readme.py")
+CLI_LAYER = ("harness/cli.py", "harness/cliutil.py", "harness/commands/")
 #: the timing suite shipped in the package is a test suite: it may drive the CLI as a user does
-SHIPPED_TESTS = ("harness/benchmarks/",)
+SHIPPED_TESTS = ("harness/timing/benchmarks/",)
 FORBIDDEN = ("click", "harness.cliutil")
 
 
@@ -90,3 +91,122 @@ def test_only_the_cli_layer_imports_click():
     assert not offenders, "outside the CLI layer, these import click or harness.cliutil:\n" + "\n".join(
         offenders
     )
+
+
+#: the layers, bottom to top, by source path prefix (the longest prefix decides); a module may import
+#: only its own layer and those below (README, Architecture)
+LAYERS = {
+    "core": (
+        "harness/ops.py", "harness/errors.py", "harness/io.py", "harness/stats.py", "harness/metrics.py",
+        "harness/progress.py", "harness/ranges.py", "harness/machine.py", "harness/silence.py",
+        "harness/thresholds.py",
+    ),
+    "problems": ("harness/problems/",),
+    "solvers": ("solvers/",),
+    "data": ("harness/dataset/", "harness/sampling.py", "harness/plants.py", "harness/parallel.py"),
+    "policies": ("policies/",),
+    "verification": (
+        "harness/checks/", "harness/simulation.py", "harness/verification.py", "harness/report.py",
+        "harness/mpc_cache.py",
+    ),
+    "timing": ("harness/timing/",),
+    "experiments": ("harness/experiments/",),
+    # the face: the command line, the lazy front door (harness/__init__) and the shipped benchmarks,
+    # which drive the library as a user does
+    "face": ("harness/__init__.py", "harness/__main__.py", *CLI_LAYER, "harness/timing/benchmarks/"),
+}  # fmt: skip
+RANK = {name: i for i, name in enumerate(LAYERS)}
+
+
+def layer_of(rel: str) -> str:
+    """The layer of a source path: the one with the longest matching prefix."""
+    matches = [(len(pre), name) for name, pres in LAYERS.items() for pre in pres if rel.startswith(pre)]
+    assert matches, f"{rel} is in no layer: add it to LAYERS"
+    return max(matches)[1]
+
+
+def sources() -> dict[str, Path]:
+    """Every module of the three packages, by dotted name."""
+    return {
+        module_name(path): path for package in PACKAGES for path in sorted((ROOT / package).rglob("*.py"))
+    }
+
+
+def dependencies(modules: dict[str, Path]) -> dict[str, set[str]]:
+    """Module -> the modules of ours it imports (``from a import b`` counts ``a.b`` when that is a
+    module, else ``a``), lazy and TYPE_CHECKING imports included: a circle through them is a circle."""
+    graph = {}
+    for name, path in modules.items():
+        mine = imported_modules(path.read_text(), name, path.name == "__init__.py") & set(modules)
+        # ``from a import b`` names ``a`` and ``a.b``: when ``a.b`` is a module, ``a`` is not a dependency
+        graph[name] = {m for m in mine if m != name and not any(e.startswith(m + ".") for e in mine)}
+    return graph
+
+
+def layer_violations(graph: dict[str, set[str]], modules: dict[str, Path]) -> list[str]:
+    def layer(m: str) -> str:
+        return layer_of(modules[m].relative_to(ROOT).as_posix())
+
+    return sorted(
+        f"{m} ({layer(m)}) imports {d} ({layer(d)})"
+        for m, deps in graph.items()
+        for d in deps
+        if RANK[layer(d)] > RANK[layer(m)]
+    )
+
+
+def circles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan's algorithm)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on: set[str] = set()
+    found = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in sorted(graph.get(v, ())):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            part = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                part.append(w)
+                if w == v:
+                    break
+            if len(part) > 1:
+                found.append(sorted(part))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return found
+
+
+def test_no_module_imports_a_higher_layer():
+    modules = sources()
+    bad = layer_violations(dependencies(modules), modules)
+    assert not bad, "imports against the layers:\n" + "\n".join(bad)
+
+
+def test_no_import_circles():
+    found = circles(dependencies(sources()))
+    assert not found, "modules that import each other in a circle:\n" + "\n".join(map(" <-> ".join, found))
+
+
+def test_the_layer_and_circle_checks_catch_a_planted_offender():
+    """Positive controls: a problem importing a solver, and two modules importing each other."""
+    modules = {"harness.problems.x": ROOT / "harness/problems/x.py", "solvers.y": ROOT / "solvers/y.py"}
+    graph = {"harness.problems.x": {"solvers.y"}, "solvers.y": {"harness.problems.x"}}
+    assert layer_violations(graph, modules) == [
+        "harness.problems.x (problems) imports solvers.y (solvers)"
+    ]
+    assert circles(graph) == [["harness.problems.x", "solvers.y"]]
+    assert circles({"a": {"b"}, "b": {"c"}, "c": set()}) == []

@@ -9,9 +9,8 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from harness import verify
+from harness import mpc_cache, verify
 from harness.cli import main
-from harness.dataset import closed_loops
 from harness.problems import get_problem
 
 #: two policies of the double integrator with different controls
@@ -39,7 +38,7 @@ def test_second_verify_of_another_policy_solves_no_mpc_and_gets_identical_result
     b = np.load(tmp_path / "b" / "closed_loop_trajectories.npz")
     assert np.array_equal(a["x_mpc"], b["x_mpc"]) and np.array_equal(a["u_mpc"], b["u_mpc"])
     assert not np.array_equal(a["u_policy"], b["u_policy"])  # two policies really were compared
-    (entry,) = closed_loops.entries(tmp_path / "cache")
+    (entry,) = mpc_cache.entries(tmp_path / "cache")
     assert second.sections["closed_loop"].details["mpc_source"] == {f"cache {entry}": [3, 5]}
     assert first.sections["closed_loop"].details["mpc_source"] == {"solved": [3, 5]}
 
@@ -73,8 +72,8 @@ def test_a_new_cycle_count_solves_only_that_one(tmp_path, solved):
 
 def test_a_damaged_part_is_solved_again_with_a_warning_and_the_same_result(tmp_path, solved, caplog):
     first = run(tmp_path / "a", policy=OTHER, mpc_cache=tmp_path / "cache")
-    (entry,) = closed_loops.entries(tmp_path / "cache")
-    part = entry / closed_loops.part_name(5)
+    (entry,) = mpc_cache.entries(tmp_path / "cache")
+    part = entry / mpc_cache.part_name(5)
     data = bytearray(part.read_bytes())
     data[len(data) // 2] ^= 0xFF
     part.write_bytes(bytes(data))
@@ -83,25 +82,25 @@ def test_a_damaged_part_is_solved_again_with_a_warning_and_the_same_result(tmp_p
     assert solved == [[3, 5], [5]]
     assert "does not match the manifest" in caplog.text
     assert mpc_rows(first) == mpc_rows(second)
-    assert closed_loops.check_entry(entry) == []  # the part was stored again, intact
+    assert mpc_cache.check_entry(entry) == []  # the part was stored again, intact
 
 
 def test_an_edited_manifest_is_ignored_not_trusted(tmp_path, solved):
     run(tmp_path / "a", policy=OTHER, mpc_cache=tmp_path / "cache")
-    (entry,) = closed_loops.entries(tmp_path / "cache")
-    manifest = json.loads((entry / closed_loops.MANIFEST).read_text())
+    (entry,) = mpc_cache.entries(tmp_path / "cache")
+    manifest = json.loads((entry / mpc_cache.MANIFEST).read_text())
     manifest["spec"]["steps"] = 99  # the key no longer hashes the spec
-    (entry / closed_loops.MANIFEST).write_text(json.dumps(manifest))
+    (entry / mpc_cache.MANIFEST).write_text(json.dumps(manifest))
     run(tmp_path / "b", policy=OTHER, mpc_cache=tmp_path / "cache")
     assert solved == [[3, 5], [3, 5]]
 
 
 def test_a_stored_part_for_another_reference_window_is_not_used(tmp_path):
     pb = get_problem("double_integrator")
-    cache = closed_loops.ClosedLoopCache(tmp_path)
-    spec = closed_loops.closed_loop_spec(pb.spec, "model", np.zeros((1, pb.n_x)), "ref", 2, "ipopt", {})
+    cache = mpc_cache.ClosedLoopCache(tmp_path)
+    spec = mpc_cache.closed_loop_spec(pb.spec, "model", np.zeros((1, pb.n_x)), "ref", 2, "ipopt", {})
     x, u = np.zeros((1, 3, pb.n_x)), np.zeros((1, 2, pb.n_u))
-    runs = closed_loops.Runs(x, u, np.zeros(1), np.zeros(1, int), [["optimal"] * 2])
+    runs = mpc_cache.Runs(x, u, np.zeros(1), np.zeros(1, int), [["optimal"] * 2])
     cache.save(spec, 1, np.zeros((3, 1)), runs)
     assert cache.load(spec, 1, np.zeros((3, 1)), pb.n_x, pb.n_u) is not None
     assert cache.load(spec, 1, np.ones((3, 1)), pb.n_x, pb.n_u) is None
@@ -111,7 +110,7 @@ def test_no_mpc_cache_stores_nothing(tmp_path, solved):
     run(tmp_path / "a", policy=OTHER, mpc_cache=False)
     run(tmp_path / "b", policy=OTHER, mpc_cache=False)
     assert solved == [[3, 5], [3, 5]]
-    assert closed_loops.entries(closed_loops.default_root()) == []
+    assert mpc_cache.entries(mpc_cache.default_root()) == []
 
 
 def test_an_unwritable_cache_warns_and_verify_still_runs(tmp_path, caplog):
@@ -130,16 +129,16 @@ def test_the_default_cache_is_used_and_the_dataset_commands_inspect_and_clear_it
     assert cli.invoke(main, [*args, str(tmp_path / "a")]).exit_code in (0, 1)
     listed = cli.invoke(main, ["dataset", "cache", "list"])
     assert listed.exit_code == 0 and "double_integrator plant=model ipopt K=2 steps=12 c=3" in listed.output
-    (entry,) = closed_loops.entries(closed_loops.default_root())
+    (entry,) = mpc_cache.entries(mpc_cache.default_root())
     info = cli.invoke(main, ["dataset", "info", str(entry)])
     assert info.exit_code == 0 and "2 initial states" in info.output
     assert cli.invoke(main, ["dataset", "check", str(entry)]).exit_code == 0
-    (entry / closed_loops.part_name(3)).write_bytes(b"junk")
+    (entry / mpc_cache.part_name(3)).write_bytes(b"junk")
     damaged = cli.invoke(main, ["dataset", "check", str(entry)])
     assert damaged.exit_code == 1 and "does not match the manifest" in damaged.output
     cleared = cli.invoke(main, ["dataset", "cache", "clear"])
     assert cleared.exit_code == 0 and "deleted 1" in cleared.output
-    assert closed_loops.entries(closed_loops.default_root()) == []
+    assert mpc_cache.entries(mpc_cache.default_root()) == []
 
 
 def test_contradicting_cache_options_are_a_one_line_error(tmp_path):

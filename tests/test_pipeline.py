@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from harness.pipeline import Run, Stage, StageFailed
+from harness.experiments.pipeline import Run, Stage, StageFailed
 
 
 def test_stage_runs_records_and_is_reused(tmp_path):
@@ -103,7 +103,7 @@ def test_other_code_is_another_result(tmp_path, monkeypatch):
     _, _, stages = _chain(tmp_path)
     out = tmp_path / "out"
     _run_all(out, stages)
-    import harness.pipeline as pipeline
+    import harness.experiments.pipeline as pipeline
 
     monkeypatch.setattr(pipeline, "code_digest", lambda: "edited")
     run, said = _run_all(out, stages)

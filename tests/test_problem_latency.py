@@ -1,5 +1,5 @@
 """Per-problem latency: the benchmark module run for real (double integrator, random-weight policies),
-its JSON read by :func:`harness.latency.problem_latency`, and ``harness bench``'s checks of
+its JSON read by :func:`harness.timing.latency.problem_latency`, and ``harness bench``'s checks of
 ``--problem`` / ``--policy`` before pytest starts."""
 
 from __future__ import annotations
@@ -12,10 +12,10 @@ import sys
 import pytest
 from click.testing import CliRunner
 
-from harness.bench_report import BenchReportError
 from harness.cli import main
 from harness.commands.bench import ROOT, SUITE
-from harness.latency import (
+from harness.problems import get_problem
+from harness.timing.latency import (
     ENV_POLICIES,
     EXACT,
     RTI,
@@ -26,7 +26,7 @@ from harness.latency import (
     problem_latency,
     request_environment,
 )
-from harness.problems import get_problem
+from harness.timing.runs import BenchReportError
 from policies.checkpoint import save_checkpoint
 from policies.rmpc import PRESETS, Arch
 from policies.training import Trainer, TrainSettings

@@ -4,7 +4,7 @@ summary of a committed report or log generated from that file."""
 import json
 from pathlib import Path
 
-from harness.readme import PRETRAINED_BLOCKS, render
+from tools.readme import PRETRAINED_BLOCKS, render
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
@@ -19,7 +19,7 @@ def test_readme_opens_with_the_two_commands():
 
 def test_cli_reference_is_current():
     text = README.read_text()
-    assert render(text) == text, "README CLI reference is stale: run `python -m harness.readme`"
+    assert render(text) == text, "README CLI reference is stale: run `python -m tools.readme`"
     for command in (
         "solve",
         "build-dataset",
@@ -36,18 +36,18 @@ def test_cli_reference_is_current():
 def test_scaling_block_reads_the_newest_benchmark_run(tmp_path):
     import json
 
-    from harness.readme import scaling_block
-    from tests.test_bench_report import issue15, synthetic
+    from tests.test_bench_report import every_target_kind, synthetic
+    from tools.readme import scaling_block
 
     runs = tmp_path / "reports" / "benchmarks"
     assert "No benchmark run under `benchmarks/` yet" in scaling_block(runs)
     runs.mkdir(parents=True)
-    (runs / "20260101-000000.json").write_text(json.dumps(issue15()))
+    (runs / "20260101-000000.json").write_text(json.dumps(every_target_kind()))
     (runs / "20260102-000000.json").write_text(json.dumps(synthetic(load=(1.5, 1.0, 1.0))))
     newest = scaling_block(runs)  # the later name: one policy timing, no sweeps, a busy machine
     assert "from `reports/benchmarks/20260102-000000.json`" in newest and "**Warning" in newest
     assert "Not in this run: dataset_samples, verify_states, train_batch, train_width" in newest
-    (runs / "20260103-000000.json").write_text(json.dumps(issue15()))
+    (runs / "20260103-000000.json").write_text(json.dumps(every_target_kind()))
     block = scaling_block(runs)
     (verify,) = [line for line in block.splitlines() if line.startswith("| verify wall time against")]
     assert verify.startswith("| verify wall time against initial states | 1, 2, 4 |")
@@ -57,35 +57,27 @@ def test_scaling_block_reads_the_newest_benchmark_run(tmp_path):
 
 def test_pretrained_readme_is_generated_from_the_committed_logs():
     text = PRETRAINED_README.read_text()
-    assert render(text, PRETRAINED_BLOCKS) == text, "stale: run `python -m harness.readme`"
+    assert render(text, PRETRAINED_BLOCKS) == text, "stale: run `python -m tools.readme`"
     assert "<!-- objectives:start -->" in text and "<!-- training:start -->" in text
 
 
 def test_results_section_is_regenerated_from_the_committed_run():
     """The claims and the verify checks in reports/reproduce/report.md follow from the run's committed
     files (training logs, verify report, bench JSON, run.json), and the README repeats them."""
+    from harness.experiments.markers import block as marked
+    from harness.experiments.reproduce import RESULTS, SUMMARY, read_run, results_block, summary_lines
     from harness.io import read_json
-    from harness.reproduce import (
-        RESULTS_END,
-        RESULTS_START,
-        SUMMARY_END,
-        SUMMARY_START,
-        read_run,
-        results_block,
-        summary_lines,
-    )
 
     out = ROOT / "reports" / "reproduce"
     again = "stale: run `harness reproduce --report-only --out reports/reproduce --readme README.md`"
-    committed = (out / "report.md").read_text().partition(SUMMARY_START)[2].partition(SUMMARY_END)[0]
-    assert committed.strip() == "\n".join(summary_lines(read_run(out), read_json(out / "run.json"))), again
-    block = README.read_text().partition(RESULTS_START)[2].partition(RESULTS_END)[0]
-    assert block.strip() == results_block(out / "report.md", README), again
+    committed = marked((out / "report.md").read_text(), SUMMARY)
+    assert committed == "\n".join(summary_lines(read_run(out), read_json(out / "run.json"))), again
+    assert marked(README.read_text(), RESULTS) == results_block(out / "report.md", README), again
 
 
 def test_verify_pretrained_block_shows_failures_first_with_signed_deviations(tmp_path):
     """A plant row that fails far on the cheap side is listed first, in bold, with its sign."""
-    from harness.readme import VERIFY_PRETRAINED, verify_pretrained_block
+    from tools.readme import VERIFY_PRETRAINED, verify_pretrained_block
 
     report = json.loads(VERIFY_PRETRAINED.read_text())
     report["checks"]["closed_loop"]["passed"] = False  # one more failure, from a model row at c = 9

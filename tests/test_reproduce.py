@@ -8,7 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from harness.reproduce import PROFILES, RTI_CLAIM, claims, training_curves
+from harness.experiments.claims import RTI as RTI_CLAIM
+from harness.experiments.reproduce import PROFILES, claim_rows, training_curves
 
 pytestmark = pytest.mark.slow
 
@@ -91,6 +92,13 @@ def test_training_curves_band_over_runs():
     assert five["lo"][0] < 0.31 < five["hi"][0]
 
 
+def judged(verify, bench=None):
+    """The claims rows, each cycle's ratio of the means recomputed as the closed-loop check writes it."""
+    for c in verify["checks"]["closed_loop"]["cycles"]:
+        c["ratio"] = c["L_policy_mean"] / c["L_mpc_mean"]
+    return {r["claim"]: r for r in claim_rows({}, verify, bench)}
+
+
 def test_claims_verdicts_follow_the_numbers():
     verify = {
         "checks": {
@@ -100,7 +108,7 @@ def test_claims_verdicts_follow_the_numbers():
             },
         }
     }
-    rows = {r["claim"]: r for r in claims({}, verify, {"rmpc native": 4.0})}
+    rows = judged(verify, {"vs_ipopt": {"rmpc native": 4.0}})
     assert rows["e_N < 2% for all N >= 5 (verified policy)"]["verdict"] == "not held"
     assert "3.00% at N=7" in rows["e_N < 2% for all N >= 5 (verified policy)"]["measured"]
     assert rows["more recurrent cycles reduce the closed-loop cost L"]["verdict"] == "held"
@@ -110,17 +118,17 @@ def test_claims_verdicts_follow_the_numbers():
     # judged two-sided: 80% cheaper than 1-step MPC is not approximating it, nor is 6% costlier
     cycles = verify["checks"]["closed_loop"]["cycles"]
     cycles[0]["L_policy_mean"] = 0.2 * cycles[0]["L_mpc_mean"]
-    better = {r["claim"]: r for r in claims({}, verify, None)}[as_good]
+    better = judged(verify)[as_good]
     assert better["verdict"] == "not held"
     assert "largest deviation -80.00% at c=1 (policy cheaper)" in better["measured"]
     assert "outside at c=1 (-80.00%)" in better["measured"]
     cycles[0]["L_policy_mean"] = cycles[0]["L_mpc_mean"]
     cycles[9]["L_policy_mean"] = 1.06 * cycles[9]["L_mpc_mean"]
-    worse = {r["claim"]: r for r in claims({}, verify, None)}[as_good]
+    worse = judged(verify)[as_good]
     assert worse["verdict"] == "not held" and "largest excess +6.00% at c=10" in worse["measured"]
     assert "(policy costlier)" in worse["measured"]
     cycles[9]["L_policy_mean"] = 0.96 * cycles[9]["L_mpc_mean"]  # inside the band: 4% either way
-    assert {r["claim"]: r for r in claims({}, verify, None)}[as_good]["verdict"] == "held"
+    assert judged(verify)[as_good]["verdict"] == "held"
 
 
 def test_rti_and_fastest_exact_claims_follow_the_numbers():
@@ -133,7 +141,7 @@ def test_rti_and_fastest_exact_claims_follow_the_numbers():
     }  # fmt: skip
     fastest = {"solver": "acados (warm)", "median_s": 400e-6, "ratios": {"rmpc native": 40.0}}
     bench = {"vs_ipopt": {"rmpc native": 200.0}, "fastest_exact": fastest, "rti": rti}
-    rows = {r["claim"]: r for r in claims({}, {}, bench["vs_ipopt"], bench)}
+    rows = {r["claim"]: r for r in claim_rows({}, {}, bench)}
     five = rows["RMPC over 5x faster than ipopt at N = c = 15"]
     assert five["verdict"] == "held" and "rmpc native: 200.0x" in five["measured"]
     assert "fastest exact solver at N = 15, acados (warm) 400.0 us: rmpc native: 40.0x" in five["measured"]
@@ -141,11 +149,11 @@ def test_rti_and_fastest_exact_claims_follow_the_numbers():
     assert row["verdict"] == "held"
     assert "speed ratio RTI / RMPC 15.00x" in row["measured"] and "+3.00%" in row["measured"]
     rti.update(L_rmpc=10.6, L_excess=0.06, within=False, held=False)
-    row = {r["claim"]: r for r in claims({}, {}, None, bench)}[RTI_CLAIM]
+    row = {r["claim"]: r for r in claim_rows({}, {}, bench)}[RTI_CLAIM]
     assert row["verdict"] == "not held" and "+6.00% (threshold 5%)" in row["measured"]
     bench["rti"] = None  # a bench run without the closed loop: the claim is there, not measured
-    assert {r["claim"]: r for r in claims({}, {}, None, bench)}[RTI_CLAIM]["verdict"] == "not measured"
-    assert RTI_CLAIM not in {r["claim"] for r in claims({}, {}, None)}  # no bench run at all
+    assert {r["claim"]: r for r in claim_rows({}, {}, bench)}[RTI_CLAIM]["verdict"] == "not measured"
+    assert RTI_CLAIM not in {r["claim"] for r in claim_rows({}, {})}  # no bench run at all
 
 
 def test_profiles_have_the_papers_sizes():
@@ -155,7 +163,7 @@ def test_profiles_have_the_papers_sizes():
 
 
 def test_readme_results_section_is_rewritten_between_markers(tiny_run, tmp_path):
-    from harness.reproduce import readme_results
+    from harness.experiments.reproduce import readme_results
 
     out, _, _ = tiny_run
     readme = tmp_path / "README.md"

@@ -85,7 +85,7 @@ def test_bca_interval_of_a_lognormal_mean_is_positive_and_covers_in_95_percent()
 
 
 def test_small_samples_fall_back_to_a_positive_lognormal_interval():
-    """The issue's 3-state case: a Student-t interval of [36, 50, 1040] would reach below zero."""
+    """A 3-state case: a Student-t interval of [36, 50, 1040] would reach below zero."""
     values = np.array([36.0, 50.0, 1040.0])
     t_low = stats.t.interval(0.95, 2, loc=values.mean(), scale=stats.sem(values))[0]
     ci = bootstrap_ci(values)
@@ -162,7 +162,7 @@ def test_verify_cli_guarantee_bad_input_exits_2(tmp_path):
 
 
 def test_closed_loop_with_three_states_prints_positive_intervals_with_n(lq, tmp_path):
-    """Regression of the issue's `L_policy 364.3 [-1176, 1905]`: three states, zero policy (skewed L)."""
+    """Regression of a reported `L_policy 364.3 [-1176, 1905]`: three states, zero policy (skewed L)."""
     report = verify("zero", None, ["closed_loop"], tmp_path, problem="lq", cycles=[4], steps=30,
                     initial_states=3, seed=7, workers=1, progress=False)  # fmt: skip
     section = report.as_dict()["checks"]["closed_loop"]

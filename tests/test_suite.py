@@ -12,9 +12,10 @@ import pytest
 from click.testing import CliRunner
 
 from harness.cli import main
-from harness.leaderboard import write_leaderboard
-from harness.pipeline import Run
-from harness.suite import POLICIES, PROFILES, dask_call, execute, plan, publish
+from harness.experiments.leaderboard import write_leaderboard
+from harness.experiments.pipeline import Run
+from harness.experiments.publish import publish
+from harness.experiments.suite import POLICIES, PROFILES, dask_call, execute, plan
 
 
 def fake_call(codes: dict[str, int], calls: list[str], the_plan):
@@ -204,7 +205,8 @@ def test_the_committed_leaderboard_and_readme_block_are_what_the_run_files_give(
     .json and README block: every number in them comes from the run's files."""
     import shutil
 
-    from harness.leaderboard import LEADERBOARD_START, readme_summary
+    from harness.experiments.leaderboard import SUITE, readme_summary
+    from harness.experiments.markers import markers
 
     root = Path(__file__).resolve().parents[1]
     committed = root / "reports" / "suite"
@@ -215,7 +217,8 @@ def test_the_committed_leaderboard_and_readme_block_are_what_the_run_files_give(
     assert (copy / "leaderboard.json").read_text() == (committed / "leaderboard.json").read_text()
     readme = tmp_path / "README.md"
     text = (root / "README.md").read_text()
-    readme.write_text(text.replace(LEADERBOARD_START, LEADERBOARD_START + "\nstale line", 1))
+    start = markers(SUITE)[0]
+    readme.write_text(text.replace(start, start + "\nstale line", 1))
     readme_summary(board, readme)
     assert readme.read_text() == text
 

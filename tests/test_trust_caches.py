@@ -17,9 +17,9 @@ import pyarrow.parquet as pq
 import pytest
 from click.testing import CliRunner
 
-from harness import verify
+from harness import mpc_cache, verify
 from harness.cli import main
-from harness.dataset import DatasetError, build_dataset, check_dataset, closed_loops, load_dataset
+from harness.dataset import DatasetError, build_dataset, check_dataset, load_dataset
 from harness.problems import get_problem
 from harness.sampling import parse_reference
 from harness.simulation import closed_loop_cost, reference_values
@@ -38,32 +38,32 @@ def stored(root: Path, seed: int = 0, plant: str = "model"):
     x = PB.rollout(x0, u)
     reference = f"sine:amplitude={1 + seed},period=5"
     r = reference_values(parse_reference(reference, PB.n_r)[0], PB.dt, STEPS + C)
-    spec = closed_loops.closed_loop_spec(PB.spec, plant, x0, reference, STEPS, "ipopt", {})
-    runs = closed_loops.Runs(x, u, closed_loop_cost(PB, x, u, r), np.zeros(2, int), [["optimal"] * STEPS] * 2)
-    cache = closed_loops.ClosedLoopCache(root)
+    spec = mpc_cache.closed_loop_spec(PB.spec, plant, x0, reference, STEPS, "ipopt", {})
+    runs = mpc_cache.Runs(x, u, closed_loop_cost(PB, x, u, r), np.zeros(2, int), [["optimal"] * STEPS] * 2)
+    cache = mpc_cache.ClosedLoopCache(root)
     cache.save(spec, C, r, runs)
     return cache, spec, r, runs
 
 
 def rewrite_part(entry: Path, c: int, edit) -> None:
     """Edit a stored part's columns and recompute its hash in the manifest (what an attacker can do)."""
-    name = closed_loops.part_name(c)
+    name = mpc_cache.part_name(c)
     table = pq.read_table(entry / name)
     columns = {k: table[k].to_pylist() for k in table.column_names}
     edit(columns)
     sink = pa.BufferOutputStream()
-    pq.write_table(pa.table(columns, schema=closed_loops.SCHEMA), sink)
+    pq.write_table(pa.table(columns, schema=mpc_cache.SCHEMA), sink)
     data = sink.getvalue().to_pybytes()
     (entry / name).write_bytes(data)
-    manifest = json.loads((entry / closed_loops.MANIFEST).read_text())
+    manifest = json.loads((entry / mpc_cache.MANIFEST).read_text())
     manifest["parts"][name]["sha256"] = hashlib.sha256(data).hexdigest()
-    (entry / closed_loops.MANIFEST).write_text(json.dumps(manifest))
+    (entry / mpc_cache.MANIFEST).write_text(json.dumps(manifest))
 
 
 def edit_manifest(entry: Path, edit) -> None:
-    manifest = json.loads((entry / closed_loops.MANIFEST).read_text())
+    manifest = json.loads((entry / mpc_cache.MANIFEST).read_text())
     edit(manifest)
-    (entry / closed_loops.MANIFEST).write_text(json.dumps(manifest))
+    (entry / mpc_cache.MANIFEST).write_text(json.dumps(manifest))
 
 
 def scaled_states(columns, factor=1.5):
@@ -90,18 +90,18 @@ def cache_root(tmp_path):
     """A cache with one real entry and, beside it, folders and links the harness did not write."""
     root = tmp_path / "cache"
     _, spec, _, _ = stored(root)
-    base = closed_loops.closed_loops_dir(root)
-    real = base / closed_loops.spec_key(spec)
+    base = mpc_cache.closed_loops_dir(root)
+    real = base / mpc_cache.spec_key(spec)
     # a user's folder that merely holds a file of the manifest's name
     (base / "thesis").mkdir()
-    (base / "thesis" / closed_loops.MANIFEST).write_text("my notes")
+    (base / "thesis" / mpc_cache.MANIFEST).write_text("my notes")
     # a real entry elsewhere, linked in under a key-shaped name
     _, spec2, _, _ = stored(tmp_path / "elsewhere", seed=1)
-    outside = closed_loops.closed_loops_dir(tmp_path / "elsewhere") / closed_loops.spec_key(spec2)
+    outside = mpc_cache.closed_loops_dir(tmp_path / "elsewhere") / mpc_cache.spec_key(spec2)
     (base / outside.name).symlink_to(outside, target_is_directory=True)
     # an entry of ours with a user's file put into it
     _, spec3, _, _ = stored(root, seed=3)
-    foreign = base / closed_loops.spec_key(spec3)
+    foreign = base / mpc_cache.spec_key(spec3)
     (foreign / "keep.txt").write_text("mine")
     # an entry copied under another key's name
     copied = base / ("0" * 64)
@@ -111,15 +111,15 @@ def cache_root(tmp_path):
 
 def test_clear_deletes_only_entries_the_harness_wrote(cache_root):
     root, real, outside, foreign, copied = cache_root
-    base = closed_loops.closed_loops_dir(root)
+    base = mpc_cache.closed_loops_dir(root)
     res = cli("dataset", "cache", "clear", "--dir", root)
     assert res.exit_code == 0, (res.output, res.exception)
     assert res.exception is None or isinstance(res.exception, SystemExit)
     assert not real.exists() and "deleted 1 " in res.output
-    assert (base / "thesis" / closed_loops.MANIFEST).read_text() == "my notes"
-    assert (base / outside.name).is_symlink() and (outside / closed_loops.MANIFEST).is_file()
-    assert (foreign / "keep.txt").read_text() == "mine" and (foreign / closed_loops.MANIFEST).is_file()
-    assert (copied / closed_loops.MANIFEST).is_file()
+    assert (base / "thesis" / mpc_cache.MANIFEST).read_text() == "my notes"
+    assert (base / outside.name).is_symlink() and (outside / mpc_cache.MANIFEST).is_file()
+    assert (foreign / "keep.txt").read_text() == "mine" and (foreign / mpc_cache.MANIFEST).is_file()
+    assert (copied / mpc_cache.MANIFEST).is_file()
     for skipped in ("thesis", outside.name, foreign.name, copied.name):
         assert sum(skipped in line for line in res.output.splitlines()) == 1, (skipped, res.output)
 
@@ -128,7 +128,7 @@ def test_clear_by_key_never_follows_a_symlinked_entry(cache_root):
     root, real, outside, _, _ = cache_root
     res = cli("dataset", "cache", "clear", "--dir", root, outside.name[:12])
     assert res.exit_code == 0, (res.output, res.exception)
-    assert (outside / closed_loops.MANIFEST).is_file() and real.exists()
+    assert (outside / mpc_cache.MANIFEST).is_file() and real.exists()
     assert "deleted 0 " in res.output and "symbolic link" in res.output
 
 
@@ -146,11 +146,11 @@ def test_a_cache_root_that_is_a_file_or_a_symlink_is_one_line(tmp_path, command)
     assert "symbolic link" in one_line_error(cli("dataset", "cache", command, "--dir", tmp_path / "link"))
     inner = tmp_path / "inner"
     inner.mkdir()
-    (inner / "closed-loops").symlink_to(closed_loops.closed_loops_dir(tmp_path / "real"))
+    (inner / "closed-loops").symlink_to(mpc_cache.closed_loops_dir(tmp_path / "real"))
     assert "symbolic link" in one_line_error(cli("dataset", "cache", command, "--dir", inner))
     (tmp_path / "file").write_text("x")
     assert "not a directory" in one_line_error(cli("dataset", "cache", command, "--dir", tmp_path / "file"))
-    assert closed_loops.entries(tmp_path / "real")  # nothing deleted through the links
+    assert mpc_cache.entries(tmp_path / "real")  # nothing deleted through the links
 
 
 # -- `dataset cache list` lists the good entries and reports the bad ones -----------------------
@@ -158,9 +158,9 @@ def test_a_cache_root_that_is_a_file_or_a_symlink_is_one_line(tmp_path, command)
 
 def test_cache_list_reports_a_malformed_entry_and_lists_the_rest(cache_root):
     root, real, outside, foreign, copied = cache_root
-    broken = closed_loops.closed_loops_dir(root) / ("f" * 64)
+    broken = mpc_cache.closed_loops_dir(root) / ("f" * 64)
     shutil.copytree(real, broken)
-    (broken / closed_loops.MANIFEST).write_text("{not json")
+    (broken / mpc_cache.MANIFEST).write_text("{not json")
     res = cli("dataset", "cache", "list", "--dir", root)
     assert res.exit_code == 0, (res.output, res.exception)
     assert res.exception is None or isinstance(res.exception, SystemExit)
@@ -182,7 +182,7 @@ def test_cache_list_reports_a_malformed_entry_and_lists_the_rest(cache_root):
 def test_info_of_an_entry_with_damaged_part_metadata_is_one_line(tmp_path, field, value, caplog):
     cache, spec, r, _ = stored(tmp_path)
     entry = cache.entry(spec)
-    edit_manifest(entry, put("parts", closed_loops.part_name(C), field, value))
+    edit_manifest(entry, put("parts", mpc_cache.part_name(C), field, value))
     line = one_line_error(cli("dataset", "info", entry))
     assert field in line
     with caplog.at_level(logging.WARNING):  # and verify ignores it instead of failing on it
@@ -197,7 +197,7 @@ def test_an_intact_part_is_used(tmp_path):
     cache, spec, r, runs = stored(tmp_path)
     loaded = cache.load(spec, C, r, PB.n_x, PB.n_u)
     assert loaded is not None and np.array_equal(loaded.x, runs.x) and np.array_equal(loaded.u, runs.u)
-    assert closed_loops.check_entry(cache.entry(spec)) == []
+    assert mpc_cache.check_entry(cache.entry(spec)) == []
 
 
 def _nan_state(columns, r):
@@ -240,8 +240,8 @@ def test_a_rehashed_part_with_edited_states_is_a_miss_with_a_warning(tmp_path, c
     with caplog.at_level(logging.WARNING):
         assert cache.load(spec, C, r, PB.n_x, PB.n_u) is None
     assert why in caplog.text and "solving those closed loops again" in caplog.text
-    (problem,) = closed_loops.check_entry(entry)  # `dataset check` runs the same validation
-    assert problem.startswith(closed_loops.part_name(C)) and why in problem
+    (problem,) = mpc_cache.check_entry(entry)  # `dataset check` runs the same validation
+    assert problem.startswith(mpc_cache.part_name(C)) and why in problem
     assert cli("dataset", "check", entry).exit_code == 1
 
 
@@ -273,8 +273,8 @@ def test_non_finite_closed_loops_are_not_stored(tmp_path):
     cache, spec, r, runs = stored(tmp_path)
     runs.x[0, 2, 0] = np.nan
     cache.save(spec, C + 1, r, runs)
-    manifest = closed_loops.read_manifest(cache.entry(spec))
-    assert list(manifest["parts"]) == [closed_loops.part_name(C)]
+    manifest = mpc_cache.read_manifest(cache.entry(spec))
+    assert list(manifest["parts"]) == [mpc_cache.part_name(C)]
 
 
 @pytest.mark.parametrize("states", ["scaled", "nan"])
@@ -283,7 +283,7 @@ def test_verify_solves_a_tampered_part_again_and_gets_the_true_cost(tmp_path, so
     settings.update(problem="double_integrator", mpc_cache=tmp_path / "cache")
     policy = "tests.policies_for_tests:full_throttle"
     first = verify(policy, None, ["closed_loop"], tmp_path / "a", **settings)
-    (entry,) = closed_loops.entries(tmp_path / "cache")
+    (entry,) = mpc_cache.entries(tmp_path / "cache")
 
     def edit(columns):
         if states == "scaled":

@@ -10,17 +10,19 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from harness.bench_report import load_run, rti_claim, rti_claim_text
 from harness.cli import main
-from harness.reproduce import RTI_CLAIM, bench_numbers, claims, training_curves
+from harness.experiments.claims import RTI as RTI_CLAIM
+from harness.experiments.reproduce import bench_numbers, claim_rows, training_curves
 from harness.stats import MAX_BOOTSTRAP, bootstrap_ci
+from harness.timing.report import rti_claim, rti_claim_text
+from harness.timing.runs import load_run
 from tests.test_bench_report import closed, record
 
 US = 1e-6
 
 
 def latency_rti(median_us: float, problem: str = "vehicle") -> dict:
-    """A per-problem latency benchmark's RTI row (``harness/benchmarks/test_problem_latency.py``)."""
+    """A per-problem latency benchmark's RTI row (``harness/timing/benchmarks/test_problem_latency.py``)."""
     m = median_us * US
     stats = {"median": m, "q1": 0.9 * m, "q3": 1.1 * m, "max": 3 * m, "rounds": 50, "p99": 2 * m}
     extra = {"kind": "problem_latency", "role": "rti", "label": "acados-rti", "backend": "acados-rti",
@@ -54,7 +56,7 @@ def test_the_rti_claim_takes_the_per_problem_latency_step_when_it_is_the_fastest
     text = rti_claim_text(claim)
     assert "RTI 100.0 us/step" in text and "per-problem latency benchmark" in text
     assert "the closed-loop step (Solver.solve): 300.0 us" in text  # the slower timing is named beside it
-    row = {r["claim"]: r for r in claims({}, {}, None, bench_numbers(path))}[RTI_CLAIM]
+    row = {r["claim"]: r for r in claim_rows({}, {}, bench_numbers(path))}[RTI_CLAIM]
     assert "per-problem latency benchmark" in row["measured"] and "5.00x" in row["measured"]
 
 
@@ -118,7 +120,7 @@ CACHE_VARIABLES = ("RMPC_HARNESS_CACHE", "RMPC_ACADOS_CACHE", "RMPC_NATIVE_CACHE
 
 
 def test_every_cache_root_is_under_xdg_cache_home(tmp_path, monkeypatch):
-    from harness.dataset import closed_loops
+    from harness import mpc_cache
     from policies import native
     from solvers import acados
 
@@ -126,20 +128,20 @@ def test_every_cache_root_is_under_xdg_cache_home(tmp_path, monkeypatch):
         monkeypatch.delenv(name, raising=False)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
     root = tmp_path / "xdg" / "rmpc-harness"
-    assert closed_loops.default_root() == root
+    assert mpc_cache.default_root() == root
     assert acados.cache_root() == root / "acados"
     assert native.cache_dir() == root / "native"
 
 
 def test_the_cache_variables_still_win_over_xdg_cache_home(tmp_path, monkeypatch):
-    from harness.dataset import closed_loops
+    from harness import mpc_cache
     from policies import native
     from solvers import acados
 
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
     for name in CACHE_VARIABLES:
         monkeypatch.setenv(name, str(tmp_path / name))
-    assert closed_loops.default_root() == tmp_path / "RMPC_HARNESS_CACHE"
+    assert mpc_cache.default_root() == tmp_path / "RMPC_HARNESS_CACHE"
     assert acados.cache_root() == tmp_path / "RMPC_ACADOS_CACHE"
     assert native.cache_dir() == tmp_path / "RMPC_NATIVE_CACHE"
 

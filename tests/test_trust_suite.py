@@ -20,9 +20,10 @@ from click.testing import CliRunner
 
 from harness.cli import main
 from harness.errors import HarnessError
-from harness.leaderboard import policy_row, write_leaderboard
-from harness.pipeline import Run, Stage
-from harness.suite import PROFILES, execute, plan, publish
+from harness.experiments.leaderboard import policy_row, write_leaderboard
+from harness.experiments.pipeline import Run, Stage
+from harness.experiments.publish import publish
+from harness.experiments.suite import PROFILES, chain_scaling, execute, plan
 from tests.test_suite import fake_call
 from tests.test_trust_cli import one_error_line
 
@@ -260,7 +261,7 @@ def test_a_planted_outputs_list_removes_nothing_outside_the_stage_or_through_a_l
     other = out / "q" / "notes.txt"
     other.parent.mkdir()
     other.write_text("precious")
-    from harness.pipeline import fingerprint
+    from harness.experiments.pipeline import fingerprint
 
     planted = {  # each with the identity of the file it names: only where it is keeps it
         "../victim.txt": fingerprint(victim),
@@ -298,7 +299,7 @@ def test_leaderboard_figures_replace_a_planted_symlink(tmp_path):
 
 
 def test_reproduce_figures_replace_a_planted_symlink(tmp_path):
-    from harness.reproduce import plot_objectives, plot_training
+    from harness.experiments.reproduce import plot_objectives, plot_training
 
     curves = {"iterations": [1, 2], "wall_s": [0.1, 0.2], "runs": 1}
     curves["curves"] = {n: {"mean": [0.5, 0.1], "lo": [0.4, 0.05], "hi": [0.6, 0.2]} for n in (3, 5)}
@@ -394,7 +395,7 @@ def test_suite_report_shows_an_incomplete_committed_report_as_incomplete(tmp_pat
 
 
 def test_reproduce_does_not_call_an_incomplete_report_all_passed():
-    from harness.reproduce import verify_checks
+    from harness.experiments.reproduce import verify_checks
 
     lines = verify_checks(_report(False, False, {"bounds": {"passed": True, "summary": []}}), {"stages": {}})
     assert "all 1 checks passed" not in lines[0] and "incomplete" in lines[0]
@@ -618,9 +619,7 @@ def test_a_relative_out_gives_stage_commands_absolute_paths(tmp_path, monkeypatc
     monkeypatch.chdir(tmp_path)
     the_plan = plan(PROFILES["quick"], Path("s_del"), policies=("rmpc-balanced", "mlp"))
     the_plan.profile = PROFILES["full"]  # the scaling stages too
-    the_plan.stages += __import__("harness.suite").suite.chain_scaling(
-        PROFILES["full"], the_plan.out, the_plan.policies
-    )
+    the_plan.stages += chain_scaling(PROFILES["full"], the_plan.layout, the_plan.policies)
     for s in the_plan.stages:
         for arg in s.stage.args:
             for part in arg.replace("=", ":").split(":"):

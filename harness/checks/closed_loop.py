@@ -31,8 +31,8 @@ from typing import Any
 import numpy as np
 
 from harness.checks.base import Check, Context, Section, Threshold, VerifyError
-from harness.dataset.closed_loops import Runs, closed_loop_spec
 from harness.io import read_json, write_atomic
+from harness.mpc_cache import Runs, closed_loop_spec
 from harness.plants import Plant, parse_plant
 from harness.problems import Problem
 from harness.progress import bar
@@ -145,7 +145,7 @@ def mpc_loops(
     """Exact MPC from ``ctx.x0`` at every asked c: states, controls and failed solves, stacked over c.
 
     Each (plant, c) is taken from this run's :attr:`~Context.mpc_closed_loops` if a check already
-    has it, else from the persistent cache (:mod:`harness.dataset.closed_loops`) if an identical
+    has it, else from the persistent cache (:mod:`harness.mpc_cache`) if an identical
     closed loop was stored, else solved (by :func:`mpc_runs`) and stored in both.
     """
     s, store, cache, pb = ctx.settings, ctx.mpc_closed_loops, ctx.mpc_cache, ctx.problem

@@ -12,13 +12,15 @@ from pathlib import Path
 
 import click
 
-from harness import latency
-from harness.bench_report import load_run, load_warning, tail_stats, write_report
 from harness.cliutil import BadInput
 from harness.io import make_folder, strict_json, writable_dir, write_text_atomic
+from harness.machine import load_average
+from harness.timing import latency
+from harness.timing.report import load_warning, write_report
+from harness.timing.runs import load_run, tail_stats
 
 #: the timing suite, shipped in the package (so `harness bench` works from a wheel)
-SUITE = Path(__file__).resolve().parents[1] / "benchmarks"
+SUITE = Path(__file__).resolve().parents[1] / "timing" / "benchmarks"
 #: a source checkout's root: its pyproject.toml holds the pytest settings the suite runs with there
 ROOT = SUITE.parents[1]
 
@@ -91,7 +93,7 @@ def drop_raw_timings(json_path: Path, load_before: list[float] | None = None) ->
 def bench(ctx, report, quick, name, select, problems, policies, from_json, out_dir) -> None:
     """Time exact solvers and RMPC policy backends with pytest-benchmark.
 
-    Runs the suite shipped in harness/benchmarks (pip install 'rmpc-harness[bench]': every
+    Runs the suite shipped in harness/timing/benchmarks (pip install 'rmpc-harness[bench]': every
     solver, cold and warm, at N = 1, 3, 5, 7, 10, 15: the core call, the Python wrapper and the
     wall time with the certificate; acados SQP-RTI; every policy backend at the same cycle
     counts; closed loops at N = c = 15; batched throughput; verify with the closed-loop cache
@@ -99,7 +101,7 @@ def bench(ctx, report, quick, name, select, problems, policies, from_json, out_d
     machine info (CPU, load at the start, versions) under OUT/benchmarks/. --report turns it
     into OUT/timing.md (per N: median, p99, worst, IQR, certified share, speed-ups against
     ipopt and the fastest exact solver; the overhead split; the closed-loop table; scaling and
-    the issue-15 targets) and OUT/timing.png (time against N, log scale).
+    the performance targets) and OUT/timing.png (time against N, log scale).
 
     Per-problem latency (-k problem_latency): for every --problem at N = c = its N_max, ipopt,
     fatrop and acados SQP (warm), one acados SQP-RTI step, and every --policy PROBLEM=SPEC at
@@ -135,7 +137,7 @@ def bench(ctx, report, quick, name, select, problems, policies, from_json, out_d
         if json_path.is_dir():
             raise BadInput(f"--out {out_dir}: {json_path} is a directory")
         make_folder(out_dir, json_path.parent, "--out")
-        load_before = list(os.getloadavg())
+        load_before = load_average()
         busy = load_warning({"cpu_count": os.cpu_count(), "load_average_before": load_before})
         if busy:
             click.echo(busy.strip("*"), err=True)

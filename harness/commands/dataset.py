@@ -7,8 +7,9 @@ from pathlib import Path
 
 import click
 
+from harness import mpc_cache
 from harness.cliutil import MAX_PROCESSES, parse_key_values, problem_option, starts_options
-from harness.dataset import build_dataset, check_dataset, closed_loops, describe, format_summary
+from harness.dataset import build_dataset, check_dataset, describe, format_summary
 from harness.io import strict_json
 from harness.ranges import parse_int_list
 
@@ -147,9 +148,9 @@ def info(path: Path, problem: str | None, as_json: bool) -> None:
     says so; `harness dataset check` exits 1 then), 2 PATH is not a dataset or a cache entry
     (no or a malformed dataset.json or closed-loops.json).
     """
-    if closed_loops.is_entry(path):
-        summary = closed_loops.describe_entry(path)
-        click.echo(strict_json(summary) if as_json else closed_loops.format_entry(summary))
+    if mpc_cache.is_entry(path):
+        summary = mpc_cache.describe_entry(path)
+        click.echo(strict_json(summary) if as_json else mpc_cache.format_entry(summary))
         return
     summary = describe(path, problem=problem)
     click.echo(strict_json(summary) if as_json else format_summary(summary))
@@ -177,8 +178,8 @@ def check(path: Path, problem: str | None) -> None:
     loaded (not registered here, or an import path not named with --problem), 2 PATH is not a
     dataset (no, a malformed or a self-contradicting dataset.json).
     """
-    if closed_loops.is_entry(path):
-        problems = closed_loops.check_entry(path, problem=problem)
+    if mpc_cache.is_entry(path):
+        problems = mpc_cache.check_entry(path, problem=problem)
     else:
         problems = check_dataset(path, problem=problem)
     for line in problems:
@@ -214,13 +215,13 @@ def cache_list(root: Path | None, as_json: bool) -> None:
     as verify would before using it. Anything else in the cache folder (a malformed entry, a
     link, a foreign file) is named on stderr, one line each, with why it is not used.
     """
-    root = root or closed_loops.default_root()
-    good, bad = closed_loops.scan(root)
-    found = [closed_loops.describe_entry(p) for p in good]
+    root = root or mpc_cache.default_root()
+    good, bad = mpc_cache.scan(root)
+    found = [mpc_cache.describe_entry(p) for p in good]
     if as_json:
         click.echo(strict_json(found))
     elif not found:
-        click.echo(f"no closed loops cached under {closed_loops.closed_loops_dir(root)}")
+        click.echo(f"no closed loops cached under {mpc_cache.closed_loops_dir(root)}")
     else:
         for entry in found:
             spec, cycles = entry["spec"], [p["cycles"] for p in entry["cycles"]]
@@ -241,8 +242,8 @@ def cache_clear(root: Path | None, keys: tuple[str, ...]) -> None:
     Only folders laid out as the harness writes them are deleted; anything else in the cache
     folder (a link, a folder with files of yours, a malformed manifest) is left and named.
     """
-    root = root or closed_loops.default_root()
-    gone, kept = closed_loops.clear(root, list(keys) or None)
+    root = root or mpc_cache.default_root()
+    gone, kept = mpc_cache.clear(root, list(keys) or None)
     click.echo(f"deleted {len(gone)} closed-loop cache entr{'y' if len(gone) == 1 else 'ies'}")
     _report_skipped(kept, "left")
 

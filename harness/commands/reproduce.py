@@ -8,8 +8,15 @@ from pathlib import Path
 import click
 
 from harness.cliutil import MAX_PROCESSES
-from harness.pipeline import Run, StageFailed
-from harness.reproduce import PROFILES, check_readme, readme_results, report_only, stages, write_report
+from harness.experiments.pipeline import Run, StageFailed
+from harness.experiments.reproduce import (
+    PROFILES,
+    check_readme,
+    readme_results,
+    report_only,
+    stages,
+    write_report,
+)
 
 
 @click.command()

@@ -9,9 +9,10 @@ from pathlib import Path
 import click
 
 from harness.cliutil import MAX_PROCESSES, BadInput
-from harness.leaderboard import check_readme, readme_summary, write_leaderboard
-from harness.pipeline import Run
-from harness.suite import POLICIES, PROFILES, commands, dask_call, execute, plan, publish
+from harness.experiments.leaderboard import check_readme, readme_summary, write_leaderboard
+from harness.experiments.pipeline import Run
+from harness.experiments.publish import publish
+from harness.experiments.suite import POLICIES, PROFILES, commands, dask_call, execute, plan
 
 
 def _names(text: str | None, known: tuple[str, ...] | None, what: str) -> tuple[str, ...] | None:

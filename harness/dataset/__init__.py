@@ -46,10 +46,9 @@ Modules, by job: :mod:`~harness.dataset.schema` (the columns above, :class:`Data
 :mod:`~harness.dataset.points` (JSON Lines points), :mod:`~harness.dataset.worker` (solve and
 retry, in the workers), :mod:`~harness.dataset.store` (manifest, hashes, lock, crash recovery),
 :mod:`~harness.dataset.build` (the build) and :mod:`~harness.dataset.load` (arrays, summary).
-:mod:`~harness.dataset.closed_loops` keeps verify's exact-MPC closed loops the same way.
+:mod:`~harness.mpc_cache` keeps verify's exact-MPC closed loops the same way.
 """
 
-from harness.dataset import closed_loops
 from harness.dataset.build import DEFAULT_PART_SIZE, build_dataset
 from harness.dataset.load import DatasetArrays, check_dataset, describe, format_summary, load_dataset
 from harness.dataset.points import PointLine, Points, iter_point_lines, read_points
@@ -74,7 +73,6 @@ __all__ = [
     "PointLine",
     "Points",
     "build_dataset",
-    "closed_loops",
     "check_dataset",
     "describe",
     "format_summary",

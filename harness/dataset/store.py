@@ -25,7 +25,8 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from harness.dataset.schema import DatasetError, schema
-from harness.io import InputError, read_json, versions, write_atomic
+from harness.io import InputError, read_json, write_atomic
+from harness.machine import versions
 from harness.problems import ProblemError, parse_stored_spec, problem_from_stored
 from solvers.starts import LEVELS, MAX_RANDOM_STARTS
 from solvers.stored_options import stored_options_problem

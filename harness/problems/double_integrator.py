@@ -104,7 +104,7 @@ class DoubleIntegrator(Problem):
         ref = np.asarray(ref, dtype=float).reshape(x0.shape[0], -1)[:, :horizon]
         if ref.shape[1] < horizon:
             raise ProblemError(f"horizon {horizon} needs {horizon} references, got {ref.shape[1]}")
-        from solvers.silence import captured_stdout  # qpOASES prints its banner on first use
+        from harness.silence import captured_stdout  # qpOASES prints its banner on first use
 
         m = self.qp(horizon)
         with captured_stdout():

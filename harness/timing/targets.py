@@ -1,8 +1,9 @@
-"""Issue 15 in ``timing.md``: the targets table, and how cost grows with work (the scaling sweeps).
+"""The performance targets in ``timing.md``: the targets table, and how cost grows with work (the
+scaling sweeps).
 
-Read from a benchmark run's ``extra_info`` (:class:`harness.bench_report.Timing` ``.info``):
+Read from a benchmark run's ``extra_info`` (:class:`harness.timing.runs.Timing` ``.info``):
 
-- ``kind="scaling"`` (``harness/benchmarks/test_scaling.py``): ``sweep`` (a key of :data:`SWEEPS`),
+- ``kind="scaling"`` (``harness/timing/benchmarks/test_scaling.py``): ``sweep`` (a key of :data:`SWEEPS`),
   ``sizes`` and ``seconds`` (same length), ``load_average``; the slope is refitted here by
   :func:`loglog_fit`, the same fit the benchmark stores;
 - ``kind="policy"`` (``test_policy_timing.py``): the batch-1 median per backend against c, the
@@ -20,43 +21,14 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from harness.report import pyplot, save_figure
+from harness.timing.runs import POLICY_SWEEP, SWEEPS, Timing, loglog_fit
 
-if TYPE_CHECKING:
-    from harness.bench_report import Timing
-
-#: sweep -> (what is timed, what a size counts, one unit of it), in report order
-SWEEPS = {
-    "dataset_samples": ("dataset build wall time", "samples", "sample"),
-    "verify_states": ("verify wall time", "initial states", "initial state"),
-    "train_batch": ("training time per iteration", "batch size", "batch row"),
-    "train_width": ("training time per iteration", "network width", "unit of width"),
-}
-#: the policy-latency sweep: one per backend, from the policy-timing benchmarks
-POLICY_SWEEP = "policy_cycles"
-#: the extra_info keys each target kind's verdict needs
-REQUIRED = {
-    "scaling": ("sweep", "sizes", "seconds"),
-    "time_to_accuracy": ("variant", "time_to_1pct_s", "time_to_half_pct_s"),
-    "dataset_throughput": ("workers", "solver_share"),
-    "verify_cache": ("first_s", "second_s", "speedup", "identical"),
-    "solver_policy_verify": ("column_selective_s", "identical"),
-}
-#: what each extra_info value a target reads must be, when present (see harness.bench_report.INFO_TYPES)
-INFO_TYPES = {
-    "sweep": "text", "load_average": "loads|null", "variant": "text", "levers": "object|null",
-    "time_to_1pct_s": "positive|null", "time_to_half_pct_s": "positive|null", "budget_s": "positive|null",
-    "final_max_eN_percent": "nonnegative|null", "workers": "count", "solver_share": "share",
-    "solve_call_share": "share|null", "speedup_vs_1_worker": "positive", "rows_per_s": "positive",
-    "solves_per_s_per_core": "positive|null", "first_s": "positive", "second_s": "positive",
-    "speedup": "positive", "target_speedup": "positive", "identical": "bool", "target_s": "positive",
-    "column_selective_s": "positive", "all_columns_s": "positive", "baseline_column_selective_s": "positive",
-}  # fmt: skip
-#: issue 15's numbers: time to max e_N <= 1% and <= 0.5%, dataset solver share and 2-worker speed-up,
+#: the targets' numbers: time to max e_N <= 1% and <= 0.5%, dataset solver share and 2-worker speed-up,
 #: the exact-MPC cache speed-up and the column-selective verify time (when an entry does not say)
 ACCURACY_TARGETS = ((1.0, "time_to_1pct_s", 90.0), (0.5, "time_to_half_pct_s", 300.0))
 SOLVER_SHARE, WORKER_SPEEDUP, CACHE_SPEEDUP, SOLVER_POLICY_S = 0.9, 1.8, 5.0, 120.0
@@ -88,38 +60,6 @@ class Sweep:
             return None
         per_unit, fixed = np.polyfit(np.asarray(self.sizes, float), np.asarray(self.seconds, float), 1)
         return float(fixed), float(per_unit)
-
-
-def loglog_fit(sizes: Sequence[float], seconds: Sequence[float]) -> tuple[float, float] | None:
-    """``(slope, intercept)`` of ``log(seconds) = slope log(size) + intercept`` (numpy.polyfit);
-    None with fewer than two distinct sizes. A slope of 1 is linear in the work."""
-    x, y = np.asarray(sizes, dtype=float), np.asarray(seconds, dtype=float)
-    if x.ndim != 1 or x.shape != y.shape:
-        raise ValueError(f"sizes ({x.size}) and seconds ({y.size}) must be lists of the same length")
-    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y)) and np.all(x > 0) and np.all(y > 0)):
-        raise ValueError("sizes and seconds must be positive finite numbers")
-    if np.unique(x).size < 2:
-        return None
-    slope, intercept = np.polyfit(np.log(x), np.log(y), 1)
-    return float(slope), float(intercept)
-
-
-def validate(timings: list[Timing]) -> None:
-    """Raise ValueError naming the benchmark when an entry of a known kind lacks a key or a fit fails."""
-    for t in timings:
-        missing = [k for k in REQUIRED.get(t.kind, ()) if k not in t.info]
-        if missing:
-            raise ValueError(f"{t.name} (kind {t.kind}) lacks {', '.join(missing)}")
-        curve = t.info.get("curve") if t.kind == "time_to_accuracy" else None
-        if curve and np.asarray(curve, dtype=float).shape[1:] != (2,):
-            raise ValueError(f"{t.name}: curve must be [[seconds, max_eN_percent], ...]")
-        if t.kind == "scaling":
-            if t.info["sweep"] not in SWEEPS:
-                raise ValueError(f"{t.name}: unknown sweep {t.info['sweep']!r}; known: {', '.join(SWEEPS)}")
-            try:
-                loglog_fit(t.info["sizes"], t.info["seconds"])
-            except ValueError as err:
-                raise ValueError(f"{t.name}: {err}") from None
 
 
 def scaling_sweeps(timings: list[Timing]) -> list[Sweep]:
@@ -457,8 +397,8 @@ def scaling_row(timings: list[Timing]) -> dict[str, str]:
 ORDER = {MISSED: 0, ABSENT: 1, MET: 2}
 
 
-def issue_targets(timings: list[Timing]) -> list[dict[str, str]]:
-    """One row per issue 15 target: missed first, then not measured, then met (issue order within)."""
+def target_rows(timings: list[Timing]) -> list[dict[str, str]]:
+    """One row per performance target: missed first, then not measured, then met (numbered order within)."""
     rows = [
         cache_row(timings),
         solver_policy_row(timings),
@@ -470,8 +410,8 @@ def issue_targets(timings: list[Timing]) -> list[dict[str, str]]:
 
 
 def targets_lines(timings: list[Timing], busy: bool, figure: str | None = None) -> list[str]:
-    """The "Issue 15 targets" section: the table, then the time-to-accuracy levers and variants."""
-    lines = ["## Issue 15 targets", ""]
+    """The "Performance targets" section: the table, then the time-to-accuracy levers and variants."""
+    lines = ["## Performance targets", ""]
     if busy:
         lines += [
             "**Measured on a busy machine (see the warning above): a missed time target may be the load.**",
@@ -481,7 +421,7 @@ def targets_lines(timings: list[Timing], busy: bool, figure: str | None = None) 
         "| # | what | measured | baseline (same run) | target | verdict |",
         "|---|---|---|---|---|---|",
     ]
-    for r in issue_targets(timings):
+    for r in target_rows(timings):
         verdict = {MET: "met", MISSED: f"**MISSED**: {r['reason']}", ABSENT: f"{ABSENT} ({r['reason']})"}
         lines.append(
             f"| {r['number']} | {r['target']} | {r['measured']} | {r['baseline']} | {r['goal']} | "

@@ -3,7 +3,7 @@ of every subcommand), the problem suite table (``harness problems``), the commit
 full-size verify reports, and the scaling slopes of the newest committed benchmark JSON in
 ``README.md``; the training tables of the committed logs in ``policies/pretrained/README.md``.
 
-``python -m harness.readme [FILE...]`` rewrites the blocks between their markers (both files by
+``python -m tools.readme [FILE...]`` rewrites the blocks between their markers (both files by
 default); a test fails when a README is stale, so neither can drift from the code or the files.
 """
 
@@ -15,6 +15,9 @@ from pathlib import Path
 
 import click
 from click.testing import CliRunner
+
+from harness.experiments import markers
+from harness.io import write_text_atomic
 
 
 def _help(args: list[str]) -> str:
@@ -91,8 +94,9 @@ BENCHMARKS = Path(__file__).resolve().parents[1] / "reports" / "benchmarks"
 def scaling_block(directory: Path = BENCHMARKS) -> str:
     """How cost grows with work: each sweep's log-log slope from the newest benchmark JSON (the last
     by name: ``harness bench`` names them by date and time), as ``timing.md`` states them."""
-    from harness.bench_report import load_run, load_warning
-    from harness.bench_targets import SWEEPS, scaling_sweeps, slope_table
+    from harness.timing.report import load_warning
+    from harness.timing.runs import SWEEPS, load_run
+    from harness.timing.targets import scaling_sweeps, slope_table
 
     runs = sorted(directory.glob("*.json"))
     if not runs:
@@ -104,7 +108,7 @@ def scaling_block(directory: Path = BENCHMARKS) -> str:
         f"How cost grows with work, from `{where}` ({str(meta.get('datetime', '?'))[:10]}, "
         f"{meta.get('cpu_count', '?')} cores, load average at start {load}): the least-squares slope of "
         "log(time) against log(size), 1 = linear in the work, below 1 = a fixed cost still dominates at "
-        "these sizes (figures and issue 15's targets: `reports/timing.md`, `make bench`).",
+        "these sizes (figures and the performance targets: `reports/timing.md`, `make bench`).",
         "",
     ]
     warning = load_warning(meta)
@@ -115,14 +119,14 @@ def scaling_block(directory: Path = BENCHMARKS) -> str:
         lines += ["", ratio]
     absent = [name for name in SWEEPS if name not in {s.name for s in scaling_sweeps(timings)}]
     if absent:
-        lines += ["", f"Not in this run: {', '.join(absent)} (`harness/benchmarks/test_scaling.py`)."]
+        lines += ["", f"Not in this run: {', '.join(absent)} (`harness/timing/benchmarks/test_scaling.py`)."]
     return "\n".join(lines)
 
 
 def backend_ratio(timings: list, slow: str, fast: str) -> str | None:
     """One line: ``slow``'s median time per control over ``fast``'s at each c both were timed at
     (None when they share none)."""
-    from harness.bench_report import per_horizon
+    from harness.timing.report import per_horizon
 
     ratios = {}
     for n, rows in per_horizon(timings).items():
@@ -246,7 +250,7 @@ SHOWN_ITERATIONS, SHOWN_HORIZONS = (1000, 3000, 6000), (1, 2, 3, 4, 5, 6, 7, 8, 
 
 
 def _log(name: str, directory: Path) -> list[dict]:
-    from harness.reproduce import read_training_log
+    from harness.experiments.reproduce import read_training_log
 
     records = [rec for rec in read_training_log(directory / name) if "e_N" in rec]
     if not records:
@@ -336,13 +340,9 @@ FILES = {"README.md": BLOCKS, "policies/pretrained/README.md": PRETRAINED_BLOCKS
 
 
 def render(readme: str, blocks: dict = BLOCKS) -> str:
+    """``readme`` with every generated block rewritten from its source."""
     for name, generate in blocks.items():
-        start, end = f"<!-- {name}:start -->", f"<!-- {name}:end -->"
-        head, sep, rest = readme.partition(start)
-        _, sep2, tail = rest.partition(end)
-        if not sep or not sep2:
-            raise ValueError(f"README needs the markers {start} and {end}")
-        readme = f"{head}{start}\n{generate()}\n{end}{tail}"
+        readme = markers.replace(readme, name, generate(), "README")
     return readme
 
 
@@ -357,7 +357,7 @@ def blocks_for(path: Path) -> dict:
 def main(*paths: str) -> None:
     for path in paths or [str(ROOT / name) for name in FILES]:
         p = Path(path)
-        p.write_text(render(p.read_text(), blocks_for(p)))
+        write_text_atomic(p, render(markers.read_marked(p), blocks_for(p)))
 
 
 if __name__ == "__main__":

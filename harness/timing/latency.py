@@ -1,6 +1,6 @@
-"""Per-problem batch-1 latency (issue 17): what a run is asked to time, and the reader of its rows.
+"""Per-problem batch-1 latency: what a run is asked to time, and the reader of its rows.
 
-``harness/benchmarks/test_problem_latency.py`` times, for every problem asked for, at
+``harness/timing/benchmarks/test_problem_latency.py`` times, for every problem asked for, at
 N = c = the problem's ``N_max`` and from the same closed-loop step: the exact solvers' core calls
 (:data:`EXACT`, warm-started), one acados SQP-RTI step (:data:`RTI`) and every policy asked for at
 batch 1 (torch, and the native kernel where there is one). ``harness bench --problem/--policy``
@@ -25,10 +25,10 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from harness.bench_report import BenchReportError, Timing, load_run
 from harness.errors import HarnessError
 from harness.io import loads
 from harness.problems import Problem, get_problem
+from harness.timing.runs import BenchReportError, Timing, load_run
 
 #: ``;``-separated problem specs (a spec holds ``:`` and ``,``, never ``;``); default :data:`DEFAULT_PROBLEMS`
 ENV_PROBLEMS = "HARNESS_BENCH_PROBLEMS"

@@ -12,25 +12,19 @@ link).
 from __future__ import annotations
 
 import math
-import os
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
-
-from scipy.stats import spearmanr
 
 from harness.checks.closed_loop import MAX_COST_RATIO, within_gate
 from harness.checks.policy_error import ERROR_FROM, MAX_ERROR
 from harness.errors import HarnessError
+from harness.experiments import claims, markers
+from harness.experiments.layout import SuiteLayout
+from harness.experiments.pipeline import RunError, read_record
+from harness.experiments.suite import CHECKS, KIND, POLICIES, record_problems
 from harness.io import InputError, make_folder, read_json, read_jsonl, strict_json, write_text_atomic
-from harness.pipeline import RunError, read_record
 from harness.problems import Problem
 from harness.report import SCHEMA, format_table, pyplot, reported_checks, save_figure, verify_status
-from harness.reproduce import check_readme as check_markers
-from harness.suite import CHECKS, KIND, POLICIES, record_problems, slug
-
-#: the speed claim of the paper (RMPC over 5x faster than ipopt)
-SPEED_CLAIM = 5.0
 
 
 def _number(v: Any) -> bool:
@@ -144,13 +138,13 @@ def training_summary(path: Path) -> dict[str, Any]:
 
 def policy_row(out: Path, spec: str, policy: str, record: dict[str, Any], failed: dict[str, str]) -> dict:
     """One learned policy on one problem: its verify numbers, training time and status."""
-    d, name = out / slug(spec), slug(spec)
+    at = SuiteLayout(out)
     row: dict[str, Any] = {"method": policy, "kind": KIND.get(policy, policy)}
-    row.update(training_summary(d / "train" / f"{policy}.jsonl"))
-    state = _stage_state(record, f"train-{name}-{policy}", failed) or _stage_state(
-        record, f"verify-{name}-{policy}", failed
+    row.update(training_summary(at.training_log(spec, policy)))
+    state = _stage_state(record, at.train_stage(spec, policy), failed) or _stage_state(
+        record, at.verify_stage(spec, policy), failed
     )
-    path = d / "verify" / policy / "report.json"
+    path = at.verify_report(spec, policy)
     if state is not None:
         row["status"] = state
         return row
@@ -190,8 +184,8 @@ def outcome(row: dict[str, Any]) -> str:
 
 def verify_numbers(verify: dict[str, Any], checks: dict[str, Any]) -> dict[str, Any]:
     """The leaderboard's columns from one verify report (its status is :func:`verify_status`'s)."""
-    row: dict[str, Any] = {}
-    n_from = verify.get("thresholds", {}).get(ERROR_FROM.name, ERROR_FROM.default)
+    row: dict[str, Any] = {"limits": list(claims.limits(verify))}
+    n_from = row["limits"][1]
     per_n = {h["N"]: h["e"] for h in checks.get("policy_error", {}).get("horizons", [])}
     row["e_N"] = {str(n): e for n, e in sorted(per_n.items())}
     row["max_e_gated"] = max((e for n, e in per_n.items() if n >= n_from), default=math.nan)
@@ -221,14 +215,14 @@ def verify_numbers(verify: dict[str, Any], checks: dict[str, Any]) -> dict[str, 
 
 def latency_rows(out: Path, spec: str, policies: list[str]) -> dict[str, Any]:
     """The timing stage's medians: per learned policy its fastest backend, and every solver."""
-    data = read_latency(out / slug(spec) / "timing" / "benchmarks" / "latency.json")
+    data = read_latency(SuiteLayout(out).latency(spec))
     return data.get(spec) or data.get("*", {})
 
 
 def read_latency(path: Path) -> dict[str, Any]:
-    """:func:`harness.latency.problem_latency` of a timing stage's JSON ({} when there is none); a
+    """:func:`harness.timing.latency.problem_latency` of a timing stage's JSON ({} when there is none); a
     file that is not a latency benchmark gives one entry per problem saying so, not a traceback."""
-    from harness.latency import problem_latency
+    from harness.timing.latency import problem_latency
 
     if not path.exists():
         return {}
@@ -346,56 +340,36 @@ def table_lines(t: dict[str, Any]) -> list[str]:
     return lines
 
 
-def _verdict(ok: bool | None) -> str:
-    return "not measured" if ok is None else ("held" if ok else "not held")
-
-
-def _claim(value: float | None, held: Callable[[float], bool], shown: str) -> str:
-    """``held (1.23%)``: the verdict on ``value`` and the value; "not measured" when there is none."""
-    if value is None or not math.isfinite(value):
-        return "not measured"
-    return f"{_verdict(held(value))} ({shown})"
-
-
-def claims(tables: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Per problem and RMPC objective, the paper's claims judged on this run's numbers: e_N under
-    the gate for N >= 5, L within the two-sided band at the largest c, over 5x faster than ipopt,
-    faster than one RTI step (with the backend timed: native where its kernel passed its check,
-    else torch), and more cycles lowering L (Spearman rho(c, L) < 0 and L at the largest c below L
-    at the smallest, as ``reproduce`` judges it)."""
-    max_error, max_ratio = MAX_ERROR.default, MAX_COST_RATIO.default
+def claim_rows(tables: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per problem and RMPC objective, the paper's claims (:mod:`harness.experiments.claims`, judged
+    as ``reproduce`` judges them, by the verify run's own gates) on this run's numbers: e_N under the
+    gate for N >= its first gated N, L within the two-sided band at every c, over 5x faster than
+    ipopt, faster than one RTI step (with the backend timed: native where its kernel passed its
+    check, else torch), and more cycles lowering L."""
     out = []
     for t in tables:
         for r in (r for r in t["policies"] if r["kind"] == "rmpc"):
-            e, ratio, speed, rti = (r.get(k) for k in ("max_e_gated", "L_ratio", "x_ipopt", "x_rti"))
-            by_c = dict(sorted((int(c), v) for c, v in (r.get("L_policy_by_c") or {}).items()))
-            rho = float(spearmanr(list(by_c), list(by_c.values())).statistic) if len(by_c) > 2 else None
+            max_error, n_from, max_ratio = r.get("limits") or claims.limits({})
+            per_n = {int(n): e for n, e in (r.get("e_N") or {}).items()}
+            ratios = {int(c): None if v is None else v - 1 for c, v in (r.get("L_ratio_by_c") or {}).items()}
             backend = r.get("latency_backend", "")
-            first, last = (by_c[min(by_c)], by_c[max(by_c)]) if by_c else (None, None)
-            lower = by_c and last < first
-            ends = f"{_num(first)} -> {_num(last)}"
+            found = [
+                claims.policy_error(per_n, max_error, n_from, "verified policy"),
+                claims.as_well_as_mpc(ratios, max_ratio),
+                claims.speed({backend: r["x_ipopt"]} if r.get("x_ipopt") else {}, "N_max"),
+                claims.faster_than_rti(r.get("x_rti"), backend),
+                claims.more_cycles_lower_cost({int(c): v for c, v in (r.get("L_policy_by_c") or {}).items()}),
+            ]
+            heads = [
+                f"e_N < {max_error:.0%} (N >= {n_from})",
+                f"L within {max_ratio:.0%} of MPC at every c",
+                f"> {claims.SPEED_CLAIM:g}x ipopt",
+                "faster than RTI",
+                "more cycles, lower L",
+            ]
             out.append(
-                {
-                    "problem": t["problem"],
-                    "policy": r["method"],
-                    f"e_N < {max_error:.0%} (N >= {ERROR_FROM.default})": _claim(
-                        e, lambda v: v < max_error, _pct(e)
-                    ),
-                    f"L within {max_ratio:.0%} of MPC at c_max": _claim(
-                        ratio,
-                        lambda v: within_gate(v - 1, max_ratio, "two-sided"),
-                        _num(None if ratio is None else ratio - 1, "+.2%"),
-                    ),
-                    f"> {SPEED_CLAIM:g}x ipopt": _claim(
-                        speed, lambda v: v > SPEED_CLAIM, f"{_num(speed, '.1f')}x, {backend}"
-                    ),
-                    "faster than RTI": _claim(rti, lambda v: v > 1, f"{_num(rti, '.1f')}x, {backend}"),
-                    "more cycles, lower L": _claim(
-                        rho,
-                        lambda v, lower=lower: v < 0 and lower,
-                        f"Spearman rho(c, L) {_num(rho, '.2f')}; L {ends}",
-                    ),
-                }
+                {"problem": t["problem"], "policy": r["method"]}
+                | {h: c.cell() for h, c in zip(heads, found, strict=True)}
             )
     return out
 
@@ -484,18 +458,20 @@ def plot_scaling(scaling: dict[str, Any], path: Path) -> str | None:
 # -- the files -----------------------------------------------------------------------------
 def read_board(out: Path) -> tuple[dict[str, Any], list[dict[str, Any]], dict[str, Any]]:
     """``run.json``, the per-problem tables and the chain-scaling latencies of a run directory."""
-    record = read_record(out / "run.json")
+    at = SuiteLayout(out)
+    record = read_record(at.record)
     if not record:
-        raise RunError(f"{out / 'run.json'} not found: the leaderboard needs a suite run's directory")
-    problems = record_problems(record, out / "run.json")
+        raise RunError(f"{at.record} not found: the leaderboard needs a suite run's directory")
+    problems = record_problems(record, at.record)
     failed = record.get("failed", {})
     policies = [p for p in record.get("policies", POLICIES) if p in POLICIES]
     tables = [problem_table(out, spec, policies, record, failed, pb) for spec, pb in problems.items()]
-    scaling = read_latency(out / "chain-scaling" / "benchmarks" / "latency.json")
+    scaling = read_latency(at.scaling_latency)
     return record, tables, scaling
 
 
-LEADERBOARD_START, LEADERBOARD_END = "<!-- suite:start -->", "<!-- suite:end -->"
+#: the leaderboard's block the README repeats, and the README's section of it
+SUITE = "suite"
 
 
 def stage_rows(record: dict[str, Any]) -> list[dict[str, Any]]:
@@ -515,13 +491,14 @@ def stage_rows(record: dict[str, Any]) -> list[dict[str, Any]]:
 def write_leaderboard(out: Path) -> Path:
     """``out/leaderboard.md``, ``leaderboard.json`` and ``figures/`` from the run's files alone."""
     record, tables, scaling = read_board(out)
-    figures = make_folder(out, out / "figures", "figures folder")
+    at = SuiteLayout(out)
+    figures = make_folder(out, at.figures, "figures folder")
     made = [
         ("e_N against N", plot_errors(tables, figures / "errors.png")),
         ("Closed-loop L ratio against c", plot_ratios(tables, figures / "cost_ratio.png")),
         ("Latency against n_x (chain of masses)", plot_scaling(scaling, figures / "chain_latency.png")),
     ]
-    rows = claims(tables)
+    rows = claim_rows(tables)
     failing = [
         f"`{t['problem']}` {r['method']}: {r['status']}"
         for t in tables
@@ -538,9 +515,9 @@ def write_leaderboard(out: Path) -> Path:
     lines = [
         f"# Suite leaderboard ({record.get('profile', '?')} profile)",
         "",
-        LEADERBOARD_START,
+        markers.markers(SUITE)[0],
         *summary_lines(tables, rows, failing, reported),
-        LEADERBOARD_END,
+        markers.markers(SUITE)[1],
         "",
         "## Per problem",
         "",
@@ -568,10 +545,10 @@ def write_leaderboard(out: Path) -> Path:
         "",
     ]
     lines += [f"### {title}\n\n![{title}](figures/{name})\n" for title, name in made if name]
-    board = out / "leaderboard.md"
+    board = at.leaderboard
     write_text_atomic(board, "\n".join(lines))
     write_text_atomic(
-        out / "leaderboard.json",
+        at.leaderboard_json,
         strict_json(
             {"profile": record.get("profile"), "problems": tables, "claims": rows, "scaling": scaling},
             indent=1,
@@ -632,23 +609,17 @@ def summary_lines(
 
 
 def check_readme(readme: Path) -> str:
-    """The README's text; :class:`RunError` if it lacks the suite markers."""
-    return check_markers(readme, (LEADERBOARD_START, LEADERBOARD_END))
+    """The README's text; :class:`~harness.experiments.markers.MarkerError` without the suite markers."""
+    return markers.read_marked(readme, SUITE)
 
 
 def readme_summary(board: Path, readme: Path) -> None:
-    """Put the leaderboard's summary (between its markers) into the README's, links made relative."""
-    text = check_readme(readme)
-    part = board.read_text(encoding="utf-8").partition(LEADERBOARD_START)[2].partition(LEADERBOARD_END)[0]
-    base = Path(os.path.relpath(board.parent, readme.parent)).as_posix()
-    block = "\n".join(
-        line.replace("## ", "### ", 1) if line.startswith("## ") else line
-        for line in part.strip().splitlines()
-    )
+    """Put the leaderboard's summary (its suite block) into the README's, links made relative."""
+    base = markers.relative_folder(board, readme)
+    part = markers.block(markers.read_marked(board, SUITE), SUITE, str(board))
     intro = (
         f"Generated from [{base}/leaderboard.md]({base}/leaderboard.md) by "
         f"`harness suite report --out {base} --readme README.md`."
     )
-    head, _, rest = text.partition(LEADERBOARD_START)
-    _, _, tail = rest.partition(LEADERBOARD_END)
-    write_text_atomic(readme, f"{head}{LEADERBOARD_START}\n{intro}\n\n{block}\n{LEADERBOARD_END}{tail}")
+    lines = markers.for_readme(part.splitlines(), board, readme)
+    markers.splice(readme, SUITE, "\n".join([intro, "", *lines]))

@@ -1,9 +1,9 @@
 """``harness suite``: every problem of the suite x every learned policy, against exact MPC.
 
 The form is benchopt's: a declared set of problems and policies, each result a recorded
-``harness`` command (:mod:`harness.pipeline`, the machinery ``reproduce`` uses: a stage is reused
+``harness`` command (:mod:`harness.experiments.pipeline`, the machinery ``reproduce`` uses: a stage is reused
 only when its command, inputs, code and versions match and it was made here), then one table
-per problem and one summary, written from the files alone (:mod:`harness.leaderboard`).
+per problem and one summary, written from the files alone (:mod:`harness.experiments.leaderboard`).
 
 Per problem: a held-out dataset (ipopt; the policies never train on it, they only report e_N on
 it), then per policy a training run under a time limit (the same for every policy: comparable
@@ -24,7 +24,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import re
 import shlex
 import subprocess
 from collections.abc import Callable, Iterator
@@ -34,17 +33,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from harness.io import InputError, read_json, strict_json, writable_file, write_atomic, write_text_atomic
+from harness.experiments.layout import SuiteLayout
+from harness.experiments.pipeline import Call, Run, RunError, Stage, StageFailed
+from harness.experiments.stages import bench_stage, dataset_stage, parallel, train_stage, verify_stage
 from harness.parallel import SchedulerError
-from harness.pipeline import Call, Run, RunError, Stage, StageFailed, read_record
 from harness.problems import Problem, get_problem, parse_overrides, problem_from_stored
 
-#: learned policies of the suite: name -> ``harness train`` arguments (besides the shared ones)
-POLICIES: dict[str, tuple[str, ...]] = {
-    "rmpc-balanced": ("--policy", "rmpc", "--objective", "balanced"),
-    "rmpc-paper": ("--policy", "rmpc", "--objective", "paper"),
-    "stepmlp": ("--policy", "stepmlp", "--objective", "balanced"),
-    "mlp": ("--policy", "mlp", "--objective", "paper"),
+#: learned policies of the suite: name -> ``harness train`` options (besides the shared ones)
+POLICIES: dict[str, dict[str, str]] = {
+    "rmpc-balanced": {"policy": "rmpc", "objective": "balanced"},
+    "rmpc-paper": {"policy": "rmpc", "objective": "paper"},
+    "stepmlp": {"policy": "stepmlp", "objective": "balanced"},
+    "mlp": {"policy": "mlp", "objective": "paper"},
 }
 #: the policy kind each trains (the spec verify and bench load it by)
 KIND = {"rmpc-balanced": "rmpc", "rmpc-paper": "rmpc", "stepmlp": "stepmlp", "mlp": "mlp"}
@@ -139,11 +139,6 @@ def record_problems(record: dict[str, Any], path: Path) -> dict[str, Problem]:
     return {spec: stored_problem(spec, str(path)) for spec in record.get("problems", [])}
 
 
-def slug(spec: str) -> str:
-    """A problem spec as a directory and stage name: ``chain:masses=5`` -> ``chain-masses=5``."""
-    return re.sub(r"[^A-Za-z0-9_.=-]+", "-", spec).strip("-")
-
-
 @dataclass
 class SuiteStage:
     """A pipeline stage with the suite's bookkeeping: its phase, the stages it needs, its budget."""
@@ -173,24 +168,28 @@ class SuiteStage:
 class Plan:
     """The stages of one suite run, by problem."""
 
-    out: Path
+    layout: SuiteLayout
     profile: SuiteProfile
     problems: tuple[str, ...]
     policies: tuple[str, ...]
     stages: list[SuiteStage] = field(default_factory=list)
 
-    def problem_dir(self, spec: str) -> Path:
-        return self.out / slug(spec)
-
-    def checkpoint(self, spec: str, policy: str) -> Path:
-        return self.problem_dir(spec) / "train" / f"{policy}.pt"
+    @property
+    def out(self) -> Path:
+        return self.layout.out
 
 
-def train_args(spec: str, pb: Problem, policy: str) -> list[str]:
-    """``harness train`` of one suite policy on one problem: its kind and objective, the small
-    architecture, N_max (the mlp bank: one network per N = 1..N_max)."""
+def train_options(spec: str, pb: Problem, policy: str) -> dict[str, Any]:
+    """``harness train`` options of one suite policy on one problem: its kind and objective, the
+    small architecture, N_max (the mlp bank: one network per N = 1..N_max)."""
     horizon = f"1-{pb.N_max}" if KIND[policy] == "mlp" else str(pb.N_max)
-    return ["train", "--problem", spec, *POLICIES[policy], "--horizon", horizon, "--arch", "small"]
+    return {"problem": spec, **POLICIES[policy], "horizon": horizon, "arch": "small"}
+
+
+def cycles(pb: Problem) -> list[int]:
+    """The cycle counts a suite verify closes the loop at: 1, N_max and three between."""
+    n = pb.N_max
+    return sorted({1, max(1, n // 4), max(1, n // 2), (3 * n) // 4, n})
 
 
 def plan(
@@ -204,96 +203,83 @@ def plan(
     """Every stage of a profile (restricted to ``problems`` and ``policies`` when given), in order.
     ``out`` is made absolute: a stage's command may run in another folder (bench runs its tests
     from the repository, a Dask worker from its own)."""
-    out = Path(os.path.abspath(out))
-    result = Plan(out, p, tuple(problems or p.problems), tuple(policies or POLICIES))
-    solve = ["--scheduler", scheduler] if scheduler else (["--workers", str(workers)] if workers else [])
+    at = SuiteLayout(Path(os.path.abspath(out)))
+    result = Plan(at, p, tuple(problems or p.problems), tuple(policies or POLICIES))
+    solve = parallel(workers, scheduler)
     for spec in result.problems:
         pb = get_problem(spec)
-        d = result.problem_dir(spec)
-        name = slug(spec)
-        data = d / "dataset"
-        build = ["build-dataset", "--problem", spec, "--samples", str(p.samples)]
-        build += ["--horizons", f"1-{pb.N_max}", "--solver", "ipopt", "--seed", "2000", "--out", str(data)]
-        result.stages.append(
-            SuiteStage(
-                Stage(f"dataset-{name}", build + solve, [data / "dataset.json"], (0, 1), owned=[data]),
-                "dataset",
-                budget=f"{p.samples} held-out samples x N = 1..{pb.N_max} (ipopt)",
-            )
+        data = at.dataset(spec)
+        build = dataset_stage(
+            at.dataset_stage(spec),
+            data,
+            problem=spec,
+            samples=p.samples,
+            horizons=f"1-{pb.N_max}",
+            solver="ipopt",
+            seed=2000,
+            **solve,
         )
+        budget = f"{p.samples} held-out samples x N = 1..{pb.N_max} (ipopt)"
+        result.stages.append(SuiteStage(build, "dataset", budget=budget))
         iterations = p.iterations.get(pb.name, p.iterations["default"])
         for policy in result.policies:
-            ckpt = result.checkpoint(spec, policy)
-            log = ckpt.with_suffix(".jsonl")
-            args = train_args(spec, pb, policy)
-            args += ["--lr", "1e-2", "--batch", "128", "--lr-schedule", "cosine", "--warmup", "100"]
-            args += ["--iterations", str(iterations), "--time-limit", p.time_limit, "--threads", "1"]
-            args += ["--eval-dataset", str(data), "--eval-every", str(p.eval_every), "--seed", "0"]
-            args += ["--out", str(ckpt), "--log", str(log)]
-            result.stages.append(
-                SuiteStage(
-                    Stage(f"train-{name}-{policy}", args, [ckpt, log], inputs=[data], owned=[ckpt, log]),
-                    "train",
-                    needs=(f"dataset-{name}",),
-                    budget=f"{iterations} iterations or {p.time_limit}, whichever comes first",
-                )
+            train = train_stage(
+                at.train_stage(spec, policy),
+                at.checkpoint(spec, policy),
+                inputs=[data],
+                **train_options(spec, pb, policy),
+                lr="1e-2",
+                batch=128,
+                lr_schedule="cosine",
+                warmup=100,
+                iterations=iterations,
+                time_limit=p.time_limit,
+                threads=1,
+                eval_dataset=data,
+                eval_every=p.eval_every,
+                seed=0,
             )
-        cycles = sorted({1, max(1, pb.N_max // 4), max(1, pb.N_max // 2), (3 * pb.N_max) // 4, pb.N_max})
+            budget = f"{iterations} iterations or {p.time_limit}, whichever comes first"
+            needs = (at.dataset_stage(spec),)
+            result.stages.append(SuiteStage(train, "train", needs=needs, budget=budget))
+        cs = cycles(pb)
         for policy in result.policies:
-            ckpt = result.checkpoint(spec, policy)
-            report = d / "verify" / policy
-            args = [
-                "verify",
-                "--policy",
-                f"{KIND[policy]}:{ckpt}",
-                "--dataset",
-                str(data),
-                "--checks",
-                CHECKS,
-            ]
-            args += ["--cycles", ",".join(map(str, cycles)), "--initial-states", str(p.initial_states)]
-            args += ["--steps", str(p.steps), "--out", str(report), *solve]
-            result.stages.append(
-                SuiteStage(
-                    Stage(
-                        f"verify-{name}-{policy}",
-                        args,
-                        [report / "report.json"],
-                        (0, 1),
-                        inputs=[ckpt, data],
-                        owned=[report],
-                    ),
-                    "verify",
-                    needs=(f"dataset-{name}", f"train-{name}-{policy}"),
-                    budget=f"{p.initial_states} initial states x {p.steps} steps at c = "
-                    f"{','.join(map(str, cycles))}; MPC ipopt",
-                )
+            ckpt = at.checkpoint(spec, policy)
+            check = verify_stage(
+                at.verify_stage(spec, policy),
+                at.verify(spec, policy),
+                inputs=[ckpt, data],
+                policy=f"{KIND[policy]}:{ckpt}",
+                dataset=data,
+                checks=CHECKS,
+                cycles=",".join(map(str, cs)),
+                initial_states=p.initial_states,
+                steps=p.steps,
+                **solve,
             )
-        ckpts = [result.checkpoint(spec, policy) for policy in result.policies]
-        timing = d / "timing"
-        args = ["bench", *p.bench, "--problem", spec, "-k", "test_problem_latency"]
-        optional = {}
-        for policy, ckpt in zip(result.policies, ckpts, strict=True):
-            part = ["--policy", f"{spec}={KIND[policy]}:{ckpt}"]
-            args += part
-            optional[f"train-{name}-{policy}"] = (part, ckpt)
-        args += ["--name", "latency", "--out", str(timing)]
-        result.stages.append(
-            SuiteStage(
-                Stage(
-                    f"timing-{name}",
-                    args,
-                    [timing / "benchmarks" / "latency.json"],
-                    inputs=ckpts,
-                    owned=[timing],
-                ),
-                "timing",
-                budget=f"batch-1 latency at c = N = {pb.N_max}: " + " ".join(p.bench),
-                optional=optional,
-            )
+            at_c = ",".join(map(str, cs))
+            budget = f"{p.initial_states} initial states x {p.steps} steps at c = {at_c}; MPC ipopt"
+            needs = (at.dataset_stage(spec), at.train_stage(spec, policy))
+            result.stages.append(SuiteStage(check, "verify", needs=needs, budget=budget))
+        timed = {policy: at.checkpoint(spec, policy) for policy in result.policies}
+        timing = bench_stage(
+            at.timing_stage(spec),
+            at.timing(spec),
+            at.latency(spec),
+            [*p.bench, "--problem", spec, "-k", "test_problem_latency"],
+            inputs=list(timed.values()),
+            policy=[f"{spec}={KIND[policy]}:{ckpt}" for policy, ckpt in timed.items()],
+            name="latency",
         )
+        # one diverged training does not cost its problem the timing of every other policy
+        optional = {
+            at.train_stage(spec, policy): (["--policy", f"{spec}={KIND[policy]}:{ckpt}"], ckpt)
+            for policy, ckpt in timed.items()
+        }
+        budget = f"batch-1 latency at c = N = {pb.N_max}: " + " ".join(p.bench)
+        result.stages.append(SuiteStage(timing, "timing", budget=budget, optional=optional))
     if p.chain_sizes:
-        result.stages += chain_scaling(p, out, result.policies)
+        result.stages += chain_scaling(p, at, result.policies)
     return result
 
 
@@ -301,52 +287,40 @@ def plan(
 SCALING_POLICIES = ("rmpc-balanced", "stepmlp", "mlp")
 
 
-def chain_scaling(p: SuiteProfile, out: Path, policies: tuple[str, ...]) -> list[SuiteStage]:
+def chain_scaling(p: SuiteProfile, at: SuiteLayout, policies: tuple[str, ...]) -> list[SuiteStage]:
     """Latency against n_x on the chain of ``p.chain_sizes`` masses: each policy's network is made by
     a one-iteration ``harness train`` (a latency does not depend on the weights, only on the sizes),
     then one latency benchmark over every size."""
-    base = out / "chain-scaling"
     stages, timed = [], []
-    for masses in p.chain_sizes:
-        spec = f"chain:masses={masses}"
+    specs = [f"chain:masses={masses}" for masses in p.chain_sizes]
+    for spec in specs:
         pb = get_problem(spec)
         for policy in (q for q in SCALING_POLICIES if q in policies):
-            ckpt = base / slug(spec) / f"{policy}.pt"
-            args = train_args(spec, pb, policy)
-            args += ["--iterations", "1", "--seed", "0", "--threads", "1", "--out", str(ckpt)]
-            stages.append(
-                SuiteStage(
-                    Stage(
-                        f"scaling-{slug(spec)}-{policy}",
-                        args,
-                        [ckpt],
-                        owned=[ckpt, ckpt.with_suffix(".jsonl")],
-                    ),
-                    "train",
-                    budget="1 iteration: a network of the suite's size, for timing only (not trained)",
-                )
+            ckpt = at.scaling_checkpoint(spec, policy)
+            network = train_stage(
+                at.scaling_stage(spec, policy),
+                ckpt,
+                **train_options(spec, pb, policy),
+                iterations=1,
+                seed=0,
+                threads=1,
             )
+            budget = "1 iteration: a network of the suite's size, for timing only (not trained)"
+            stages.append(SuiteStage(network, "train", budget=budget))
             timed.append((spec, policy, ckpt))
-    args = ["bench", *p.bench, "-k", "test_problem_latency"]
-    for masses in p.chain_sizes:
-        args += ["--problem", f"chain:masses={masses}"]
-    for spec, policy, ckpt in timed:
-        args += ["--policy", f"{spec}={KIND[policy]}:{ckpt}"]
-    args += ["--name", "latency", "--out", str(base)]
-    stages.append(
-        SuiteStage(
-            Stage(
-                "timing-chain-scaling",
-                args,
-                [base / "benchmarks" / "latency.json"],
-                inputs=[c for _, _, c in timed],
-                owned=[base / "benchmarks"],
-            ),
-            "timing",
-            needs=tuple(s.stage.name for s in stages),
-            budget=f"batch-1 latency at c = N = N_max, chains of {', '.join(map(str, p.chain_sizes))} masses",
-        )
+    timing = bench_stage(
+        at.SCALING_TIMING,
+        at.scaling,
+        at.scaling_latency,
+        [*p.bench, "-k", "test_problem_latency"],
+        inputs=[c for _, _, c in timed],
+        owned=at.scaling / "benchmarks",
+        problem=specs,
+        policy=[f"{spec}={KIND[policy]}:{ckpt}" for spec, policy, ckpt in timed],
+        name="latency",
     )
+    budget = f"batch-1 latency at c = N = N_max, chains of {', '.join(map(str, p.chain_sizes))} masses"
+    stages.append(SuiteStage(timing, "timing", needs=tuple(s.stage.name for s in stages), budget=budget))
     return stages
 
 
@@ -471,116 +445,3 @@ def _phases(
 def commands(the_plan: Plan) -> list[str]:
     """The plan's commands, for ``--dry-run``."""
     return [f"[{s.phase}] harness {shlex.join(s.stage.args)}" for s in the_plan.stages]
-
-
-#: what ``publish`` ships per problem: the balanced RMPC run (the project's recommended objective)
-SHIPPED_POLICY = "rmpc-balanced"
-
-
-def _run_file(out: Path, path: Path, what: str) -> bytes:
-    """The bytes of one file of the run at ``out``: a regular file inside it, not a link (to
-    /etc/passwd, say) nor reached through one out of the run; :class:`RunError` otherwise."""
-    if path.is_symlink():
-        raise RunError(f"{what} {path} is a symbolic link; publish ships only the run's own files")
-    if path.is_file() and path.stat().st_nlink > 1:
-        raise RunError(f"{what} {path} has other hard links; publish ships only the run's own files")
-    if not path.resolve().is_relative_to(out.resolve()):
-        raise RunError(f"{what} {path} is outside the run directory {out}")
-    if not path.is_file():
-        raise RunError(f"{what} {path} is missing or not a file, though its stage finished; rerun the suite")
-    try:
-        return path.read_bytes()
-    except OSError as err:
-        raise RunError(f"cannot read {what} {path}: {err.strerror or err}") from None
-
-
-def _published(path: Path) -> dict[str, Any] | None:
-    """The manifest an earlier publish wrote at ``path``, or None when the file is not one: an object
-    of at least one entry, each with every field :func:`publish` writes (``{}`` is anyone's)."""
-    try:
-        manifest = read_json(path)
-    except InputError:
-        return None
-    entries = (
-        isinstance(manifest, dict)
-        and bool(manifest)
-        and all(
-            isinstance(e, dict)
-            and set(e) == set(MANIFEST_FIELDS)
-            and all(isinstance(e[k], str) for k in MANIFEST_FIELDS if k != "seconds")
-            for e in manifest.values()
-        )
-    )
-    return manifest if entries else None
-
-
-#: the fields of each entry of ``suite-policies.json``
-MANIFEST_FIELDS = ("problem", "command", "finished", "seconds", "source")
-
-
-def _same_bytes(path: Path, data: bytes) -> bool:
-    try:
-        return path.read_bytes() == data
-    except OSError:
-        return False
-
-
-def publish(out: Path, dest: Path, skip: tuple[str, ...] = ("vehicle",)) -> list[Path]:
-    """Copy each problem's finished ``rmpc-balanced`` run of the suite at ``out`` to
-    ``dest/PROBLEM-rmpc.pt`` with its log, and record where it came from and the command that
-    trained it in ``dest/suite-policies.json`` (problems in ``skip`` keep their own policy).
-
-    Everything is checked before anything is written: the record's types and problems (registered
-    ones only), each shipped file (a regular file of the run, not a link, not missing), and each
-    destination, which may replace only what an earlier publish wrote (listed in its manifest and
-    still a checkpoint or a training log, or byte for byte the file being shipped); a file of the
-    run with other hard links (possibly to a file outside it) is not shipped. Each file is written
-    atomically (a link at the destination is replaced, never written through), the manifest last.
-    """
-    from policies.runs import _is_checkpoint, _is_log  # torch: only when publishing
-
-    path = out / "run.json"
-    record = read_record(path)
-    if not record:
-        raise RunError(f"{path} not found: publish needs a finished suite run")
-    problems = record_problems(record, path)
-    manifest_path = dest / "suite-policies.json"
-    writable_file(manifest_path, "publish manifest", ours=lambda p: _published(p) is not None)
-    manifest = (_published(manifest_path) if manifest_path.exists() else None) or {}
-    earlier = set(manifest)  # the problems an earlier publish shipped here
-    files: list[tuple[Path, bytes]] = []
-    for spec in problems:
-        name = slug(spec)
-        rec = record["stages"].get(f"train-{name}-{SHIPPED_POLICY}", {})
-        if spec in skip or not rec.get("finished"):
-            continue
-        ckpt = out / name / "train" / f"{SHIPPED_POLICY}.pt"
-        target = dest / f"{name}-rmpc.pt"
-        pair = [
-            (target, _run_file(out, ckpt, "checkpoint")),
-            (target.with_suffix(".jsonl"), _run_file(out, ckpt.with_suffix(".jsonl"), "training log")),
-        ]
-        for (file, data), kind in zip(pair, (_is_checkpoint, _is_log), strict=True):
-            # listed by an earlier publish and still a file of its kind, or the very bytes shipped
-            listed = name in earlier
-            writable_file(
-                file,
-                "published file",
-                ours=lambda p, d=data, listed=listed, kind=kind: (
-                    listed and (p.is_symlink() or kind(p))  # a link is replaced, never written through
-                )
-                or _same_bytes(p, d),
-            )
-        files += pair
-        manifest[name] = {
-            "problem": spec,
-            "command": f"harness {rec['command']}",
-            "finished": rec["finished"],
-            "seconds": rec.get("seconds"),
-            "source": json.dumps({"suite": str(out), "profile": record.get("profile")}),
-        }
-    dest.mkdir(parents=True, exist_ok=True)
-    for file, data in files:
-        write_atomic(file, data)
-    write_text_atomic(manifest_path, strict_json(manifest, indent=2))
-    return [file for file, _ in files[::2]]

@@ -37,17 +37,17 @@ from pathlib import Path, PurePosixPath
 from typing import Any
 
 from harness.errors import HarnessError
+from harness.experiments.layout import Layout
 from harness.io import (
     InputError,
     OutputError,
     linked_part,
     read_json,
     strict_json,
-    versions,
     writable_dir,
     write_text_atomic,
 )
-from harness.report import cpu_name
+from harness.machine import cores, cpu_name, versions
 
 
 class RunError(HarnessError):
@@ -336,7 +336,7 @@ class Run:
         self.out = out
         self.lock = threading.RLock()
         self.reuse_committed = reuse_committed
-        self.path = out / "run.json"
+        self.path = Layout(out).record
         writable_dir(out)
         if self.path.is_dir():
             raise RunError(f"{self.path} is a directory")
@@ -348,7 +348,7 @@ class Run:
         self.record: dict[str, Any] = {
             **meta,
             "versions": versions(),
-            "machine": {"cpu": cpu_name(), "cores": os.cpu_count()},
+            "machine": {"cpu": cpu_name(), "cores": cores()},
             "stages": previous.get("stages", {}),
         }
         if previous and previous.get("profile") != meta.get("profile"):

@@ -19,7 +19,7 @@ the 2-worker case competes with them for the second core: read it with ``load_av
   whole ``CasadiSolver.solve`` calls (the NLP and the problem's rollouts around it) over ``wall_s``;
 - ``speedup_vs_1_worker`` (2 workers, when the 1-worker case ran earlier in the same session):
   ``rows_per_s`` over the 1-worker case's;
-- ``cold_wall_s``; ``load_average``: ``os.getloadavg()`` after the timed rounds; ``note``.
+- ``cold_wall_s``; ``load_average``: ``load_average()`` after the timed rounds; ``note``.
 
 The cost of the structured starts (``kind="multistart_cost"``): the same build in one process
 with the problem's default starts (every one, the vehicle being nonconvex) and with
@@ -40,6 +40,7 @@ import numpy as np
 import pytest
 
 from harness.dataset import build_dataset
+from harness.machine import load_average
 from harness.parallel import InlineExecutor, cached_solver, executor
 from harness.problems import get_problem
 from solvers import Starts
@@ -110,7 +111,7 @@ def test_dataset_throughput(benchmark, tmp_path, monkeypatch, workers):
             results.append((time.perf_counter() - start, summary, timed["calls"]))
 
         benchmark.pedantic(build, rounds=1 if benchmark.disabled else ROUNDS, iterations=1)
-    load = list(os.getloadavg())
+    load = load_average()
     wall, summary, calls = sorted(results, key=lambda r: r[0])[(len(results) - 1) // 2]  # the median
     assert summary["rows"] == samples * len(HORIZONS) and summary["complete"]
     solves = summary["starts"]
@@ -172,6 +173,6 @@ def test_multistart_cost(benchmark, tmp_path):
             **{f"{m}_solves": s["starts"] for m, (_, s) in median.items()},
             "cost_ratio": median["default"][0] / median["first"][0],
             "improved_rows": median["default"][1]["improved_by_starts"][SOLVER]["rows"],
-            "load_average": list(os.getloadavg()),
+            "load_average": load_average(),
         }
     )

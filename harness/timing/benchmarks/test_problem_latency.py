@@ -1,7 +1,7 @@
 """Per-problem batch-1 latency at N = c = N_max: exact solvers, acados SQP-RTI and learned policies.
 
 What it times is set by two environment variables (``harness bench --problem SPEC --policy
-PROBLEM=SPEC`` sets them; parsed and checked by :mod:`harness.latency`):
+PROBLEM=SPEC`` sets them; parsed and checked by :mod:`harness.timing.latency`):
 
 - ``HARNESS_BENCH_PROBLEMS``: problem specs separated by ``;``, e.g.
   ``chain:masses=3;chain:masses=5;cartpole`` (default ``vehicle``, so ``make test`` runs it cheaply);
@@ -9,8 +9,8 @@ PROBLEM=SPEC`` sets them; parsed and checked by :mod:`harness.latency`):
   ``HARNESS_BENCH_PROBLEMS``, e.g. ``{"cartpole": ["rmpc:runs/cp.pt", "mlp:runs/cp-mlp.pt"]}``;
   unset: the shipped ``rmpc:pretrained/NAME`` of a problem spelled NAME, if there is one.
 
-Per problem, on the :data:`~harness.benchmarks.conftest.POINTS` points of its default sampler
-(seed 0), one closed-loop step in (:func:`~harness.benchmarks.test_solver_timing.closed_loop_step`:
+Per problem, on the :data:`~harness.timing.benchmarks.conftest.POINTS` points of its default sampler
+(seed 0), one closed-loop step in (:func:`~harness.timing.benchmarks.test_solver_timing.closed_loop_step`:
 ipopt solves each point, its first control is applied, and the timed problem is the one at
 ``x_1``, warm-started with the shifted solution, as an MPC closed loop is), at N = c = N_max:
 
@@ -27,12 +27,12 @@ whose ``get_solver(...).solve`` of the same problem from the same start is certi
 ``qp_success_rate`` for RTI. A policy's controls must be finite and within the bounds; its
 distance from the optimum is recorded too. A solver or native kernel that cannot be built here is
 skipped with the reason and recorded in the JSON's ``"unavailable"`` list
-(:data:`~harness.benchmarks.conftest.UNAVAILABLE`); ipopt, the reference, must build.
+(:data:`~harness.timing.benchmarks.conftest.UNAVAILABLE`); ipopt, the reference, must build.
 
 ``extra_info``: ``kind="problem_latency"``, ``role`` (solver | rti | policy), ``problem`` (the
 spec as asked), ``problem_spec``, ``label``, ``backend``, ``n_x``, ``n_u``, ``N``, ``points``,
 ``start`` (solvers), ``policy``, ``batch``, ``columns`` (policies). Read by
-:func:`harness.latency.problem_latency`.
+:func:`harness.timing.latency.problem_latency`.
 """
 
 from __future__ import annotations
@@ -46,9 +46,10 @@ from typing import Any
 import numpy as np
 import pytest
 
-from harness.benchmarks.conftest import UNAVAILABLE, sample_points
-from harness.benchmarks.test_policy_timing import single_thread  # noqa: F401 (a fixture, used by name)
-from harness.benchmarks.test_solver_timing import (
+from harness.problems import Problem, get_problem
+from harness.timing.benchmarks.conftest import UNAVAILABLE, sample_points
+from harness.timing.benchmarks.test_policy_timing import single_thread  # noqa: F401 (a fixture, used by name)
+from harness.timing.benchmarks.test_solver_timing import (
     U_TOL,
     acados_cases,
     acados_errors,
@@ -59,7 +60,7 @@ from harness.benchmarks.test_solver_timing import (
     solve_arguments,
     time_generated_call,
 )
-from harness.latency import (
+from harness.timing.latency import (
     BACKENDS,
     ENV_POLICIES,
     ENV_PROBLEMS,
@@ -70,7 +71,6 @@ from harness.latency import (
     parse_policies,
     parse_problems,
 )
-from harness.problems import Problem, get_problem
 from policies.native import NativeError, NativeRMPC
 from policies.rmpc import RMPCPolicy
 from solvers import SolverError, get_solver, solver_status

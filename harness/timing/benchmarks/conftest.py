@@ -7,13 +7,12 @@ machines, or before and after a change, compare like with like.
 from __future__ import annotations
 
 import os
-import platform
-from importlib.metadata import PackageNotFoundError, version
 from typing import Any
 
 import numpy as np
 import pytest
 
+from harness.machine import cpu_name, load_average, package_versions, versions
 from harness.problems import Problem, get_problem
 from harness.sampling import make_sampler
 
@@ -21,32 +20,12 @@ from harness.sampling import make_sampler
 HORIZONS = (1, 3, 5, 7, 10, 15)
 #: Points per benchmark: the timed calls cycle through them.
 POINTS = 5
-_VERSIONED = ("casadi", "numpy", "torch", "onnxruntime", "pytest-benchmark")
 #: The load when the suite was collected, before any benchmark ran (pytest-benchmark asks for
 #: the machine info only when it saves the JSON, at the end of the session).
-LOAD_AT_START = list(os.getloadavg())
+LOAD_AT_START = load_average()
 #: benchmarks that could not run here (a solver or kernel that cannot be built), each with its
 #: reason: saved in the JSON as ``"unavailable"`` so that a report lists them, never drops them
 UNAVAILABLE: list[dict[str, Any]] = []
-
-
-def cpu_model() -> str:
-    """The CPU's marketing name (``platform.processor()`` is often empty on Linux)."""
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
-def _version(name: str) -> str:
-    try:
-        return version(name)
-    except PackageNotFoundError:
-        return "absent"
 
 
 def pytest_benchmark_update_machine_info(config, machine_info):
@@ -55,11 +34,11 @@ def pytest_benchmark_update_machine_info(config, machine_info):
     ``load_average`` is the load at the start of the run (``harness bench`` replaces it with the
     load it measured before starting pytest), ``load_average_end`` the load at its end.
     """
-    machine_info["cpu_model"] = cpu_model()
+    machine_info["cpu_model"] = cpu_name()
     machine_info["cpu_count"] = os.cpu_count()
     machine_info["load_average"] = LOAD_AT_START
-    machine_info["load_average_end"] = list(os.getloadavg())
-    machine_info["versions"] = {name: _version(name) for name in _VERSIONED}
+    machine_info["load_average_end"] = load_average()
+    machine_info["versions"] = {**versions(), **package_versions(["pytest-benchmark"])}
 
 
 def pytest_benchmark_update_json(config, benchmarks, output_json):

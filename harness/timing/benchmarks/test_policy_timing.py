@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 import torch
 
-from harness.benchmarks.conftest import HORIZONS
+from harness.timing.benchmarks.conftest import HORIZONS
 from policies.anytime import AnytimeController
 from policies.export import EXPORTERS, to_casadi_function
 from policies.loaders import PRETRAINED

@@ -26,7 +26,7 @@ check the plumbing.
   when not reached within ``budget_s``); ``budget_s``: the training-time budget;
 - ``curve``: ``[train_seconds, max_eN_percent]`` per evaluation; ``final_max_eN_percent``;
 - ``iterations``, ``it_per_s`` (iterations over training seconds), ``threads``, ``batch``;
-- ``load_average``: ``os.getloadavg()`` at the variant's start, ``load_average_end`` at its end;
+- ``load_average``: ``load_average()`` at the variant's start, ``load_average_end`` at its end;
 - ``eval_every_s``, ``eval_total_s`` (time spent evaluating, off the clock), ``stopped``
   (``budget`` or ``iterations``: the command's --iterations were done first);
 - ``levers`` (``recommended`` only): lever -> finding. The per-iteration ones are measured in
@@ -43,7 +43,6 @@ check the plumbing.
 
 from __future__ import annotations
 
-import os
 import shlex
 import statistics
 import time
@@ -56,7 +55,8 @@ from click.testing import CliRunner
 from harness.cli import main
 from harness.commands.train import settings_from_options
 from harness.commands.train import train as train_command
-from harness.dataset.closed_loops import default_root
+from harness.machine import load_average
+from harness.mpc_cache import default_root
 from policies import training
 from policies.training import Evaluator, Trainer
 
@@ -150,7 +150,7 @@ def measure_levers(
     }
     if two_threads:
         variants["two_threads"] = (fresh(), 2, prefix)
-    load = os.getloadavg()[0]
+    load = load_average()[0]
     ms = step_ms(variants, steps, rounds, monkeypatch)
     rec = ms["recommended"]
     return {
@@ -201,7 +201,7 @@ def test_time_to_accuracy(benchmark, heldout, monkeypatch, variant):
         monkeypatch.setattr(training, "rollout_terms", training.masked_rollout_terms)
     before = torch.get_num_threads()
     torch.set_num_threads(opts["threads"])
-    load = list(os.getloadavg())
+    load = load_average()
     result = {}
 
     def run():
@@ -228,7 +228,7 @@ def test_time_to_accuracy(benchmark, heldout, monkeypatch, variant):
         "threads": opts["threads"],
         "batch": trainer.settings.batch,
         "load_average": load,
-        "load_average_end": list(os.getloadavg()),
+        "load_average_end": load_average(),
         "eval_every_s": every,
         "eval_total_s": eval_s,
         "stopped": stopped,

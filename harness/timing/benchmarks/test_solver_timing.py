@@ -48,7 +48,7 @@ import time
 import numpy as np
 import pytest
 
-from harness.benchmarks.conftest import HORIZONS, POINTS
+from harness.timing.benchmarks.conftest import HORIZONS, POINTS
 from solvers import Solution, get_solver, solver_status
 
 SOLVERS = ("ipopt", "bonmin", "fatrop", "sqpmethod")

@@ -1,4 +1,4 @@
-"""How cost grows with work (issue 15, target 5): four sweeps of a few sizes each, and the slope of
+"""How cost grows with work (performance target 5): four sweeps of a few sizes each, and the slope of
 log(time) against log(size), so a reader can tell a cost that is linear in the work (slope 1) from
 one that a fixed cost still dominates (slope well below 1) without extrapolating a single timing.
 
@@ -26,9 +26,9 @@ Sizes are timed interleaved (every size once per repeat), so a change of load hi
   ``timings``: per size, every timing taken;
 - ``per_unit``: per size, ``seconds / size`` (s per sample, per initial state, per batch row, per
   unit of width);
-- ``slope``: the log-log least-squares slope (:func:`harness.bench_targets.loglog_fit`), null
+- ``slope``: the log-log least-squares slope (:func:`harness.timing.runs.loglog_fit`), null
   with a single size;
-- ``repeats``: timings per size; ``load_average`` / ``load_average_end``: ``os.getloadavg()`` at
+- ``repeats``: timings per size; ``load_average`` / ``load_average_end``: ``load_average()`` at
   the sweep's start and end;
 - the sweep's settings: ``problem``, ``horizons`` (dataset); ``policy``, ``steps``, ``checks``,
   ``mpc_cache`` (verify); ``batch``, ``arch``, ``threads``, ``warmup`` (training).
@@ -37,7 +37,6 @@ Sizes are timed interleaved (every size once per repeat), so a change of load hi
 from __future__ import annotations
 
 import itertools
-import os
 import time
 from collections.abc import Callable, Sequence
 
@@ -46,10 +45,11 @@ import pytest
 import torch
 
 import harness
-from harness.bench_targets import loglog_fit
 from harness.dataset import build_dataset
+from harness.machine import load_average
 from harness.parallel import executor
 from harness.problems import get_problem
+from harness.timing.runs import loglog_fit
 from policies.loaders import PRETRAINED
 from policies.rmpc import Arch
 from policies.training import Trainer, TrainSettings
@@ -75,7 +75,7 @@ def interleaved(sizes: Sequence[int], repeats: int, run: Callable[[int], float])
 
 def sweep(benchmark, name: str, unit: str, sizes: Sequence[int], repeats: int, run, **settings) -> None:
     """Time the sweep once (one round) and store its sizes, medians and fit in ``extra_info``."""
-    load, times = list(os.getloadavg()), []
+    load, times = load_average(), []
     benchmark.pedantic(lambda: times.extend(interleaved(sizes, repeats, run)), rounds=1, iterations=1)
     seconds = [float(np.median(t)) for t in times]
     fit = loglog_fit(sizes, seconds)
@@ -83,7 +83,7 @@ def sweep(benchmark, name: str, unit: str, sizes: Sequence[int], repeats: int, r
     benchmark.extra_info.update(
         kind="scaling", sweep=name, unit=unit, sizes=list(sizes), seconds=seconds, timings=times,
         per_unit=[s / n for s, n in zip(seconds, sizes, strict=True)], slope=None if fit is None else fit[0],
-        repeats=repeats, load_average=load, load_average_end=list(os.getloadavg()), **settings,
+        repeats=repeats, load_average=load, load_average_end=load_average(), **settings,
     )  # fmt: skip
 
 

@@ -52,7 +52,8 @@ import pyarrow.parquet as pq
 from harness.dataset.schema import DatasetError
 from harness.dataset.store import read_parquet, read_part
 from harness.errors import HarnessError
-from harness.io import InputError, package_versions, read_json, user_cache_root, write_atomic
+from harness.io import InputError, read_json, user_cache_root, write_atomic
+from harness.machine import package_versions
 from harness.parallel import cached_problem
 from harness.plants import Plant, parse_plant
 from harness.problems import Problem, ProblemError, parse_stored_spec, problem_from_stored

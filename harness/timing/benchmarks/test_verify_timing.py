@@ -20,7 +20,6 @@ Under ``--benchmark-disable`` (``make test``) both run tiny so the plumbing is s
 
 from __future__ import annotations
 
-import os
 import time
 from pathlib import Path
 
@@ -28,6 +27,7 @@ import numpy as np
 import torch
 
 from harness import build_dataset, verify
+from harness.machine import load_average
 from policies import load_policy
 from policies.checkpoint import load_checkpoint, save_checkpoint
 from policies.loaders import PRETRAINED
@@ -118,7 +118,7 @@ def test_verify_cache(benchmark, tmp_path):
             "checks": ["closed_loop", "plant"],
             "plants": first.options["plants"],
             "identical": identical,
-            "load_average": list(os.getloadavg()),
+            "load_average": load_average(),
             **{k: v for k, v in settings.items()},
         }
     )
@@ -183,6 +183,6 @@ def test_solver_policy_verify(benchmark, tmp_path):
             "all_columns_s": times["all_columns"],
             "baseline_speedup": times["all_columns"] / times["selective"],
             "identical": identical,
-            "load_average": list(os.getloadavg()),
+            "load_average": load_average(),
         }
     )

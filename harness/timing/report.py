@@ -9,24 +9,20 @@ ratios are conservative; RTI steps (kind ``rti``), the Python calls around a cor
 (``wrapper``) and the whole certified solve (``wall``) are shown beside them but never count
 as a reference. Also: the overhead split (core / Python / certificate / wall) at
 :data:`TARGET_N`, the closed loop at N = c = 15 (time per step and ``L / L_ipopt``), the RTI
-claim (:func:`rti_claim`), and a loud warning when the machine was busy at the start. Issue 15's
-targets table and the scaling sweeps (section and figures) come from :mod:`harness.bench_targets`.
+claim (:func:`rti_claim`), and a loud warning when the machine was busy at the start. The performance
+targets table and the scaling sweeps (section and figures) come from :mod:`harness.timing.targets`.
 """
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from harness import bench_targets
 from harness.checks.closed_loop import MAX_COST_RATIO
-from harness.errors import HarnessError
-from harness.io import read_json, write_text_atomic
+from harness.io import write_text_atomic
 from harness.report import pyplot, save_figure
+from harness.timing import targets
+from harness.timing.runs import REQUIRED, Timing, load_run
 
 #: required speed-up of one control at c = 15 through the native backend, per exact solver at N = 15
 TARGETS = {"ipopt": 40.0, "fatrop": 10.0}
@@ -36,200 +32,9 @@ TARGET_BACKEND = "native"
 PER_N_KINDS = ("solver", "rti", "wrapper", "wall", "policy")
 #: the closed-loop benchmark's controllers compared by the RTI claim
 RTI_CONTROLLER, RMPC_CONTROLLER = "acados-rti", "rmpc native"
-#: the problem the closed loop and the per-N tables time (``harness/benchmarks/conftest.py``): a
+#: the problem the closed loop and the per-N tables time (``harness/timing/benchmarks/conftest.py``): a
 #: per-problem latency row of this problem times the same RTI step
 BENCH_PROBLEM = "vehicle"
-
-
-class BenchReportError(HarnessError):
-    """A benchmark JSON that is missing, unreadable, or holds no timings."""
-
-
-@dataclass(frozen=True)
-class Timing:
-    """One benchmark: what was timed and the distribution of its per-call time (seconds)."""
-
-    kind: str  # solver | policy | throughput | anything else a benchmark declares
-    backend: str
-    start: str
-    n: int | None
-    batch: int
-    median: float
-    q1: float
-    q3: float
-    rounds: int
-    name: str
-    #: 99th percentile and worst case of the per-call time (None when the JSON has neither)
-    p99: float | None = None
-    worst: float | None = None
-    #: calls per round (pytest-benchmark calibrates more than one for very fast calls; then
-    #: the p99 and worst case are of round averages)
-    iterations: int = 1
-    info: dict[str, Any] = field(default_factory=dict, compare=False, hash=False)
-
-    @property
-    def label(self) -> str:
-        if self.kind in ("solver", "rti"):
-            return f"{self.backend} ({self.start})"
-        if self.kind == "wrapper":
-            return f"{self.backend} ({self.start}) Python call"
-        if self.kind == "wall":
-            return f"{self.backend} ({self.start}) wall"
-        if self.kind in ("policy", "throughput"):
-            return f"rmpc {self.backend}"
-        if self.kind == "closed_loop":
-            return self.backend
-        return self.name
-
-    @property
-    def iqr(self) -> float:
-        return self.q3 - self.q1
-
-
-def load_run(path: Path) -> tuple[dict[str, Any], list[Timing]]:
-    """``(machine_info + datetime, policies, unavailable; timings)`` from a ``--benchmark-json`` file."""
-    data = read_json(path)
-    if not isinstance(data, dict) or not isinstance(data.get("benchmarks"), list):
-        raise BenchReportError(f"{path} is not a pytest-benchmark JSON file (no 'benchmarks' list)")
-    try:
-        timings = _timings(data["benchmarks"])
-        bench_targets.validate(timings)
-    except (TypeError, ValueError, KeyError, AttributeError) as err:
-        raise BenchReportError(
-            f"{path}: a benchmark entry is malformed ({type(err).__name__}: {err})"
-        ) from None
-    if not isinstance(data.get("machine_info", {}), dict):
-        raise BenchReportError(f"{path}: machine_info is not an object")
-    why = _typed(data.get("machine_info") or {}, MACHINE_TYPES, "machine_info")
-    if why:
-        raise BenchReportError(f"{path}: {why}")
-    if not isinstance(data.get("unavailable") or [], list):
-        raise BenchReportError(f"{path}: unavailable is not a list")
-    if not timings:
-        raise BenchReportError(f"{path} holds no timings (was it run with --benchmark-disable?)")
-    meta = dict(data.get("machine_info") or {})
-    meta["datetime"] = data.get("datetime", "")
-    meta["policies"] = sorted(
-        {str(b["extra_info"]["policy"]) for b in data["benchmarks"] if "policy" in b["extra_info"]}
-    )
-    #: what the run could not time (solvers, kernels), as the timing suite's conftest records it
-    meta["unavailable"] = data.get("unavailable") or []
-    return meta, timings
-
-
-def tail_stats(data: Any) -> dict[str, float]:
-    """``{"p99": ...}`` of raw per-call timings (pytest-benchmark's stats have no percentile)."""
-    values = np.asarray(data, dtype=float).ravel()
-    return {"p99": float(np.percentile(values, 99))} if values.size else {}
-
-
-#: what the closed-loop table needs of each closed-loop benchmark
-CLOSED_LOOP_KEYS = ("step_median_s", "step_p99_s", "step_max_s", "L_mean")
-#: what each extra_info value the report reads must be, when present: a benchmark that holds
-#: anything else is damaged (a string rate, a zero time, a "true" that is not a JSON boolean)
-INFO_TYPES = {
-    "N": "count", "batch": "count", "certified_rate": "share", "qp_success_rate": "share",
-    "max_du_from_optimum": "nonnegative", "step_median_s": "positive", "step_p99_s": "positive",
-    "step_max_s": "positive", "L_mean": "finite", "steps": "natural", "states": "natural",
-    "failed_steps": "natural", **bench_targets.INFO_TYPES,
-}  # fmt: skip
-_TYPES = {
-    "count": (lambda v: _integer(v) and v >= 1, "an integer >= 1"),
-    "natural": (lambda v: _integer(v) and v >= 0, "an integer >= 0"),
-    "share": (lambda v: _finite(v) and 0 <= v <= 1, "a number from 0 to 1"),
-    "positive": (lambda v: _finite(v) and v > 0, "a positive, finite number"),
-    "nonnegative": (lambda v: _finite(v) and v >= 0, "a finite number >= 0"),
-    "finite": (lambda v: _finite(v), "a finite number"),
-    "bool": (lambda v: isinstance(v, bool), "true or false"),
-    "text": (lambda v: isinstance(v, str), "a string"),
-    "object": (lambda v: isinstance(v, dict), "an object"),
-    "loads": (lambda v: isinstance(v, list) and all(_finite(x) and x >= 0 for x in v), "a list of loads"),
-}  # fmt: skip
-#: a benchmark's statistics (seconds per call), those every entry has first
-STATS_TYPES = {"median": "positive", "q1": "positive", "q3": "positive", "rounds": "count",
-               "max": "positive|null", "p99": "positive|null", "iterations": "count"}  # fmt: skip
-STATS_REQUIRED = ("median", "q1", "q3", "rounds")
-#: the machine information the report prints
-MACHINE_TYPES = {
-    "cpu_count": "count|null", "versions": "object|null", "cpu": "object|null",
-    "load_average": "loads|null", "load_average_before": "loads|null", "load_average_end": "loads|null",
-}  # fmt: skip
-
-
-def _timings(benchmarks: list[Any]) -> list[Timing]:
-    """One Timing per benchmark (entries normalised: ``extra_info`` a dict). An entry that is not a
-    complete timing (no stats, a median that is missing, zero, negative or not finite...) is a
-    ValueError naming it: a damaged entry is never dropped or reported as a time."""
-    timings = []
-    for i, bench in enumerate(benchmarks):
-        if not isinstance(bench, dict):
-            raise ValueError(f"benchmarks[{i}] is not an object")
-        name = bench.get("name", f"benchmarks[{i}]")
-        why = _entry_problem(bench)
-        if why:
-            raise ValueError(f"benchmark {name!r} is damaged: {why}")
-        stats, info = bench["stats"], bench["extra_info"]
-        p99 = stats.get("p99")
-        if p99 is None and stats.get("data"):  # a JSON written by pytest itself: raw timings kept
-            p99 = tail_stats(stats["data"]).get("p99")
-        timings.append(
-            Timing(
-                kind=str(info.get("kind", bench.get("group") or "other")),
-                backend=str(info.get("backend", bench.get("name", "?"))),
-                start=str(info.get("start", "")),
-                n=int(info["N"]) if "N" in info else None,
-                batch=int(info.get("batch", 1)),
-                median=float(stats["median"]),
-                q1=float(stats["q1"]),
-                q3=float(stats["q3"]),
-                rounds=int(stats["rounds"]),
-                name=str(bench.get("name", "?")),
-                p99=None if p99 is None else float(p99),
-                worst=float(stats["max"]) if "max" in stats else None,
-                iterations=int(stats.get("iterations", 1)),
-                info=dict(info),
-            )
-        )
-    return timings
-
-
-def _entry_problem(bench: dict[str, Any]) -> str | None:
-    """Why a benchmark entry is not a usable timing (None: it is); normalises ``extra_info``."""
-    bench["extra_info"] = bench.get("extra_info") or {}
-    stats, info = bench.get("stats"), bench["extra_info"]
-    if not isinstance(info, dict):
-        return "extra_info is not an object"
-    if not isinstance(stats, dict):
-        return f"it has no timings (stats is {type(stats).__name__}, not an object)"
-    missing = [k for k in STATS_REQUIRED if k not in stats]
-    if missing:
-        return f"stats lacks {', '.join(missing)}"
-    why = _typed(stats, STATS_TYPES, "stats")
-    if why:
-        return why
-    if not stats["q1"] <= stats["median"] <= stats["q3"] or (stats.get("max") or math.inf) < stats["median"]:
-        return "stats must have q1 <= median <= q3 and median <= max"
-    missing = [k for k in CLOSED_LOOP_KEYS if k not in info] if info.get("kind") == "closed_loop" else []
-    if missing:
-        return f"a closed-loop benchmark needs extra_info.{missing[0]}"
-    return _typed(info, INFO_TYPES, "extra_info")
-
-
-def _typed(values: dict[str, Any], types: dict[str, str], where: str) -> str | None:
-    """The first of ``values`` that is not what ``types`` says of it (``kind`` or ``kind|null``)."""
-    for key, value in values.items():
-        kind, _, nullable = types.get(key, "").partition("|")
-        if kind and not (nullable and value is None) and not _TYPES[kind][0](value):
-            return f"{where}.{key} must be {_TYPES[kind][1]}, got {value!r}"
-    return None
-
-
-def _finite(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-
-
-def _integer(value: Any) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool)
 
 
 def per_horizon(timings: list[Timing]) -> dict[int, list[Timing]]:
@@ -464,8 +269,8 @@ def _load(values: Any) -> str:
     return ", ".join(f"{v:.2f}" for v in values) if values else "?"
 
 
-#: kinds with a section of their own (issue 15's targets, the scaling sweeps), not "Other benchmarks"
-SECTION_KINDS = tuple(bench_targets.REQUIRED)
+#: kinds with a section of their own (the performance targets, the scaling sweeps), not "Other benchmarks"
+SECTION_KINDS = tuple(REQUIRED)
 
 
 def markdown(
@@ -507,7 +312,7 @@ def markdown(
         "largest distance of its controls from ipopt's optimum.",
         "",
     ]
-    lines += bench_targets.targets_lines(timings, warning is not None, extra_figures.get("accuracy"))
+    lines += targets.targets_lines(timings, warning is not None, extra_figures.get("accuracy"))
     verdict = target_verdict(timings)
     if verdict:
         lines += [f"## Target: one control at c = {TARGET_N} through the native path", ""]
@@ -558,7 +363,7 @@ def markdown(
         lines.append("")
         lines.append("A control here is all of pi^1..pi^C for one state.")
         lines.append("")
-    lines += bench_targets.scaling_lines(timings, extra_figures.get("scaling", []))
+    lines += targets.scaling_lines(timings, extra_figures.get("scaling", []))
     others = [t for t in timings if t.kind not in (*PER_N_KINDS, *SECTION_KINDS, "throughput", "closed_loop")]
     if others:
         lines += [
@@ -685,8 +490,8 @@ def write_report(json_path: Path, out_dir: Path) -> tuple[Path, Path, dict[str, 
     out_dir.mkdir(parents=True, exist_ok=True)
     png = figure(timings, out_dir / "timing.png")
     extra = {
-        "scaling": bench_targets.scaling_figures(timings, out_dir),
-        "accuracy": bench_targets.accuracy_figure(timings, out_dir / "time-to-accuracy.png"),
+        "scaling": targets.scaling_figures(timings, out_dir),
+        "accuracy": targets.accuracy_figure(timings, out_dir / "time-to-accuracy.png"),
     }
     try:
         json_name = str(Path(json_path).resolve().relative_to(out_dir.resolve()))

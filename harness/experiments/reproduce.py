@@ -1,6 +1,6 @@
 """``harness reproduce``: the paper's experiment end to end, and the claims table.
 
-The stages are ordinary ``harness`` commands (see :mod:`harness.pipeline`): build the
+The stages are ordinary ``harness`` commands (see :mod:`harness.experiments.pipeline`): build the
 dataset, train RMPC with the paper's objective and the balanced one, verify a policy,
 benchmark, then this module reads their outputs and writes one ``report.md`` that
 opens with the paper's claims, the numbers this run measured, and held / not held, then every
@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import math
 import os
-import re
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,10 +19,12 @@ from typing import Any
 
 import numpy as np
 
-from harness.checks.closed_loop import MAX_COST_RATIO, within_gate
 from harness.checks.policy_error import ERROR_FROM, MAX_ERROR
+from harness.experiments import claims, markers
+from harness.experiments.layout import ReproduceLayout, run_path
+from harness.experiments.pipeline import RunError, Stage, read_record
+from harness.experiments.stages import bench_stage, dataset_stage, parallel, train_stage, verify_stage
 from harness.io import InputError, make_folder, read_json, read_jsonl, strict_json, write_text_atomic
-from harness.pipeline import RunError, Stage, read_record
 from harness.problems import get_problem
 from harness.report import check_verdicts, format_table, pyplot, save_figure, verify_status
 from harness.sampling import SAMPLERS
@@ -104,58 +105,61 @@ PROFILES = {
 
 def stages(p: Profile, out: Path, workers: int | None) -> list[Stage]:
     """The commands of a profile, in order."""
-    data = out / "dataset"
-    wk = ["--workers", str(workers)] if workers else []
-    build = ["build-dataset", "--problem", "vehicle", "--samples", str(p.samples), "--horizons", "1-15"]
-    for s in p.solvers:
-        build += ["--solver", s]
-    build += ["--seed", "1000", "--out", str(data), *wk]
+    at = ReproduceLayout(out)
     declared = get_problem("vehicle").sampler_file  # None: the sampler is code (in every stage's key)
-    sampler = [SAMPLERS / declared] if declared else []
-    result = [Stage("dataset", build, [data / "dataset.json"], (0, 1), inputs=sampler, owned=[data])]
+    result = [
+        dataset_stage(
+            at.DATASET_STAGE,
+            at.dataset,
+            inputs=[SAMPLERS / declared] if declared else [],
+            problem="vehicle",
+            samples=p.samples,
+            horizons="1-15",
+            solver=list(p.solvers),
+            seed=1000,
+            **parallel(workers),
+        )
+    ]
     for objective in ("paper", "balanced"):
-        ckpt = out / "train" / f"rmpc-{objective}.pt"
         # one thread per run and the runs side by side: both cores, without thread contention
-        args = ["train", "--objective", objective, "--arch", p.arch, "--runs", str(p.runs)]
-        args += ["--threads", "1", "--workers", str(min(p.runs, os.cpu_count() or 1))]
-        args += [
-            "--iterations",
-            str(p.iterations),
-            "--eval-dataset",
-            str(data),
-            "--eval-every",
-            str(p.eval_every),
-        ]
-        args += ["--seed", "0", "--out", str(ckpt), "--log", str(ckpt.with_suffix(".jsonl"))]
-        if objective == "balanced":
-            args += ["--lr", "1e-3"]
-        if p.time_limit:
-            args += ["--time-limit", p.time_limit]
-        owned = [ckpt.with_suffix(".jsonl"), *(_run_path(ckpt, p.runs, r) for r in range(p.runs))]
         result.append(
-            Stage(f"train-{objective}", args, [ckpt.with_suffix(".jsonl")], inputs=[data], owned=owned)
+            train_stage(
+                at.train_stage(objective),
+                at.checkpoint(objective),
+                inputs=[at.dataset],
+                runs=p.runs,
+                objective=objective,
+                arch=p.arch,
+                threads=1,
+                workers=min(p.runs, os.cpu_count() or 1),
+                iterations=p.iterations,
+                eval_dataset=at.dataset,
+                eval_every=p.eval_every,
+                seed=0,
+                lr="1e-3" if objective == "balanced" else None,
+                time_limit=p.time_limit,
+            )
         )
-    policy = (
-        _short(PRETRAINED) if p.verify_pretrained else _run_path(out / "train" / "rmpc-paper.pt", p.runs, 0)
-    )
-    verify = ["verify", "--policy", f"rmpc:{policy}", "--dataset", str(data), "--checks", "all,anytime"]
-    verify += ["--initial-states", str(p.initial_states), "--steps", str(p.steps), "--budget-ms", "0.3"]
-    verify += ["--plant", "vehicle:mass=1650,mu=0.8", "--plant", "rk4:substeps=10"]
-    verify += ["--budget-profile", "constant", "--budget-profile", "random:low=0.05,high=0.5,seed=0"]
-    verify += ["--out", str(out / "verify"), *wk]
+    policy = _short(PRETRAINED) if p.verify_pretrained else run_path(at.checkpoint("paper"), p.runs, 0)
     result.append(
-        Stage(
-            "verify",
-            verify,
-            [out / "verify" / "report.json"],
-            (0, 1),
-            inputs=[policy, data],
-            owned=[out / "verify"],
+        verify_stage(
+            at.VERIFY_STAGE,
+            at.verify,
+            inputs=[policy, at.dataset],
+            policy=f"rmpc:{policy}",
+            dataset=at.dataset,
+            checks="all,anytime",
+            initial_states=p.initial_states,
+            steps=p.steps,
+            budget_ms=0.3,
+            plant=["vehicle:mass=1650,mu=0.8", "rk4:substeps=10"],
+            budget_profile=["constant", "random:low=0.05,high=0.5,seed=0"],
+            **parallel(workers),
         )
     )
-    bench = ["bench", "--report", "--name", "reproduce", "--out", str(out / "bench"), *p.bench]
-    result.append(Stage("bench", bench, [out / "bench" / "timing.md"], owned=[out / "bench"]))
-    return result
+    report = at.bench / "timing.md"
+    bench = bench_stage(at.BENCH_STAGE, at.bench, report, ["--report", *p.bench], name="reproduce")
+    return [*result, bench]
 
 
 def _short(path: Path) -> Path:
@@ -164,11 +168,6 @@ def _short(path: Path) -> Path:
         return path.relative_to(Path.cwd())
     except ValueError:
         return path
-
-
-def _run_path(base: Path, runs: int, r: int) -> Path:
-    """Checkpoint of run ``r`` as `harness train --runs` names it."""
-    return base if runs == 1 else base.with_name(f"{base.stem}-run{r}{base.suffix}")
 
 
 # -- reading the stages' outputs -----------------------------------------------------------
@@ -266,164 +265,59 @@ def plot_objectives(paper: dict[str, Any], balanced: dict[str, Any], path: Path)
 
 
 # -- the claims ----------------------------------------------------------------------------
-def _verdict(ok: bool | None) -> str:
-    return "not measured" if ok is None else ("held" if ok else "not held")
-
-
-def _limits(verify: dict[str, Any]) -> tuple[float, int, float]:
-    """The verify run's own e_N gate, its first gated N and the L-ratio gate (the checks' defaults
-    when the report has none): the claims are judged by the thresholds the checks declare."""
-    given = verify.get("thresholds", {})
-    return tuple(given.get(t.name, t.default) for t in (MAX_ERROR, ERROR_FROM, MAX_COST_RATIO))
-
-
-def claims(
+def claim_rows(
     paper_curves: dict[str, Any],
     verify: dict[str, Any],
-    timing: dict[str, float] | None,
     bench: dict[str, Any] | None = None,
 ) -> list[dict[str, Any]]:
-    """One row per claim of the paper: what it says, what this run measured, held or not.
-
-    ``timing`` is each RMPC backend's speed-up on ipopt at N = c = 15; ``bench`` the rest of the
-    bench run (:func:`bench_numbers`): the fastest exact solver and the RTI claim, whose row is
-    there whenever ``bench`` is (not measured without the closed-loop benchmark).
-    """
-    rows = []
-    max_error, n_from, max_ratio = _limits(verify)
-    if paper_curves:
-        last = {n: c["mean"][-1] for n, c in paper_curves["curves"].items()}
-        worst_n = max((n for n in last if n >= n_from), key=lambda n: last[n])
-        its = paper_curves["iterations"][-1]
-        reached = its >= 10_000
-        rows.append(
-            {
-                "claim": f"e_N < {max_error:.0%} for all N >= {n_from} after 1e4 iterations "
-                "(paper objective)",
-                "measured": f"max e_N (N>={n_from}) = {last[worst_n]:.2%} at N={worst_n} after {its} "
-                f"iterations (mean of {paper_curves['runs']} runs)",
-                "verdict": _verdict(last[worst_n] < max_error)
-                if reached
-                else f"not reached ({its} < 1e4 iterations)",
-            }
-        )
+    """One row per claim of the paper (:mod:`harness.experiments.claims`): what it says, what this
+    run measured, held or not. ``bench`` is :func:`bench_numbers` of the bench run: each RMPC
+    backend's speed-up on ipopt at N = c = 15, the fastest exact solver and the RTI claim, whose
+    rows are there whenever ``bench`` is (not measured when the run timed neither)."""
+    max_error, n_from, max_ratio = claims.limits(verify)
+    found: list[claims.Claim | None] = [claims.training_error(paper_curves, max_error, n_from)]
     pe = verify.get("checks", {}).get("policy_error")
     if pe:
         per_n = {h["N"]: h["e"] for h in pe["horizons"]}
-        worst_n = max((n for n in per_n if n >= n_from), key=lambda n: per_n[n])
-        rows.append(
-            {
-                "claim": f"e_N < {max_error:.0%} for all N >= {n_from} (verified policy)",
-                "measured": f"max e_N (N>={n_from}) = {per_n[worst_n]:.2%} at N={worst_n}; "
-                f"e_1..e_{n_from - 1} = " + ", ".join(f"{per_n[n]:.2%}" for n in sorted(per_n) if n < n_from),
-                "verdict": _verdict(per_n[worst_n] < max_error),
-            }
-        )
+        found.append(claims.policy_error(per_n, max_error, n_from, "verified policy"))
     cl = verify.get("checks", {}).get("closed_loop")
     if cl:
         cyc = cl["cycles"]
-        rows.append(
-            as_well_as_ipopt({c["c"]: c["L_policy_mean"] / c["L_mpc_mean"] - 1 for c in cyc}, max_ratio)
+        # the check's ratio of the means (null where L_mpc is 0), as the leaderboard reads it
+        deviations = {c["c"]: None if c["ratio"] is None else c["ratio"] - 1 for c in cyc}
+        found.append(claims.as_well_as_mpc(deviations, max_ratio))
+        found.append(claims.more_cycles_lower_cost({c["c"]: c["L_policy_mean"] for c in cyc}))
+    if bench is not None and bench.get("error"):
+        why = f"the bench JSON cannot be used: {bench['error']}"
+        found += [claims.Claim(f"{claims.SPEED} = 15", None, why), claims.Claim(claims.RTI, None, why)]
+    elif bench is not None:
+        fastest = bench.get("fastest_exact")
+        extra = (
+            f" (against the fastest exact solver at N = 15, {fastest['solver']} "
+            f"{fastest['median_s'] * 1e6:,.1f} us: "
+            + "; ".join(f"{k}: {v:.1f}x" for k, v in fastest["ratios"].items())
+            + ")"
+            if fastest
+            else ""
         )
-        from scipy.stats import spearmanr
-
-        cs = [c["c"] for c in cyc]
-        ls = [c["L_policy_mean"] for c in cyc]
-        rho = float(spearmanr(cs, ls).statistic) if len(cs) > 2 else math.nan
-        rows.append(
-            {
-                "claim": "more recurrent cycles reduce the closed-loop cost L",
-                "measured": f"L(c={cs[0]}) = {ls[0]:.4g}, L(c={cs[-1]}) = {ls[-1]:.4g}; Spearman rho(c, L) = "
-                f"{rho:.2f}; L rises at {int(np.sum(np.diff(ls) > 0))} of {len(ls) - 1} steps",
-                "verdict": _verdict(ls[-1] < ls[0] and rho < 0),
-            }
-        )
-    if timing:
-        measured = "; ".join(f"{k}: {v:.1f}x" for k, v in timing.items())
-        fastest = (bench or {}).get("fastest_exact")
-        if fastest:
-            measured += (
-                f" (against the fastest exact solver at N = 15, {fastest['solver']} "
-                f"{fastest['median_s'] * 1e6:,.1f} us: "
-                + "; ".join(f"{k}: {v:.1f}x" for k, v in fastest["ratios"].items())
-                + ")"
-            )
-        rows.append(
-            {
-                "claim": "RMPC over 5x faster than ipopt at N = c = 15",
-                "measured": measured,
-                "verdict": _verdict(max(timing.values()) > 5),
-            }
-        )
-    if bench is not None:
-        rows.append(rti_row(bench.get("rti")))
-    return rows
+        found.append(claims.speed(bench.get("vs_ipopt") or {}, "15", extra))
+        found.append(claims.rti(bench.get("rti")))
+    return [c.row() for c in found if c is not None]
 
 
-AS_WELL_AS_IPOPT = "the learned policy performs as well as ipopt for every horizon (closed-loop L)"
-
-
-def as_well_as_ipopt(deviations: dict[int, float], max_ratio: float) -> dict[str, Any]:
-    """The "as well as ipopt" claim from ``L_policy/L_mpc - 1`` per c, judged two-sided at every c:
-    a policy far cheaper than exact c-step MPC does not approximate it either (whatever direction
-    the verify run's ``cost_gate`` took)."""
-    apart = max(deviations, key=lambda c: abs(deviations[c]))
-    worse = max(deviations, key=lambda c: deviations[c])
-    outside = [c for c, d in deviations.items() if not within_gate(d, max_ratio, "two-sided")]
-    where = (
-        "outside at " + ", ".join(f"c={c} ({deviations[c]:+.2%})" for c in outside)
-        if outside
-        else "inside at every c"
-    )
-    return {
-        "claim": AS_WELL_AS_IPOPT,
-        "measured": f"L_policy/L_ipopt - 1 (signed, c = {min(deviations)}..{max(deviations)}): largest "
-        f"deviation {deviations[apart]:+.2%} at c={apart} (policy "
-        f"{'cheaper' if deviations[apart] < 0 else 'costlier'}), largest excess {deviations[worse]:+.2%} at "
-        f"c={worse}; two-sided band +-{max_ratio:.0%}: {where}",
-        "verdict": _verdict(not outside),
-    }
-
-
-RTI_CLAIM = "RMPC (native) against acados SQP-RTI at c = N = 15"
-
-
-def rti_row(rti: dict[str, Any] | None) -> dict[str, Any]:
-    """The RTI claim from the bench run (:func:`harness.bench_report.rti_claim`: the fastest of its RTI
-    timings, named): held when RMPC's step is faster and its L at most ``MAX_COST_RATIO.default``
-    above RTI's."""
-    from harness.bench_report import rti_claim_text
-
-    if rti is None:
-        return {
-            "claim": RTI_CLAIM,
-            "measured": "no closed-loop benchmark of both acados-rti and rmpc native in this run",
-            "verdict": _verdict(None),
-        }
-    return {
-        "claim": RTI_CLAIM,
-        "measured": f"median time per step: {rti_claim_text(rti)}",
-        "verdict": _verdict(rti["held"]),
-    }
-
-
-def speedups(bench_json: Path) -> dict[str, float] | None:
-    """ipopt's best median at N = 15 over each policy backend's median at c = 15."""
-    numbers = bench_numbers(bench_json)
-    return None if numbers is None else numbers["vs_ipopt"]
-
-
-def bench_numbers(bench_json: Path) -> dict[str, Any] | None:
+def bench_numbers(bench_json: Path) -> dict[str, Any]:
     """From one bench JSON, at N = c = 15: ``vs_ipopt`` (each policy backend's speed-up on ipopt's
     best median, or None without ipopt), ``fastest_exact`` (the fastest exact solver, its median
-    and each backend's speed-up on it, or None) and ``rti`` (the RTI claim, or None)."""
-    from harness.bench_report import BenchReportError, fastest_exact, load_run, per_horizon, reference_times
-    from harness.bench_report import rti_claim as rti_numbers
+    and each backend's speed-up on it, or None) and ``rti`` (the RTI claim, or None); a JSON that
+    cannot be read gives all three None and ``error``, its reason."""
+    from harness.timing.report import fastest_exact, per_horizon, reference_times
+    from harness.timing.report import rti_claim as rti_numbers
+    from harness.timing.runs import BenchReportError, load_run
 
     try:
         _, timings = load_run(bench_json)
-    except BenchReportError:
-        return None
+    except BenchReportError as err:  # the speed and RTI rows say why they are not measured
+        return {"vs_ipopt": None, "fastest_exact": None, "rti": None, "error": str(err)}
     rows = per_horizon(timings).get(15, [])
     policies = [t for t in rows if t.kind == "policy"]
     ipopt = reference_times(rows)["ipopt"]
@@ -473,8 +367,8 @@ def verify_checks(verify: dict[str, Any], record: dict[str, Any]) -> list[str]:
     ]
 
 
-#: around the part of report.md the README's results section repeats (claims and checks)
-SUMMARY_START, SUMMARY_END = "<!-- summary:start -->", "<!-- summary:end -->"
+#: the block of report.md the README's results section repeats (claims and checks), and that section
+SUMMARY, RESULTS = "summary", "results"
 
 
 @dataclass(frozen=True)
@@ -491,18 +385,19 @@ class RunFiles:
 
 def read_run(out: Path) -> RunFiles:
     """The stages' outputs under ``out`` (a missing one is empty: its claims are not there)."""
-    paper = training_curves(read_training_log(out / "train" / "rmpc-paper.jsonl"))
-    balanced = training_curves(read_training_log(out / "train" / "rmpc-balanced.jsonl"))
-    verify_path = out / "verify" / "report.json"
+    at = ReproduceLayout(out)
+    paper = training_curves(read_training_log(at.training_log("paper")))
+    balanced = training_curves(read_training_log(at.training_log("balanced")))
+    verify_path = at.verify_report
     try:
         verify = read_json(verify_path) if verify_path.exists() else {}
     except InputError as err:
         raise RunError(str(err)) from None
     if verify and verify_status(verify).startswith("damaged"):
         raise RunError(f"{verify_path}: {verify_status(verify)}; rerun the verify stage")
-    bench_jsons = sorted((out / "bench" / "benchmarks").glob("*.json"))
+    bench_jsons = at.bench_jsons
     bench = bench_numbers(bench_jsons[-1]) if bench_jsons else None
-    rows = claims(paper, verify, bench["vs_ipopt"] if bench else None, bench)
+    rows = claim_rows(paper, verify, bench)
     return RunFiles(paper, balanced, verify, bench, rows)
 
 
@@ -523,7 +418,8 @@ def write_report(p: Profile, out: Path, record: dict[str, Any], outcome: dict[st
     """Gather the stages' outputs into ``out/report.md`` (claims first, then every verify check) and
     ``out/figures``, from files only: ``record`` is the run's ``run.json``, ``outcome`` what this
     invocation did per stage ("ran", "reused"; a stage not in it is shown as not run)."""
-    figures = make_folder(out, out / "figures", "figures folder")
+    at = ReproduceLayout(out)
+    figures = make_folder(out, at.figures, "figures folder")
     files = read_run(out)
     paper, balanced, verify, rows = files.paper, files.balanced, files.verify, files.claims
     policy = verify.get("header", {}).get("policy", "?")
@@ -539,9 +435,9 @@ def write_report(p: Profile, out: Path, record: dict[str, Any], outcome: dict[st
     lines = [
         f"# Reproducing *Recurrent Model Predictive Control* ({p.name} profile)",
         "",
-        SUMMARY_START,
+        markers.markers(SUMMARY)[0],
         *summary_lines(files, record),
-        SUMMARY_END,
+        markers.markers(SUMMARY)[1],
         "",
         f"Verified policy: `{policy}`"
         + (
@@ -578,9 +474,9 @@ def write_report(p: Profile, out: Path, record: dict[str, Any], outcome: dict[st
     ]
     for title, rel in made:
         lines += [f"### {title}", "", f"![{title}]({rel})", ""]
-    report = out / "report.md"
+    report = at.report
     write_text_atomic(report, "\n".join(lines))
-    write_text_atomic(out / "claims.json", strict_json(rows, indent=2))
+    write_text_atomic(at.claims, strict_json(rows, indent=2))
     return report
 
 
@@ -588,7 +484,7 @@ def report_only(out: Path, profile: str | None = None) -> Path:
     """Rewrite ``out/report.md`` from a finished run's files (``run.json``, the training logs, the
     verify report, the bench JSON) without running or recording anything; :class:`RunError` when
     ``out`` holds no run or ``profile`` is not the run's."""
-    path = out / "run.json"
+    path = ReproduceLayout(out).record
     record = read_record(path)  # RunError when it is not a run record
     if not record:
         raise RunError(f"{path} not found: --report-only needs a finished run's directory")
@@ -628,70 +524,45 @@ def _stage_figures(out: Path, verify: dict[str, Any]) -> list[tuple[Path, str]]:
     found = []
     for name, section in verify.get("checks", {}).items():
         for fig in section.get("figures", []):
-            src = out / "verify" / fig
+            src = ReproduceLayout(out).verify / fig
             if src.exists():
                 found.append((src, f"{name}: {Path(fig).stem}"))
-    for png in sorted((out / "bench").glob("*.png")):
-        found.append((png, "Computation time against N"))
+    for png in sorted(ReproduceLayout(out).bench.glob("*.png")):
+        found.append((png, "Computation time against N" if png.stem == "timing" else f"bench: {png.stem}"))
     return found
 
 
-RESULTS_START, RESULTS_END = "<!-- results:start -->", "<!-- results:end -->"
-
-
-def check_readme(readme: Path, markers: tuple[str, str] = (RESULTS_START, RESULTS_END)) -> str:
-    """The README's text; :class:`RunError` if it cannot be read or lacks the results markers.
-
-    Called before a run too, so a README that cannot take the results fails in seconds, not
-    after hours of stages.
-    """
-    try:
-        text = readme.read_text(encoding="utf-8")
-    except OSError as err:
-        raise RunError(f"cannot read {readme}: {err.strerror or err}") from None
-    except UnicodeDecodeError:
-        raise RunError(f"cannot read {readme}: not UTF-8 text") from None
-    start, end = markers
-    head, sep, rest = text.partition(start)
-    if not sep or end not in rest:
-        raise RunError(f"{readme} needs the markers {start} and {end}")
-    return text
+def check_readme(readme: Path) -> str:
+    """The README's text; :class:`~harness.experiments.markers.MarkerError` without the results
+    markers (checked before a run, so it fails in seconds, not after the stages)."""
+    return markers.read_marked(readme, RESULTS)
 
 
 def results_block(report: Path, readme: Path) -> str:
     """The README's results section from ``report`` (its report.md): the claims and the checks of
     the verify stage, then its figures, links made relative to the README."""
-    base = Path(os.path.relpath(report.parent, readme.parent)).as_posix()
+    base = markers.relative_folder(report, readme)
     text = report.read_text(encoding="utf-8")
-    head, sep, rest = text.partition(SUMMARY_START)
-    summary, sep2, _ = rest.partition(SUMMARY_END)
-    if not sep or not sep2:
-        raise RunError(f"{report} has no {SUMMARY_START} ... {SUMMARY_END} part: rerun with --report-only")
-    link = re.compile(r"\]\(([^)#:]+)\)")  # relative links only (none with a scheme or an anchor)
-    summary_lines = [link.sub(rf"]({base}/\1)", line) for line in summary.strip().splitlines()]
-    summary_lines = [
-        line.replace("## ", "### ", 1) if line.startswith("## ") else line for line in summary_lines
-    ]
-    figures = [link.sub(rf"]({base}/\1)", line) for line in text.splitlines() if line.startswith("![")]
+    try:
+        summary = markers.block(text, SUMMARY, str(report))
+    except markers.MarkerError as err:
+        raise RunError(f"{err}: rerun with --report-only") from None
+    figures = [line for line in text.splitlines() if line.startswith("![")]
     return "\n".join(
         [
             "## Results (the quick profile: `make run` regenerates this section and its figures; "
             f"`harness reproduce --report-only --out {base} --readme README.md` rewrites it from the "
             "run's files)",
             "",
-            *summary_lines,
+            *markers.for_readme(summary.splitlines(), report, readme),
             "",
             f"Full report: [{base}/report.md]({base}/report.md).",
             "",
-            *figures,
+            *markers.for_readme(figures, report, readme),
         ]
     )
 
 
 def readme_results(report: Path, readme: Path) -> None:
     """Put :func:`results_block` of ``report`` between the README's results markers."""
-    text = check_readme(readme)
-    head, _, rest = text.partition(RESULTS_START)
-    _, _, tail = rest.partition(RESULTS_END)
-    block = results_block(report, readme)
-    write_text_atomic(readme, f"{head}{RESULTS_START}\n{block}\n{RESULTS_END}{tail}")
+    markers.splice(readme, RESULTS, results_block(report, readme))
