@@ -2,10 +2,15 @@
 
 The exact-MPC closed loop a policy is compared with does not depend on the policy, and it is
 most of a verify run's time. :class:`ClosedLoopCache` keeps each one on disk under a key that
-hashes everything it depends on: the problem spec, the plant, the initial states' bytes, the
-reference, the steps, the solver and its options, the simulator's revision and the package
-versions. An entry is a directory ``ROOT/KEY/`` with ``closed-loops.json`` and one Parquet part
-per cycle count ``c`` (``parts/c-00007.parquet``), one row per initial state:
+hashes everything it depends on: the problem spec and the problem's content (:func:`problem_digest`:
+its CasADi functions, what the solvers read from it, its source), the plant, the initial states'
+bytes, the reference, the steps, the solver with its options and starts, the source of the code that
+makes a closed loop (:func:`code_digest`: the simulator, the plants, the solver wrappers, this
+module) and the package versions. Editing a problem's dynamics or cost, the simulator or a solver
+wrapper thus gives another key: a miss, solved again, never a stale closed loop (an entry
+written before content keys is never asked for again; ``harness dataset cache clear`` removes
+it). An entry is a directory ``ROOT/KEY/`` with ``closed-loops.json`` and one Parquet part per
+cycle count ``c`` (``parts/c-00007.parquet``), one row per initial state:
 
 =============  ==========================  =============================================
 column         type                        meaning
@@ -35,11 +40,13 @@ from __future__ import annotations
 import dataclasses
 import fcntl
 import hashlib
+import importlib.util
 import json
 import logging
 import os
 import re
-from collections.abc import Iterator
+import sys
+from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from datetime import datetime, timezone
 from pathlib import Path
@@ -65,9 +72,27 @@ log = logging.getLogger(__name__)
 
 MANIFEST = "closed-loops.json"
 FORMAT = "rmpc-harness-closed-loops/1"
-#: bump when the closed loop's semantics change (warm start, conventions, what a failure is);
-#: 2: each step solves from the structured starts after the shifted previous solution
-SIMULATOR = 2
+#: the modules whose source makes an exact-MPC closed loop, hashed into the key (:func:`code_digest`):
+#: the simulator and its task, the plants, the ops, the solver wrappers (factory, certificate,
+#: starts, options) and this module; the problem's own modules are in :func:`problem_digest`
+CLOSED_LOOP_CODE = (
+    "harness.mpc_cache",
+    "harness.ops",
+    "harness.parallel",
+    "harness.plants",
+    "harness.simulation",
+    "solvers",
+    "solvers.base",
+    "solvers.buffered",
+    "solvers.casadi_nlp",
+    "solvers.certificate",
+    "solvers.options",
+    "solvers.starts",
+)
+#: and, for the acados solvers, their wrapper
+ACADOS_CODE = ("solvers.acados",)
+#: the problem's CasADi functions (:class:`~harness.problems.base.Problem`), serialised into its digest
+CASADI_FUNCTIONS = ("casadi_step", "casadi_utility", "casadi_terminal", "casadi_constraints")
 #: packages whose version can change an exact-MPC result
 SOLVER_PACKAGES = ("rmpc-harness", "numpy", "scipy", "casadi")
 #: the cache's location unless ``--mpc-cache`` names one
@@ -79,6 +104,8 @@ _KEY_PREFIX = re.compile(r"[0-9a-f]{1,64}")
 #: the files of an entry: the manifest, parts, and :func:`~harness.io.write_atomic`'s temporary files
 _ENTRY_FILE = re.compile(rf"{re.escape(MANIFEST)}|\.{re.escape(MANIFEST)}\.[^/]+\.tmp")
 _PART_FILE = re.compile(r"c-\d{5}\.parquet|\.c-\d{5}\.parquet\.[^/]+\.tmp")
+#: the content digests in an entry's spec (:func:`closed_loop_spec`)
+CONTENT_DIGESTS = ("problem_sha256", "code_sha256")
 #: a stored closed loop is re-simulated on load and must agree to this relative tolerance
 REPLAY_RTOL = 1e-9
 
@@ -135,9 +162,12 @@ def closed_loop_spec(
     solver: str,
     options: dict[str, Any],
 ) -> dict[str, Any]:
-    """Everything an exact-MPC closed loop depends on but the cycle count (the entry's identity)."""
+    """Everything an exact-MPC closed loop depends on but the cycle count (the entry's identity): the
+    problem by name and parameters and by content, the code that makes the loop, the versions."""
+    problem = cached_problem(problem_spec)
     return {
         "problem": problem_spec,
+        "problem_sha256": problem_digest(problem),
         "plant": plant,
         "x0_sha256": array_sha256(x0),
         "initial_states": int(x0.shape[0]),
@@ -145,10 +175,90 @@ def closed_loop_spec(
         "steps": int(steps),
         "solver": solver,
         "options": options,
-        "simulator": SIMULATOR,
-        "starts": Starts.default(cached_problem(problem_spec)).spec(),
+        "code_sha256": code_digest(solver),
+        "starts": Starts.default(problem).spec(),
         "versions": solver_versions(solver),
     }
+
+
+def problem_digest(problem: Problem) -> str:
+    """The sha256 of what the problem puts into an exact-MPC closed loop, beyond its name.
+
+    The serialised CasADi functions of its dynamics, stage cost, terminal cost and path
+    constraints (every expression at its parameters, module constants and helpers included; the
+    same bytes in every process), what the solvers read from it besides (sizes, ``dt``, ``N_max``,
+    control bounds, x0 box, constraint names and scales, terminal cost or not, convexity, model
+    kind, solver options), and the source files of the modules its classes come from (what runs
+    in numpy: the plant's step, the costs a multistart compares, code for other parameters).
+    """
+    declared = {
+        "spec": problem.spec,
+        "sizes": [problem.n_x, problem.n_u, problem.n_r, problem.n_h],
+        "dt": float(problem.dt),
+        "N_max": problem.N_max,
+        "u_min": _floats(problem.u_min),
+        "u_max": _floats(problem.u_max),
+        "x0_box": [_floats(problem.x0_low), _floats(problem.x0_high)],
+        "constraints": list(problem.constraint_names),
+        "constraint_scale": _floats(problem.constraint_scale),
+        "terminal_cost": problem.has_terminal_cost,
+        "convex": bool(problem.convex),
+        "model": problem.model_kind,
+        "solver_options": problem.solver_options,
+    }
+    modules = {cls.__module__ for cls in type(problem).__mro__ if not _is_stdlib(cls.__module__)}
+    content = {
+        "declared": declared,
+        "casadi": {name: _text_sha256(getattr(problem, name).serialize()) for name in CASADI_FUNCTIONS},
+        "source": {name: _module_sha256(sys.modules.get(name)) for name in sorted(modules)},
+    }
+    return hashlib.sha256(json.dumps(content, sort_keys=True, default=repr).encode()).hexdigest()
+
+
+def code_digest(solver: str) -> str:
+    """The sha256 of the source of the code that makes a closed loop with ``solver``
+    (:data:`CLOSED_LOOP_CODE`, and :data:`ACADOS_CODE` for the acados solvers): the files' bytes,
+    by module name, so the same code is the same key in any checkout."""
+    names = CLOSED_LOOP_CODE + (ACADOS_CODE if solver.startswith("acados") else ())
+    return sources_digest({name: module_file(name) for name in names})
+
+
+def module_file(name: str) -> Path | None:
+    """The source file of module ``name`` (not imported if it was not), None if it has none."""
+    spec = importlib.util.find_spec(name)
+    return Path(spec.origin) if spec is not None and spec.has_location and spec.origin else None
+
+
+def sources_digest(files: dict[str, Path | None]) -> str:
+    """The sha256 of each named file's bytes, sorted by name (a missing file hashes as missing)."""
+    return hashlib.sha256(
+        json.dumps({name: _file_sha256(path) for name, path in sorted(files.items())}).encode()
+    ).hexdigest()
+
+
+def _text_sha256(text: str) -> str:
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _file_sha256(path: Path | None) -> str | None:
+    try:
+        return None if path is None else hashlib.sha256(path.read_bytes()).hexdigest()
+    except OSError:
+        return None
+
+
+def _module_sha256(module: Any) -> str | None:
+    file = getattr(module, "__file__", None)
+    return _file_sha256(Path(file)) if file else None
+
+
+def _is_stdlib(module: str) -> bool:
+    """``object``, ``abc.ABC``, ``typing.Generic``...: bases that are not the problem's own code."""
+    return module.partition(".")[0] in sys.stdlib_module_names
+
+
+def _floats(values: Iterable[float] | float) -> list[float]:
+    return np.asarray(values, dtype=float).reshape(-1).tolist()
 
 
 def solver_versions(solver: str) -> dict[str, str]:
@@ -192,6 +302,9 @@ def _manifest_problem(m: Any) -> str | None:
     for name in ("plant", "reference", "solver", "x0_sha256"):
         if not isinstance(spec.get(name), str):
             return f"spec.{name} must be a string"
+    for name in CONTENT_DIGESTS:  # absent from entries written before content keys
+        if name in spec and not (isinstance(spec[name], str) and _KEY.fullmatch(spec[name])):
+            return f"spec.{name} must be a sha256"
     if not isinstance(spec.get("options"), dict):
         return "spec.options must be an object"
     for name in ("initial_states", "steps"):
@@ -513,6 +626,7 @@ def format_entry(summary: dict[str, Any]) -> str:
         f"  plant {spec['plant']}  solver {spec['solver']} {json.dumps(spec['options'])}",
         f"  {spec['initial_states']} initial states (sha256 {spec['x0_sha256'][:12]}...), "
         f"{spec['steps']} steps, reference {spec['reference']}",
+        f"  content: {_content_text(spec)}",
         "  c   states  failed solves  mean L          solve s",
     ]
     for p in summary["cycles"]:
@@ -521,6 +635,13 @@ def format_entry(summary: dict[str, Any]) -> str:
     for name, why in summary["damaged_parts"].items():
         lines.append(f"  DAMAGED {name}: {why} (it will be solved again)")
     return "\n".join(lines)
+
+
+def _content_text(spec: dict[str, Any]) -> str:
+    """The entry's content digests, or that it predates them (its key is then never asked for)."""
+    if not all(name in spec for name in CONTENT_DIGESTS):
+        return "not recorded (written before closed loops were keyed on content: never reused)"
+    return f"problem sha256 {spec['problem_sha256'][:12]}..., code sha256 {spec['code_sha256'][:12]}..."
 
 
 def check_entry(path: str | Path, problem: Any = None) -> list[str]:

@@ -69,6 +69,7 @@ READS = textwrap.dedent(
     import json, os, sys, threading
     import numpy as np
     import pyarrow as pa, pyarrow.parquet as pq
+    from harness import mpc_cache
     from harness.dataset import build_dataset, check_dataset, describe, load_dataset
     from harness.parallel import cached_problem, cached_solver
 
