@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from harness.experiments.claims import RTI as RTI_CLAIM
+from harness.experiments.profiles import resolve
 from harness.experiments.reproduce import PROFILES, claim_rows, training_curves
 
 pytestmark = pytest.mark.slow
@@ -157,7 +158,7 @@ def test_rti_and_fastest_exact_claims_follow_the_numbers():
 
 
 def test_profiles_have_the_papers_sizes():
-    paper = PROFILES["paper"]
+    paper = PROFILES[resolve("paper")]
     assert (paper.runs, paper.iterations, paper.initial_states, paper.steps) == (10, 10_000, 50, 200)
     assert paper.arch == "paper" and paper.time_limit is None
 

@@ -262,3 +262,14 @@ def test_publish_creates_a_missing_destination(tmp_path):
     execute(run, the_plan, echo=lambda s: None, local=fake_call({}, [], the_plan))
     (out / "double_integrator" / "train" / "rmpc-balanced.jsonl").write_text('{"iteration": 1}\n')
     assert publish(out, dest) == [dest / "double_integrator-rmpc.pt"]
+
+
+def test_every_experiment_names_its_profiles_by_the_same_sizes():
+    """``--profile quick`` means one size for reproduce and for the suite: both define exactly the
+    shared levels, and reproduce's ``paper`` is its full profile."""
+    from harness.experiments import profiles
+    from harness.experiments.reproduce import PROFILES as REPRODUCE
+
+    assert set(REPRODUCE) == set(PROFILES) == set(profiles.LEVELS)
+    assert REPRODUCE[profiles.resolve("paper")].arch == "paper"
+    assert all(p.name == name for table in (REPRODUCE, PROFILES) for name, p in table.items())

@@ -15,7 +15,8 @@ from harness.checks import Check, Section
 from harness.checks.constraints import tally
 from harness.cli import main
 from harness.dataset import build_dataset
-from harness.experiments.leaderboard import VERIFY_TYPES, method_summary, verify_numbers, wrong_type
+from harness.experiments.leaderboard import method_summary, verify_numbers
+from harness.experiments.records import VERIFY_TYPES, wrong_type
 from harness.problems import get_problem
 from harness.report import SCHEMA, check_verdicts, render_markdown, verify_status
 from harness.stats import Guarantee, clopper_pearson_upper

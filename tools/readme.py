@@ -250,7 +250,7 @@ SHOWN_ITERATIONS, SHOWN_HORIZONS = (1000, 3000, 6000), (1, 2, 3, 4, 5, 6, 7, 8, 
 
 
 def _log(name: str, directory: Path) -> list[dict]:
-    from harness.experiments.reproduce import read_training_log
+    from harness.experiments.records import read_training_log
 
     records = [rec for rec in read_training_log(directory / name) if "e_N" in rec]
     if not records:

@@ -8,6 +8,7 @@ from pathlib import Path
 import click
 
 from harness.cliutil import MAX_PROCESSES
+from harness.experiments import profiles
 from harness.experiments.pipeline import Run, StageFailed
 from harness.experiments.reproduce import (
     PROFILES,
@@ -22,10 +23,10 @@ from harness.experiments.reproduce import (
 @click.command()
 @click.option(
     "--profile",
-    type=click.Choice(sorted(PROFILES)),
+    type=click.Choice(profiles.choices()),
     default="quick",
     show_default=True,
-    help="quick: small sizes, every figure and table in minutes; paper: the paper's sizes (hours).",
+    help=profiles.help_text({name: p.expected for name, p in PROFILES.items()}),
 )
 @click.option("--out", type=click.Path(path_type=Path), default=Path("reports/reproduce"), show_default=True)
 @click.option(
@@ -67,7 +68,7 @@ def reproduce(
     so an interrupted `paper` run continues where it stopped, and a stage whose dataset,
     checkpoint or sampler file changed runs again, as does everything after it.
     """
-    p = PROFILES[profile]
+    p = PROFILES[profiles.resolve(profile)]
     if readme is not None:
         check_readme(readme)  # before the run: a README without the markers would fail at the end
     if report_only_:

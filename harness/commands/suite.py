@@ -9,6 +9,7 @@ from pathlib import Path
 import click
 
 from harness.cliutil import MAX_PROCESSES, BadInput
+from harness.experiments import profiles
 from harness.experiments.leaderboard import check_readme, readme_summary, write_leaderboard
 from harness.experiments.pipeline import Run
 from harness.experiments.publish import publish
@@ -36,12 +37,10 @@ def suite() -> None:
 @suite.command("run")
 @click.option(
     "--profile",
-    type=click.Choice(sorted(PROFILES)),
+    type=click.Choice(list(PROFILES)),
     default="quick",
     show_default=True,
-    help="tiny: one problem at toy sizes (about a minute, the tests' run); quick: two small problems "
-    "at toy sizes (minutes, a smoke run); full: the six problems, "
-    "3-minute training runs (about 50 minutes on 2 cores).",
+    help=profiles.help_text({name: p.expected for name, p in PROFILES.items()}),
 )
 @click.option(
     "--problems",

@@ -18,92 +18,13 @@ from typing import Any
 from harness.checks.closed_loop import MAX_COST_RATIO, within_gate
 from harness.checks.policy_error import ERROR_FROM, MAX_ERROR
 from harness.errors import HarnessError
-from harness.experiments import claims, markers
+from harness.experiments import claims, markers, records
 from harness.experiments.layout import SuiteLayout
 from harness.experiments.pipeline import RunError, read_record
 from harness.experiments.suite import CHECKS, KIND, POLICIES, record_problems
-from harness.io import InputError, make_folder, read_json, read_jsonl, strict_json, write_text_atomic
+from harness.io import InputError, make_folder, read_json, strict_json, write_text_atomic
 from harness.problems import Problem
 from harness.report import SCHEMA, format_table, pyplot, reported_checks, save_figure, verify_status
-
-
-def _number(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
-
-
-def _count(v: Any) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
-NUMBER, COUNT = (_number, "a number"), (_count, "an integer")
-#: every value the leaderboard reads from a verify report (its tables and figures), by where it is:
-#: a key ending in ``!`` must be there, one ending in ``?`` may be null; ``[x]`` is a list of x
-VERIFY_TYPES: dict[str, Any] = {
-    "thresholds": {ERROR_FROM.name: NUMBER},
-    "checks": {
-        "policy_error": {"horizons": [{"N!": COUNT, "e!": NUMBER}]},
-        "bellman": {"horizons": [{"cost_gap_mean!": NUMBER}]},
-        "closed_loop": {
-            "cycles": [
-                {
-                    "c!": COUNT,
-                    "ratio!?": NUMBER,
-                    "L_policy_mean!": NUMBER,
-                    "ratio_ci?": {"low?": NUMBER, "high?": NUMBER},
-                }
-            ]
-        },
-        "constraints": {
-            "closed_loop?": {
-                "policy!": {
-                    "step_share!?": NUMBER,
-                    "trajectory_share!?": NUMBER,
-                    "trajectory_ucb95!?": NUMBER,
-                }
-            },
-            "open_loop?": {"policy!": {"step_share!?": NUMBER}},
-        },
-    },
-}
-#: likewise for a report of the schema before (``harness.verify/1``, the committed suite runs): its
-#: constraint tallies are read per step only (its bound treated a trajectory's steps as independent
-#: trials, which they are not: it is not shown)
-VERIFY_TYPES_V1: dict[str, Any] = {
-    **VERIFY_TYPES,
-    "checks": {
-        **VERIFY_TYPES["checks"],
-        "constraints": {
-            "closed_loop?": {"policy!": {"share!?": NUMBER}},
-            "open_loop?": {"policy!": {"share!?": NUMBER}},
-        },
-    },
-}
-#: likewise for the last record of a training log
-LOG_TYPES: dict[str, Any] = {"wall_s?": NUMBER, "iteration?": COUNT}
-
-
-def wrong_type(value: Any, types: Any, where: str = "") -> str | None:
-    """Where ``value`` first differs from ``types`` (:data:`VERIFY_TYPES`'s form), or None."""
-    if isinstance(types, dict):
-        if not isinstance(value, dict):
-            return f"{where or 'the file'} is not an object"
-        for key, inner in types.items():
-            name = key.rstrip("!?")
-            if name not in value:
-                if "!" in key:
-                    return f"{where}.{name} is missing".lstrip(".")
-                continue
-            if value[name] is None and "?" in key:
-                continue
-            if why := wrong_type(value[name], inner, f"{where}.{name}".lstrip(".")):
-                return why
-        return None
-    if isinstance(types, list):
-        if not isinstance(value, list):
-            return f"{where} is not a list"
-        return next((w for i, v in enumerate(value) if (w := wrong_type(v, types[0], f"{where}[{i}]"))), None)
-    test, what = types
-    return None if test(value) else f"{where} is {str(value)[:30]!r}, expected {what}"
 
 
 def _stage_state(record: dict[str, Any], name: str, failed: dict[str, str]) -> str | None:
@@ -119,28 +40,11 @@ def _stage_state(record: dict[str, Any], name: str, failed: dict[str, str]) -> s
     return None
 
 
-def training_summary(path: Path) -> dict[str, Any]:
-    """Wall time and iterations from a training log's last record; a log that cannot be read says so."""
-    if not path.exists():
-        return {}
-    try:
-        records = list(read_jsonl(path))
-    except InputError as err:
-        return {"train_note": f"damaged training log ({err})"}
-    bad = next(((n, why) for n, _, why in records if why), None)
-    if bad:
-        return {"train_note": f"damaged training log (line {bad[0]}: {bad[1]})"}
-    last = records[-1][1] if records else {}
-    if why := wrong_type(last, LOG_TYPES):
-        return {"train_note": f"damaged training log (line {records[-1][0]}: {why})"}
-    return {"train_s": last.get("wall_s"), "iterations": last.get("iteration")} if last else {}
-
-
 def policy_row(out: Path, spec: str, policy: str, record: dict[str, Any], failed: dict[str, str]) -> dict:
     """One learned policy on one problem: its verify numbers, training time and status."""
     at = SuiteLayout(out)
     row: dict[str, Any] = {"method": policy, "kind": KIND.get(policy, policy)}
-    row.update(training_summary(at.training_log(spec, policy)))
+    row.update(records.training_summary(at.training_log(spec, policy)))
     state = _stage_state(record, at.train_stage(spec, policy), failed) or _stage_state(
         record, at.verify_stage(spec, policy), failed
     )
@@ -157,10 +61,8 @@ def policy_row(out: Path, spec: str, policy: str, record: dict[str, Any], failed
         row["status"] = f"damaged verify report ({err})"
         return row
     status = verify_status(verify, CHECKS.split(","))
-    if not status.startswith("damaged"):  # an object with checks, so its schema can be read
-        types = VERIFY_TYPES if verify.get("schema") == SCHEMA else VERIFY_TYPES_V1
-        if why := wrong_type(verify, types):
-            status = f"damaged verify report ({why})"
+    if not status.startswith("damaged") and (why := records.verify_problem(verify)):
+        status = f"damaged verify report ({why})"
     if not status.startswith("damaged"):
         try:
             row.update(verify_numbers(verify, verify["checks"]))

@@ -20,11 +20,12 @@ from typing import Any
 import numpy as np
 
 from harness.checks.policy_error import ERROR_FROM, MAX_ERROR
-from harness.experiments import claims, markers
+from harness.experiments import claims, markers, records
 from harness.experiments.layout import ReproduceLayout, run_path
 from harness.experiments.pipeline import RunError, Stage, read_record
+from harness.experiments.profiles import resolve
 from harness.experiments.stages import bench_stage, dataset_stage, parallel, train_stage, verify_stage
-from harness.io import InputError, make_folder, read_json, read_jsonl, strict_json, write_text_atomic
+from harness.io import InputError, make_folder, read_json, strict_json, write_text_atomic
 from harness.problems import get_problem
 from harness.report import check_verdicts, format_table, pyplot, save_figure, verify_status
 from harness.sampling import SAMPLERS
@@ -66,7 +67,7 @@ PROFILES = {
         steps=200,
         bench=("--quick",),
         verify_pretrained=True,
-        expected="about 8 minutes on 2 cores",
+        expected="the vehicle, 150 samples, the shipped policy verified: about 8 minutes on 2 cores",
     ),
     "tiny": Profile(
         name="tiny",
@@ -81,10 +82,10 @@ PROFILES = {
         steps=20,
         bench=("--quick", "-k", "c15 or N15"),
         verify_pretrained=True,
-        expected="about a minute (the test suite's smoke run: every stage at toy sizes)",
+        expected="the vehicle, about a minute",
     ),
-    "paper": Profile(
-        name="paper",
+    "full": Profile(
+        name="full",
         samples=1000,
         solvers=("ipopt", "bonmin"),
         runs=10,
@@ -96,7 +97,8 @@ PROFILES = {
         steps=200,
         bench=(),
         verify_pretrained=False,
-        expected="about 3 minutes of solves, 2 x 10 training runs of 1e4 iterations of the paper's network "
+        expected="the paper's sizes: about 3 minutes of solves, 2 x 10 training runs of 1e4 iterations of "
+        "the paper's network "
         "(about 1.5-3 it/s each, two at a time on 2 cores: 10-20 hours), 15-30 minutes of closed loops "
         "and 10 minutes of benchmarks",
     ),
@@ -171,20 +173,6 @@ def _short(path: Path) -> Path:
 
 
 # -- reading the stages' outputs -----------------------------------------------------------
-def read_training_log(path: Path) -> list[dict[str, Any]]:
-    """A training log's records ([] when there is none); :class:`RunError` naming a damaged line."""
-    if not path.exists():
-        return []
-    try:
-        records = list(read_jsonl(path))
-    except InputError as err:
-        raise RunError(str(err)) from None
-    bad = next(((n, why) for n, _, why in records if why), None)
-    if bad:
-        raise RunError(f"{path}:{bad[0]}: {bad[1]}; the training log is damaged")
-    return [rec for _, rec, _ in records]
-
-
 def training_curves(records: list[dict[str, Any]]) -> dict[str, Any]:
     """e_N over iterations per run -> per N: iterations, mean and 95% band over runs.
 
@@ -386,8 +374,8 @@ class RunFiles:
 def read_run(out: Path) -> RunFiles:
     """The stages' outputs under ``out`` (a missing one is empty: its claims are not there)."""
     at = ReproduceLayout(out)
-    paper = training_curves(read_training_log(at.training_log("paper")))
-    balanced = training_curves(read_training_log(at.training_log("balanced")))
+    paper = training_curves(records.read_training_log(at.training_log("paper")))
+    balanced = training_curves(records.read_training_log(at.training_log("balanced")))
     verify_path = at.verify_report
     try:
         verify = read_json(verify_path) if verify_path.exists() else {}
@@ -395,6 +383,8 @@ def read_run(out: Path) -> RunFiles:
         raise RunError(str(err)) from None
     if verify and verify_status(verify).startswith("damaged"):
         raise RunError(f"{verify_path}: {verify_status(verify)}; rerun the verify stage")
+    if verify and (why := records.verify_problem(verify)):
+        raise RunError(f"{verify_path}: damaged verify report ({why}); rerun the verify stage")
     bench_jsons = at.bench_jsons
     bench = bench_numbers(bench_jsons[-1]) if bench_jsons else None
     rows = claim_rows(paper, verify, bench)
@@ -488,12 +478,13 @@ def report_only(out: Path, profile: str | None = None) -> Path:
     record = read_record(path)  # RunError when it is not a run record
     if not record:
         raise RunError(f"{path} not found: --report-only needs a finished run's directory")
-    if record.get("profile") not in PROFILES:
+    recorded = resolve(str(record.get("profile")))
+    if recorded not in PROFILES:
         raise RunError(f"{path} is a run of an unknown profile {record.get('profile')!r}")
-    if profile is not None and profile != record["profile"]:
+    if profile is not None and resolve(profile) != recorded:
         raise RunError(f"{path} is a {record['profile']!r} run, not {profile!r}")
     outcome = {name: "not run (--report-only)" for name in record["stages"]}
-    return write_report(PROFILES[record["profile"]], out, record, outcome)
+    return write_report(PROFILES[recorded], out, record, outcome)
 
 
 def _figure_plan(

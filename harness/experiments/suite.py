@@ -87,7 +87,7 @@ PROFILES = {
         steps=40,
         bench=("--quick",),
         chain_sizes=(),
-        expected="about 3 minutes on 2 cores (a smoke run: every stage at toy sizes)",
+        expected="two small problems, about 3 minutes on 2 cores",
     ),
     "tiny": SuiteProfile(
         name="tiny",
@@ -100,7 +100,7 @@ PROFILES = {
         steps=10,
         bench=("--quick",),
         chain_sizes=(),
-        expected="about a minute (the test suite's run on one problem at toy sizes)",
+        expected="one problem, about a minute",
     ),
     "full": SuiteProfile(
         name="full",
@@ -114,7 +114,7 @@ PROFILES = {
         steps=100,
         bench=("--quick",),
         chain_sizes=(3, 4, 5),
-        expected="about 50 minutes on 2 cores (6 problems x 4 policies, <= 3 minutes of training each)",
+        expected="6 problems x 4 policies, <= 3 minutes of training each: about 50 minutes on 2 cores",
     ),
 }
 

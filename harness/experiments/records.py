@@ -1,0 +1,133 @@
+"""The files a finished stage leaves, read as data: every value a report uses is type-checked first.
+
+A run directory may be damaged, edited or another version's; :func:`verify_problem` and the
+training-log readers say which value is wrong in one line, so a report shows "damaged" (the
+leaderboard) or refuses with :class:`~harness.experiments.pipeline.RunError` (reproduce), never a
+traceback or a number read from the wrong place.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from harness.checks.policy_error import ERROR_FROM
+from harness.experiments.pipeline import RunError
+from harness.io import InputError, read_jsonl
+from harness.report import SCHEMA
+
+
+def _number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _count(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+NUMBER, COUNT = (_number, "a number"), (_count, "an integer")
+#: every value the reports read from a verify report (its tables and figures), by where it is:
+#: a key ending in ``!`` must be there, one ending in ``?`` may be null; ``[x]`` is a list of x
+VERIFY_TYPES: dict[str, Any] = {
+    "thresholds": {ERROR_FROM.name: NUMBER},
+    "checks": {
+        "policy_error": {"horizons": [{"N!": COUNT, "e!": NUMBER}]},
+        "bellman": {"horizons": [{"cost_gap_mean!": NUMBER}]},
+        "closed_loop": {
+            "cycles": [
+                {
+                    "c!": COUNT,
+                    "ratio!?": NUMBER,
+                    "L_policy_mean!": NUMBER,
+                    "ratio_ci?": {"low?": NUMBER, "high?": NUMBER},
+                }
+            ]
+        },
+        "constraints": {
+            "closed_loop?": {
+                "policy!": {
+                    "step_share!?": NUMBER,
+                    "trajectory_share!?": NUMBER,
+                    "trajectory_ucb95!?": NUMBER,
+                }
+            },
+            "open_loop?": {"policy!": {"step_share!?": NUMBER}},
+        },
+    },
+}
+#: likewise for a report of the schema before (``harness.verify/1``, the committed runs): its
+#: constraint tallies are read per step only (its bound treated a trajectory's steps as independent
+#: trials, which they are not: it is not shown)
+VERIFY_TYPES_V1: dict[str, Any] = {
+    **VERIFY_TYPES,
+    "checks": {
+        **VERIFY_TYPES["checks"],
+        "constraints": {
+            "closed_loop?": {"policy!": {"share!?": NUMBER}},
+            "open_loop?": {"policy!": {"share!?": NUMBER}},
+        },
+    },
+}
+#: likewise for the last record of a training log
+LOG_TYPES: dict[str, Any] = {"wall_s?": NUMBER, "iteration?": COUNT}
+
+
+def wrong_type(value: Any, types: Any, where: str = "") -> str | None:
+    """Where ``value`` first differs from ``types`` (:data:`VERIFY_TYPES`'s form), or None."""
+    if isinstance(types, dict):
+        if not isinstance(value, dict):
+            return f"{where or 'the file'} is not an object"
+        for key, inner in types.items():
+            name = key.rstrip("!?")
+            if name not in value:
+                if "!" in key:
+                    return f"{where}.{name} is missing".lstrip(".")
+                continue
+            if value[name] is None and "?" in key:
+                continue
+            if why := wrong_type(value[name], inner, f"{where}.{name}".lstrip(".")):
+                return why
+        return None
+    if isinstance(types, list):
+        if not isinstance(value, list):
+            return f"{where} is not a list"
+        return next((w for i, v in enumerate(value) if (w := wrong_type(v, types[0], f"{where}[{i}]"))), None)
+    test, what = types
+    return None if test(value) else f"{where} is {str(value)[:30]!r}, expected {what}"
+
+
+def verify_problem(verify: dict[str, Any]) -> str | None:
+    """Where a verify report (an object with checks, as :func:`~harness.report.verify_status` sees it)
+    first differs from the types its schema promises, or None."""
+    return wrong_type(verify, VERIFY_TYPES if verify.get("schema") == SCHEMA else VERIFY_TYPES_V1)
+
+
+def read_training_log(path: Path) -> list[dict[str, Any]]:
+    """A training log's records ([] when there is none); :class:`RunError` naming a damaged line."""
+    if not path.exists():
+        return []
+    try:
+        lines = list(read_jsonl(path))
+    except InputError as err:
+        raise RunError(str(err)) from None
+    bad = next(((n, why) for n, _, why in lines if why), None)
+    if bad:
+        raise RunError(f"{path}:{bad[0]}: {bad[1]}; the training log is damaged")
+    return [rec for _, rec, _ in lines]
+
+
+def training_summary(path: Path) -> dict[str, Any]:
+    """Wall time and iterations from a training log's last record; a log that cannot be read says so."""
+    if not path.exists():
+        return {}
+    try:
+        records = list(read_jsonl(path))
+    except InputError as err:
+        return {"train_note": f"damaged training log ({err})"}
+    bad = next(((n, why) for n, _, why in records if why), None)
+    if bad:
+        return {"train_note": f"damaged training log (line {bad[0]}: {bad[1]})"}
+    last = records[-1][1] if records else {}
+    if why := wrong_type(last, LOG_TYPES):
+        return {"train_note": f"damaged training log (line {records[-1][0]}: {why})"}
+    return {"train_s": last.get("wall_s"), "iterations": last.get("iteration")} if last else {}
