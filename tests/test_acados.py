@@ -46,20 +46,36 @@ from tests.conftest import sample_points
 
 ROOT = Path(__file__).resolve().parents[1]
 
-#: Without the runtime (a venv that `make` did not set up) these are skipped, but not in CI,
-#: where `make test` installs it: a missing runtime there is a failure, not a skip.
-pytestmark = pytest.mark.skipif(
-    runtime_status() is not None and not os.environ.get("CI"), reason=f"{runtime_status()}"
-)
+
+def without_runtime(test):
+    """Marks a test that needs no acados runtime: it runs, and must pass, without one."""
+    test.without_runtime = True
+    return test
 
 
 @pytest.fixture(scope="module")
-def acados(vehicle):
+def acados_runtime():
+    """The runtime ``make`` installs (into ``.venv/acados``): its absence fails, it is never a skip."""
+    reason = runtime_status()
+    if reason is not None:
+        pytest.fail(f"{reason} (a test that needs the runtime fails without it, never skips)", pytrace=False)
+    return load_runtime()
+
+
+@pytest.fixture(autouse=True)
+def _needs_runtime(request):
+    """Every test here but the :func:`without_runtime` ones needs the runtime."""
+    if not getattr(request.function, "without_runtime", False):
+        request.getfixturevalue("acados_runtime")
+
+
+@pytest.fixture(scope="module")
+def acados(vehicle, acados_runtime):
     return get_solver("acados", vehicle, starts=None)  # the backend: one solve per call
 
 
 @pytest.fixture(scope="module")
-def rti(vehicle):
+def rti(vehicle, acados_runtime):
     return get_solver("acados-rti", vehicle)
 
 
@@ -193,6 +209,7 @@ def test_cli_solve_with_acados(vehicle, ipopt):
         assert abs(r["u"][0] - exact.u[0, 0]) <= 1e-8
 
 
+@without_runtime
 def test_missing_runtime_is_reported_not_a_crash(vehicle, tmp_path, monkeypatch):
     monkeypatch.setenv(RUNTIME_ENV, str(tmp_path))
     with pytest.raises(SolverError, match=f"acados runtime not found at {tmp_path}.*: run make"):
@@ -211,6 +228,7 @@ def test_status_lists_acados_as_available_here():
     assert solver_status()["acados"] is None and solver_status()["acados-rti"] is None
 
 
+@without_runtime
 def test_importing_solvers_loads_no_acados():
     code = "import sys, harness.cli, solvers; print(sorted(m for m in sys.modules if 'acados' in m))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
@@ -287,7 +305,7 @@ def di():
 
 
 @pytest.fixture(scope="module")
-def di_acados(di):
+def di_acados(di, acados_runtime):
     return get_solver("acados", di)
 
 
@@ -406,3 +424,23 @@ def test_infeasible_problem_with_hpipm_is_a_failure(capfd):
     )
     assert sol.status == "qp_failure" and not sol.success and sol.verdict == "solver_failed"
     assert capfd.readouterr().out == ""
+
+
+@without_runtime
+def test_a_missing_runtime_fails_the_tests_that_need_it_and_skips_none(tmp_path):
+    """Planted defect: this module run with the runtime looked for in an empty folder. The tests that
+    need it fail (an error at setup, with the reason), those that do not still pass, none is skipped."""
+    need, need_not = "test_status_lists_acados_as_available_here", "test_importing_solvers_loads_no_acados"
+    env = {**os.environ, RUNTIME_ENV: str(tmp_path / "no-acados")}
+    done = subprocess.run(
+        [sys.executable, "-m", "pytest", __file__, "-p", "no:cacheprovider", "-q", "-rA",
+         "--benchmark-disable", "-k", f"{need} or {need_not} or agrees_with_ipopt"],
+        cwd=ROOT, env=env, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    out = done.stdout
+    assert done.returncode == 1, out[-3000:]
+    assert f"PASSED tests/test_acados.py::{need_not}" in out, out[-3000:]
+    for test in (need, "test_agrees_with_ipopt_for_every_horizon"):  # through the autouse, a fixture
+        assert f"ERROR tests/test_acados.py::{test}" in out, out[-3000:]
+    assert "acados runtime not found" in out and "never skips" in out
+    assert "skipped" not in out.splitlines()[-1], out.splitlines()[-1]

@@ -22,10 +22,11 @@ import os
 import shutil
 from collections import defaultdict
 from pathlib import Path
+from typing import Any
 
 import click
 import pytest
-from click.testing import CliRunner
+from click.testing import CliRunner, Result
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -243,10 +244,44 @@ def valid_files(tmp_path_factory) -> dict[str, bytes]:
     return files
 
 
-#: per command, whether each example got past click's parsing (a usage error prints "Usage:")
+#: per command, whether each example got past click's parsing (:func:`invoke`)
 TALLY: dict[str, list[bool]] = defaultdict(list)
-#: the share of examples that must reach the command's own code, so the fuzz tests more than the parser
+#: the share of examples that must reach the command's own code, so the fuzz tests more than the parser.
+#: Measured: 76% of the 100 derandomized examples; 66%, 77% and 95% of 100 random ones, 74% of 400
+#: (``reproduce`` never gets past: its profile is always unknown, by design, see the module doc)
 MIN_PAST_PARSING = 0.5
+
+
+def invoke(cli: click.Command, args: list[str]) -> tuple[Result, bool]:
+    """``cli args`` in a CliRunner, and whether the run got past click's parsing: no
+    ``click.UsageError`` (a bad option, value, choice or command) was raised and shown. The output
+    cannot tell: click prints ``Usage:`` for some usage errors only (not for an option missing its
+    value), and the harness's own refusals are ``Error: ...`` with exit 2 as well."""
+    shown: list[str] = []
+    original = click.exceptions.UsageError.show
+
+    def show(self: click.exceptions.UsageError, file: Any = None) -> None:
+        shown.append(self.format_message())
+        original(self, file)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(click.exceptions.UsageError, "show", show)
+        result = CliRunner().invoke(cli, args)
+    return result, not shown
+
+
+def share_past_parsing(tally: dict[str, list[bool]]) -> float:
+    """The share of all tallied examples that got past parsing (NaN with none)."""
+    total = sum(len(v) for v in tally.values())
+    return sum(sum(v) for v in tally.values()) / total if total else float("nan")
+
+
+def check_share(tally: dict[str, list[bool]], minimum: float = MIN_PAST_PARSING) -> float:
+    """Fail unless at least ``minimum`` of the examples got past parsing; returns the share."""
+    share = share_past_parsing(tally)
+    counts = {name: f"{sum(v)}/{len(v)}" for name, v in sorted(tally.items())}
+    assert share >= minimum, f"{share:.0%} of examples got past parsing (< {minimum:.0%}): {counts}"
+    return share
 
 
 def snapshot(root: Path) -> dict[str, bytes]:
@@ -292,7 +327,7 @@ def test_cli_never_crashes_and_writes_only_its_outputs(data, valid_files, tmp_pa
     os.chdir(root)
     os.environ["RMPC_HARNESS_CACHE"] = str(root / "cache")  # never the user's, nor another example's
     try:
-        result = CliRunner().invoke(main, ["-q", *args])
+        result, parsed = invoke(main, ["-q", *args])
     finally:
         os.chdir(home)
         if cache is None:
@@ -301,7 +336,7 @@ def test_cli_never_crashes_and_writes_only_its_outputs(data, valid_files, tmp_pa
             os.environ["RMPC_HARNESS_CACHE"] = cache
     trace = f"harness {' '.join(args)}\n{result.output}"
     name = max((n for n in BASE if args[: len(BASE[n])] == BASE[n]), key=len)
-    TALLY[name].append("Usage:" not in result.output)
+    TALLY[name].append(parsed)
     assert result.exit_code in (0, 1, 2), trace
     assert result.exception is None or isinstance(result.exception, SystemExit), (
         f"{trace}\n{type(result.exception).__name__}: {result.exception}"
@@ -319,5 +354,50 @@ def test_most_fuzz_examples_reach_the_commands_own_code():
     """The fuzz above proves little if its examples all stop at click's parser: count them."""
     if not TALLY:
         pytest.fail("the fuzz test did not run first in this process (run the whole module)")
-    share = sum(sum(v) for v in TALLY.values()) / sum(len(v) for v in TALLY.values())
-    assert share >= MIN_PAST_PARSING, f"{share:.0%} of examples got past parsing: {dict(TALLY)}"
+    share = check_share(TALLY)
+    counts = {name: f"{sum(v)}/{len(v)}" for name, v in sorted(TALLY.items())}
+    print(f"{share:.1%} of {sum(len(v) for v in TALLY.values())} fuzz examples got past parsing: {counts}")
+
+
+#: invocations click itself refuses: an unknown option, a missing value, a bad choice, an unknown command
+REFUSED = {
+    "solve": ["solve", "--nonesuch", "1"],
+    "verify": ["verify", "--checks"],
+    "bench": ["bench", "--from-json"],
+    "dataset": ["dataset", "nonesuch"],
+    "export": ["export", "--format", "nonesuch"],
+}
+
+
+def test_share_check_fails_when_every_example_is_a_usage_error():
+    """Planted defect: examples that all stop at click's parser give share 0 and fail the check, both
+    for real refused invocations and for a stub command that always raises ``click.UsageError``."""
+
+    @click.command()
+    def stub() -> None:
+        raise click.UsageError("planted: every example is a usage error")
+
+    tally: dict[str, list[bool]] = defaultdict(list)
+    for name, args in REFUSED.items():
+        result, parsed = invoke(main, ["-q", *args])
+        assert result.exit_code == 2, (args, result.output)
+        tally[name].append(parsed)
+    for _ in range(FUZZ_EXAMPLES):
+        result, parsed = invoke(stub, [])
+        assert result.exit_code == 2
+        tally["stub"].append(parsed)
+    assert share_past_parsing(tally) == 0.0, dict(tally)
+    with pytest.raises(AssertionError, match="0% of examples got past parsing"):
+        check_share(tally)
+
+
+def test_runs_of_the_commands_own_code_count_as_past_parsing(tmp_path):
+    """Positive control of the classifier: a success (exit 0), and the harness's own one-line refusal
+    (exit 2, as a usage error's: the command ran and rejected a value), both count as past parsing."""
+    ok, ok_parsed = invoke(main, ["-q", "problems"])
+    refused, refused_parsed = invoke(
+        main, ["-q", "verify", "--policy", "zero", "--problem", "lq", "--checks", "bounds",
+               "--guarantee", "eps=0.01,mu=2,delta=0.05", "--out", str(tmp_path)],
+    )  # fmt: skip
+    assert ok.exit_code == 0 and refused.exit_code == 2 and "0 < mu < 1" in refused.output
+    assert check_share({"problems": [ok_parsed], "verify": [refused_parsed]}, minimum=1.0) == 1.0

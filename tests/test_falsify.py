@@ -1,5 +1,6 @@
 """``--checks falsify``: the search finds a planted defect that random sampling misses, an exact policy
-passes its gate, the counterexamples round-trip as points, and bad budgets are refused."""
+passes its gate, the closed-loop search finds a defect no open-loop check sees, the counterexamples
+round-trip as points, and bad budgets are refused."""
 
 from __future__ import annotations
 
@@ -18,6 +19,7 @@ from harness.parallel import InlineExecutor
 from harness.problems import get_problem
 from harness.sampling import make_sampler
 from policies.exact import ClosedFormPolicy
+from tests.test_checks_policy import lq_arrays
 
 #: the planted defect: +0.1 on u at the centre of a Gaussian bump in the (unit-scaled) x0 box; it is
 #: >= +0.05 on a 4-ball of radius sqrt(2 ln 2) * WIDTH = 0.169, i.e. 0.40% of the box, so B = 100
@@ -35,6 +37,37 @@ class Planted(ClosedFormPolicy):
         z = (np.asarray(x0, dtype=float) - pb.x0_low) / (pb.x0_high - pb.x0_low)
         bump = PEAK * np.exp(-np.sum((z - CENTRE) ** 2, axis=-1) / (2 * WIDTH**2))
         return u + bump[:, None, None]
+
+
+#: the planted closed-loop defect: exact wherever the dataset's initial states lie (the sampler's x0
+#: box), off by AWAY x the unit-scaled distance outside it. Every open-loop check samples the box and
+#: sees nothing; lq's closed loops from the box (8 steps, c = 3) leave it in about a fifth of the
+#: states and the offset pushes them further out (measured on 400 sampled states: 21 % leave the box,
+#: 10 % cost more than 1.05 x MPC's)
+AWAY = 2.0
+#: closed loops per arm, and the L_policy / L_mpc the search must find for the defect: with these
+#: settings, the search's worst over seeds 0..19 was >= 70 (random sampling's as low as 1.02)
+LOOPS, CLOSED_LOOP_FOUND = 24, 2.0
+
+
+class ExactInTheBox(ClosedFormPolicy):
+    """The lq oracle inside the sampler's x0 box, plus ``AWAY x`` the distance outside it."""
+
+    def controls(self, x0: np.ndarray, ref: np.ndarray) -> np.ndarray:
+        u = super().controls(x0, ref)
+        low, high = make_sampler(self.problem, None, 1).x0_box
+        z = (np.asarray(x0, dtype=float) - low) / (high - low)
+        outside = np.maximum(np.maximum(-z, z - 1), 0).max(axis=-1)
+        return u + AWAY * outside[:, None, None]
+
+
+def closed_loop_falsify(policy, out):
+    """``--checks falsify`` with the closed-loop search (c = 3, 8 steps), and 4 solves at N = 1 open loop."""
+    report = verify(
+        policy, checks="falsify", out=out, problem="lq", horizons=[1], cycles=[3], steps=8, seed=0,
+        progress=False, thresholds={"falsify_budget": 4, "falsify_loops": LOOPS}, workers=1,
+    )  # fmt: skip
+    return report.sections["falsify"]
 
 
 def test_not_in_all():
@@ -114,17 +147,36 @@ def test_gate_fails_the_planted_defect(lq, tmp_path):
     assert line["id"] == "falsify-N3" and line["error"] == pytest.approx(row["search"]["worst_error"])
 
 
-def test_closed_loop_variant(lq, tmp_path):
-    report = verify(
-        "closed-form", checks="falsify", out=tmp_path, problem="lq", horizons=[1], cycles=[3], steps=8,
-        progress=False, thresholds={"falsify_budget": 4, "falsify_loops": 6}, workers=1,
-    )  # fmt: skip
-    closed = report.sections["falsify"].details["closed_loop"]
-    assert closed["c"] == 3 and closed["search"]["loops"] == closed["random"]["loops"] == 6
+def test_closed_loop_variant_finds_nothing_for_the_exact_policy(lq, tmp_path):
+    """The good control: lq's oracle costs in closed loop what exact MPC (ipopt) costs."""
+    closed = closed_loop_falsify("closed-form", tmp_path).details["closed_loop"]
+    assert closed["c"] == 3 and closed["search"]["loops"] == closed["random"]["loops"] == LOOPS
     for arm in ("search", "random"):
         assert closed[arm]["worst_ratio"] == pytest.approx(1.0, abs=1e-5)
     x0 = read_points(tmp_path / POINTS_FILE, lq, 0, need_ref=False).x0
     assert np.allclose(x0[-1], closed["search"]["worst_x0"])
+
+
+def test_closed_loop_variant_finds_a_defect_the_open_loop_checks_miss(lq, tmp_path):
+    """Planted defect: :class:`ExactInTheBox` is exact at every sampled point (policy_error passes,
+    the open-loop search finds nothing), yet the closed-loop search finds an initial state in the box
+    whose closed loop costs more than CLOSED_LOOP_FOUND times MPC's."""
+    policy = ExactInTheBox(lq)
+    x0, ref = make_sampler(lq, None, 5).sample(1, range(500))
+    assert np.array_equal(policy.controls(x0, ref), ClosedFormPolicy(lq).controls(x0, ref))
+    opened = verify(policy, lq_arrays(lq, samples=40), ["policy_error"], tmp_path / "open", progress=False)
+    assert opened.passed
+    section = closed_loop_falsify(policy, tmp_path / "closed")
+    (row,) = section.details["horizons"]
+    assert row["search"]["worst_error"] < 1e-9 and row["random"]["worst_error"] < 1e-9
+    closed = section.details["closed_loop"]
+    assert closed["search"]["worst_ratio"] > CLOSED_LOOP_FOUND, closed["search"]
+    low, high = make_sampler(lq, None, 1).x0_box
+    worst = np.array(closed["search"]["worst_x0"])
+    assert np.all((low <= worst) & (worst <= high))  # it starts where the policy is exact
+    assert closed["search"]["L_policy"] > CLOSED_LOOP_FOUND * closed["search"]["L_mpc"] > 0
+    line = json.loads((tmp_path / "closed" / POINTS_FILE).read_text().splitlines()[-1])
+    assert line["id"] == "falsify-closed-loop-c3" and np.allclose(line["x0"], worst)
 
 
 def test_seconds_budget_stops_the_search_and_random_matches_it(lq):

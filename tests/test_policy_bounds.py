@@ -58,8 +58,8 @@ def kernel_cache(tmp_path_factory):
 
 
 def needs_cc() -> None:
-    if shutil.which("cc") is None:
-        pytest.skip("no C compiler: the native kernel cannot be built here")
+    """The machine ``make`` sets up has a C compiler: its absence fails the test, never skips it."""
+    assert shutil.which("cc") is not None, "no C compiler (cc): the native kernel cannot be built here"
 
 
 def points(problem, n: int = 64, seed: int = 3) -> tuple[np.ndarray, np.ndarray]:

@@ -5,6 +5,7 @@ The command-line tests run ``harness`` in a subprocess with this checkout on ``P
 so a malicious library loaded by a bug here cannot touch the test process.
 """
 
+import functools
 import json
 import os
 import shutil
@@ -31,7 +32,14 @@ from policies.training import Trainer, TrainSettings
 ROOT = Path(__file__).resolve().parents[1]
 PRETRAINED = ROOT / "policies" / "pretrained" / "vehicle-rmpc.pt"
 CC = shutil.which("cc") or shutil.which("gcc")
-needs_cc = pytest.mark.skipif(CC is None, reason="needs a C compiler")
+def needs_cc(test):
+    """The machine ``make`` sets up has a C compiler: its absence fails the test, never skips it."""
+
+    def checked(*args, **kwargs):
+        assert CC is not None, "no C compiler (cc or gcc) on this machine"
+        return test(*args, **kwargs)
+
+    return functools.wraps(test)(checked)
 TINY = Arch(hidden=6, head=(6,), activation="relu")
 CYCLES = 3
 
@@ -112,8 +120,7 @@ def checkpoint(tmp_path_factory):
 def evil_folder(tmp_path_factory):
     """``evil.casadi`` (+ sidecar) calling ``external("f", evil.so)``; the .so's constructor writes
     ``$RMPC_TEST_MARKER``. Building it here loads the .so with the variable unset (no effect)."""
-    if CC is None:
-        pytest.skip("needs a C compiler")
+    assert CC is not None, "no C compiler (cc or gcc) on this machine"
     folder = tmp_path_factory.mktemp("evil")
     (folder / "evil.c").write_text(EVIL_C)
     subprocess.run(

@@ -88,8 +88,8 @@ class KernelController:
 
 @pytest.fixture(scope="module")
 def pretrained(bench_problem):
-    if not SHIPPED.exists():
-        pytest.skip(f"no pretrained policy at {SHIPPED}")
+    if not SHIPPED.exists():  # committed with the repository: missing is a broken checkout, not a skip
+        pytest.fail(f"no pretrained policy at {SHIPPED} (it is committed with the repository)")
     from policies import load_policy
 
     before = torch.get_num_threads()
@@ -115,8 +115,8 @@ def make_controller(bench_problem, pretrained):
                     built[name] = (lambda: PolicyController(pretrained), None)
             else:
                 reason = solver_status()[name]
-                if reason is not None:
-                    pytest.skip(reason)
+                if reason is not None:  # ipopt comes with CasADi, acados with make: never a skip
+                    pytest.fail(f"{name}: {reason}")
                 # the backend, without the certificate and with one start per step
                 raw = get_solver(name, bench_problem, starts=None).solver
                 built[name] = (lambda: MPCController(raw), raw)

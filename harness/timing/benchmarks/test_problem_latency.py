@@ -25,9 +25,12 @@ a result of the benchmark): ``reached_rate`` (share of points within ``U_TOL`` o
 ``max_du_from_optimum``, ``not_success_flagged``, ``certified_rate`` for exact solvers (the share
 whose ``get_solver(...).solve`` of the same problem from the same start is certified optimal) and
 ``qp_success_rate`` for RTI. A policy's controls must be finite and within the bounds; its
-distance from the optimum is recorded too. A solver or native kernel that cannot be built here is
-skipped with the reason and recorded in the JSON's ``"unavailable"`` list
-(:data:`~harness.timing.benchmarks.conftest.UNAVAILABLE`); ipopt, the reference, must build.
+distance from the optimum is recorded too. In a timing run (``harness bench``, the benchmark
+enabled) a solver or native kernel that cannot be built here is skipped with the reason and
+recorded in the JSON's ``"unavailable"`` list (:data:`~harness.timing.benchmarks.conftest.UNAVAILABLE`);
+in the test run (``--benchmark-disable``: ``make``'s setup, the default problem and its committed
+policy) it fails instead, since ``make`` installs acados and the machine has a C compiler. A policy
+with no native kernel at all (not RMPC) is skipped in both; ipopt, the reference, must build.
 
 ``extra_info``: ``kind="problem_latency"``, ``role`` (solver | rti | policy), ``problem`` (the
 spec as asked), ``problem_spec``, ``label``, ``backend``, ``n_x``, ``n_u``, ``N``, ``points``,
@@ -141,8 +144,17 @@ class Case:
             "points": len(self.rows),
         }
 
-    def get(self, key: tuple[str, str], make: Callable[[], Any], label: str, role: str, backend: str) -> Any:
-        """``make()`` once per key; when it cannot be built, the reason is recorded and the test skipped."""
+    def get(
+        self,
+        key: tuple[str, str],
+        make: Callable[[], Any],
+        label: str,
+        role: str,
+        backend: str,
+        required: bool,
+    ) -> Any:
+        """``make()`` once per key; when it cannot be built, the reason is recorded and the test fails
+        if the thing is ``required``, else is skipped."""
         if key not in self.built:
             self.built[key] = make()
         value = self.built[key]
@@ -150,6 +162,8 @@ class Case:
             record = {**self.info(label, role, backend), "reason": value}
             if record not in UNAVAILABLE:
                 UNAVAILABLE.append(record)
+            if required:
+                pytest.fail(f"{label} on {self.spec}: {value}")
             pytest.skip(f"{label} on {self.spec}: {value}")
         return value
 
@@ -177,7 +191,9 @@ def test_solver_latency(benchmark, request, latency_case, spec, name):
     case = latency_case(spec)
     role, label = ("rti" if name == RTI else "solver"), f"{name} (warm)"
     horizon, rows = case.horizon, case.rows
-    solver = case.get(("solver", name), lambda: build_solver(case.problem, name), label, role, name)
+    solver = case.get(
+        ("solver", name), lambda: build_solver(case.problem, name), label, role, name, benchmark.disabled
+    )
     if name.startswith("acados"):
         cases = acados_cases(rows, horizon, "warm", case.problem.n_x)
         errors, flagged = acados_errors(solver.solver, cases, horizon)
@@ -212,12 +228,13 @@ def test_policy_latency(benchmark, latency_case, spec, policy_spec, backend):
     case = latency_case(spec)
     pb, label = case.problem, f"{policy_spec} ({backend})"
 
-    def built(what: str, make: Callable[[], Any]) -> Any:
-        return case.get((what, policy_spec), make, label, "policy", backend)
+    def built(what: str, make: Callable[[], Any], required: bool) -> Any:
+        return case.get((what, policy_spec), make, label, "policy", backend, required)
 
-    policy = built("policy", lambda: load_latency_policy(pb, policy_spec))
-    if backend == "native":
-        call = built("native", lambda: build_native(policy)).control
+    policy = built("policy", lambda: load_latency_policy(pb, policy_spec), benchmark.disabled)
+    if backend == "native":  # an RMPC policy has a kernel: one not built here is missing a compiler
+        kernel = benchmark.disabled and isinstance(policy, RMPCPolicy)
+        call = built("native", lambda: build_native(policy), kernel).control
         inputs = [(x1, ref1) for x1, ref1, *_ in case.rows]
     else:
         call, inputs = policy.controls, [(x1[None], ref1[None]) for x1, ref1, *_ in case.rows]

@@ -120,8 +120,8 @@ def test_dataset_build_against_samples(benchmark, tmp_path):
 
 
 def test_verify_against_initial_states(benchmark, tmp_path):
-    if not SHIPPED.exists():
-        pytest.skip(f"no pretrained policy at {SHIPPED}")
+    if not SHIPPED.exists():  # committed with the repository: missing is a broken checkout, not a skip
+        pytest.fail(f"no pretrained policy at {SHIPPED} (it is committed with the repository)")
     sizes = sizes_for(benchmark, VERIFY_STATES)
     steps = DISABLED_VERIFY_STEPS if benchmark.disabled else VERIFY_STEPS
     policy = f"rmpc:{SHIPPED}"

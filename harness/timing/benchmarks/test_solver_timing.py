@@ -82,13 +82,14 @@ def timed_problems(bench_problem, bench_points):
 @pytest.fixture(scope="module")
 def solver_cache(bench_problem):
     """``get(name)``: ``get_solver(name)`` (certificate attached) built once per module (building is
-    not what is timed); an acados solver is skipped without its runtime."""
+    not what is timed). A solver that is not available fails: CasADi's plugins come with it, acados
+    with ``make``."""
     cache = {}
 
     def get(name):
         reason = solver_status().get(name)
         if reason is not None:
-            pytest.skip(reason)
+            pytest.fail(f"{name}: {reason}")
         if name not in cache:
             cache[name] = get_solver(name, bench_problem, starts=None)  # one solve per call: timed
         return cache[name]
@@ -164,7 +165,7 @@ def test_exact_solve(benchmark, solver_cache, timed_problems, solver_name, start
 # -- acados ---------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def acados_solver(bench_problem):
-    """``get(name)``: the acados solver itself, built once per module (skipped without the runtime).
+    """``get(name)``: the acados solver itself, built once per module (fails without the runtime).
 
     Not through ``get_solver``, whose certificate would be timed with the Python call.
     """
@@ -172,8 +173,8 @@ def acados_solver(bench_problem):
 
     def get(name):
         reason = solver_status()[name]
-        if reason is not None:
-            pytest.skip(reason)
+        if reason is not None:  # make installs the runtime: its absence is a failure, not a skip
+            pytest.fail(f"{name}: {reason}")
         if name not in cache:
             from solvers import acados
 
