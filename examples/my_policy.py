@@ -13,9 +13,9 @@ column ``c-1`` is the policy's answer for the c-step problem. This law ignores t
 from __future__ import annotations
 
 import numpy as np
+from harness.policies.base import check_inputs
 
 from harness.problems import Problem, get_problem
-from policies.base import check_inputs
 
 
 class SaturatedFeedback:

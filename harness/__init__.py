@@ -12,7 +12,7 @@ from typing import Any
 _LAZY = {
     "get_problem": "harness.problems:get_problem",
     "load_dataset": "harness.dataset:load_dataset",
-    "load_policy": "policies:load_policy",
+    "load_policy": "harness.policies:load_policy",
     "build_dataset": "harness.dataset:build_dataset",
     "verify": "harness.verification:verify",
 }

@@ -48,7 +48,7 @@ def parse_key_values(items: tuple[str, ...], what: str) -> dict[str, str]:
 
 def starts_options(fn: Callable) -> Callable:
     """``--starts`` and ``--random-starts``, as ``solve`` and ``build-dataset`` take them."""
-    from solvers.starts import MAX_RANDOM_STARTS, START_MODES
+    from harness.solvers.starts import MAX_RANDOM_STARTS, START_MODES
 
     fn = click.option(
         "--random-starts",

@@ -66,7 +66,7 @@ from harness.plants import Plant, parse_plant
 from harness.problems import Problem, ProblemError, parse_stored_spec, problem_from_stored
 from harness.sampling import parse_reference
 from harness.simulation import closed_loop_cost, reference_values, simulate
-from solvers import Starts
+from harness.solvers import Starts
 
 log = logging.getLogger(__name__)
 
@@ -81,16 +81,16 @@ CLOSED_LOOP_CODE = (
     "harness.parallel",
     "harness.plants",
     "harness.simulation",
-    "solvers",
-    "solvers.base",
-    "solvers.buffered",
-    "solvers.casadi_nlp",
-    "solvers.certificate",
-    "solvers.options",
-    "solvers.starts",
+    "harness.solvers",
+    "harness.solvers.base",
+    "harness.solvers.buffered",
+    "harness.solvers.casadi_nlp",
+    "harness.solvers.certificate",
+    "harness.solvers.options",
+    "harness.solvers.starts",
 )
 #: and, for the acados solvers, their wrapper
-ACADOS_CODE = ("solvers.acados",)
+ACADOS_CODE = ("harness.solvers.acados",)
 #: the problem's CasADi functions (:class:`~harness.problems.base.Problem`), serialised into its digest
 CASADI_FUNCTIONS = ("casadi_step", "casadi_utility", "casadi_terminal", "casadi_constraints")
 #: packages whose version can change an exact-MPC result
@@ -265,7 +265,7 @@ def solver_versions(solver: str) -> dict[str, str]:
     """The package versions an exact-MPC result depends on (acados' runtime for its solvers)."""
     found = package_versions(SOLVER_PACKAGES)
     if solver.startswith("acados"):
-        from solvers.acados import runtime_version
+        from harness.solvers.acados import runtime_version
 
         found["acados"] = runtime_version()
     return found

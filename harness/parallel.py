@@ -20,7 +20,7 @@ from typing import Any
 
 from harness.errors import HarnessError
 from harness.problems import Problem, get_problem
-from solvers import Solver, Starts, get_solver
+from harness.solvers import Solver, Starts, get_solver
 
 
 class SchedulerError(HarnessError, ConnectionError):
@@ -39,6 +39,23 @@ class InlineExecutor(Executor):
         return future
 
 
+def connect(address: str, timeout: str | None = None) -> Any:
+    """A ``distributed.Client`` of the scheduler at ``address``; :class:`SchedulerError` (one line)
+    when it cannot be used. A Client makes itself dask's default scheduler before it connects, and a
+    failed one never undoes that: the process's dask config is restored here, so a later dask call
+    in the same process (a library user's, another test's) is not sent to a Client that never was."""
+    import dask
+    from distributed import Client
+
+    before = dask.config.get("scheduler", None), dask.config.get("shuffle", None)
+    try:
+        return Client(address, **({"timeout": timeout} if timeout else {}))
+    except (OSError, ValueError, TypeError) as err:
+        dask.config.set(scheduler=before[0], shuffle=before[1])
+        why = str(err).partition("\n")[0] or type(err).__name__
+        raise SchedulerError(f"cannot use the Dask scheduler {address!r}: {why}") from None
+
+
 @contextmanager
 def executor(workers: int | None = None, scheduler: str | None = None) -> Iterator[Executor]:
     """An executor for ``workers`` local processes (default: all cores) or a Dask ``scheduler``.
@@ -49,12 +66,7 @@ def executor(workers: int | None = None, scheduler: str | None = None) -> Iterat
     ``if __name__ == "__main__":`` guard.
     """
     if scheduler:
-        from distributed import Client
-
-        try:
-            client = Client(scheduler)
-        except (OSError, ValueError) as err:
-            raise SchedulerError(f"cannot use the Dask scheduler {scheduler!r}: {err}") from None
+        client = connect(scheduler)
         with client:
             yield client.get_executor()
         return
@@ -111,7 +123,7 @@ def cached_solver(
 ) -> Solver:
     """The solver for ``(problem, solver, options)`` built once per process (NLPs are costly).
 
-    ``starts`` is a :class:`solvers.Starts` as a dict (JSON: tasks carry it); None: the
+    ``starts`` is a :class:`harness.solvers.Starts` as a dict (JSON: tasks carry it); None: the
     problem's default starts."""
     key = json.dumps([problem_spec, solver, options or {}, starts], sort_keys=True)
     if key not in _SOLVERS:

@@ -22,9 +22,9 @@ import numpy as np
 from harness.ops import numpy_ops
 from harness.parallel import cached_solver
 from harness.plants import Plant, parse_plant
+from harness.policies.base import ask
 from harness.problems import Problem, get_problem
-from policies.base import ask
-from solvers import Solution, Solver
+from harness.solvers import Solution, Solver
 
 Step = Callable[[np.ndarray, np.ndarray], np.ndarray]
 

@@ -219,8 +219,8 @@ def plan(
 ) -> tuple[Context, list[Check]]:
     """Resolve and validate every input; raises :class:`VerifyError` (nothing has run yet)."""
     from harness.plants import default_plants, parse_plant
+    from harness.policies import load_policy
     from harness.sampling import make_sampler, parse_reference
-    from policies import load_policy
 
     s = settings
     writable_dir(Path(out), "--out")

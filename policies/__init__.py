@@ -7,10 +7,16 @@ A spec is ``KIND[:ARG]``. Built-in kinds are listed in :data:`BUILTIN`; third-pa
 packages add kinds through the ``harness.policies`` entry point group, whose objects are
 loaders ``(arg: str, problem: Problem | None) -> Policy``. Anything else of the form
 ``package.module:attr`` is imported and ``attr()`` (or ``attr(problem)`` when a problem
-is given and it accepts one) must return a :class:`~policies.base.Policy`.
+is given and it accepts one) must return a :class:`~harness.policies.base.Policy`.
 """
 
 from __future__ import annotations
+
+# the deprecated name 'policies', found in a source checkout: the same modules as harness.policies
+if __name__ != "harness.policies":
+    from harness.deprecated import alias
+
+    alias(__name__, "harness.policies")
 
 import importlib
 import inspect
@@ -18,19 +24,20 @@ from collections.abc import Callable
 from importlib.metadata import entry_points
 from typing import Any
 
+from harness.policies.base import Policy, PolicyError
+
 from harness.problems import Problem, get_problem
-from policies.base import Policy, PolicyError
 
 #: kind -> "module:loader"; loaders take (arg, problem) and are imported on first use
 BUILTIN: dict[str, str] = {
-    "solver": "policies.loaders:solver",
-    "closed-form": "policies.loaders:closed_form",
-    "zero": "policies.loaders:zero",
-    "rmpc": "policies.loaders:rmpc",
-    "mlp": "policies.loaders:mlp",
-    "stepmlp": "policies.loaders:stepmlp",
-    "onnx": "policies.loaders:onnx",
-    "casadi": "policies.loaders:casadi",
+    "solver": "harness.policies.loaders:solver",
+    "closed-form": "harness.policies.loaders:closed_form",
+    "zero": "harness.policies.loaders:zero",
+    "rmpc": "harness.policies.loaders:rmpc",
+    "mlp": "harness.policies.loaders:mlp",
+    "stepmlp": "harness.policies.loaders:stepmlp",
+    "onnx": "harness.policies.loaders:onnx",
+    "casadi": "harness.policies.loaders:casadi",
 }
 
 

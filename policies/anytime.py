@@ -26,8 +26,7 @@ from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 import numpy as np
-
-from policies.base import Policy, PolicyError, to_bounds
+from harness.policies.base import Policy, PolicyError, to_bounds
 
 
 @runtime_checkable
@@ -186,7 +185,7 @@ def recurrent_stepper(policy: Policy, backend: str = "auto") -> RecurrentStepper
 
     Wrappers that keep the wrapped policy as ``.policy`` (e.g. a bounds monitor) are unwrapped.
     """
-    from policies.rmpc import RMPCPolicy
+    from harness.policies.rmpc import RMPCPolicy
 
     inner = policy
     while not isinstance(inner, RMPCPolicy) and hasattr(inner, "policy"):
@@ -194,7 +193,7 @@ def recurrent_stepper(policy: Policy, backend: str = "auto") -> RecurrentStepper
     if not isinstance(inner, RMPCPolicy):
         raise PolicyError(f"the anytime controller needs a recurrent (rmpc) policy, got {policy.name!r}")
     if backend in ("auto", "native"):
-        from policies.native import NativeError, NativeRMPC
+        from harness.policies.native import NativeError, NativeRMPC
 
         try:
             return NativeRMPC(inner)

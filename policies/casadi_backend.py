@@ -10,7 +10,7 @@ Which policy kinds can run code from a file
   is what they are for.
 * ``rmpc:PATH`` and ``mlp:PATH`` never run code from the file: checkpoints are read with
   ``torch.load(weights_only=True)`` (tensors and plain containers only) and sealed by
-  digests (:mod:`policies.checkpoint`).
+  digests (:mod:`harness.policies.checkpoint`).
 * ``onnx:PATH`` runs the graph with ONNX Runtime's CPU provider; no custom-op library is
   registered, so a graph cannot pull in native code.
 * ``casadi:PATH`` is refused *before* CasADi reads it if the file could load or build
@@ -68,10 +68,10 @@ from pathlib import Path
 
 import casadi
 import numpy as np
+from harness.policies.base import PolicyError, check_inputs, to_bounds
+from harness.policies.export import pad_cycles, read_meta
 
 from harness.problems import Problem
-from policies.base import PolicyError, check_inputs, to_bounds
-from policies.export import pad_cycles, read_meta
 
 #: the spec suffix that opts in to native code: ``casadi:PATH,allow_native``
 ALLOW_NATIVE = "allow_native"

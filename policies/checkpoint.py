@@ -19,9 +19,9 @@ read (:func:`config_field`), so a malformed but sealed file is a :class:`Checkpo
 
 Older files stay usable, explicitly: weights without the ``u_min`` buffer (written before
 asymmetric control bounds) get it from the problem when that is exactly ``-u_max``
-(:func:`policies.rmpc.fill_lower_bounds`, after the digest check), and training settings
+(:func:`harness.policies.rmpc.fill_lower_bounds`, after the digest check), and training settings
 without ``constraint_penalty`` resume with 0, the objective they were trained on
-(:meth:`policies.training.TrainSettings.from_dict`).
+(:meth:`harness.policies.training.TrainSettings.from_dict`).
 """
 
 from __future__ import annotations
@@ -35,10 +35,10 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from harness.policies.base import PolicyError
 
 from harness.io import loads, write_atomic
 from harness.machine import versions as versions  # re-exported: the versions a checkpoint records
-from policies.base import PolicyError
 
 FORMAT = "rmpc-harness-checkpoint/1"
 

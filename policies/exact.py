@@ -6,10 +6,10 @@
 from __future__ import annotations
 
 import numpy as np
+from harness.policies.base import PolicyError, check_inputs
+from harness.solvers import SolverError, get_solver
 
 from harness.problems import Problem
-from policies.base import PolicyError, check_inputs
-from solvers import SolverError, get_solver
 
 
 class SolverPolicy:

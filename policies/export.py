@@ -28,13 +28,13 @@ from typing import TYPE_CHECKING, Any
 
 import casadi
 import numpy as np
+from harness.policies.base import PolicyError
 
 from harness.io import InputError, read_json, writable_file, write_atomic, write_text_atomic
 from harness.problems import Problem, ProblemError, problem_from_stored
-from policies.base import PolicyError
 
 if TYPE_CHECKING:
-    from policies.rmpc import RMPCPolicy
+    from harness.policies.rmpc import RMPCPolicy
 
 FORMATS = ("onnx", "casadi", "c", "torchscript")
 META_FORMAT = "rmpc-harness-export/1"
@@ -140,7 +140,7 @@ def to_casadi_function(policy: RMPCPolicy, cycles: int, name: str = "rmpc_policy
     gates_x = casadi.mtimes(w_ih[:, : pb.n_x], xn) + w["gru.bias_ih_l0"]  # the same every cycle
     w_ir = w_ih[:, pb.n_x :]
     linears = sorted({int(k.split(".")[1]) for k in w if k.startswith("head.") and k.endswith("weight")})
-    mid, half = (w["u_max"] + w["u_min"]) / 2, (w["u_max"] - w["u_min"]) / 2  # as policies.rmpc.bounded
+    mid, half = (w["u_max"] + w["u_min"]) / 2, (w["u_max"] - w["u_min"]) / 2  # as rmpc.bounded
     h = casadi.MX.zeros(hidden)
     outputs = []
     for c in range(cycles):
@@ -281,8 +281,8 @@ def export_policy(
     The output is checked (:func:`output_files`) before the policy is loaded; ``problem`` names
     the checkpoint's problem when it is an import path (a stored name never imports code).
     """
-    from policies import load_policy
-    from policies.rmpc import RMPCPolicy
+    from harness.policies import load_policy
+    from harness.policies.rmpc import RMPCPolicy
 
     files = output_files(fmt, out)
     model = files[0]

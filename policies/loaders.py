@@ -10,8 +10,9 @@ from __future__ import annotations
 import importlib
 from pathlib import Path
 
+from harness.policies.base import Policy, PolicyError
+
 from harness.problems import Problem, parse_overrides
-from policies.base import Policy, PolicyError
 
 
 def _need_problem(kind: str, problem: Problem | None) -> Problem:
@@ -22,41 +23,41 @@ def _need_problem(kind: str, problem: Problem | None) -> Problem:
 
 def solver(arg: str, problem: Problem | None) -> Policy:
     """``solver:NAME`` or ``solver:NAME,key=value,...`` (solver options)."""
-    from policies.exact import SolverPolicy
+    from harness.policies.exact import SolverPolicy
 
     name, _, opts = arg.partition(",")
     return SolverPolicy(_need_problem("solver", problem), name or "ipopt", parse_overrides(opts))
 
 
 def closed_form(arg: str, problem: Problem | None) -> Policy:
-    from policies.exact import ClosedFormPolicy
+    from harness.policies.exact import ClosedFormPolicy
 
     return ClosedFormPolicy(_need_problem("closed-form", problem))
 
 
 def zero(arg: str, problem: Problem | None) -> Policy:
-    from policies.exact import ZeroPolicy
+    from harness.policies.exact import ZeroPolicy
 
     return ZeroPolicy(_need_problem("zero", problem))
 
 
 def rmpc(arg: str, problem: Problem | None) -> Policy:
     """``rmpc:PATH`` (a checkpoint from ``harness train``, torch) or ``rmpc:pretrained/NAME``."""
-    from policies.rmpc import load_rmpc
+    from harness.policies.rmpc import load_rmpc
 
     return load_rmpc(_need_path("rmpc", arg), problem)
 
 
 def mlp(arg: str, problem: Problem | None) -> Policy:
     """``mlp:PATH``: the fixed-horizon baseline from ``harness train --policy mlp``."""
-    from policies.mlp import load_mlp
+    from harness.policies.mlp import load_mlp
 
     return load_mlp(_need_path("mlp", arg), problem)
 
 
 def stepmlp(arg: str, problem: Problem | None) -> Policy:
     """``stepmlp:PATH``: the step-indexed MLP baseline from ``harness train --policy stepmlp``."""
-    from policies.stepmlp import load_stepmlp
+    from harness.policies.stepmlp import load_stepmlp
 
     return load_stepmlp(_need_path("stepmlp", arg), problem)
 
@@ -64,7 +65,7 @@ def stepmlp(arg: str, problem: Problem | None) -> Policy:
 def onnx(arg: str, problem: Problem | None) -> Policy:
     """``onnx:PATH``: a model from ``harness export --format onnx`` (ONNX Runtime)."""
     _require("onnx", "onnxruntime")
-    from policies.onnx_backend import load_onnx
+    from harness.policies.onnx_backend import load_onnx
 
     return load_onnx(_need_path("onnx", arg), problem)
 
@@ -72,7 +73,7 @@ def onnx(arg: str, problem: Problem | None) -> Policy:
 def casadi(arg: str, problem: Problem | None) -> Policy:
     """``casadi:PATH``: a serialized CasADi Function from ``harness export --format casadi``."""
     _require("casadi", "casadi")
-    from policies.casadi_backend import load_casadi
+    from harness.policies.casadi_backend import load_casadi
 
     return load_casadi(_need_path("casadi", arg), problem)
 

@@ -12,11 +12,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch import Tensor, nn
-
-from harness.problems import Problem
-from policies.checkpoint import CheckpointError, config_field, load_checkpoint
-from policies.rmpc import (
+from harness.policies.checkpoint import CheckpointError, config_field, load_checkpoint
+from harness.policies.rmpc import (
     Arch,
     Normaliser,
     TorchPolicy,
@@ -29,6 +26,9 @@ from policies.rmpc import (
     problem_of,
     restore,
 )
+from torch import Tensor, nn
+
+from harness.problems import Problem
 
 
 class MLPNet(nn.Module):

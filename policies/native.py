@@ -32,14 +32,15 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
+from harness.policies.base import PolicyError, check_inputs
 
 from harness.io import user_cache_root
 from harness.machine import cpu_name
-from policies.base import PolicyError, check_inputs
 
 if TYPE_CHECKING:
+    from harness.policies.rmpc import RMPCNet
+
     from harness.problems import Problem
-    from policies.rmpc import RMPCNet
 
 #: compiler flags; -ffast-math lets gcc call glibc's vector expf (libmvec); the kernel's
 #: NaN/inf check reads exponent bits, which fast-math cannot optimise away; 512-bit vectors
@@ -289,8 +290,8 @@ def _load(path: Path) -> ctypes.CDLL:
 
 
 class NativeRMPC:
-    """An RMPC policy on the native kernel: a :class:`~policies.base.Policy`, a batch-1 fast
-    path :meth:`control`, and a :class:`~policies.anytime.RecurrentStepper` (one cycle a call).
+    """An RMPC policy on the native kernel: a :class:`~harness.policies.base.Policy`, a batch-1 fast
+    path :meth:`control`, and a :class:`~harness.policies.anytime.RecurrentStepper` (one cycle a call).
 
     Not thread-safe: one instance owns one workspace.
     """

@@ -3,7 +3,7 @@
 The model's cycle axis is dynamic; ``max_cycles`` (the N_max it was trained for) comes from
 the ``PATH.json`` written next to it. The graph runs on ONNX Runtime's CPU provider with no
 custom-op library registered, so a model file cannot load native code (see
-:mod:`policies.casadi_backend` for which policy kinds can).
+:mod:`harness.policies.casadi_backend` for which policy kinds can).
 """
 
 from __future__ import annotations
@@ -11,10 +11,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from harness.policies.base import PolicyError, check_inputs, to_bounds
+from harness.policies.export import read_meta
 
 from harness.problems import Problem
-from policies.base import PolicyError, check_inputs, to_bounds
-from policies.export import read_meta
 
 
 class OnnxPolicy:

@@ -21,11 +21,17 @@ from typing import Any
 
 import numpy as np
 import torch
+from harness.policies.base import PolicyError, check_inputs, to_bounds
+from harness.policies.checkpoint import (
+    Checkpoint,
+    CheckpointError,
+    check_problem,
+    config_field,
+    load_checkpoint,
+)
 from torch import Tensor, nn
 
 from harness.problems import Problem, ProblemError, parse_overrides, problem_from_stored
-from policies.base import PolicyError, check_inputs, to_bounds
-from policies.checkpoint import Checkpoint, CheckpointError, check_problem, config_field, load_checkpoint
 
 ACTIVATIONS = {"relu": nn.ReLU, "elu": nn.ELU, "tanh": nn.Tanh, "gelu": nn.GELU}
 
@@ -294,7 +300,7 @@ def load_rmpc(path: str | Path, problem: Problem | None = None) -> RMPCPolicy:
     """``rmpc:PATH``: a checkpoint written by ``harness train``.
 
     Never runs code from the file: the checkpoint is read with ``weights_only`` (see
-    :mod:`policies.checkpoint`) and every config field is checked before use.
+    :mod:`harness.policies.checkpoint`) and every config field is checked before use.
     """
     path = Path(path)
     ckpt = load_checkpoint(path, "rmpc")

@@ -1,6 +1,6 @@
 """Several seeded training runs, in parallel processes.
 
-Run ``r`` trains its own :class:`~policies.training.Trainer` to its own checkpoint and
+Run ``r`` trains its own :class:`~harness.policies.training.Trainer` to its own checkpoint and
 appends its records, tagged with its run number and seed, to one shared JSON Lines log
 (one short line per write, so concurrent appends do not interleave). With ``workers > 1``
 the runs are rebuilt from their settings in "spawn" processes, each with ``threads``
@@ -18,11 +18,11 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from harness.policies.base import PolicyError
+from harness.policies.checkpoint import CheckpointError, load_checkpoint
+from harness.policies.training import Evaluator, RunResult, Trainer, TrainSettings
 
 from harness.io import InputError, OutputError, loads, read_text, strict_json, writable_file
-from policies.base import PolicyError
-from policies.checkpoint import CheckpointError, load_checkpoint
-from policies.training import Evaluator, RunResult, Trainer, TrainSettings
 
 
 @dataclass

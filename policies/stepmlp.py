@@ -3,8 +3,8 @@
 ``u^k = pi(x, r_1..r_k, k) = mid + half tanh(head([x_norm(x), r_norm(r_1..r_k), 0.., k / N_max]))``:
 the k references are normalised like RMPC's, zero-padded to ``N_max`` steps and flattened, and
 ``k / N_max`` tells the network which horizon it answers. It is the closest non-recurrent rival of
-:class:`policies.rmpc.RMPCNet`: the same inputs, the same bounded output, trained by the same
-objectives (:func:`policies.training.rollout_terms` calls :meth:`StepMLPNet.last` exactly as it
+:class:`harness.policies.rmpc.RMPCNet`: the same inputs, the same bounded output, trained by the same
+objectives (:func:`harness.policies.training.rollout_terms` calls :meth:`StepMLPNet.last` exactly as it
 calls the GRU's), but every horizon is one forward pass of the whole network instead of c GRU
 cycles. Column c sees only ``r_1..r_c`` (the rest of its input is zeros), so the anytime property
 (the first c columns of a C-column call equal a c-column call) holds by construction.
@@ -20,12 +20,9 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-from torch import Tensor, nn
-
-from harness.problems import Problem
-from policies.base import PolicyError
-from policies.checkpoint import load_checkpoint
-from policies.rmpc import (
+from harness.policies.base import PolicyError
+from harness.policies.checkpoint import load_checkpoint
+from harness.policies.rmpc import (
     Arch,
     Normaliser,
     TorchPolicy,
@@ -39,6 +36,9 @@ from policies.rmpc import (
     problem_of,
     restore,
 )
+from torch import Tensor, nn
+
+from harness.problems import Problem
 
 
 class StepMLPNet(nn.Module):
@@ -114,8 +114,8 @@ class StepMLPPolicy(TorchPolicy):
 def load_stepmlp(path: str | Path, problem: Problem | None = None) -> StepMLPPolicy:
     """``stepmlp:PATH``: a checkpoint written by ``harness train --policy stepmlp``.
 
-    Never runs code from the file (read with ``weights_only``, :mod:`policies.checkpoint`), and
-    every config field is checked before use, as :func:`policies.rmpc.load_rmpc` does.
+    Never runs code from the file (read with ``weights_only``, :mod:`harness.policies.checkpoint`), and
+    every config field is checked before use, as :func:`harness.policies.rmpc.load_rmpc` does.
     """
     path = Path(path)
     ckpt = load_checkpoint(path, "stepmlp")

@@ -14,7 +14,7 @@ starts a fraction of each batch at a random step ``s`` from its fresh ``x0`` (st
 The ``mlp`` baseline trains network N on the N-step cost of its open-loop sequence.
 ``imitation`` (any kind) instead fits the first optimal controls stored in a dataset.
 
-The ``stepmlp`` baseline (GOPS FHADP style, :mod:`policies.stepmlp`) is one feed-forward network
+The ``stepmlp`` baseline (GOPS FHADP style, :mod:`harness.policies.stepmlp`) is one feed-forward network
 ``pi(x, r_1..r_k, k)`` with the horizon as an input. It is the closest non-recurrent rival of RMPC:
 the same inputs, the same N_max and the same objectives (``paper``, ``balanced`` and ``imitation``
 run the very code RMPC runs, since :func:`rollout_terms` only calls ``net.last``), but no
@@ -50,6 +50,17 @@ from typing import Any
 
 import numpy as np
 import torch
+from harness.policies.base import Policy, PolicyError
+from harness.policies.checkpoint import (
+    Checkpoint,
+    CheckpointError,
+    load_checkpoint,
+    save_checkpoint,
+    versions,
+)
+from harness.policies.mlp import MLPBank, MLPPolicy
+from harness.policies.rmpc import Arch, RMPCPolicy, build_net, default_box, restore
+from harness.policies.stepmlp import StepMLPPolicy, build_stepmlp
 from torch import Tensor
 
 from harness.metrics import control_range, policy_error
@@ -57,11 +68,6 @@ from harness.ops import torch_ops
 from harness.problems import Problem, get_problem, problem_from_stored
 from harness.progress import bar as progress_bar
 from harness.sampling import Sampler, make_sampler
-from policies.base import Policy, PolicyError
-from policies.checkpoint import Checkpoint, CheckpointError, load_checkpoint, save_checkpoint, versions
-from policies.mlp import MLPBank, MLPPolicy
-from policies.rmpc import Arch, RMPCPolicy, build_net, default_box, restore
-from policies.stepmlp import StepMLPPolicy, build_stepmlp
 
 OBJECTIVES = ("paper", "balanced", "imitation")
 KINDS = ("rmpc", "mlp", "stepmlp")

@@ -1,7 +1,7 @@
 """Exact NMPC solvers behind one protocol: ``get_solver("ipopt", problem, {"tol": 1e-10})``.
 
-Built in: the CasADi ``nlpsol`` plugins (:mod:`solvers.casadi_nlp`) and acados
-(:mod:`solvers.acados`: ``acados``, converged SQP, and ``acados-rti``, one real-time iteration
+Built in: the CasADi ``nlpsol`` plugins (:mod:`harness.solvers.casadi_nlp`) and acados
+(:mod:`harness.solvers.acados`: ``acados``, converged SQP, and ``acados-rti``, one real-time iteration
 for closed loops), whose runtime ``make`` installs and which is loaded only when such a solver
 is built. :func:`solver_status` says which solvers can be used here, and why not.
 
@@ -11,22 +11,29 @@ Third-party solvers register a factory ``(problem, options) -> Solver`` in the
 
 from __future__ import annotations
 
+# the deprecated name 'solvers', found in a source checkout: the same modules as harness.solvers
+if __name__ != "harness.solvers":
+    from harness.deprecated import alias
+
+    alias(__name__, "harness.solvers")
+
 from collections.abc import Callable
 from importlib.metadata import entry_points
 from typing import Any
 
-from harness.problems import Problem
-from solvers.base import Solution, Solver, SolverError
-from solvers.casadi_nlp import PLUGIN_DEFAULTS, CasadiSolver
-from solvers.starts import MultistartSolver, Starts
+from harness.solvers.base import Solution, Solver, SolverError
+from harness.solvers.casadi_nlp import PLUGIN_DEFAULTS, CasadiSolver
+from harness.solvers.starts import MultistartSolver, Starts
 
-#: Solvers in :mod:`solvers.acados` by registered name (imported only by their factory).
+from harness.problems import Problem
+
+#: Solvers in :mod:`harness.solvers.acados` by registered name (imported only by their factory).
 ACADOS_SOLVERS = {"acados": "AcadosSolver", "acados-rti": "AcadosRtiSolver"}
 
 
 def _acados_factory(class_name: str) -> Callable[[Problem, dict[str, Any]], Solver]:
     def make(problem: Problem, options: dict[str, Any]) -> Solver:
-        from solvers import acados  # lazily: loading acados is for those who use it
+        from harness.solvers import acados  # lazily: loading acados is for those who use it
 
         return getattr(acados, class_name)(problem, options)
 
@@ -50,7 +57,7 @@ def solver_status() -> dict[str, str | None]:
 
     Cheap: nothing is loaded (acados' runtime is looked for on disk; plugins are trusted).
     """
-    from solvers.acados import runtime_status
+    from harness.solvers.acados import runtime_status
 
     acados_reason = runtime_status()
     return {name: acados_reason if name in ACADOS_SOLVERS else None for name in available_solvers()}
@@ -63,14 +70,14 @@ def get_solver(
     starts: Starts | None | str = "default",
 ) -> Solver:
     """The solver ``name`` for ``problem``; every solution it returns carries the harness's own
-    optimality certificate (:mod:`solvers.certificate`), whatever the backend.
+    optimality certificate (:mod:`harness.solvers.certificate`), whatever the backend.
 
-    An exact solver solves from the structured ``starts`` of :mod:`solvers.starts` (``"default"``:
+    An exact solver solves from the structured ``starts`` of :mod:`harness.solvers.starts` (``"default"``:
     :meth:`Starts.default`, every start on a problem not declared convex) and returns the best
     certified solution; ``None`` is one solve from the given start (what a timing measures).
     A real-time solver (one iteration per call) always makes one.
     """
-    from solvers.certificate import CertifiedSolver
+    from harness.solvers.certificate import CertifiedSolver
 
     factories = available_solvers()
     if name not in factories:

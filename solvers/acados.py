@@ -57,15 +57,15 @@ from typing import Any
 
 import casadi
 import numpy as np
+from harness.solvers.base import Solution, SolverError
+from harness.solvers.buffered import Buffered
+from harness.solvers.certificate import relative_excess
+from harness.solvers.options import parse_option_value
+from harness.solvers.starts import fit
 
 from harness.io import InputError, read_json, user_cache_root
 from harness.problems import Problem
 from harness.silence import captured_stdout
-from solvers.base import Solution, SolverError
-from solvers.buffered import Buffered
-from solvers.certificate import relative_excess
-from solvers.options import parse_option_value
-from solvers.starts import fit
 
 log = logging.getLogger(__name__)
 

@@ -22,10 +22,10 @@ class Solution:
     ``success`` is the solver's own word; a failed solve keeps its last iterate.
     ``bound_violation`` is how far the raw iterate left ``[u_min, u_max]`` before clipping and
     ``defect`` how far its states left the rollout of its controls, each relative to what it
-    left (over ``max(1, |bound|)`` and ``max(1, |x|)``: :func:`solvers.certificate.relative_excess`,
+    left (over ``max(1, |bound|)`` and ``max(1, |x|)``: :func:`harness.solvers.certificate.relative_excess`,
     whose tolerance is the certificate's primal one). ``certificate`` is the
-    harness's own verdict (:mod:`solvers.certificate`), attached by :func:`solvers.get_solver`,
-    and ``search`` how the starts of :mod:`solvers.starts` found it (None: one solve).
+    harness's own verdict (:mod:`harness.solvers.certificate`), attached by :func:`solvers.get_solver`,
+    and ``search`` how the starts of :mod:`harness.solvers.starts` found it (None: one solve).
     """
 
     u: np.ndarray

@@ -15,14 +15,14 @@ from typing import Any
 
 import casadi
 import numpy as np
+from harness.solvers.base import Solution, SolverError
+from harness.solvers.buffered import Buffered
+from harness.solvers.certificate import primal_scale, relative_excess
+from harness.solvers.options import parse_option_value
+from harness.solvers.starts import fit
 
 from harness.problems import Problem
 from harness.silence import captured_stdout
-from solvers.base import Solution, SolverError
-from solvers.buffered import Buffered
-from solvers.certificate import primal_scale, relative_excess
-from solvers.options import parse_option_value
-from solvers.starts import fit
 
 _QUIET_QP = {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False}
 

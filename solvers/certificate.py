@@ -44,9 +44,8 @@ from typing import Any
 
 import casadi
 import numpy as np
+from harness.solvers.buffered import Buffered
 from scipy.optimize import nnls
-
-from solvers.buffered import Buffered
 
 VERDICTS = ("optimal", "uncertified", "infeasible", "solver_failed")
 #: residual -> largest value a certified optimum may have (primal infeasibility on each

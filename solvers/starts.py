@@ -29,8 +29,7 @@ import math
 from typing import Any
 
 import numpy as np
-
-from solvers.base import Solution, SolverError
+from harness.solvers.base import Solution, SolverError
 
 #: the constant levels, as shares of the control range from ``u_min``
 LEVELS = (0.0, 1.0, 0.5, 0.25, 0.75)
@@ -333,7 +332,7 @@ def horizon_inconsistencies(
     (S,)`` are the labels (NaN where a solve failed: never compared). A gap above ``tol``
     (relative, as :class:`Search`'s) counts.
     """
-    from solvers.certificate import TOLERANCES
+    from harness.solvers.certificate import TOLERANCES
 
     horizons = sorted(u)
     found = []

@@ -28,9 +28,9 @@ import math
 from collections.abc import Mapping
 from typing import Any, NamedTuple
 
-from solvers import ACADOS_SOLVERS
-from solvers.base import SolverError
-from solvers.options import parse_option_value
+from harness.solvers import ACADOS_SOLVERS
+from harness.solvers.base import SolverError
+from harness.solvers.options import parse_option_value
 
 BOOL = "a boolean"
 

@@ -6,10 +6,10 @@ import dataclasses
 from typing import Any
 
 import numpy as np
+from harness.policies.base import check_inputs
 
 from harness.ops import Ops
 from harness.problems import ContinuousTimeProblem, Params, Problem
-from policies.base import check_inputs
 
 
 class FullThrottle:

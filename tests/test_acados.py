@@ -20,6 +20,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from harness.solvers import SolverError, get_solver, solver_status
+from harness.solvers.acados import (
+    CACHE_ENV,
+    RUNTIME_ENV,
+    AcadosSolver,
+    load_runtime,
+    runtime_status,
+    solver_options,
+)
 
 from harness.cli import main
 from harness.problems import ProblemError, get_problem
@@ -32,15 +41,6 @@ from harness.simulation import (
     reference_values,
     shift_warm,
     simulate,
-)
-from solvers import SolverError, get_solver, solver_status
-from solvers.acados import (
-    CACHE_ENV,
-    RUNTIME_ENV,
-    AcadosSolver,
-    load_runtime,
-    runtime_status,
-    solver_options,
 )
 from tests.conftest import sample_points
 
@@ -240,7 +240,7 @@ _BUILD = textwrap.dedent(
     import json, sys
     import numpy as np
     from harness.problems import get_problem
-    from solvers import get_solver
+    from harness.solvers import get_solver
 
     solver = get_solver("acados", get_problem("vehicle"))
     sol = solver.solve(np.array([0.5, 0.02, -0.1, 0.05]), 0.3 * np.ones(3), 3)

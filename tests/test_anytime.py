@@ -6,11 +6,10 @@ import itertools
 
 import numpy as np
 import pytest
+from harness.policies.anytime import AnytimeController, CostEstimate, RecurrentStepper
+from harness.policies.base import PolicyError
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from policies.anytime import AnytimeController, CostEstimate, RecurrentStepper
-from policies.base import PolicyError
 
 MAX_CYCLES = 15
 #: the fake stepper's default start and output costs

@@ -7,10 +7,10 @@ import json
 import numpy as np
 import pytest
 import torch
+from harness.policies.rmpc import RMPCPolicy, build_net, parse_arch
 
 from harness.checks.anytime import PASS_SHARE, AnytimeError, anytime_section, budget_profile, plot_cycles
 from harness.sampling import parse_reference
-from policies.rmpc import RMPCPolicy, build_net, parse_arch
 
 
 @pytest.fixture(scope="module")

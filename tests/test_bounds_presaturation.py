@@ -50,7 +50,7 @@ def test_a_policy_that_does_not_squash_gets_no_pre_saturation_row():
 
 
 def test_the_shipped_backends_declare_their_squash():
-    from policies import load_policy
+    from harness.policies import load_policy
 
     assert load_policy("rmpc:pretrained/vehicle").squashed
     assert not getattr(load_policy("solver:ipopt", "vehicle"), "squashed", False)

@@ -5,10 +5,10 @@ import dataclasses
 
 import numpy as np
 import pytest
+from harness.solvers import get_solver
+from harness.solvers.certificate import ACTIVE, TOLERANCES, CertifiedSolver, Certifier, verdict
 
 from harness.sampling import make_sampler
-from solvers import get_solver
-from solvers.certificate import ACTIVE, TOLERANCES, CertifiedSolver, Certifier, verdict
 
 
 @pytest.fixture(scope="module")

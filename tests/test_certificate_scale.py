@@ -5,13 +5,13 @@ over ``max(1, its declared scale)``. Each test plants the excursion in a solver'
 
 import numpy as np
 import pytest
+from harness.solvers import available_solvers, get_solver
+from harness.solvers.casadi_nlp import CasadiSolver
+from harness.solvers.certificate import TOLERANCES, CertifiedSolver, Certifier
 
 from harness.problems import ProblemError, get_problem
 from harness.problems.double_integrator import DoubleIntegrator
 from harness.sampling import make_sampler
-from solvers import available_solvers, get_solver
-from solvers.casadi_nlp import CasadiSolver
-from solvers.certificate import TOLERANCES, CertifiedSolver, Certifier
 
 TOL = TOLERANCES["primal_infeasibility"]
 

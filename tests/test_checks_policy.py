@@ -4,6 +4,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from harness.policies import load_policy
+from harness.policies.base import check_inputs
 
 from harness import verify
 from harness.checks.bounds import bounds_section
@@ -11,8 +13,6 @@ from harness.checks.monitor import BoundsMonitor
 from harness.dataset import DatasetArrays
 from harness.sampling import make_sampler
 from harness.simulation import shrinking_horizon_rollout
-from policies import load_policy
-from policies.base import check_inputs
 
 HORIZONS = list(range(1, 9))
 

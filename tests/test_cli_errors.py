@@ -6,6 +6,9 @@ import sys
 import click
 import pytest
 from click.testing import CliRunner
+from harness.policies.base import PolicyError
+from harness.policies.checkpoint import CheckpointError
+from harness.solvers import SolverError
 
 from harness import cli
 from harness.errors import HarnessError
@@ -13,9 +16,6 @@ from harness.parallel import SchedulerError
 from harness.plants import PlantError
 from harness.problems import ProblemError
 from harness.sampling import SamplerError
-from policies.base import PolicyError
-from policies.checkpoint import CheckpointError
-from solvers import SolverError
 
 
 def test_domain_errors_are_harness_errors_and_keep_their_other_bases():

@@ -2,12 +2,12 @@
 
 import numpy as np
 import pytest
+from harness.policies import load_policy
+from harness.policies.base import PolicyError
 
 from harness.checks.monitor import BoundsMonitor
 from harness.problems import get_problem
 from harness.simulation import PolicyController, model_step, simulate
-from policies import load_policy
-from policies.base import PolicyError
 
 
 @pytest.fixture(scope="module")

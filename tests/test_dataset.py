@@ -235,9 +235,9 @@ def test_failed_solves_are_kept_counted_retried_and_nan(tmp_path):
 
 
 def test_retry_recovers_from_another_guess(vehicle):
-    from solvers import CasadiSolver, Starts
-    from solvers.certificate import CertifiedSolver
-    from solvers.starts import MultistartSolver
+    from harness.solvers import CasadiSolver, Starts
+    from harness.solvers.certificate import CertifiedSolver
+    from harness.solvers.starts import MultistartSolver
 
     class FailsCold:
         """Its cold starts end off the optimum: the retry from another guess must be kept."""
@@ -261,9 +261,9 @@ def test_retry_recovers_from_another_guess(vehicle):
 
 
 def test_a_false_failure_is_kept_as_optimal_without_a_retry(vehicle):
-    from solvers import CasadiSolver, Starts
-    from solvers.certificate import CertifiedSolver
-    from solvers.starts import MultistartSolver
+    from harness.solvers import CasadiSolver, Starts
+    from harness.solvers.certificate import CertifiedSolver
+    from harness.solvers.starts import MultistartSolver
 
     class SaysFailed:
         name = "says-failed"

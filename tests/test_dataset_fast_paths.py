@@ -3,9 +3,9 @@ built once per process."""
 
 import numpy as np
 import pytest
+from harness.solvers.casadi_nlp import CasadiSolver
 
 import harness.parallel as parallel
-from solvers.casadi_nlp import CasadiSolver
 from tests.conftest import sample_points
 
 

@@ -115,3 +115,25 @@ def test_bellman_check_of_vehicle_default_passes_at_1e6(tmp_path):
     assert all(r["passed"] for r in results)
     out = "\n".join(format_bellman_table(r) for r in results)
     assert out.strip().endswith("PASS") and " 15       56 " in out  # 4 samples x 14 tails at N = 15
+
+
+def test_a_scheduler_that_cannot_be_reached_leaves_the_dask_config_as_it_was():
+    """A failed ``distributed.Client`` leaves dask's default scheduler set to a Client that never
+    was (the control below shows it), so a later dask call in the same process fails; ``connect``
+    restores the config."""
+    import dask
+    from distributed import Client
+
+    from harness.parallel import SchedulerError, connect
+
+    before = dask.config.get("scheduler", None)
+    for address in ("bogus", "http://127.0.0.1:1", "tcp://127.0.0.1:1"):
+        with pytest.raises(SchedulerError, match="cannot use the Dask scheduler"):
+            connect(address, "1s")
+        assert dask.config.get("scheduler", None) == before, address
+    try:  # the control: distributed itself leaks the setting for an address it cannot parse
+        with pytest.raises(ValueError):
+            Client("bogus", timeout="1s")
+        assert dask.config.get("scheduler", None) == "dask.distributed"
+    finally:
+        dask.config.set(scheduler=before)

@@ -7,14 +7,14 @@ import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
+from harness.policies import load_policy
+from harness.policies.base import PolicyError
+from harness.policies.checkpoint import save_checkpoint
+from harness.policies.export import export_policy, to_casadi_function
+from harness.policies.rmpc import Arch
+from harness.policies.training import Trainer, TrainSettings
 
 from harness.cli import main
-from policies import load_policy
-from policies.base import PolicyError
-from policies.checkpoint import save_checkpoint
-from policies.export import export_policy, to_casadi_function
-from policies.rmpc import Arch
-from policies.training import Trainer, TrainSettings
 from tests.conftest import sample_points
 
 CYCLES = 6

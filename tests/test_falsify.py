@@ -9,6 +9,7 @@ import json
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from harness.policies.exact import ClosedFormPolicy
 
 from harness import verify
 from harness.checks import resolve_checks
@@ -18,7 +19,6 @@ from harness.dataset import build_dataset, load_dataset, read_points
 from harness.parallel import InlineExecutor
 from harness.problems import get_problem
 from harness.sampling import make_sampler
-from policies.exact import ClosedFormPolicy
 from tests.test_checks_policy import lq_arrays
 
 #: the planted defect: +0.1 on u at the centre of a Gaussian bump in the (unit-scaled) x0 box; it is

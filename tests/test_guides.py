@@ -5,11 +5,11 @@ import json
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from harness.policies import load_policy
 
 from harness.cli import main
 from harness.dataset import DatasetError, build_dataset, load_dataset
 from harness.problems import get_problem
-from policies import load_policy
 
 PROBLEM = "examples.double_integrator:DoubleIntegrator"
 

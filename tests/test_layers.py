@@ -20,7 +20,11 @@ FORBIDDEN = ("click", "harness.cliutil")
 
 
 def module_name(path: Path) -> str:
+    """The import name of a source file: ``solvers/`` and ``policies/`` are ``harness.solvers`` and
+    ``harness.policies``."""
     parts = path.relative_to(ROOT).with_suffix("").parts
+    if parts[0] in ("solvers", "policies"):
+        parts = ("harness", *parts)
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
@@ -99,7 +103,7 @@ LAYERS = {
     "core": (
         "harness/ops.py", "harness/errors.py", "harness/io.py", "harness/stats.py", "harness/metrics.py",
         "harness/progress.py", "harness/ranges.py", "harness/machine.py", "harness/silence.py",
-        "harness/thresholds.py",
+        "harness/thresholds.py", "harness/deprecated.py",
     ),
     "problems": ("harness/problems/",),
     "solvers": ("solvers/",),
@@ -203,10 +207,45 @@ def test_no_import_circles():
 
 def test_the_layer_and_circle_checks_catch_a_planted_offender():
     """Positive controls: a problem importing a solver, and two modules importing each other."""
-    modules = {"harness.problems.x": ROOT / "harness/problems/x.py", "solvers.y": ROOT / "solvers/y.py"}
-    graph = {"harness.problems.x": {"solvers.y"}, "solvers.y": {"harness.problems.x"}}
-    assert layer_violations(graph, modules) == [
-        "harness.problems.x (problems) imports solvers.y (solvers)"
-    ]
-    assert circles(graph) == [["harness.problems.x", "solvers.y"]]
+    y = "harness.solvers.y"
+    modules = {"harness.problems.x": ROOT / "harness/problems/x.py", y: ROOT / "solvers/y.py"}
+    graph = {"harness.problems.x": {y}, y: {"harness.problems.x"}}
+    assert layer_violations(graph, modules) == [f"harness.problems.x (problems) imports {y} (solvers)"]
+    assert circles(graph) == [["harness.problems.x", y]]
     assert circles({"a": {"b"}, "b": {"c"}, "c": set()}) == []
+
+
+def test_the_deprecated_names_are_the_same_modules_and_say_so():
+    """``import solvers`` / ``policies`` still works (from a checkout, as here, and through the shims
+    a wheel ships), gives the very modules of ``harness.solvers`` / ``harness.policies`` (one
+    registry, one class) and warns; a fresh process, so the warning is not already spent."""
+    import subprocess
+    import sys
+
+    code = (
+        "import warnings; warnings.simplefilter('error')\n"
+        "import harness.solvers, harness.policies.base as base\n"
+        "try:\n    import solvers\nexcept DeprecationWarning as w:\n    print('warned', w)\n"
+        "warnings.simplefilter('ignore')\n"
+        "import solvers, solvers.casadi_nlp, policies.base\n"
+        "assert solvers is harness.solvers and policies.base is base\n"
+        "assert solvers.casadi_nlp.__spec__.name == 'harness.solvers.casadi_nlp'\n"
+        "print('same')\n"
+    )
+    for where in (ROOT, ROOT / "compat"):  # the checkout's folder, then the shim a wheel installs
+        out = subprocess.run([sys.executable, "-c", code], cwd=where, capture_output=True, text=True)
+        assert out.returncode == 0, out.stderr
+        assert "warned the import name 'solvers' is deprecated" in out.stdout and "same" in out.stdout
+
+
+def test_every_package_folder_is_installed():
+    """pyproject lists the packages (two of them from other folders): a new subpackage not listed
+    would be missing from the wheel."""
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10
+        import tomli as tomllib
+
+    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    found = {module_name(p) for package in PACKAGES for p in (ROOT / package).rglob("__init__.py")}
+    assert found - listed == set(), "add these to [tool.setuptools] packages"

@@ -197,9 +197,9 @@ def test_the_source_of_the_problems_module_is_in_its_digest(tmp_path, monkeypatc
     [
         "harness.simulation",
         "harness.plants",
-        "solvers.casadi_nlp",
-        "solvers.certificate",
-        "solvers.starts",
+        "harness.solvers.casadi_nlp",
+        "harness.solvers.certificate",
+        "harness.solvers.starts",
         "harness.mpc_cache",
     ],
 )
@@ -220,8 +220,8 @@ def test_the_acados_wrapper_is_in_the_code_digest_of_the_acados_solvers_only(tmp
     real = mpc_cache.module_file
     before = {solver: mpc_cache.code_digest(solver) for solver in ("ipopt", "acados-rti")}
     copy = tmp_path / "acados.py"
-    copy.write_bytes(real("solvers.acados").read_bytes() + b"\n# an edit\n")
-    planted = {"solvers.acados": copy}
+    copy.write_bytes(real("harness.solvers.acados").read_bytes() + b"\n# an edit\n")
+    planted = {"harness.solvers.acados": copy}
     monkeypatch.setattr(mpc_cache, "module_file", lambda name: planted.get(name) or real(name))
     assert mpc_cache.code_digest("ipopt") == before["ipopt"]
     assert mpc_cache.code_digest("acados-rti") != before["acados-rti"]

@@ -5,12 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-
-from policies import native
-from policies.anytime import AnytimeController, RecurrentStepper, TorchStepper, recurrent_stepper
-from policies.base import PolicyError
-from policies.native import NativeError, NativeRMPC
-from policies.rmpc import RMPCPolicy, build_net, parse_arch
+from harness.policies import native
+from harness.policies.anytime import AnytimeController, RecurrentStepper, TorchStepper, recurrent_stepper
+from harness.policies.base import PolicyError
+from harness.policies.native import NativeError, NativeRMPC
+from harness.policies.rmpc import RMPCPolicy, build_net, parse_arch
 
 CYCLES = 6
 
@@ -106,7 +105,7 @@ def test_missing_compiler_is_a_native_error(vehicle, monkeypatch, tmp_path):
 
 
 def test_stepper_needs_a_recurrent_policy(vehicle):
-    from policies.exact import ZeroPolicy
+    from harness.policies.exact import ZeroPolicy
 
     with pytest.raises(PolicyError, match="recurrent"):
         recurrent_stepper(ZeroPolicy(vehicle))

@@ -2,11 +2,11 @@
 
 import numpy as np
 import pytest
+from harness.policies import PolicyError, load_policy
+from harness.policies.loaders import PRETRAINED, shipped
 
 from harness.problems import get_problem
 from harness.sampling import SAMPLERS, make_sampler, shipped_samplers
-from policies import PolicyError, load_policy
-from policies.loaders import PRETRAINED, shipped
 
 
 def test_a_shipped_policy_by_name_is_the_shipped_file():
@@ -28,7 +28,7 @@ def test_every_policy_the_suite_shipped_loads_for_its_problem():
     """``harness suite publish``'s checkpoints load by name, for the problem its manifest names."""
     import json
 
-    from policies.loaders import PRETRAINED
+    from harness.policies.loaders import PRETRAINED
 
     manifest = json.loads((PRETRAINED / "suite-policies.json").read_text())
     assert manifest

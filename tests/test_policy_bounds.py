@@ -10,16 +10,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from harness.policies import load_policy
+from harness.policies.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from harness.policies.export import export_policy
+from harness.policies.mlp import MLPPolicy
+from harness.policies.native import NativeRMPC, output_block
+from harness.policies.rmpc import Arch
+from harness.policies.training import Trainer, TrainSettings
 
 from harness.problems import DoubleIntegrator, get_problem
 from harness.problems.double_integrator import DoubleIntegratorParams
-from policies import load_policy
-from policies.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from policies.export import export_policy
-from policies.mlp import MLPPolicy
-from policies.native import NativeRMPC, output_block
-from policies.rmpc import Arch
-from policies.training import Trainer, TrainSettings
 
 CYCLES = 5
 TOL = 1e-5  # float32 network, controls of order one (as tests/test_export.py)

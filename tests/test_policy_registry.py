@@ -9,15 +9,15 @@ import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
+from harness.policies import available_policies, load_policy
+from harness.policies.base import Policy, PolicyError
+from harness.policies.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from harness.policies.mlp import MLPPolicy
+from harness.policies.rmpc import Arch, RMPCPolicy
+from harness.policies.training import Trainer, TrainSettings
 
 import harness
 from harness.cli import main
-from policies import available_policies, load_policy
-from policies.base import Policy, PolicyError
-from policies.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from policies.mlp import MLPPolicy
-from policies.rmpc import Arch, RMPCPolicy
-from policies.training import Trainer, TrainSettings
 from tests.conftest import sample_points
 
 TINY = Arch(hidden=6, head=(6,), activation="relu")
@@ -91,7 +91,7 @@ def test_user_factory_by_module_path(lq, user_module):
 
 
 def test_third_party_kinds_register_through_the_entry_point_group(lq, user_module, monkeypatch):
-    import policies
+    import harness.policies as policies
 
     point = EntryPoint(name="mine", value="my_pkg.policies:loader", group="harness.policies")
     monkeypatch.setattr(

@@ -12,6 +12,7 @@ import casadi
 import numpy as np
 import pytest
 import torch
+from harness.solvers import get_solver
 
 from harness import load_dataset
 from harness.dataset import build_dataset
@@ -21,7 +22,6 @@ from harness.problems import get_problem
 from harness.problems.base import integrate
 from harness.sampling import make_sampler
 from harness.simulation import MPCController, model_step, simulate
-from solvers import get_solver
 
 M, m, L, G = 1.0, 0.1, 0.8, 9.81  # acados' pendulum_model.py
 

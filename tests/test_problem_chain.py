@@ -5,13 +5,13 @@ the exact solvers, which must agree on it."""
 import numpy as np
 import pytest
 import torch
+from harness.solvers import get_solver
 from scipy.optimize import minimize
 
 from harness.dataset import build_dataset
 from harness.ops import casadi_ops, numpy_ops, torch_ops
 from harness.problems import Chain, ProblemError, get_problem
 from harness.sampling import make_sampler
-from solvers import get_solver
 
 #: sqpmethod with the problem's own defaults (Chain.solver_options: no convexification)
 SQP_PLAIN: dict = {}

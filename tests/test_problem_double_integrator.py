@@ -3,11 +3,11 @@ path constraints and a terminal cost."""
 
 import numpy as np
 import pytest
+from harness.solvers import get_solver
+from harness.solvers.certificate import TOLERANCES, Certifier
 
 from harness.problems import DoubleIntegrator, get_problem
 from harness.sampling import make_sampler
-from solvers import get_solver
-from solvers.certificate import TOLERANCES, Certifier
 
 HORIZON = 15
 

@@ -11,6 +11,10 @@ import sys
 
 import pytest
 from click.testing import CliRunner
+from harness.policies.checkpoint import save_checkpoint
+from harness.policies.rmpc import PRESETS, Arch
+from harness.policies.training import Trainer, TrainSettings
+from harness.solvers import solver_status
 
 from harness.cli import main
 from harness.commands.bench import ROOT, SUITE
@@ -27,10 +31,6 @@ from harness.timing.latency import (
     request_environment,
 )
 from harness.timing.runs import BenchReportError
-from policies.checkpoint import save_checkpoint
-from policies.rmpc import PRESETS, Arch
-from policies.training import Trainer, TrainSettings
-from solvers import solver_status
 
 PROBLEM = "double_integrator"
 MODULE = SUITE / "test_problem_latency.py"

@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 import torch
+from harness.policies.base import PolicyError
+from harness.policies.rmpc import PRESETS, Arch, RMPCPolicy, build_net, parse_arch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from policies.base import PolicyError
-from policies.rmpc import PRESETS, Arch, RMPCPolicy, build_net, parse_arch
 from tests.conftest import sample_points
 
 TINY = Arch(hidden=8, head=(8, 8), activation="relu")
@@ -85,7 +85,7 @@ def test_architectures_parse_and_bad_ones_are_refused():
 
 def test_saturated_float32_controls_stay_within_the_float64_bound(vehicle):
     """float32(0.2) = 0.2000000030 > 0.2: every learned backend must still return <= u_max."""
-    from policies.native import NativeRMPC
+    from harness.policies.native import NativeRMPC
 
     torch.manual_seed(0)
     net = build_net(vehicle, parse_arch("gru=8,head=8x2,act=relu"))

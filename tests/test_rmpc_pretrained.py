@@ -15,13 +15,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from harness.policies import load_policy
+from harness.solvers import get_solver
 
 from harness.dataset import build_dataset, load_dataset
 from harness.metrics import policy_error
 from harness.problems import get_problem
 from harness.sampling import make_sampler
-from policies import load_policy
-from solvers import get_solver
 
 ROOT = Path(__file__).resolve().parents[1]
 PRETRAINED = ROOT / "policies" / "pretrained" / "vehicle-rmpc.pt"
@@ -51,7 +51,7 @@ def test_pretrained_vehicle_policy_is_within_2_percent_for_every_horizon(held_ou
 
 
 def test_pretrained_checkpoint_records_how_it_was_made():
-    from policies.checkpoint import load_checkpoint
+    from harness.policies.checkpoint import load_checkpoint
 
     config = load_checkpoint(PRETRAINED, "rmpc").config
     training = config["training"]

@@ -6,6 +6,10 @@ import copy
 import numpy as np
 import pytest
 import torch
+from harness.policies import load_policy
+from harness.policies.rmpc import Arch, build_net
+from harness.policies.training import rollout_cost
+from harness.solvers import Solution, get_solver
 
 from harness.ops import numpy_ops
 from harness.sampling import make_sampler, parse_reference
@@ -20,10 +24,6 @@ from harness.simulation import (
     shrinking_horizon_rollout,
     simulate,
 )
-from policies import load_policy
-from policies.rmpc import Arch, build_net
-from policies.training import rollout_cost
-from solvers import Solution, get_solver
 
 REFERENCE, _ = parse_reference("sine:amplitude=1,period=5")
 

@@ -2,9 +2,9 @@
 
 import numpy as np
 import pytest
+from harness.solvers import SolverError, get_solver
 
 from harness.problems import get_problem
-from solvers import SolverError, get_solver
 from tests.conftest import sample_points
 
 SOLVERS = ["ipopt", "bonmin", "fatrop", "sqpmethod"]
@@ -17,7 +17,7 @@ def lq_solvers(lq):
 
 @pytest.fixture(scope="module")
 def vehicle_solvers(vehicle):
-    """One solve per call (the backends compared, not the multistart of :mod:`solvers.starts`)."""
+    """One solve per call (the backends compared, not the multistart of :mod:`harness.solvers.starts`)."""
     return {name: get_solver(name, vehicle, starts=None) for name in SOLVERS}
 
 

@@ -15,14 +15,14 @@ import casadi
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from harness.solvers import Starts, get_solver
+from harness.solvers.starts import MultistartSolver, horizon_inconsistencies
 
 from harness.checks.data_bellman import check_dataset_bellman
 from harness.cli import main
 from harness.dataset import build_dataset, check_dataset, describe, load_dataset
 from harness.problems import Params, Problem, get_problem
 from harness.sampling import make_sampler
-from solvers import Starts, get_solver
-from solvers.starts import MultistartSolver, horizon_inconsistencies
 
 
 @dataclasses.dataclass(frozen=True)

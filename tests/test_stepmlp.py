@@ -6,15 +6,15 @@ import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
+from harness.policies import load_policy
+from harness.policies.base import PolicyError
+from harness.policies.checkpoint import Checkpoint, CheckpointError, load_checkpoint, save_checkpoint
+from harness.policies.rmpc import Arch
+from harness.policies.stepmlp import StepMLPPolicy, build_stepmlp
+from harness.policies.training import Evaluator, Trainer
 
 from harness.cli import main
 from harness.problems import get_problem
-from policies import load_policy
-from policies.base import PolicyError
-from policies.checkpoint import Checkpoint, CheckpointError, load_checkpoint, save_checkpoint
-from policies.rmpc import Arch
-from policies.stepmlp import StepMLPPolicy, build_stepmlp
-from policies.training import Evaluator, Trainer
 from tests import test_training
 from tests.conftest import sample_points
 from tests.test_training import held_out_cost, settings

@@ -8,15 +8,12 @@ import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
-
-from harness.cli import main
-from harness.problems import DoubleIntegrator
-from policies import load_policy
-from policies.base import PolicyError
-from policies.checkpoint import CheckpointError, save_checkpoint
-from policies.rmpc import Arch
-from policies.runs import train_runs
-from policies.training import (
+from harness.policies import load_policy
+from harness.policies.base import PolicyError
+from harness.policies.checkpoint import CheckpointError, save_checkpoint
+from harness.policies.rmpc import Arch
+from harness.policies.runs import train_runs
+from harness.policies.training import (
     COSINE_FLOOR,
     Evaluator,
     Trainer,
@@ -26,6 +23,9 @@ from policies.training import (
     rmpc_objective,
     rollout_terms,
 )
+
+from harness.cli import main
+from harness.problems import DoubleIntegrator
 
 TINY = Arch(hidden=8, head=(8,), activation="relu")
 LQ = {"name": "lq", "params": {}}
@@ -232,7 +232,7 @@ def test_cli_resume_continues_and_refuses_other_settings(tmp_path):
 
 
 def test_cli_cosine_schedule_decays_over_the_given_iterations(tmp_path):
-    from policies.checkpoint import load_checkpoint
+    from harness.policies.checkpoint import load_checkpoint
 
     out = tmp_path / "p.pt"
     res = train(

@@ -9,14 +9,11 @@ import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
-
-from harness.cli import main
-from harness.problems import DoubleIntegrator
-from policies.base import PolicyError
-from policies.checkpoint import load_checkpoint, save_checkpoint
-from policies.mlp import MLPBank
-from policies.rmpc import Arch, build_net
-from policies.training import (
+from harness.policies.base import PolicyError
+from harness.policies.checkpoint import load_checkpoint, save_checkpoint
+from harness.policies.mlp import MLPBank
+from harness.policies.rmpc import Arch, build_net
+from harness.policies.training import (
     CONSTRAINT_PENALTY,
     Trainer,
     TrainSettings,
@@ -25,6 +22,9 @@ from policies.training import (
     rollout_cost,
     rollout_terms,
 )
+
+from harness.cli import main
+from harness.problems import DoubleIntegrator
 
 N = 5
 A = 0.5  # the constant control of every hand computation

@@ -120,9 +120,10 @@ CACHE_VARIABLES = ("RMPC_HARNESS_CACHE", "RMPC_ACADOS_CACHE", "RMPC_NATIVE_CACHE
 
 
 def test_every_cache_root_is_under_xdg_cache_home(tmp_path, monkeypatch):
+    from harness.policies import native
+    from harness.solvers import acados
+
     from harness import mpc_cache
-    from policies import native
-    from solvers import acados
 
     for name in CACHE_VARIABLES:
         monkeypatch.delenv(name, raising=False)
@@ -134,9 +135,10 @@ def test_every_cache_root_is_under_xdg_cache_home(tmp_path, monkeypatch):
 
 
 def test_the_cache_variables_still_win_over_xdg_cache_home(tmp_path, monkeypatch):
+    from harness.policies import native
+    from harness.solvers import acados
+
     from harness import mpc_cache
-    from policies import native
-    from solvers import acados
 
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
     for name in CACHE_VARIABLES:

@@ -109,8 +109,9 @@ def test_a_bad_point_on_the_command_line_is_one_line(args, message):
 
 
 def test_check_point_and_the_solver_raise_domain_errors_for_any_bad_input(vehicle):
+    from harness.solvers import get_solver
+
     from harness.errors import HarnessError
-    from solvers import get_solver
 
     for x0, ref, horizon in [
         (["a", 0, 0, 0], [0.3], 1),

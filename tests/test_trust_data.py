@@ -142,10 +142,9 @@ def test_os_abort_in_a_manifest_is_refused_not_called(data, tmp_path):
 def _vehicle_checkpoint(path, problem_spec):
     """A tiny vehicle checkpoint whose stored problem is then replaced (and the file resealed)."""
     import torch  # noqa: F401 - the training stack
-
-    from policies.checkpoint import save_checkpoint
-    from policies.rmpc import Arch
-    from policies.training import Trainer, TrainSettings
+    from harness.policies.checkpoint import save_checkpoint
+    from harness.policies.rmpc import Arch
+    from harness.policies.training import Trainer, TrainSettings
 
     settings = TrainSettings(
         problem={"name": "vehicle"}, arch=Arch(hidden=4, head=(4,)), horizons=(2,), batch=4
@@ -158,10 +157,11 @@ def _vehicle_checkpoint(path, problem_spec):
 
 
 def test_checkpoint_with_an_import_path_problem_imports_nothing(sentinel, tmp_path):
+    from harness.policies import load_policy
+    from harness.policies.base import PolicyError
+    from harness.policies.training import Trainer
+
     from harness.problems import ProblemError
-    from policies import load_policy
-    from policies.base import PolicyError
-    from policies.training import Trainer
 
     spec, marker = sentinel
     ckpt = _vehicle_checkpoint(tmp_path / "p.pt", {"name": spec, "params": {}})
@@ -176,8 +176,8 @@ def test_checkpoint_with_an_import_path_problem_imports_nothing(sentinel, tmp_pa
 
 
 def test_export_sidecar_with_an_import_path_problem_imports_nothing(sentinel, tmp_path):
-    from policies import load_policy
-    from policies.base import PolicyError
+    from harness.policies import load_policy
+    from harness.policies.base import PolicyError
 
     spec, marker = sentinel
     model = tmp_path / "p.onnx"

@@ -382,9 +382,10 @@ def test_a_threshold_given_twice_is_refused(tmp_path):
 
 
 def test_a_key_given_twice_in_a_budget_profile_reference_or_solver_policy_is_refused(lq):
+    from harness.policies import load_policy
+
     from harness.checks.anytime import AnytimeError, budget_profile
     from harness.sampling import parse_reference
-    from policies import load_policy
 
     with pytest.raises(AnytimeError, match="low given twice"):
         budget_profile("random:low=1,high=5,low=2", 10.0, 5)
@@ -395,8 +396,8 @@ def test_a_key_given_twice_in_a_budget_profile_reference_or_solver_policy_is_ref
 
 
 def test_a_key_given_twice_in_an_architecture_is_refused():
-    from policies.base import PolicyError
-    from policies.rmpc import parse_arch
+    from harness.policies.base import PolicyError
+    from harness.policies.rmpc import parse_arch
 
     assert parse_arch("gru=8,head=8x2").hidden == 8
     with pytest.raises(PolicyError, match="gru given twice"):

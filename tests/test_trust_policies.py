@@ -17,17 +17,17 @@ import casadi
 import pytest
 import torch
 from click.testing import CliRunner
+from harness.policies import load_policy
+from harness.policies.base import PolicyError
+from harness.policies.checkpoint import FORMAT, CheckpointError, _digest, load_checkpoint, save_checkpoint
+from harness.policies.export import export_policy, to_casadi_function
+from harness.policies.rmpc import Arch
+from harness.policies.training import Trainer, TrainSettings
 
 from harness.cli import main
 from harness.dataset import build_dataset
 from harness.io import OutputError
 from harness.problems import get_problem
-from policies import load_policy
-from policies.base import PolicyError
-from policies.checkpoint import FORMAT, CheckpointError, _digest, load_checkpoint, save_checkpoint
-from policies.export import export_policy, to_casadi_function
-from policies.rmpc import Arch
-from policies.training import Trainer, TrainSettings
 
 ROOT = Path(__file__).resolve().parents[1]
 PRETRAINED = ROOT / "policies" / "pretrained" / "vehicle-rmpc.pt"
@@ -188,7 +188,7 @@ def test_casadi_plugins_and_debug_streams_are_refused(tmp_path):
 
 
 def test_a_harness_casadi_export_passes_the_scan(tmp_path, checkpoint):
-    from policies.casadi_backend import scan_casadi
+    from harness.policies.casadi_backend import scan_casadi
 
     export_policy(f"rmpc:{checkpoint}", "casadi", tmp_path / "p.casadi")
     assert scan_casadi((tmp_path / "p.casadi").read_bytes()) is None
@@ -229,7 +229,7 @@ def test_a_resume_state_without_its_digest_loads_as_a_policy_but_is_not_resumed(
 
 
 def test_resume_digest_is_deterministic_and_old_digests_are_unchanged(tmp_path, checkpoint):
-    from policies.checkpoint import resume_digest
+    from harness.policies.checkpoint import resume_digest
 
     ckpt = load_checkpoint(checkpoint)
     shuffled = {k: ckpt.resume[k] for k in reversed(list(ckpt.resume))}

@@ -9,6 +9,7 @@ import json
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from harness.policies.exact import ClosedFormPolicy
 
 from harness import verify
 from harness.checks import Check, Section
@@ -20,7 +21,6 @@ from harness.experiments.records import VERIFY_TYPES, wrong_type
 from harness.problems import get_problem
 from harness.report import SCHEMA, check_verdicts, render_markdown, verify_status
 from harness.stats import Guarantee, clopper_pearson_upper
-from policies.exact import ClosedFormPolicy
 from tests.test_trust_suite import _vehicle_mlp_row_after, committed_copy
 
 #: the planted defect: 37% of the control range added on the upper half of the first state's box

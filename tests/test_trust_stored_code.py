@@ -19,15 +19,15 @@ import casadi
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from harness.policies import load_policy
+from harness.policies.base import PolicyError
+from harness.solvers import SolverError, get_solver
+from harness.solvers.certificate import Certifier
 
 from harness.cli import main
 from harness.dataset import DatasetError, build_dataset, load_dataset, read_manifest
 from harness.problems import get_problem
 from harness.problems.lq import LinearVehicle
-from policies import load_policy
-from policies.base import PolicyError
-from solvers import SolverError, get_solver
-from solvers.certificate import Certifier
 from tests.test_trust_policies import EVIL_C, harness_cli, one_error_line, shaped_function, write_sidecar
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -112,7 +112,7 @@ HARMLESS = [
 
 @pytest.mark.parametrize(("solver", "options", "named"), HOSTILE)
 def test_stored_options_off_the_allow_list_are_refused_by_name(solver, options, named):
-    from solvers.stored_options import check_stored_options, stored_options_problem
+    from harness.solvers.stored_options import check_stored_options, stored_options_problem
 
     why = stored_options_problem(solver, options)
     assert why is not None and f"'{named}'" in why and "\n" not in why, why
@@ -122,7 +122,7 @@ def test_stored_options_off_the_allow_list_are_refused_by_name(solver, options, 
 
 @pytest.mark.parametrize(("solver", "options"), HARMLESS)
 def test_harmless_stored_options_pass(solver, options):
-    from solvers.stored_options import stored_options_problem
+    from harness.solvers.stored_options import stored_options_problem
 
     assert stored_options_problem(solver, options) is None
 
@@ -130,8 +130,8 @@ def test_harmless_stored_options_pass(solver, options):
 def test_the_allow_lists_agree_with_how_each_plugin_reads_its_options():
     """A bare key the allow-list reads as a plugin option (``tol`` -> ``ipopt.tol``) is one the
     solver prefixes too, and every top-level one it allows is top-level for the solver as well."""
-    from solvers.casadi_nlp import PLUGIN_DEFAULTS, plugin_key
-    from solvers.stored_options import CASADI
+    from harness.solvers.casadi_nlp import PLUGIN_DEFAULTS, plugin_key
+    from harness.solvers.stored_options import CASADI
 
     for plugin in PLUGIN_DEFAULTS:
         top, own = CASADI[plugin]
@@ -347,7 +347,7 @@ _RETAMPER = """
 import json, sys
 import numpy as np
 from harness.problems import get_problem
-from solvers import SolverError, get_solver
+from harness.solvers import SolverError, get_solver
 solver = get_solver("acados", get_problem("lq"))
 solver.solve(np.zeros(4), np.zeros((2, 1)), 1)
 entry = solver.library()
@@ -516,7 +516,7 @@ def test_every_casadi_option_that_writes_or_prints_is_checked(kind, tmp_path, mo
     """Each option CasADi lists whose name says it dumps, prints, traces or is verbose is either
     checked, or is not kept by serialization (so a file cannot set it)."""
     monkeypatch.chdir(tmp_path)  # building a Function with a dump option writes f.casadi here
-    from policies.casadi_backend import PRINTING_FLAGS, QUIET_OPTIONS
+    from harness.policies.casadi_backend import PRINTING_FLAGS, QUIET_OPTIONS
 
     checked = {name for name, _ in QUIET_OPTIONS} | set(PRINTING_FLAGS)
     noisy = [
@@ -578,7 +578,7 @@ def test_dataset_check_refuses_stored_option_values_a_solver_would_refuse(
     ],
 )
 def test_stored_option_values_outside_their_range_are_refused_by_name(solver, options, named):
-    from solvers.stored_options import stored_options_problem
+    from harness.solvers.stored_options import stored_options_problem
 
     why = stored_options_problem(solver, options)
     assert why is not None and f"'{named}'" in why and "\n" not in why, why

@@ -6,13 +6,13 @@ import json
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from harness.policies.checkpoint import save_checkpoint
+from harness.policies.exact import ZeroPolicy
+from harness.policies.rmpc import Arch
+from harness.policies.training import Trainer, TrainSettings
 
 from harness.cli import main
 from harness.dataset import build_dataset
-from policies.checkpoint import save_checkpoint
-from policies.exact import ZeroPolicy
-from policies.rmpc import Arch
-from policies.training import Trainer, TrainSettings
 
 
 @pytest.fixture(scope="module")
@@ -115,8 +115,9 @@ def test_workers_must_be_positive(lq_data, tmp_path):
 
 def test_zero_policy_stays_a_policy():
     """The contract wrapper passes good answers through as float arrays (sanity for the above)."""
+    from harness.policies.base import checked_controls
+
     from harness.problems import get_problem
-    from policies.base import checked_controls
 
     u = checked_controls(ZeroPolicy(get_problem("lq")), np.zeros((2, 4)), np.zeros((2, 3, 1)))
     assert u.shape == (2, 3, 1) and u.dtype == float

@@ -5,13 +5,13 @@ import json
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from harness.policies.exact import ZeroPolicy
 
 from harness import verify as run_verify
 from harness.checks import VerifyError
 from harness.cli import main
 from harness.dataset import build_dataset
 from harness.problems import get_problem
-from policies.exact import ZeroPolicy
 
 SMALL = ["--initial-states", "2", "--steps", "15", "--workers", "1"]
 NO_PLANT = "policy_error,bellman,closed_loop,bounds"

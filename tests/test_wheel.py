@@ -84,7 +84,7 @@ def test_harness_comes_from_the_wheel_not_the_checkout(installed):
         [
             str(bin_dir / "python"),
             "-c",
-            "import harness, policies; print(harness.__file__, policies.__file__)",
+            "import harness, harness.policies; print(harness.__file__, harness.policies.__file__)",
         ],
         work,
     )

@@ -4,7 +4,7 @@ For each budget profile (``constant``, ``random[:low=..,high=..,seed=..]`` with 
 ms, or ``trace:FILE`` with one budget in ms per line, repeated if shorter than the run)
 three controllers drive the nominal model with the same reference:
 
-- **anytime**: the RMPC policy under :class:`~policies.anytime.AnytimeController`,
+- **anytime**: the RMPC policy under :class:`~harness.policies.anytime.AnytimeController`,
   ``k`` cycles per step, as many as fit;
 - **fixed**: the same policy at the fixed cycle count ``c`` whose worst-case time
   (the 99th percentile of 200 timed evaluations before the runs) fits the smallest
@@ -19,7 +19,7 @@ three controllers drive the nominal model with the same reference:
 Passed when, in every profile, (1) the controller's guarantee held in every step that was
 not *forced* (a forced step's budget could not hold even the first cycle, which then runs
 anyway; they are counted apart): the overrun was at most the step's last cycle plus its
-output (``policies.anytime``; a step beyond that is a controller bug, not the platform);
+output (``harness.policies.anytime``; a step beyond that is a controller bug, not the platform);
 (2) in at least 99% of those steps it was at most the longest cycle, the stricter "one
 cycle": it holds when the output took no longer than its estimate (the reserve). The rest
 is the platform: in a VM, time the hypervisor takes looks like CPU time to the guest, so it
@@ -42,6 +42,8 @@ from typing import Any
 import numpy as np
 
 from harness.checks.base import Check, Context, Section, VerifyError
+from harness.policies.anytime import AnytimeController, RecurrentStepper, recurrent_stepper
+from harness.policies.base import Policy, PolicyError
 from harness.problems import Problem, parse_overrides
 from harness.progress import bar
 from harness.report import pyplot, save_figure
@@ -53,9 +55,7 @@ from harness.simulation import (
     shift_warm,
     simulate,
 )
-from policies.anytime import AnytimeController, RecurrentStepper, recurrent_stepper
-from policies.base import Policy, PolicyError
-from solvers import get_solver
+from harness.solvers import get_solver
 
 DEFAULT_PROFILES = ("constant", "random")
 #: budget levels for exact MPC (ipopt's max_cpu_time is fixed when its NLP is built)

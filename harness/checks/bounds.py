@@ -5,7 +5,7 @@ controls of every other check (dataset inputs, Bellman rollouts, closed loops) a
 not a sample.
 
 For a network that squashes its output (``squashed = True``: the torch, ONNX and CasADi
-backends compute ``u = mid + half tanh(y)`` inside the network, and :func:`policies.base.to_bounds`
+backends compute ``u = mid + half tanh(y)`` inside the network, and :func:`harness.policies.base.to_bounds`
 then clips only float32 rounding), the bounds hold by construction and the pass says nothing
 about the network. The section then also reports the pre-saturation excursion, recovered
 exactly from each output as ``y = atanh((u - mid) / half)``: how often the network's linear

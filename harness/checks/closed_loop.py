@@ -434,7 +434,7 @@ def cycles_not_gated(section: Section) -> str:
 
 def validate_closed_loop(ctx: Context) -> None:
     """The MPC solver and its options must build for the problem before any run starts."""
-    from solvers import SolverError, get_solver
+    from harness.solvers import SolverError, get_solver
 
     try:
         get_solver(ctx.settings.mpc_solver, ctx.problem, dict(ctx.settings.mpc_options))

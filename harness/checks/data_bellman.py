@@ -19,9 +19,9 @@ from harness.dataset import DatasetArrays, load_dataset, read_manifest
 from harness.parallel import cached_solver, executor, run_tasks
 from harness.problems import get_problem
 from harness.progress import bar
-from solvers import SolverError
-from solvers.starts import horizon_inconsistencies
-from solvers.stored_options import check_stored_options
+from harness.solvers import SolverError
+from harness.solvers.starts import horizon_inconsistencies
+from harness.solvers.stored_options import check_stored_options
 
 #: samples per task sent to a worker
 CHUNK = 8
@@ -78,7 +78,7 @@ def check_dataset_bellman(
     A tail is flagged when a deviation exceeds ``tol`` or its solve fails; a stored row
     whose own solve failed is flagged once (``i = 0``, status ``failed in dataset``), and so
     is a certified row that is a local optimum: flagged so by its build, or beaten by a
-    neighbouring horizon's solution (:func:`solvers.starts.horizon_inconsistencies`; these
+    neighbouring horizon's solution (:func:`harness.solvers.starts.horizon_inconsistencies`; these
     are counted as ``local_optima`` per horizon). ``passed`` means nothing was flagged.
     """
     take = len(data.sample_id) if samples is None else min(int(samples), len(data.sample_id))

@@ -49,6 +49,7 @@ from harness.checks.base import Check, Context, Section, Threshold, VerifyError
 from harness.checks.closed_loop import validate_closed_loop
 from harness.io import write_atomic
 from harness.parallel import cached_solver
+from harness.policies.base import checked_controls
 from harness.problems import Problem
 from harness.report import pyplot, save_figure
 from harness.sampling import FAMILIES, Sampler, _range, make_sampler
@@ -60,7 +61,6 @@ from harness.simulation import (
     reference_values,
     simulate,
 )
-from policies.base import checked_controls
 
 #: the most exact solves per N and arm, and closed loops per arm (each ``--steps`` MPC solves), a run takes
 MAX_BUDGET, MAX_LOOPS = 100_000, 10_000

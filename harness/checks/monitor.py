@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from policies.base import Policy, checked_controls
+from harness.policies.base import Policy, checked_controls
 
 
 class BoundsMonitor:
-    """A :class:`~policies.base.Policy` that forwards to ``policy``, holds every answer to the
-    output contract (:func:`~policies.base.checked_controls`) and records bound violations.
+    """A :class:`~harness.policies.base.Policy` that forwards to ``policy``, holds every answer to the
+    output contract (:func:`~harness.policies.base.checked_controls`) and records bound violations.
 
     ``inf`` is a violation; NaN is a missing answer (a fixed-horizon backend leaves the columns it
     has no network for NaN), counted as ``missing``: the check that needed the column fails there.

@@ -3,8 +3,7 @@
 from __future__ import annotations
 
 import click
-
-from policies.export import FORMATS, export_policy
+from harness.policies.export import FORMATS, export_policy
 
 
 @click.command()

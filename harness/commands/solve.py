@@ -9,6 +9,7 @@ from typing import Any
 
 import click
 import numpy as np
+from harness.solvers import Solution, Starts, get_solver
 
 from harness.cliutil import BadInput, parse_floats, parse_key_values, problem_option, starts_options
 from harness.dataset.points import iter_point_lines
@@ -16,7 +17,6 @@ from harness.errors import HarnessError
 from harness.io import strict_json
 from harness.problems import Problem, ProblemError, get_problem
 from harness.ranges import parse_int_list
-from solvers import Solution, Starts, get_solver
 
 
 def problem_and_solver(

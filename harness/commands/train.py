@@ -6,14 +6,14 @@ from pathlib import Path
 from typing import Any
 
 import click
+from harness.policies.rmpc import parse_arch
+from harness.policies.runs import run_paths, train_runs
+from harness.policies.training import CONSTRAINT_PENALTY, KINDS, OBJECTIVES, SCHEDULES, Trainer, TrainSettings
 
 from harness.cliutil import MAX_PROCESSES, BadInput, problem_option
 from harness.problems import get_problem
 from harness.ranges import parse_int_list
 from harness.sampling import load_spec
-from policies.rmpc import parse_arch
-from policies.runs import run_paths, train_runs
-from policies.training import CONSTRAINT_PENALTY, KINDS, OBJECTIVES, SCHEDULES, Trainer, TrainSettings
 
 #: options a resumed run takes from its checkpoint; giving a different value is an error
 FIXED_ON_RESUME = (

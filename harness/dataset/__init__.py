@@ -20,11 +20,11 @@ cost           double                     V = sum of the problem's stage costs
 status         string                     the solver's return status
 success        bool                       the solver's own word (failed rows are kept)
 verdict        string                     the harness's: optimal, uncertified, infeasible,
-                                          solver_failed (:mod:`solvers.certificate`)
+                                          solver_failed (:mod:`harness.solvers.certificate`)
 primal_infeasibility, stationarity, complementarity
                double                     the certificate's residuals (NaN: no solution)
 retried        bool                       the first start was not certified; others were tried
-starts         int32                      starts tried (:mod:`solvers.starts`: the previous
+starts         int32                      starts tried (:mod:`harness.solvers.starts`: the previous
                                           horizon's optimum, cold, constant levels, single
                                           shooting, then neighbouring horizons' solutions)
 start          string                     the start that gave the kept solution

@@ -32,9 +32,9 @@ from harness.parallel import cached_problem, cached_solver, executor, run_tasks
 from harness.problems import Problem
 from harness.progress import bar as progress_bar
 from harness.sampling import make_sampler
-from solvers import Starts
-from solvers.options import parse_option_value
-from solvers.stored_options import check_stored_options
+from harness.solvers import Starts
+from harness.solvers.options import parse_option_value
+from harness.solvers.stored_options import check_stored_options
 
 DEFAULT_PART_SIZE = 25
 #: the longest horizon a build accepts (the sampler holds samples x N_max references in memory)
@@ -65,7 +65,7 @@ def build_dataset(
     ``pool`` runs the parts on an executor that is already up (from :func:`executor`,
     so several builds share the workers and their built solvers) instead of a new one.
     Each label is the best certified solution from the structured ``starts``
-    (:class:`solvers.Starts`, or ``(mode, random draws)`` as ``--starts`` and ``--random-starts``
+    (:class:`harness.solvers.Starts`, or ``(mode, random draws)`` as ``--starts`` and ``--random-starts``
     say; None: the problem's default), the draws seeded by ``seed``.
     Raises :class:`DatasetError`, ``ProblemError`` or ``SolverError`` on bad input before
     any solve starts.

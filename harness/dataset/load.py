@@ -29,8 +29,8 @@ from harness.dataset.store import (
     starts_text,
 )
 from harness.problems import Problem, ProblemError, problem_from_stored
-from solvers.certificate import TOLERANCES
-from solvers.starts import GAP_TOL, TIE_TOL, horizon_inconsistencies
+from harness.solvers.certificate import TOLERANCES
+from harness.solvers.starts import GAP_TOL, TIE_TOL, horizon_inconsistencies
 
 #: the columns the summary reads
 SUMMARY_COLUMNS = [
@@ -114,7 +114,7 @@ def _search_problem(table: pa.Table, spec: dict[str, Any]) -> str | None:
     """Why a part's record of how its rows were found is not the spec's or not possible: the starts
     it was built from (its metadata), and each row's ``starts`` (>= 1, and >= 1 + the random draws
     of an exhaustive search), ``start`` (named), ``start_gap`` (NaN, or finite and not below
-    -:data:`~solvers.starts.TIE_TOL`) and ``local_optimum`` (only on a certified row)."""
+    -:data:`~harness.solvers.starts.TIE_TOL`) and ``local_optimum`` (only on a certified row)."""
     stored = (table.schema.metadata or {}).get(STARTS_KEY)
     if stored != starts_text(spec["starts"]):
         said = "no record" if stored is None else stored.decode(errors="replace")

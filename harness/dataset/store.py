@@ -28,8 +28,8 @@ from harness.dataset.schema import DatasetError, schema
 from harness.io import InputError, read_json, write_atomic
 from harness.machine import versions
 from harness.problems import ProblemError, parse_stored_spec, problem_from_stored
-from solvers.starts import LEVELS, MAX_RANDOM_STARTS
-from solvers.stored_options import stored_options_problem
+from harness.solvers.starts import LEVELS, MAX_RANDOM_STARTS
+from harness.solvers.stored_options import stored_options_problem
 
 log = logging.getLogger(__name__)
 
@@ -51,7 +51,8 @@ def starts_text(starts: dict[str, Any]) -> bytes:
 
 
 def starts_problem(starts: Any) -> str | None:
-    """Why a stored ``spec.starts`` is not the :meth:`solvers.Starts.spec` of a build (None: it is)."""
+    """Why a stored ``spec.starts`` is not the :meth:`~harness.solvers.Starts.spec` of a build (None if it
+    is)."""
     if not isinstance(starts, dict) or set(starts) != {"exhaustive", "random", "seed", "levels"}:
         return "must be {exhaustive, random, seed, levels}"
     if not isinstance(starts["exhaustive"], bool):

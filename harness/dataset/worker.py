@@ -15,9 +15,9 @@ import numpy as np
 
 from harness.parallel import cached_problem, cached_solver
 from harness.problems import Problem
-from solvers import Solution, Solver, SolverError
-from solvers.certificate import TOLERANCES
-from solvers.starts import guess, horizon_inconsistencies
+from harness.solvers import Solution, Solver, SolverError
+from harness.solvers.certificate import TOLERANCES
+from harness.solvers.starts import guess, horizon_inconsistencies
 
 log = logging.getLogger(__name__)
 
@@ -41,7 +41,7 @@ def _cost(sol: Solution) -> float:
 def solve_point(solver: Solver, pb: Problem, x0: np.ndarray, ref: np.ndarray, horizons: list[int]) -> dict:
     """Every horizon of one point: each solved from its structured starts with the previous
     horizon's optimum first, then re-solved from any neighbouring horizon's solution that beats it
-    (:func:`solvers.starts.horizon_inconsistencies`) until none does or none of those re-solves
+    (:func:`harness.solvers.starts.horizon_inconsistencies`) until none does or none of those re-solves
     improves. Returns ``N -> Solution`` (its ``search`` counts every start tried)."""
     sols: dict[int, Solution] = {}
     previous = None

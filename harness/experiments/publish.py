@@ -79,7 +79,7 @@ def publish(out: Path, dest: Path, skip: tuple[str, ...] = ("vehicle",)) -> list
     run with other hard links (possibly to a file outside it) is not shipped. Each file is written
     atomically (a link at the destination is replaced, never written through), the manifest last.
     """
-    from policies.runs import _is_checkpoint, _is_log  # torch: only when publishing
+    from harness.policies.runs import _is_checkpoint, _is_log  # torch: only when publishing
 
     at = SuiteLayout(out)
     path = at.record

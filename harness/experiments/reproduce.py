@@ -26,11 +26,11 @@ from harness.experiments.pipeline import RunError, Stage, read_record
 from harness.experiments.profiles import resolve
 from harness.experiments.stages import bench_stage, dataset_stage, parallel, train_stage, verify_stage
 from harness.io import InputError, make_folder, read_json, strict_json, write_text_atomic
+from harness.policies.loaders import PRETRAINED as SHIPPED_POLICIES
 from harness.problems import get_problem
 from harness.report import check_verdicts, format_table, pyplot, save_figure, verify_status
 from harness.sampling import SAMPLERS
 from harness.stats import bootstrap_ci
-from policies.loaders import PRETRAINED as SHIPPED_POLICIES
 
 PRETRAINED = SHIPPED_POLICIES / "vehicle-rmpc.pt"
 

@@ -36,7 +36,7 @@ from typing import Any
 from harness.experiments.layout import SuiteLayout
 from harness.experiments.pipeline import Call, Run, RunError, Stage, StageFailed
 from harness.experiments.stages import bench_stage, dataset_stage, parallel, train_stage, verify_stage
-from harness.parallel import SchedulerError
+from harness.parallel import SchedulerError, connect
 from harness.problems import Problem, get_problem, parse_overrides, problem_from_stored
 
 #: learned policies of the suite: name -> ``harness train`` options (besides the shared ones)
@@ -353,15 +353,9 @@ def dask_call(address: str) -> Iterator[Call]:
     :data:`CONNECT_TIMEOUT`) is a one-line :class:`~harness.parallel.SchedulerError`: enter this
     before anything is run or written.
     """
-    from dask.distributed import Client
-
     if not address.strip():
         raise SchedulerError("--scheduler needs an address, e.g. tcp://host:8786")
-    try:
-        client = Client(address, timeout=CONNECT_TIMEOUT)
-    except (OSError, ValueError, TypeError) as err:
-        why = str(err).partition("\n")[0] or type(err).__name__
-        raise SchedulerError(f"cannot use the Dask scheduler {address!r}: {why}") from None
+    client = connect(address, CONNECT_TIMEOUT)
 
     def call(command: list[str]) -> int:
         return int(client.submit(subprocess.call, list(command), pure=False).result())

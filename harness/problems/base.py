@@ -194,7 +194,7 @@ class Problem(ABC):
     #: e.g. sqpmethod without Hessian convexification where CasADi's eigen-reflect fails
     solver_options: dict[str, dict[str, Any]] = {}
     #: True only when every N-step problem is convex, so a certified optimum is the optimum; a
-    #: problem that does not say so gets the structured multistart of :mod:`solvers.starts`
+    #: problem that does not say so gets the structured multistart of :mod:`harness.solvers.starts`
     convex: bool = False
     #: Box the default sampler draws ``x0`` from; also used to normalise inputs.
     x0_low: np.ndarray

@@ -64,7 +64,7 @@ def parse_problems(text: str | None) -> list[str]:
 
 def default_policies(problems: Sequence[str]) -> dict[str, list[str]]:
     """The shipped RMPC policy of every problem that has one (``rmpc:pretrained/NAME``)."""
-    from policies.loaders import shipped
+    from harness.policies.loaders import shipped
 
     ours = set(shipped("rmpc"))
     return {p: [f"rmpc:pretrained/{p}"] for p in problems if f"pretrained/{p}" in ours}
@@ -111,7 +111,7 @@ def policy_option(value: str, problems: Sequence[str]) -> tuple[str, str]:
 
 def load_latency_policy(problem: Problem, spec: str) -> Any:
     """The policy ``spec`` for ``problem``; it must answer at c = ``problem.N_max`` (the timed step)."""
-    from policies import load_policy
+    from harness.policies import load_policy
 
     try:
         policy = load_policy(spec, problem)

@@ -308,7 +308,7 @@ def markdown(
         "certificate included; `policy` an RMPC backend at c = N. Only `solver` rows are ever a "
         'reference ("ipopt", "fastest exact").',
         "- certified: the share of the timed problems whose `get_solver(...).solve` solution is "
-        "certified optimal (solvers.certificate); for `rti` the share whose QP succeeded and the "
+        "certified optimal (harness.solvers.certificate); for `rti` the share whose QP succeeded and the "
         "largest distance of its controls from ipopt's optimum.",
         "",
     ]

@@ -34,6 +34,7 @@ import numpy as np
 import pytest
 import torch
 
+from harness.policies.loaders import PRETRAINED
 from harness.sampling import parse_reference
 from harness.simulation import (
     MPCController,
@@ -43,9 +44,8 @@ from harness.simulation import (
     reference_values,
     simulate,
 )
-from policies.loaders import PRETRAINED
-from solvers import get_solver, solver_status
-from solvers.certificate import Certifier
+from harness.solvers import get_solver, solver_status
+from harness.solvers.certificate import Certifier
 
 HORIZON = 15
 REFERENCE = "sine:amplitude=1,period=5"
@@ -90,7 +90,7 @@ class KernelController:
 def pretrained(bench_problem):
     if not SHIPPED.exists():  # committed with the repository: missing is a broken checkout, not a skip
         pytest.fail(f"no pretrained policy at {SHIPPED} (it is committed with the repository)")
-    from policies import load_policy
+    from harness.policies import load_policy
 
     before = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -101,7 +101,7 @@ def pretrained(bench_problem):
 @pytest.fixture(scope="module")
 def make_controller(bench_problem, pretrained):
     """``make(name) -> (fresh controller factory, certified-or-None)``: backends built once."""
-    from policies.native import NativeRMPC
+    from harness.policies.native import NativeRMPC
 
     built: dict = {}
 

@@ -43,8 +43,8 @@ from harness.dataset import build_dataset
 from harness.machine import load_average
 from harness.parallel import InlineExecutor, cached_solver, executor
 from harness.problems import get_problem
-from solvers import Starts
-from solvers.casadi_nlp import CasadiSolver
+from harness.solvers import Starts
+from harness.solvers.casadi_nlp import CasadiSolver
 
 SAMPLES, DISABLED_SAMPLES, HORIZONS, PART, ROUNDS = 8, 4, range(1, 16), 2, 5
 PROBLEM, SOLVER = "vehicle", "ipopt"

@@ -22,12 +22,12 @@ import numpy as np
 import pytest
 import torch
 
+from harness.policies.anytime import AnytimeController
+from harness.policies.export import EXPORTERS, to_casadi_function
+from harness.policies.loaders import PRETRAINED
+from harness.policies.native import CompiledCasadi, NativeRMPC
+from harness.policies.rmpc import PRESETS, RMPCPolicy, build_net, load_rmpc
 from harness.timing.benchmarks.conftest import HORIZONS
-from policies.anytime import AnytimeController
-from policies.export import EXPORTERS, to_casadi_function
-from policies.loaders import PRETRAINED
-from policies.native import CompiledCasadi, NativeRMPC
-from policies.rmpc import PRESETS, RMPCPolicy, build_net, load_rmpc
 
 SHIPPED = PRETRAINED / "vehicle-rmpc.pt"
 BACKENDS = ("torch", "torchscript", "onnx", "casadi", "casadi-c", "native", "native paper")

@@ -49,7 +49,10 @@ from typing import Any
 import numpy as np
 import pytest
 
+from harness.policies.native import NativeError, NativeRMPC
+from harness.policies.rmpc import RMPCPolicy
 from harness.problems import Problem, get_problem
+from harness.solvers import SolverError, get_solver, solver_status
 from harness.timing.benchmarks.conftest import UNAVAILABLE, sample_points
 from harness.timing.benchmarks.test_policy_timing import single_thread  # noqa: F401 (a fixture, used by name)
 from harness.timing.benchmarks.test_solver_timing import (
@@ -74,9 +77,6 @@ from harness.timing.latency import (
     parse_policies,
     parse_problems,
 )
-from policies.native import NativeError, NativeRMPC
-from policies.rmpc import RMPCPolicy
-from solvers import SolverError, get_solver, solver_status
 
 PROBLEMS = parse_problems(os.environ.get(ENV_PROBLEMS))
 POLICIES = parse_policies(os.environ.get(ENV_POLICIES), PROBLEMS)

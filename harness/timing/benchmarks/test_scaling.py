@@ -8,7 +8,7 @@ one that a fixed cost still dominates (slope well below 1) without extrapolating
   policy, check ``closed_loop`` only, :data:`VERIFY_STEPS` steps, every c = 1..15, 1 worker)
   against the number of initial states, after a warm-up verify; the persistent exact-MPC cache
   is off (``mpc_cache=False``), so every run solves its MPC closed loops as a first verify does;
-- ``train_batch`` / ``train_width``: seconds per iteration of :class:`policies.training.Trainer`
+- ``train_batch`` / ``train_width``: seconds per iteration of :class:`harness.policies.training.Trainer`
   (the "fast, accurate" settings: balanced objective, lr 1e-3, 1 torch thread) against the batch
   size (small arch) and against the network width W (``gru=W,head=Wx2``, batch 256; W = 64 is the
   small preset), each after warm-up iterations.
@@ -48,11 +48,11 @@ import harness
 from harness.dataset import build_dataset
 from harness.machine import load_average
 from harness.parallel import executor
+from harness.policies.loaders import PRETRAINED
+from harness.policies.rmpc import Arch
+from harness.policies.training import Trainer, TrainSettings
 from harness.problems import get_problem
 from harness.timing.runs import loglog_fit
-from policies.loaders import PRETRAINED
-from policies.rmpc import Arch
-from policies.training import Trainer, TrainSettings
 
 DATASET_SAMPLES, DATASET_HORIZONS, DATASET_REPEATS = (4, 8, 16), range(1, 16), 3
 VERIFY_STATES, VERIFY_STEPS, VERIFY_REPEATS, DISABLED_VERIFY_STEPS = (1, 2, 4), 20, 3, 5

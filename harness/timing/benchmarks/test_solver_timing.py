@@ -16,8 +16,8 @@ Every timed problem is first checked to reach ipopt's optimum (controls within
 ``Search_Direction_Becomes_Too_Small`` at the optimum; such solves count as reached and
 are counted in ``extra_info["not_success_flagged"]``.
 
-acados (:mod:`solvers.acados`) is timed the same way: its generated solver's own call
-(``AcadosOcpSolver.solve``, through :class:`solvers.acados._Compiled`), the point and the start
+acados (:mod:`harness.solvers.acados`) is timed the same way: its generated solver's own call
+(``AcadosOcpSolver.solve``, through :class:`harness.solvers.acados._Compiled`), the point and the start
 set into it beforehand (untimed, a pytest-benchmark setup per round). Rows:
 
 - ``acados`` cold and warm (kind ``solver``): converged SQP, checked against ipopt's optimum;
@@ -48,8 +48,8 @@ import time
 import numpy as np
 import pytest
 
+from harness.solvers import Solution, get_solver, solver_status
 from harness.timing.benchmarks.conftest import HORIZONS, POINTS
-from solvers import Solution, get_solver, solver_status
 
 SOLVERS = ("ipopt", "bonmin", "fatrop", "sqpmethod")
 STARTS = ("cold", "warm")
@@ -176,7 +176,7 @@ def acados_solver(bench_problem):
         if reason is not None:  # make installs the runtime: its absence is a failure, not a skip
             pytest.fail(f"{name}: {reason}")
         if name not in cache:
-            from solvers import acados
+            from harness.solvers import acados
 
             cache[name] = {"acados": acados.AcadosSolver, "acados-rti": acados.AcadosRtiSolver}[name](
                 bench_problem, {}

@@ -7,9 +7,9 @@ the other, each as the command line in :data:`COMMANDS` says (parsed by ``harnes
 itself, so the benchmark trains exactly what the command would):
 
 - ``recommended``: the command ``harness train --help`` calls "fast, accurate", with the
-  prefix-row rollout of :func:`policies.training.rollout_terms`; budget :data:`BUDGET_S`;
+  prefix-row rollout of :func:`harness.policies.training.rollout_terms`; budget :data:`BUDGET_S`;
 - ``baseline``: the previous "fast, accurate" command (constant lr 1e-3, batch 256) on the
-  code path it ran on (the masked rollout, :func:`policies.training.masked_rollout_terms`),
+  code path it ran on (the masked rollout, :func:`harness.policies.training.masked_rollout_terms`),
   with 1 thread, the faster count of the old code (its old default of 2 gained nothing on a quiet
   machine and ran 5x slower at load 3, 20x at load 6); a shorter budget, :data:`BASELINE_BUDGET_S`.
 
@@ -57,8 +57,8 @@ from harness.commands.train import settings_from_options
 from harness.commands.train import train as train_command
 from harness.machine import load_average
 from harness.mpc_cache import default_root
-from policies import training
-from policies.training import Evaluator, Trainer
+from harness.policies import training
+from harness.policies.training import Evaluator, Trainer
 
 ROOT = Path(__file__).resolve().parents[2]
 #: in a source checkout its datasets/ folder (as the README's commands use); installed from a

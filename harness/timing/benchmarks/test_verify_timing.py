@@ -28,9 +28,9 @@ import torch
 
 from harness import build_dataset, verify
 from harness.machine import load_average
-from policies import load_policy
-from policies.checkpoint import load_checkpoint, save_checkpoint
-from policies.loaders import PRETRAINED
+from harness.policies import load_policy
+from harness.policies.checkpoint import load_checkpoint, save_checkpoint
+from harness.policies.loaders import PRETRAINED
 
 SHIPPED = PRETRAINED / "vehicle-rmpc.pt"
 #: closed-loop settings of the cache benchmark (full run, and under --benchmark-disable)
