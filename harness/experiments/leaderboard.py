@@ -413,13 +413,10 @@ def write_leaderboard(out: Path) -> Path:
         for r in t["policies"]
         if r.get("reported")
     ]
-    machine = record.get("machine", {})
     lines = [
         f"# Suite leaderboard ({record.get('profile', '?')} profile)",
         "",
-        markers.markers(SUITE)[0],
-        *summary_lines(tables, rows, failing, reported),
-        markers.markers(SUITE)[1],
+        *markers.wrap(SUITE, summary_lines(tables, rows, failing, reported)),
         "",
         "## Per problem",
         "",
@@ -440,8 +437,7 @@ def write_leaderboard(out: Path) -> Path:
         lines += [*table_lines(t), ""]
     lines += ["## Stages and their budgets", "", format_table(stage_rows(record), markdown=True), ""]
     lines += [
-        f"Versions: {', '.join(f'{k} {v}' for k, v in record.get('versions', {}).items())}; "
-        f"CPU: {machine.get('cpu', '?')} x {machine.get('cores', '?')}.",
+        records.made_with(record),
         "",
         "## Figures",
         "",

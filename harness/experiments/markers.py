@@ -25,6 +25,12 @@ def markers(name: str) -> tuple[str, str]:
     return f"<!-- {name}:start -->", f"<!-- {name}:end -->"
 
 
+def wrap(name: str, lines: list[str]) -> list[str]:
+    """``lines`` as block ``name``: its start marker, the lines, its end marker."""
+    start, end = markers(name)
+    return [start, *lines, end]
+
+
 def _parts(text: str, name: str, where: str) -> tuple[str, str, str]:
     start, end = markers(name)
     head, sep, rest = text.partition(start)

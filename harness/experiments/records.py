@@ -131,3 +131,10 @@ def training_summary(path: Path) -> dict[str, Any]:
     if why := wrong_type(last, LOG_TYPES):
         return {"train_note": f"damaged training log (line {records[-1][0]}: {why})"}
     return {"train_s": last.get("wall_s"), "iterations": last.get("iteration")} if last else {}
+
+
+def made_with(record: dict[str, Any]) -> str:
+    """What a run record says it was made with: package versions, CPU and cores (one line)."""
+    machine = record.get("machine", {})
+    versions = ", ".join(f"{k} {v}" for k, v in record.get("versions", {}).items())
+    return f"Versions: {versions}; CPU: {machine.get('cpu', '?')} x {machine.get('cores', '?')}."

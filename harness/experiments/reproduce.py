@@ -421,13 +421,10 @@ def write_report(p: Profile, out: Path, record: dict[str, Any], outcome: dict[st
             made.append((title, f"figures/{fig}"))
     made += [(title, src.relative_to(out).as_posix()) for src, title in _stage_figures(out, verify)]
 
-    machine = record.get("machine", {})
     lines = [
         f"# Reproducing *Recurrent Model Predictive Control* ({p.name} profile)",
         "",
-        markers.markers(SUMMARY)[0],
-        *summary_lines(files, record),
-        markers.markers(SUMMARY)[1],
+        *markers.wrap(SUMMARY, summary_lines(files, record)),
         "",
         f"Verified policy: `{policy}`"
         + (
@@ -455,8 +452,7 @@ def write_report(p: Profile, out: Path, record: dict[str, Any], outcome: dict[st
             markdown=True,
         ),
         "",
-        f"Versions: {', '.join(f'{k} {v}' for k, v in record.get('versions', {}).items())}; "
-        f"CPU: {machine.get('cpu', '?')} x {machine.get('cores', '?')}.",
+        records.made_with(record),
         "Detailed reports: [verification](verify/report.md), [timing](bench/timing.md).",
         "",
         "## Figures",
