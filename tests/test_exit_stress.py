@@ -87,7 +87,11 @@ READS = textwrap.dedent(
     assert runs is not None
     after = threads()
     pq.read_table(pa.BufferReader(open(part, "rb").read()))  # the control: Arrow's pool starts
-    print(json.dumps({"before": before, "after": after, "control": threads()}))
+    print(json.dumps({"before": before, "after": after, "control": threads()}), flush=True)
+    # the control's pool thread is the very defect: at interpreter exit it can abort the process
+    # ("terminate called without an active exception", seen once in a fresh-clone run), so leave
+    # without finalising; the harness's reads above were judged by the thread counts
+    os._exit(0)
     """
 )
 
