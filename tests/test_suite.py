@@ -6,7 +6,9 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import pytest
 from click.testing import CliRunner
@@ -130,21 +132,44 @@ def test_dask_call_runs_a_command_on_the_cluster_and_returns_its_exit_code():
             assert call([sys.executable, "-c", "pass"]) == 0
 
 
+def finished_tasks(dask_scheduler: Any) -> dict[str, int]:
+    """Per task name (its key's prefix: the function's name), how many tasks the scheduler saw a worker
+    finish: ``call`` is a stage command (:func:`dask_call`), the others are solves sent by a stage."""
+    return {name: prefix.state_counts["memory"] for name, prefix in dask_scheduler.task_prefixes.items()}
+
+
 @pytest.mark.slow
 def test_tiny_suite_on_a_local_cluster(tmp_path):
-    """The tiny profile with one policy, its training on a LocalCluster and its solves sent there."""
-    from distributed import LocalCluster
+    """The tiny profile with one policy and ``--scheduler``: the scheduler saw its training run (and no
+    other stage command) finish as a task on a worker, and its dataset's and verify's solves too."""
+    from distributed import Client, LocalCluster
+
+    from harness.experiments.suite import cycles
+    from harness.problems import get_problem
 
     out = tmp_path / "suite"
+    tiny = PROFILES["tiny"]
+    the_plan = plan(tiny, out, policies=("rmpc-balanced",))
+    trainings = [s.stage.name for s in the_plan.stages if s.phase == "train"]
+    (spec,) = tiny.problems
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
         cmd = [sys.executable, "-m", "harness", "suite", "run", "--profile", "tiny", "--out", str(out)]
         cmd += ["--policies", "rmpc-balanced", "--scheduler", cluster.scheduler_address]
         res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+        with Client(cluster) as client:
+            done = client.run_on_scheduler(finished_tasks)
     assert res.returncode in (0, 1), res.stderr[-2000:]
     record = json.loads((out / "run.json").read_text())
     assert {"dataset-double_integrator", "train-double_integrator-rmpc-balanced"} <= set(record["stages"])
     assert "--scheduler" in record["stages"]["dataset-double_integrator"]["command"]
+    assert "--scheduler" in record["stages"]["verify-double_integrator-rmpc-balanced"]["command"]
     assert all(rec.get("finished") for rec in record["stages"].values()), record.get("failed")
+    # each training run was one stage command on the cluster; the dataset, verify and timing stages ran
+    # here (a stage command sent there too would count), their solves there (the MPC cache is empty)
+    assert trainings == ["train-double_integrator-rmpc-balanced"]
+    assert done.get("call") == len(trainings), done
+    assert done.get("solve_part", 0) >= 1, done
+    assert done.get("mpc_closed_loop") == tiny.initial_states * len(cycles(get_problem(spec))), done
     board = json.loads((out / "leaderboard.json").read_text())
     (row,) = board["problems"][0]["policies"]
     assert row["method"] == "rmpc-balanced" and "max_e_all" in row and "latency_s" in row
@@ -160,25 +185,62 @@ def test_quick_profile_end_to_end(tmp_path):
         text=True,
         timeout=900,
     )
-    assert res.returncode in (0, 1), res.stderr[-2000:]
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert_a_finished_quick_run(out)
+
+
+def assert_a_finished_quick_run(out: Path) -> None:
+    """A ``suite run --profile quick`` in ``out`` that nothing stopped: every stage of its plan finished
+    with an exit code it accepts, and the leaderboard has a row with numbers per problem x policy (the
+    ones of the verify reports), a claims row per problem x RMPC policy, its figures, and every failing
+    row listed as failing."""
+    import math
+
+    from harness.experiments.leaderboard import outcome
+    from harness.experiments.suite import KIND, cycles
+    from harness.problems import get_problem
+
+    quick = PROFILES["quick"]
+    the_plan = plan(quick, out)
+    record = json.loads((out / "run.json").read_text())
+    assert record["failed"] == {}
+    assert set(record["stages"]) == {s.stage.name for s in the_plan.stages}
+    for s in the_plan.stages:
+        rec = record["stages"][s.stage.name]
+        assert rec.get("finished") and rec.get("returncode") in s.stage.ok_codes, (s.stage.name, rec)
     board = json.loads((out / "leaderboard.json").read_text())
-    assert [t["problem"] for t in board["problems"]] == list(PROFILES["quick"].problems)
+    text = (out / "leaderboard.md").read_text()
+    assert "## The paper's claims per problem" in text
+    assert (out / "figures" / "errors.png").exists() and (out / "figures" / "cost_ratio.png").exists()
+    failing = next((line for line in text.splitlines() if line.startswith("Failing: ")), "")
+    assert [t["problem"] for t in board["problems"]] == list(quick.problems)
+    rows = []
     for t in board["problems"]:
-        methods = {r["method"] for r in t["policies"]}
-        assert methods == set(POLICIES)
-        assert any(s["method"].startswith("ipopt") for s in t["solvers"])
+        pb = get_problem(t["problem"])
+        assert [r["method"] for r in t["policies"]] == list(POLICIES)
+        ipopt = [s for s in t["solvers"] if s["method"].startswith("ipopt")]
+        assert ipopt and all(s["latency_s"] > 0 for s in ipopt), t["solvers"]
         for r in t["policies"]:
+            rows.append((t["problem"], r["method"]))
             report = json.loads((out / t["problem"] / "verify" / r["method"] / "report.json").read_text())
             per_n = {h["N"]: h["e"] for h in report["checks"]["policy_error"]["horizons"]}
+            ratios = {c["c"]: c["ratio"] for c in report["checks"]["closed_loop"]["cycles"]}
+            assert sorted(per_n) == list(range(1, pb.N_max + 1)) and sorted(ratios) == cycles(pb)
             assert r["max_e_all"] == max(per_n.values())
-    text = (out / "leaderboard.md").read_text()
-    assert "## The paper's claims per problem" in text and (out / "figures" / "errors.png").exists()
-    # failing policies are listed as failing (the quick profile's 12-second runs fail the gates)
-    failing = [r for t in board["problems"] for r in t["policies"] if r["status"] != "passed"]
-    assert all(f"{r['method']}: {r['status']}" in text for r in failing)
-    if res.returncode == 1:
-        assert json.loads((out / "run.json").read_text())["failed"]
-    assert Path(out / "run.json").exists()
+            assert r["max_e_gated"] == max(e for n, e in per_n.items() if n >= 5)  # ERROR_FROM
+            assert r["c_max"] == max(ratios) and r["L_ratio"] == ratios[r["c_max"]]
+            assert all(math.isfinite(r[k]) for k in ("max_e_gated", "L_ratio", "train_s")), r
+            assert r["latency_s"] > 0 and r["iterations"] >= 1, r
+            shown = markdown_row(text, f"### `{t['problem']}`", {"method": r["method"]})
+            assert shown["status"] == r["status"] and shown["max e_N (N>=5)"] == f"{r['max_e_gated']:.2%}"
+            listed = f"`{t['problem']}` {r['method']}: {r['status']}" in failing
+            assert listed == (outcome(r) == "failing"), (r["status"], failing)
+    assert rows == [(spec, policy) for spec in quick.problems for policy in POLICIES]
+    rmpc = [(spec, policy) for spec in quick.problems for policy in POLICIES if KIND[policy] == "rmpc"]
+    assert rmpc and [(c["problem"], c["policy"]) for c in board["claims"]] == rmpc
+    for claim in board["claims"]:  # the e_N and L claims are measured on every row
+        for head in ("e_N < 2% (N >= 5)", "L within 5% of MPC at every c"):
+            assert claim[head].startswith(("held (", "not held (")), claim
 
 
 def test_publish_ships_finished_balanced_runs_with_their_command(tmp_path):
@@ -200,9 +262,115 @@ def test_publish_ships_finished_balanced_runs_with_their_command(tmp_path):
     assert (dest / "double_integrator-rmpc.jsonl").read_text() == '{"iteration": 1}\n'
 
 
+#: the claims' gates, as harness/checks/policy_error.py (MAX_ERROR, ERROR_FROM) and closed_loop.py
+#: (MAX_COST_RATIO, two-sided) declare them: written out so the recomputation below does not take them
+#: from the code whose output it checks
+E_GATE, E_FROM, L_BAND = 0.02, 5, 0.05
+#: problem/policy pairs of the committed run the recomputation covers; on them the wrong rules give
+#: other answers: e_N at some N < 5 is over 2% on double_integrator's and chain's rmpc-balanced (their
+#: max over N >= 5 is under it) and over the gated max on vehicle's; L is in the band at c_max but
+#: not at every c on chain's rmpc-balanced and vehicle's rmpc-paper
+RECOMPUTED = (
+    ("double_integrator", "rmpc-balanced"),
+    ("chain", "rmpc-balanced"),
+    ("vehicle", "rmpc-paper"),
+    ("vehicle", "rmpc-balanced"),
+)
+COMMITTED = Path(__file__).resolve().parents[1] / "reports" / "suite"
+
+
+def recompute(report: dict[str, Any], e_from: int = E_FROM, band_at: str = "every c") -> dict[str, Any]:
+    """One verify report's JSON, read here: the max e_N over N >= ``e_from``, the L ratio at the largest
+    c, and the verdicts of the two claims (band ``|ratio - 1| <= L_BAND`` at every c, or at c_max)."""
+    per_n = {h["N"]: h["e"] for h in report["checks"]["policy_error"]["horizons"]}
+    ratios = {c["c"]: c["ratio"] for c in report["checks"]["closed_loop"]["cycles"]}
+    max_e, c_max = max(e for n, e in per_n.items() if n >= e_from), max(ratios)
+    judged = ratios if band_at == "every c" else {c_max: ratios[c_max]}
+    outside = [c for c, ratio in judged.items() if abs(ratio - 1) > L_BAND]
+    return {
+        "max_e": max_e,
+        "e_held": max_e < E_GATE,
+        "c_max": c_max,
+        "L_ratio": ratios[c_max],
+        "band_held": not outside,
+        "outside": f"{len(outside)} of {len(judged)} c outside" if outside else None,
+    }
+
+
+def markdown_row(text: str, heading: str, match: dict[str, str]) -> dict[str, str]:
+    """The row of the first table after ``heading`` whose cells include ``match`` ({} when none)."""
+    lines = text[text.index(heading) :].splitlines()
+    first = next(i for i, line in enumerate(lines) if line.startswith("| "))
+    keys = [k.strip() for k in lines[first].strip("|").split("|")]
+    for line in lines[first + 2 :]:
+        if not line.startswith("|"):
+            break
+        row = dict(zip(keys, (c.strip() for c in line.strip("|").split("|")), strict=True))
+        if all(row.get(k) == v for k, v in match.items()):
+            return row
+    return {}
+
+
+def leaderboard_disagreements(
+    suite: Path, rule: Callable[[dict[str, Any]], dict[str, Any]] = recompute
+) -> list[str]:
+    """Where ``suite``'s leaderboard.json and leaderboard.md differ from ``rule`` applied to its verify
+    reports, for every pair of :data:`RECOMPUTED` (empty: they agree)."""
+    board = json.loads((suite / "leaderboard.json").read_text())
+    text = (suite / "leaderboard.md").read_text()
+    found = []
+    for problem, policy in RECOMPUTED:
+        want = rule(json.loads((suite / problem / "verify" / policy / "report.json").read_text()))
+        row = next(
+            r
+            for t in board["problems"]
+            if t["problem"] == problem
+            for r in t["policies"]
+            if r["method"] == policy
+        )
+        table = markdown_row(text, f"### `{problem}`", {"method": policy})
+        e_cell = f"{'held' if want['e_held'] else 'not held'} ({want['max_e']:.2%})"
+        band = "held" if want["band_held"] else "not held"
+        checks = [
+            ("json max e_N (N>=5)", row.get("max_e_gated"), pytest.approx(want["max_e"], rel=1e-12)),
+            ("json c_max", row.get("c_max"), want["c_max"]),
+            ("json L ratio at c_max", row.get("L_ratio"), pytest.approx(want["L_ratio"], rel=1e-12)),
+            ("md max e_N (N>=5)", table.get("max e_N (N>=5)"), f"{want['max_e']:.2%}"),
+            (
+                "md L ratio at c_max",
+                (table.get("L ratio at c_max [95% CI]") or "").startswith(f"{want['L_ratio']:.4f} [")
+                and table["L ratio at c_max [95% CI]"].endswith(f"(c={want['c_max']})"),
+                True,
+            ),
+        ]
+        json_claim = next(c for c in board["claims"] if (c["problem"], c["policy"]) == (problem, policy))
+        md_claim = markdown_row(
+            text, "## The paper's claims per problem", {"problem": problem, "policy": policy}
+        )
+        for where, claim in (("json", json_claim), ("md", md_claim)):
+            cell = claim.get("L within 5% of MPC at every c") or ""
+            checks += [
+                (f"{where} e_N < 2% (N >= 5)", claim.get("e_N < 2% (N >= 5)"), e_cell),
+                (f"{where} L within 5% of MPC at every c", cell.partition(" (")[0], band),
+                (
+                    f"{where} c outside the band",
+                    want["outside"] in cell if want["outside"] else "outside" not in cell,
+                    True,
+                ),
+            ]
+        found += [
+            f"{problem} {policy}: {what} is {got!r}, not {expected!r}"
+            for what, got, expected in checks
+            if got != expected
+        ]
+    return found
+
+
 def test_the_committed_leaderboard_and_readme_block_are_what_the_run_files_give(tmp_path):
     """``harness suite report`` on a copy of the committed run gives the committed leaderboard.md,
-    .json and README block: every number in them comes from the run's files."""
+    .json and README block: every number in them comes from the run's files. Being written by the code
+    under test, they are also checked against e_N, L and the claims' verdicts recomputed here from the
+    verify reports (a recomputation that the wrong rules, applied to the same reports, would fail)."""
     import shutil
 
     from harness.experiments.leaderboard import SUITE, readme_summary
@@ -221,6 +389,50 @@ def test_the_committed_leaderboard_and_readme_block_are_what_the_run_files_give(
     readme.write_text(text.replace(start, start + "\nstale line", 1))
     readme_summary(board, readme)
     assert readme.read_text() == text
+    assert leaderboard_disagreements(committed) == []
+    # the pairs tell the right rules from the wrong ones: each wrong rule disagrees with the board
+    wrong_n = leaderboard_disagreements(committed, lambda r: recompute(r, e_from=1))
+    assert any("max e_N" in d for d in wrong_n) and any("e_N < 2%" in d for d in wrong_n), wrong_n
+    at_c_max = leaderboard_disagreements(committed, lambda r: recompute(r, band_at="c_max"))
+    assert at_c_max and all("L within 5%" in d or "outside" in d for d in at_c_max), at_c_max
+
+
+@pytest.mark.parametrize(
+    "defect", ["table's max e_N over N >= 1", "claim's e_N over N >= 1", "band at c_max"]
+)
+def test_a_leaderboard_made_by_a_wrong_rule_fails_the_recomputation(tmp_path, monkeypatch, defect):
+    """Positive control of :func:`leaderboard_disagreements`: the committed run's leaderboard written
+    again with a planted defect (the table's or the claim's max e_N over every N, or the L band judged
+    at c_max only) disagrees with the recomputation from its verify reports, where the defect is."""
+    import shutil
+
+    from harness.experiments import claims, leaderboard
+
+    copy = tmp_path / "suite"
+    shutil.copytree(COMMITTED, copy, ignore=shutil.ignore_patterns("*.png", "dataset", "*.pt", "*.npz"))
+    for plot in ("plot_errors", "plot_ratios", "plot_scaling"):  # figures are not what is checked
+        monkeypatch.setattr(leaderboard, plot, lambda *args: None)
+    if defect == "table's max e_N over N >= 1":
+        numbers = leaderboard.verify_numbers
+
+        def every_n(verify, checks):
+            row = numbers(verify, checks)
+            return row | {"max_e_gated": row["max_e_all"]}
+
+        monkeypatch.setattr(leaderboard, "verify_numbers", every_n)
+        where = ("max e_N (N>=5)",)
+    elif defect == "claim's e_N over N >= 1":
+        judge_e = claims.policy_error
+        monkeypatch.setattr(claims, "policy_error", lambda per_n, m, n_from, who: judge_e(per_n, m, 1, who))
+        where = ("e_N < 2% (N >= 5)",)
+    else:
+        judge_l = claims.as_well_as_mpc
+        monkeypatch.setattr(claims, "as_well_as_mpc", lambda d, m: judge_l({max(d): d[max(d)]}, m))
+        where = ("L within 5% of MPC at every c", "c outside the band")
+    write_leaderboard(copy)
+    found = leaderboard_disagreements(copy)
+    assert found, defect
+    assert all(any(w in d for w in where) for d in found), found
 
 
 @pytest.mark.parametrize(
