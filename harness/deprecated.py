@@ -10,6 +10,7 @@ from __future__ import annotations
 import importlib
 import importlib.abc
 import importlib.machinery
+import importlib.util
 import sys
 import warnings
 from types import ModuleType
@@ -29,7 +30,8 @@ class _Alias(importlib.abc.MetaPathFinder, importlib.abc.Loader):
     def find_spec(self, fullname: str, path: object = None, target: object = None):  # noqa: ANN201
         if not fullname.startswith(self.old + "."):
             return None
-        return importlib.machinery.ModuleSpec(fullname, self, is_package=False)
+        target = importlib.util.find_spec(self.new + fullname[len(self.old) :])
+        return None if target is None else importlib.machinery.ModuleSpec(fullname, self, is_package=False)
 
     def create_module(self, spec: importlib.machinery.ModuleSpec) -> ModuleType:
         module = importlib.import_module(self.new + spec.name[len(self.old) :])

@@ -47,11 +47,11 @@ def connect(address: str, timeout: str | None = None) -> Any:
     import dask
     from distributed import Client
 
-    before = dask.config.get("scheduler", None), dask.config.get("shuffle", None)
+    before = dask.config.get("scheduler", None)
     try:
         return Client(address, **({"timeout": timeout} if timeout else {}))
     except (OSError, ValueError, TypeError) as err:
-        dask.config.set(scheduler=before[0], shuffle=before[1])
+        dask.config.set(scheduler=before)
         why = str(err).partition("\n")[0] or type(err).__name__
         raise SchedulerError(f"cannot use the Dask scheduler {address!r}: {why}") from None
 

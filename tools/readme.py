@@ -339,10 +339,13 @@ ROOT = Path(__file__).resolve().parents[1]
 FILES = {"README.md": BLOCKS, "policies/pretrained/README.md": PRETRAINED_BLOCKS}
 
 
-def render(readme: str, blocks: dict = BLOCKS) -> str:
-    """``readme`` with every generated block rewritten from its source."""
+def render(readme: str, blocks: dict = BLOCKS, where: str = "README") -> str:
+    """``readme`` with every generated block rewritten from its source (every block's markers are
+    checked before any is generated)."""
+    for name in blocks:
+        markers.block(readme, name, where)
     for name, generate in blocks.items():
-        readme = markers.replace(readme, name, generate(), "README")
+        readme = markers.replace(readme, name, generate(), where)
     return readme
 
 
@@ -354,11 +357,19 @@ def blocks_for(path: Path) -> dict:
     raise ValueError(f"{path} has no generated blocks; known: {', '.join(FILES)}")
 
 
-def main(*paths: str) -> None:
-    for path in paths or [str(ROOT / name) for name in FILES]:
-        p = Path(path)
-        write_text_atomic(p, render(markers.read_marked(p), blocks_for(p)))
+def main(*paths: str) -> int:
+    """Rewrite the blocks of each README (both by default); a file that cannot be used is one line
+    on stderr and exit code 2, and no file is written before every one is checked."""
+    try:
+        todo = [(Path(path), blocks_for(Path(path))) for path in paths or [str(ROOT / n) for n in FILES]]
+        texts = {p: markers.read_marked(p, *blocks) for p, blocks in todo}
+    except (ValueError, markers.MarkerError) as err:
+        print(f"Error: {err}", file=sys.stderr)
+        return 2
+    for p, blocks in todo:
+        write_text_atomic(p, render(texts[p], blocks, str(p)))
+    return 0
 
 
 if __name__ == "__main__":
-    main(*sys.argv[1:])
+    sys.exit(main(*sys.argv[1:]))

@@ -37,10 +37,10 @@ def suite() -> None:
 @suite.command("run")
 @click.option(
     "--profile",
-    type=click.Choice(list(PROFILES)),
+    type=click.Choice(profiles.choices(aliases=False)),
     default="quick",
     show_default=True,
-    help=profiles.help_text({name: p.expected for name, p in PROFILES.items()}),
+    help=profiles.help_text({name: p.expected for name, p in PROFILES.items()}, aliases=False),
 )
 @click.option(
     "--problems",
@@ -134,6 +134,8 @@ def run_cmd(
 )
 def report_cmd(out: Path, readme: Path | None) -> None:
     """Rewrite OUT/leaderboard.md, .json and the figures from a run's files alone (runs nothing)."""
+    if readme is not None:
+        check_readme(readme)  # before anything is written: a README that cannot take the block says so
     board = write_leaderboard(out)
     if readme is not None:
         readme_summary(board, readme)

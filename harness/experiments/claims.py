@@ -82,14 +82,14 @@ def policy_error(per_n: dict[int, float], max_error: float, n_from: int, subject
     return Claim(claim, gated[worst] < max_error, measured, _pct(gated[worst]))
 
 
-def training_error(curves: dict[str, Any], max_error: float, n_from: int) -> Claim | None:
+def training_error(curves: dict[str, Any], max_error: float, n_from: int) -> Claim:
     """The paper's e_N claim on its own training runs after :data:`CLAIM_ITERATIONS` iterations
-    (the mean over runs at the last evaluation); None without a training log."""
+    (the mean over runs at the last evaluation)."""
+    claim = f"{error_claim_text(max_error, n_from)} after 1e4 iterations (paper objective)"
     if not curves:
-        return None
+        return Claim(claim, None, "no evaluation in the paper objective's training log")
     last = {n: c["mean"][-1] for n, c in curves["curves"].items()}
     gated = {n: e for n, e in last.items() if n >= n_from}
-    claim = f"{error_claim_text(max_error, n_from)} after 1e4 iterations (paper objective)"
     if not gated:
         return Claim(claim, None, f"no e_N at N >= {n_from}")
     worst = max(gated, key=lambda n: gated[n])

@@ -70,10 +70,12 @@ class ReproduceLayout(Layout):
     def bench(self) -> Path:
         return self.out / "bench"
 
+    #: the bench stage's ``--name``: its JSON is ``bench/benchmarks/reproduce.json``
+    BENCH_NAME = "reproduce"
+
     @property
-    def bench_jsons(self) -> list[Path]:
-        """The bench stage's JSON runs, oldest first (named by date and time)."""
-        return sorted((self.bench / "benchmarks").glob("*.json"))
+    def bench_json(self) -> Path:
+        return self.bench / "benchmarks" / f"{self.BENCH_NAME}.json"
 
     @property
     def report(self) -> Path:

@@ -21,7 +21,7 @@ from harness.errors import HarnessError
 from harness.experiments import claims, markers, records
 from harness.experiments.layout import SuiteLayout
 from harness.experiments.pipeline import RunError, read_record
-from harness.experiments.suite import CHECKS, KIND, POLICIES, record_problems
+from harness.experiments.suite import CHECKS, KIND, POLICIES, PROFILES, record_problems
 from harness.io import InputError, make_folder, read_json, strict_json, write_text_atomic
 from harness.problems import Problem
 from harness.report import SCHEMA, format_table, pyplot, reported_checks, save_figure, verify_status
@@ -364,6 +364,11 @@ def read_board(out: Path) -> tuple[dict[str, Any], list[dict[str, Any]], dict[st
     record = read_record(at.record)
     if not record:
         raise RunError(f"{at.record} not found: the leaderboard needs a suite run's directory")
+    if record.get("profile") not in PROFILES or not record.get("problems"):
+        raise RunError(
+            f"{at.record} is not a suite run (profile {record.get('profile')!r}, problems "
+            f"{record.get('problems')!r}): the leaderboard needs one"
+        )
     problems = record_problems(record, at.record)
     failed = record.get("failed", {})
     policies = [p for p in record.get("policies", POLICIES) if p in POLICIES]

@@ -21,13 +21,12 @@ def resolve(name: str) -> str:
     return ALIASES.get(name, name)
 
 
-def choices() -> list[str]:
-    """Every name ``--profile`` takes."""
-    return [*LEVELS, *ALIASES]
+def choices(aliases: bool = True) -> list[str]:
+    """Every name ``--profile`` takes, smallest first (with ``aliases``, the other names too)."""
+    return [*LEVELS, *(ALIASES if aliases else ())]
 
 
-def help_text(expected: dict[str, str]) -> str:
+def help_text(expected: dict[str, str], aliases: bool = True) -> str:
     """``--profile``'s help: each level's meaning, then what it costs in this experiment."""
-    return "; ".join(f"{name}: {LEVELS[name]} ({expected[name]})" for name in LEVELS) + (
-        "; " + ", ".join(f"{a} = {b}" for a, b in ALIASES.items()) + "."
-    )
+    text = "; ".join(f"{name}: {LEVELS[name]} ({expected[name]})" for name in LEVELS)
+    return text + ("; " + ", ".join(f"{a} = {b}" for a, b in ALIASES.items()) if aliases else "") + "."

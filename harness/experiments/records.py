@@ -8,28 +8,33 @@ traceback or a number read from the wrong place.
 
 from __future__ import annotations
 
-from pathlib import Path
+import math
+from pathlib import Path, PurePosixPath
 from typing import Any
 
-from harness.checks.policy_error import ERROR_FROM
+from harness.checks.closed_loop import MAX_COST_RATIO
+from harness.checks.policy_error import ERROR_FROM, MAX_ERROR
 from harness.experiments.pipeline import RunError
 from harness.io import InputError, read_jsonl
 from harness.report import SCHEMA
 
 
 def _number(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
+    """A finite number: the harness writes a missing value as null, so NaN or Infinity is damage."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
 def _count(v: Any) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
 
 
-NUMBER, COUNT = (_number, "a number"), (_count, "an integer")
+NUMBER, COUNT = (_number, "a finite number"), (_count, "an integer")
+TEXT = (lambda v: isinstance(v, str), "a string")
 #: every value the reports read from a verify report (its tables and figures), by where it is:
 #: a key ending in ``!`` must be there, one ending in ``?`` may be null; ``[x]`` is a list of x
 VERIFY_TYPES: dict[str, Any] = {
-    "thresholds": {ERROR_FROM.name: NUMBER},
+    "header": {},
+    "thresholds": {ERROR_FROM.name: COUNT, MAX_ERROR.name: NUMBER, MAX_COST_RATIO.name: NUMBER},
     "checks": {
         "policy_error": {"horizons": [{"N!": COUNT, "e!": NUMBER}]},
         "bellman": {"horizons": [{"cost_gap_mean!": NUMBER}]},
@@ -44,6 +49,7 @@ VERIFY_TYPES: dict[str, Any] = {
             ]
         },
         "constraints": {
+            "skipped?": TEXT,
             "closed_loop?": {
                 "policy!": {
                     "step_share!?": NUMBER,
@@ -63,6 +69,7 @@ VERIFY_TYPES_V1: dict[str, Any] = {
     "checks": {
         **VERIFY_TYPES["checks"],
         "constraints": {
+            "skipped?": TEXT,
             "closed_loop?": {"policy!": {"share!?": NUMBER}},
             "open_loop?": {"policy!": {"share!?": NUMBER}},
         },
@@ -98,12 +105,51 @@ def wrong_type(value: Any, types: Any, where: str = "") -> str | None:
 
 def verify_problem(verify: dict[str, Any]) -> str | None:
     """Where a verify report (an object with checks, as :func:`~harness.report.verify_status` sees it)
-    first differs from the types its schema promises, or None."""
-    return wrong_type(verify, VERIFY_TYPES if verify.get("schema") == SCHEMA else VERIFY_TYPES_V1)
+    first differs from what its schema promises, or None: the types, one row per N and per c, and
+    figures that are files of the report's own folder."""
+    why = wrong_type(verify, VERIFY_TYPES if verify.get("schema") == SCHEMA else VERIFY_TYPES_V1)
+    if why:
+        return why
+    checks = verify["checks"]
+    for name, rows, key in (("policy_error", "horizons", "N"), ("closed_loop", "cycles", "c")):
+        seen = [row[key] for row in checks.get(name, {}).get(rows, [])]
+        if len(seen) != len(set(seen)):
+            return f"checks.{name}.{rows} lists a {key} twice"
+    for name, section in checks.items():
+        figures = section.get("figures", []) if isinstance(section, dict) else []
+        if not isinstance(figures, list) or not all(_inside(f) for f in figures):
+            return f"checks.{name}.figures is not a list of files inside the report's folder"
+    return None
+
+
+def _inside(name: Any) -> bool:
+    """A relative path that stays inside its folder."""
+    return isinstance(name, str) and bool(name) and not PurePosixPath(name).is_absolute() and (
+        ".." not in PurePosixPath(name).parts
+    )
+
+
+#: an evaluation record of a training log: e_N by N (null: a diverged run), where and when
+EVAL_TYPES: dict[str, Any] = {"iteration!": COUNT, "wall_s!": NUMBER, "run?": COUNT}
+
+
+def _evaluation_problem(rec: Any, horizons: set[str] | None) -> str | None:
+    """Why an evaluation record cannot be read (None: it can); ``horizons`` those of the first."""
+    if why := wrong_type(rec, EVAL_TYPES):
+        return why
+    e = rec["e_N"]
+    if not isinstance(e, dict) or not e or not all(k.isdigit() for k in e):
+        return "e_N is not an object of e by N"
+    if not all(v is None or _number(v) for v in e.values()):
+        return "an e_N value is not a finite number or null"
+    if horizons is not None and set(e) != horizons:
+        return f"e_N has N = {', '.join(sorted(e, key=int))}, not the first evaluation's"
+    return None
 
 
 def read_training_log(path: Path) -> list[dict[str, Any]]:
-    """A training log's records ([] when there is none); :class:`RunError` naming a damaged line."""
+    """A training log's records ([] when there is none); :class:`RunError` naming a damaged line: one
+    that is not JSON, or an evaluation (a record with ``e_N``) of the wrong types or other N."""
     if not path.exists():
         return []
     try:
@@ -111,6 +157,14 @@ def read_training_log(path: Path) -> list[dict[str, Any]]:
     except InputError as err:
         raise RunError(str(err)) from None
     bad = next(((n, why) for n, _, why in lines if why), None)
+    horizons = None
+    for n, rec, _ in lines:
+        if bad:
+            break
+        if isinstance(rec, dict) and "e_N" in rec:
+            if why := _evaluation_problem(rec, horizons):
+                bad = (n, why)
+            horizons = horizons or set(rec["e_N"])
     if bad:
         raise RunError(f"{path}:{bad[0]}: {bad[1]}; the training log is damaged")
     return [rec for _, rec, _ in lines]

@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from harness.checks import resolve_checks
 from harness.checks.policy_error import ERROR_FROM, MAX_ERROR
 from harness.experiments import claims, markers, records
 from harness.experiments.layout import ReproduceLayout, run_path
@@ -82,7 +83,7 @@ PROFILES = {
         steps=20,
         bench=("--quick", "-k", "c15 or N15"),
         verify_pretrained=True,
-        expected="the vehicle, about a minute",
+        expected="the vehicle, about 4 minutes (231 s measured at load 3-4 on 2 cores)",
     ),
     "full": Profile(
         name="full",
@@ -103,6 +104,15 @@ PROFILES = {
         "and 10 minutes of benchmarks",
     ),
 }
+
+
+#: the checks of the verify stage: a report without one of them is incomplete
+VERIFY_CHECKS = "all,anytime"
+
+
+def planned_checks() -> list[str]:
+    """What ``--checks`` :data:`VERIFY_CHECKS` runs with this code."""
+    return [check.name for check in resolve_checks(VERIFY_CHECKS)]
 
 
 def stages(p: Profile, out: Path, workers: int | None) -> list[Stage]:
@@ -150,7 +160,7 @@ def stages(p: Profile, out: Path, workers: int | None) -> list[Stage]:
             inputs=[policy, at.dataset],
             policy=f"rmpc:{policy}",
             dataset=at.dataset,
-            checks="all,anytime",
+            checks=VERIFY_CHECKS,
             initial_states=p.initial_states,
             steps=p.steps,
             budget_ms=0.3,
@@ -160,7 +170,7 @@ def stages(p: Profile, out: Path, workers: int | None) -> list[Stage]:
         )
     )
     report = at.bench / "timing.md"
-    bench = bench_stage(at.BENCH_STAGE, at.bench, report, ["--report", *p.bench], name="reproduce")
+    bench = bench_stage(at.BENCH_STAGE, at.bench, report, ["--report", *p.bench], name=at.BENCH_NAME)
     return [*result, bench]
 
 
@@ -260,25 +270,32 @@ def claim_rows(
 ) -> list[dict[str, Any]]:
     """One row per claim of the paper (:mod:`harness.experiments.claims`): what it says, what this
     run measured, held or not. ``bench`` is :func:`bench_numbers` of the bench run: each RMPC
-    backend's speed-up on ipopt at N = c = 15, the fastest exact solver and the RTI claim, whose
-    rows are there whenever ``bench`` is (not measured when the run timed neither)."""
+    backend's speed-up on ipopt at N = c = 15, the fastest exact solver and the RTI claim. Every
+    claim has its row: one whose numbers are missing says "not measured" and why."""
     max_error, n_from, max_ratio = claims.limits(verify)
-    found: list[claims.Claim | None] = [claims.training_error(paper_curves, max_error, n_from)]
-    pe = verify.get("checks", {}).get("policy_error")
+    found = [claims.training_error(paper_curves, max_error, n_from)]
+    checks = verify.get("checks", {})
+    pe = checks.get("policy_error")
     if pe:
         per_n = {h["N"]: h["e"] for h in pe["horizons"]}
         found.append(claims.policy_error(per_n, max_error, n_from, "verified policy"))
-    cl = verify.get("checks", {}).get("closed_loop")
+    else:
+        name = f"{claims.error_claim_text(max_error, n_from)} (verified policy)"
+        found.append(claims.Claim(name, None, "no policy_error section in the verify report"))
+    cl = checks.get("closed_loop")
     if cl:
         cyc = cl["cycles"]
         # the check's ratio of the means (null where L_mpc is 0), as the leaderboard reads it
         deviations = {c["c"]: None if c["ratio"] is None else c["ratio"] - 1 for c in cyc}
         found.append(claims.as_well_as_mpc(deviations, max_ratio))
         found.append(claims.more_cycles_lower_cost({c["c"]: c["L_policy_mean"] for c in cyc}))
-    if bench is not None and bench.get("error"):
-        why = f"the bench JSON cannot be used: {bench['error']}"
+    else:
+        why = "no closed_loop section in the verify report"
+        found += [claims.Claim(claims.AS_WELL_AS_MPC, None, why), claims.Claim(claims.MORE_CYCLES, None, why)]
+    if bench is None or bench.get("error"):
+        why = f"the bench JSON cannot be used: {bench['error']}" if bench else "no bench JSON in this run"
         found += [claims.Claim(f"{claims.SPEED} = 15", None, why), claims.Claim(claims.RTI, None, why)]
-    elif bench is not None:
+    else:
         fastest = bench.get("fastest_exact")
         extra = (
             f" (against the fastest exact solver at N = 15, {fastest['solver']} "
@@ -290,7 +307,7 @@ def claim_rows(
         )
         found.append(claims.speed(bench.get("vs_ipopt") or {}, "15", extra))
         found.append(claims.rti(bench.get("rti")))
-    return [c.row() for c in found if c is not None]
+    return [c.row() for c in found]
 
 
 def bench_numbers(bench_json: Path) -> dict[str, Any]:
@@ -304,7 +321,7 @@ def bench_numbers(bench_json: Path) -> dict[str, Any]:
 
     try:
         _, timings = load_run(bench_json)
-    except BenchReportError as err:  # the speed and RTI rows say why they are not measured
+    except (BenchReportError, InputError) as err:  # the speed and RTI rows say why they are not measured
         return {"vs_ipopt": None, "fastest_exact": None, "rti": None, "error": str(err)}
     rows = per_horizon(timings).get(15, [])
     policies = [t for t in rows if t.kind == "policy"]
@@ -338,7 +355,7 @@ def verify_checks(verify: dict[str, Any], record: dict[str, Any]) -> list[str]:
     code = record.get("stages", {}).get("verify", {}).get("returncode")
     if not verify.get("checks"):
         return ["No verify report in this run."]
-    status = verify_status(verify)
+    status = verify_status(verify, planned_checks())
     exited = f"`harness verify` exited {code if code is not None else '?'}"
     if status.startswith("damaged"):
         return [f"{exited}: {status}."]
@@ -381,12 +398,11 @@ def read_run(out: Path) -> RunFiles:
         verify = read_json(verify_path) if verify_path.exists() else {}
     except InputError as err:
         raise RunError(str(err)) from None
-    if verify and verify_status(verify).startswith("damaged"):
-        raise RunError(f"{verify_path}: {verify_status(verify)}; rerun the verify stage")
+    if verify and verify_status(verify, planned_checks()).startswith("damaged"):
+        raise RunError(f"{verify_path}: {verify_status(verify, planned_checks())}; rerun the verify stage")
     if verify and (why := records.verify_problem(verify)):
         raise RunError(f"{verify_path}: damaged verify report ({why}); rerun the verify stage")
-    bench_jsons = at.bench_jsons
-    bench = bench_numbers(bench_jsons[-1]) if bench_jsons else None
+    bench = bench_numbers(at.bench_json) if at.bench_json.exists() else None
     rows = claim_rows(paper, verify, bench)
     return RunFiles(paper, balanced, verify, bench, rows)
 
@@ -428,7 +444,7 @@ def write_report(p: Profile, out: Path, record: dict[str, Any], outcome: dict[st
         "",
         f"Verified policy: `{policy}`"
         + (
-            " (the shipped pretrained policy: the quick profile's training is too short to judge)"
+            f" (the shipped pretrained policy: the {p.name} profile's training is too short to judge)"
             if p.verify_pretrained
             else ""
         ),
@@ -477,6 +493,8 @@ def report_only(out: Path, profile: str | None = None) -> Path:
     recorded = resolve(str(record.get("profile")))
     if recorded not in PROFILES:
         raise RunError(f"{path} is a run of an unknown profile {record.get('profile')!r}")
+    if foreign := sorted(set(record["stages"]) - {s.name for s in stages(PROFILES[recorded], out, None)}):
+        raise RunError(f"{path} is not a reproduce run: it records the stages {', '.join(foreign[:3])}")
     if profile is not None and resolve(profile) != recorded:
         raise RunError(f"{path} is a {record['profile']!r} run, not {profile!r}")
     outcome = {name: "not run (--report-only)" for name in record["stages"]}

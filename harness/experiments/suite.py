@@ -100,7 +100,7 @@ PROFILES = {
         steps=10,
         bench=("--quick",),
         chain_sizes=(),
-        expected="one problem, about a minute",
+        expected="one problem, about 2 minutes (100 s measured at load 3-4 on 2 cores)",
     ),
     "full": SuiteProfile(
         name="full",
@@ -126,6 +126,12 @@ def stored_problem(spec: Any, source: str) -> Problem:
     if not isinstance(spec, str):
         raise RunError(f"{source}: a problem is {json.dumps(spec)[:40]}, expected a spec string")
     name, _, rest = spec.partition(":")
+    if "." in name:
+        raise RunError(
+            f"{source}: problem {spec!r} is an import path; a suite run records its problems in run.json, "
+            "which may name registered problems only (a data file never chooses code to import): "
+            "register it in the harness.problems entry point group"
+        )
     try:
         params = {k: float(v) for k, v in parse_overrides(rest).items()}
     except ValueError as err:
@@ -206,8 +212,10 @@ def plan(
     at = SuiteLayout(Path(os.path.abspath(out)))
     result = Plan(at, p, tuple(problems or p.problems), tuple(policies or POLICIES))
     solve = parallel(workers, scheduler)
+    # registered problems only, as the record is read back: a run.json never chooses code to import
+    loaded = {spec: stored_problem(spec, "--problems") for spec in result.problems}
     for spec in result.problems:
-        pb = get_problem(spec)
+        pb = loaded[spec]
         data = at.dataset(spec)
         build = dataset_stage(
             at.dataset_stage(spec),

@@ -136,7 +136,7 @@ INFO_TYPES = {
     "N": "count", "batch": "count", "certified_rate": "share", "qp_success_rate": "share",
     "max_du_from_optimum": "nonnegative", "step_median_s": "positive", "step_p99_s": "positive",
     "step_max_s": "positive", "L_mean": "finite", "steps": "natural", "states": "natural",
-    "failed_steps": "natural", **TARGET_INFO_TYPES,
+    "failed_steps": "natural", "policy": "text", **TARGET_INFO_TYPES,
 }  # fmt: skip
 _TYPES = {
     "count": (lambda v: _integer(v) and v >= 1, "an integer >= 1"),
