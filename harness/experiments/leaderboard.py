@@ -15,7 +15,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from harness.checks.closed_loop import MAX_COST_RATIO, within_gate
+from harness.checks.closed_loop import MAX_COST_RATIO
 from harness.checks.policy_error import ERROR_FROM, MAX_ERROR
 from harness.errors import HarnessError
 from harness.experiments import claims, markers, records
@@ -242,38 +242,35 @@ def table_lines(t: dict[str, Any]) -> list[str]:
     return lines
 
 
+def row_claims(r: dict[str, Any]) -> dict[str, claims.Claim]:
+    """The paper's claims (:mod:`harness.experiments.claims`, judged as ``reproduce`` judges them, by
+    the verify run's own gates) on one policy row, by its column heading."""
+    max_error, n_from, max_ratio = r.get("limits") or claims.limits({})
+    per_n = {int(n): e for n, e in (r.get("e_N") or {}).items()}
+    ratios = {int(c): None if v is None else v - 1 for c, v in (r.get("L_ratio_by_c") or {}).items()}
+    backend = r.get("latency_backend", "")
+    return {
+        f"e_N < {max_error:.0%} (N >= {n_from})": claims.policy_error(per_n, max_error, n_from, "verified"),
+        f"L within {max_ratio:.0%} of MPC at every c": claims.as_well_as_mpc(ratios, max_ratio),
+        f"> {claims.SPEED_CLAIM:g}x ipopt": claims.speed({backend: r.get("x_ipopt")}, "N_max"),
+        "faster than RTI": claims.faster_than_rti(r.get("x_rti"), backend),
+        "more cycles, lower L": claims.more_cycles_lower_cost(
+            {int(c): v for c, v in (r.get("L_policy_by_c") or {}).items()}
+        ),
+    }
+
+
 def claim_rows(tables: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Per problem and RMPC objective, the paper's claims (:mod:`harness.experiments.claims`, judged
-    as ``reproduce`` judges them, by the verify run's own gates) on this run's numbers: e_N under the
-    gate for N >= its first gated N, L within the two-sided band at every c, over 5x faster than
-    ipopt, faster than one RTI step (with the backend timed: native where its kernel passed its
-    check, else torch), and more cycles lowering L."""
-    out = []
-    for t in tables:
-        for r in (r for r in t["policies"] if r["kind"] == "rmpc"):
-            max_error, n_from, max_ratio = r.get("limits") or claims.limits({})
-            per_n = {int(n): e for n, e in (r.get("e_N") or {}).items()}
-            ratios = {int(c): None if v is None else v - 1 for c, v in (r.get("L_ratio_by_c") or {}).items()}
-            backend = r.get("latency_backend", "")
-            found = [
-                claims.policy_error(per_n, max_error, n_from, "verified policy"),
-                claims.as_well_as_mpc(ratios, max_ratio),
-                claims.speed({backend: r["x_ipopt"]} if r.get("x_ipopt") else {}, "N_max"),
-                claims.faster_than_rti(r.get("x_rti"), backend),
-                claims.more_cycles_lower_cost({int(c): v for c, v in (r.get("L_policy_by_c") or {}).items()}),
-            ]
-            heads = [
-                f"e_N < {max_error:.0%} (N >= {n_from})",
-                f"L within {max_ratio:.0%} of MPC at every c",
-                f"> {claims.SPEED_CLAIM:g}x ipopt",
-                "faster than RTI",
-                "more cycles, lower L",
-            ]
-            out.append(
-                {"problem": t["problem"], "policy": r["method"]}
-                | {h: c.cell() for h, c in zip(heads, found, strict=True)}
-            )
-    return out
+    """Per problem and RMPC objective, the paper's claims on this run's numbers (:func:`row_claims`):
+    e_N under the gate for N >= its first gated N, L within the two-sided band at every c, over 5x
+    faster than ipopt, faster than one RTI step (with the backend timed: native where its kernel
+    passed its check, else torch), and more cycles lowering L."""
+    return [
+        {"problem": t["problem"], "policy": r["method"]} | {h: c.cell() for h, c in row_claims(r).items()}
+        for t in tables
+        for r in t["policies"]
+        if r["kind"] == "rmpc"
+    ]
 
 
 # -- figures -------------------------------------------------------------------------------
@@ -467,12 +464,9 @@ def method_summary(tables: list[dict[str, Any]]) -> list[str]:
     methods = list(dict.fromkeys(r["method"] for t in tables for r in t["policies"]))
     for m in methods:
         rows = [(t["problem"], r) for t in tables for r in t["policies"] if r["method"] == m]
-        err = [p for p, r in rows if r.get("max_e_gated") is not None and r["max_e_gated"] < max_error]
-        band = [
-            p
-            for p, r in rows
-            if r.get("L_ratio") is not None and within_gate(r["L_ratio"] - 1, max_ratio, "two-sided")
-        ]
+        judged = [(p, list(row_claims(r).values())) for p, r in rows]
+        err = [p for p, cs in judged if cs[0].held]
+        band = [p for p, cs in judged if cs[1].held]
         every = [p for p, r in rows if outcome(r) == "passed"]
         fast = [r["x_fastest_exact"] for _, r in rows if r.get("x_fastest_exact")]
         speed = (
@@ -483,7 +477,8 @@ def method_summary(tables: list[dict[str, Any]]) -> list[str]:
         )
         lines.append(
             f"- **{m}** ({len(rows)} problems): e_N < {max_error:.0%} (N >= {ERROR_FROM.default}) on "
-            f"{_listed(err)}; closed-loop L within {max_ratio:.0%} of exact MPC at c_max on {_listed(band)}; "
+            f"{_listed(err)}; closed-loop L within {max_ratio:.0%} of exact MPC at every c on "
+            f"{_listed(band)}; "
             f"every verify gate on {_listed(every)}; {speed}."
         )
     return lines
