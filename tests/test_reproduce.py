@@ -154,7 +154,8 @@ def test_rti_and_fastest_exact_claims_follow_the_numbers():
     assert row["verdict"] == "not held" and "+6.00% (threshold 5%)" in row["measured"]
     bench["rti"] = None  # a bench run without the closed loop: the claim is there, not measured
     assert {r["claim"]: r for r in claim_rows({}, {}, bench)}[RTI_CLAIM]["verdict"] == "not measured"
-    assert RTI_CLAIM not in {r["claim"] for r in claim_rows({}, {})}  # no bench run at all
+    no_bench = {r["claim"]: r for r in claim_rows({}, {})}[RTI_CLAIM]  # no bench run at all: still a row
+    assert no_bench["verdict"] == "not measured" and "no bench JSON" in no_bench["measured"]
 
 
 def test_profiles_have_the_papers_sizes():
