@@ -57,7 +57,14 @@ class RunOutcome:
         )
         if r.last_eval:
             note += "\n  " + "  ".join(f"e_{n}={e:.2%}" for n, e in sorted(r.last_eval.items()))
+        if r.health_note:
+            note += f"\n  {r.health_note}"
         return note
+
+    @property
+    def stalled(self) -> bool:
+        """Finished, but stopped learning (:mod:`harness.policies.health`)."""
+        return self.result is not None and self.result.health == "stalled"
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,16 @@ starts a fraction of each batch at a random step ``s`` from its fresh ``x0`` (st
 ``s`` are skipped), so every horizon is trained on fresh states too.
 
 The ``mlp`` baseline trains network N on the N-step cost of its open-loop sequence.
-``imitation`` (any kind) instead fits the first optimal controls stored in a dataset.
+``imitation`` (any kind) instead fits the first optimal controls stored in a dataset. The two
+combine: ``imitation_iterations`` steps of imitation first (a warm start from the certified
+labels, which puts the policy in the basin of the exact solution), then the rollout objective,
+so that the cost, not only the labels, is minimised; ``imitation_weight`` keeps the imitation
+loss in the sum after the warm start.
+
+The rollout losses are divided by the problem's cost scale (:func:`cost_scale`), so they are
+about 1 for an untrained policy on every problem, and every step's gradient norm is clipped at
+``grad_clip``. Each log record carries the health fields of :mod:`harness.policies.health`
+(gradient norm, saturated outputs, a stall).
 
 The ``stepmlp`` baseline (GOPS FHADP style, :mod:`harness.policies.stepmlp`) is one feed-forward network
 ``pi(x, r_1..r_k, k)`` with the horizon as an input. It is the closest non-recurrent rival of RMPC:
@@ -40,6 +49,7 @@ at a mean cost 0.1% above the exact optimum.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -58,6 +68,7 @@ from harness.policies.checkpoint import (
     save_checkpoint,
     versions,
 )
+from harness.policies.health import PROBE_SIZE, Health
 from harness.policies.mlp import MLPBank, MLPPolicy
 from harness.policies.rmpc import Arch, RMPCPolicy, build_net, default_box, restore
 from harness.policies.stepmlp import StepMLPPolicy, build_stepmlp
@@ -81,6 +92,12 @@ COSINE_FLOOR = 0.01
 CONSTRAINT_PENALTY = 1e3
 #: the weight of a run stored before the penalty existed: those trained without it
 LEGACY_CONSTRAINT_PENALTY = 0.0
+#: gradient-norm clipping of a new run (the rollout loss is in units of the cost scale, so ~1)
+GRAD_CLIP = 1.0
+#: fields a run stored before they existed was trained with: no clipping, an unscaled loss
+LEGACY = {"constraint_penalty": LEGACY_CONSTRAINT_PENALTY, "grad_clip": 0.0, "loss_scale": 1.0}
+#: the fixed seed of the probe batch every run is measured on (cost scale, health)
+PROBE_SEED = 0x5EED
 
 
 @dataclass(frozen=True)
@@ -109,6 +126,15 @@ class TrainSettings:
     warmup: int = 0
     #: the cosine schedule's length (the run's planned iterations; later ones stay at the floor)
     decay_iterations: int = 0
+    #: the largest gradient norm a step uses (0: no clipping)
+    grad_clip: float = GRAD_CLIP
+    #: the rollout losses are divided by this; None: the problem's :func:`cost_scale`, fixed at the
+    #: first run and stored
+    loss_scale: float | None = None
+    #: paper, balanced: iterations of imitation of ``dataset`` first (a warm start), then the objective
+    imitation_iterations: int = 0
+    #: paper, balanced: the weight of the imitation loss kept beside the rollout loss after them
+    imitation_weight: float = 0.0
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -119,9 +145,10 @@ class TrainSettings:
             raise PolicyError(
                 "the mlp baseline trains on its N-step cost; --objective balanced is for rmpc and stepmlp"
             )
-        if (self.objective == "imitation") != (self.dataset is not None):
+        if self.imitates != (self.dataset is not None):
             raise PolicyError(
-                "--objective imitation needs a dataset (--imitation-dataset), and only it uses one"
+                "imitation (--objective imitation, --imitation-iterations, --imitation-weight) needs a "
+                "dataset (--imitation-dataset), and only it uses one"
             )
         if self.kind in SINGLE_HORIZON and len(self.horizons) != 1:
             raise PolicyError(f"{self.kind} trains one N_max (a single --horizon)")
@@ -142,8 +169,29 @@ class TrainSettings:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise PolicyError(f"{name} must be an integer >= 0, got {value!r}")
+        for name in ("grad_clip", "imitation_weight"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | float) or not 0 <= value < math.inf:
+                raise PolicyError(f"{name.replace('_', ' ')} must be a finite number >= 0, got {value!r}")
+        scale = self.loss_scale
+        if scale is not None and (
+            isinstance(scale, bool) or not isinstance(scale, int | float) or not 0 < scale < math.inf
+        ):
+            raise PolicyError(f"loss scale must be a positive finite number, got {scale!r}")
+        n = self.imitation_iterations
+        if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+            raise PolicyError(f"imitation iterations must be an integer >= 0, got {n!r}")
+        if self.objective == "imitation" and (n or self.imitation_weight):
+            raise PolicyError(
+                "--imitation-iterations and --imitation-weight add imitation to paper or balanced"
+            )
         if self.lr_schedule == "cosine" and self.decay_iterations < 1:
             raise PolicyError("the cosine lr schedule needs decay_iterations >= 1 (the run's iterations)")
+
+    @property
+    def imitates(self) -> bool:
+        """Whether the run fits a dataset's optimal controls at some point."""
+        return self.objective == "imitation" or bool(self.imitation_iterations or self.imitation_weight)
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -162,16 +210,20 @@ class TrainSettings:
             "lr_schedule": self.lr_schedule,
             "warmup": self.warmup,
             "decay_iterations": self.decay_iterations,
+            "grad_clip": self.grad_clip,
+            "loss_scale": self.loss_scale,
+            "imitation_iterations": self.imitation_iterations,
+            "imitation_weight": self.imitation_weight,
         }
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainSettings:
-        """Stored settings; a run stored before ``constraint_penalty`` existed was trained without
-        the penalty, so it resumes with 0 (:data:`LEGACY_CONSTRAINT_PENALTY`), the same objective;
-        one stored before the schedule fields had a constant ``lr`` (their defaults)."""
+        """Stored settings; a field a run was stored without resumes as it was trained
+        (:data:`LEGACY`: no penalty, no clipping, an unscaled loss), the same objective; one
+        stored before the schedule fields had a constant ``lr`` (their defaults)."""
         return cls(
             **{
-                "constraint_penalty": LEGACY_CONSTRAINT_PENALTY,
+                **LEGACY,
                 **d,
                 "arch": Arch.from_dict(d["arch"]),
                 "horizons": tuple(d["horizons"]),
@@ -329,6 +381,17 @@ def mlp_objective(bank: MLPBank, problem: Problem, x0: Tensor, ref: Tensor, pena
     return total
 
 
+def cost_scale(problem: Problem, x0: np.ndarray, ref: np.ndarray) -> float:
+    """The rollout losses' unit: the mean cost of holding the controls at the centre of their box
+    over the references' horizon from ``x0`` (what an untrained policy roughly pays), so one lr,
+    one clipping norm and one penalty weight mean the same on every problem. 1 if not positive."""
+    mid = (problem.u_min + problem.u_max) / 2
+    u = np.broadcast_to(mid, (*ref.shape[:2], problem.n_u))
+    with np.errstate(all="ignore"):
+        scale = float(np.mean(problem.cost(x0, u, ref)))
+    return scale if 0 < scale < math.inf else 1.0
+
+
 @dataclass
 class Evaluator:
     """``e_N`` of a policy on fixed points with known first optimal controls ``u0[N] (S, n_u)``."""
@@ -362,15 +425,22 @@ class RunResult:
     it_per_s: float
     stopped: str  # "done", "time-limit" or "interrupted"
     last_eval: dict[int, float] | None
+    #: :meth:`Health.verdict` at the end: ``ok``, ``saturated`` (a warning) or ``stalled``
+    health: str = "ok"
+    #: one line on a health that is not ``ok``
+    health_note: str = ""
 
 
 class Trainer:
     """One training run; ``Trainer.resume(path)`` continues one exactly."""
 
     def __init__(self, settings: TrainSettings) -> None:
-        self.settings = settings
         self.problem = get_problem(settings.problem)
         self.sampler: Sampler = make_sampler(self.problem, settings.sampler, n_ref=max(settings.horizons))
+        self.probe = self.sampler.draw(np.random.default_rng(PROBE_SEED), PROBE_SIZE)
+        if settings.loss_scale is None:
+            settings = dataclasses.replace(settings, loss_scale=cost_scale(self.problem, *self.probe))
+        self.settings = settings
         low, high = self.sampler.x0_box
         self.box = {**default_box(self.problem), "x_low": low.tolist(), "x_high": high.tolist()}
         torch.manual_seed(settings.seed)
@@ -379,7 +449,10 @@ class Trainer:
         self.rng = np.random.default_rng(settings.seed)
         self.iteration = 0
         self.wall_s = 0.0
-        self.data = self._imitation_data() if settings.objective == "imitation" else None
+        self.data = self._imitation_data() if settings.imitates else None
+        self.health = Health(self.problem.u_min, self.problem.u_max)
+        #: the pre-clipping gradient norms since the last record
+        self.grad_norms: list[float] = []
 
     def _imitation_data(self) -> Evaluator:
         """The dataset's points and targets, restricted to the horizons this policy learns."""
@@ -405,16 +478,20 @@ class Trainer:
 
     # -- one step ------------------------------------------------------------------------
     def batch(self) -> tuple[Tensor, Tensor, Tensor | None]:
-        """``x0, ref`` and the per-row extra: restart steps (balanced) or dataset rows (imitation)."""
+        """``x0, ref`` and the per-row extra of this step's loss: dataset rows while imitating,
+        else restart steps (balanced) or None."""
+        return self.imitation_batch() if self.imitating() else self.rollout_batch()
+
+    def imitation_batch(self) -> tuple[Tensor, Tensor, Tensor]:
+        """Dataset rows: their ``x0, ref`` and row numbers."""
+        rows = self.rng.integers(len(self.data.x0), size=self.settings.batch)
+        x0, ref = self.data.x0[rows], self.data.ref[rows]
+        as_float = torch.float32
+        return torch.tensor(x0, dtype=as_float), torch.tensor(ref, dtype=as_float), torch.tensor(rows)
+
+    def rollout_batch(self) -> tuple[Tensor, Tensor, Tensor | None]:
+        """Sampled ``x0, ref`` and, for the balanced objective, the restart steps."""
         s = self.settings
-        if self.data is not None:
-            rows = self.rng.integers(len(self.data.x0), size=s.batch)
-            x0, ref = self.data.x0[rows], self.data.ref[rows]
-            return (
-                torch.tensor(x0, dtype=torch.float32),
-                torch.tensor(ref, dtype=torch.float32),
-                torch.tensor(rows),
-            )
         x0, ref = self.sampler.draw(self.rng, s.batch)
         starts = None
         if s.objective == "balanced":
@@ -423,30 +500,67 @@ class Trainer:
             starts = torch.as_tensor(np.where(restart, self.rng.integers(1, n_max + 1, s.batch), 1))
         return torch.as_tensor(x0, dtype=torch.float32), torch.as_tensor(ref, dtype=torch.float32), starts
 
+    def imitating(self) -> bool:
+        """Whether this step fits the dataset's controls only (imitation, or a warm start's steps)."""
+        s = self.settings
+        return s.objective == "imitation" or self.iteration < s.imitation_iterations
+
     def loss(self, x0: Tensor, ref: Tensor, extra: Tensor | None) -> Tensor:
-        if self.data is not None:
-            targets = {
-                n: torch.tensor(u[extra.numpy()], dtype=torch.float32) for n, u in self.data.u0.items()
-            }
-            return imitation_objective(self.net, x0, ref, targets, self.span)
+        """The imitation loss (control-range units) or the rollout loss over the cost scale."""
+        if self.imitating():
+            return self.imitation_loss(x0, ref, extra)
         penalty = self.settings.constraint_penalty
         if self.settings.kind == "mlp":
-            return mlp_objective(self.net, self.problem, x0, ref, penalty)
-        return rmpc_objective(self.net, self.problem, x0, ref, extra, penalty)
+            cost = mlp_objective(self.net, self.problem, x0, ref, penalty)
+        else:
+            cost = rmpc_objective(self.net, self.problem, x0, ref, extra, penalty)
+        return cost / self.settings.loss_scale
+
+    def imitation_loss(self, x0: Tensor, ref: Tensor, rows: Tensor) -> Tensor:
+        targets = {n: torch.tensor(u[rows.numpy()], dtype=torch.float32) for n, u in self.data.u0.items()}
+        return imitation_objective(self.net, x0, ref, targets, self.span)
+
+    def objective(self) -> Tensor:
+        """This step's loss on fresh batches; after a warm start, plus the weighted imitation loss."""
+        s = self.settings
+        if self.imitating():
+            return self.loss(*self.imitation_batch())
+        loss = self.loss(*self.rollout_batch())
+        if s.imitation_weight:
+            loss = loss + s.imitation_weight * self.imitation_loss(*self.imitation_batch())
+        return loss
 
     def step(self) -> float:
-        """One Adam step; a non-finite loss raises before the weights are touched."""
-        loss = self.loss(*self.batch())
+        """One Adam step; a non-finite loss or gradient raises before the weights are touched."""
+        loss = self.objective()
         if not torch.isfinite(loss):
             raise PolicyError(f"training diverged at iteration {self.iteration + 1} (loss {float(loss)})")
         self.optimizer.zero_grad()
         loss.backward()
+        clip = self.settings.grad_clip or math.inf
+        norm = float(torch.nn.utils.clip_grad_norm_(self.net.parameters(), clip))
+        if not math.isfinite(norm):
+            raise PolicyError(f"training diverged at iteration {self.iteration + 1} (gradient norm {norm})")
+        self.grad_norms.append(norm)
         lr = learning_rate(self.settings, self.iteration)
         for group in self.optimizer.param_groups:
             group["lr"] = lr
         self.optimizer.step()
         self.iteration += 1
         return float(loss.detach())
+
+    def measure(self) -> dict[str, Any]:
+        """The health fields of a record: gradient norms since the last one, probe saturation and
+        movement (:class:`~harness.policies.health.Health`)."""
+        rec: dict[str, Any] = {}
+        if self.grad_norms:
+            norms = np.asarray(self.grad_norms)
+            rec["grad_norm"] = float(norms.mean())
+            if self.settings.grad_clip:
+                rec["clipped"] = float(np.mean(norms > self.settings.grad_clip))
+            self.grad_norms.clear()
+        x0, ref = self.probe
+        return {**rec, **self.health.measure(self.policy().controls(x0, ref))}
 
     def policy(self) -> Policy:
         if self.settings.kind == "mlp":
@@ -541,6 +655,7 @@ class Trainer:
             rec: dict[str, Any] = {"iteration": self.iteration, "wall_s": round(self.wall_s, 3)}
             if losses:
                 rec["loss"] = float(np.mean(losses))
+            rec.update(self.measure())
             if evaluator is not None:
                 last_eval = evaluator(self.policy())
                 rec["e_N"] = {str(n): e for n, e in last_eval.items()}
@@ -577,4 +692,5 @@ class Trainer:
                 save_checkpoint(checkpoint_path, self.checkpoint())
         elapsed = time.perf_counter() - session_t0
         done = self.iteration - start_it
-        return RunResult(done, done / elapsed if elapsed > 0 else 0.0, stopped, last_eval)
+        rate = done / elapsed if elapsed > 0 else 0.0
+        return RunResult(done, rate, stopped, last_eval, self.health.verdict(), self.health.explain())

@@ -184,7 +184,7 @@ def test_cli_records_the_penalty_and_refuses_another_on_resume(tmp_path):
     assert load_checkpoint(out).config["training"]["constraint_penalty"] == 50.0
 
 
-def test_the_trainer_loss_adds_its_penalty_times_the_mean_violation():
+def test_the_trainer_loss_adds_its_penalty_times_the_mean_violation_over_the_cost_scale():
     trainers = [Trainer(settings(constraint_penalty=rho)) for rho in (0.0, 1e3)]  # same seed, same net
     x0, ref = (t.float() for t in batch([0.5, 0.95]))
     for trainer in trainers:
@@ -192,4 +192,6 @@ def test_the_trainer_loss_adds_its_penalty_times_the_mean_violation():
     _, violation = rollout_terms(trainers[0].net, trainers[0].problem, x0, ref[:, :3], None)
     assert violation[1] > 0
     plain, penalised = (float(t.loss(x0, ref[:, :3], None).detach()) for t in trainers)
-    assert penalised - plain == pytest.approx(1e3 * float(violation.mean()), rel=1e-5)
+    scale = trainers[0].settings.loss_scale
+    assert scale == trainers[1].settings.loss_scale and scale != 1.0
+    assert penalised - plain == pytest.approx(1e3 * float(violation.mean()) / scale, rel=1e-5)

@@ -2,13 +2,24 @@
 
 from __future__ import annotations
 
+import shlex
 from pathlib import Path
 from typing import Any
 
 import click
+from harness.policies.base import PolicyError
+from harness.policies.recipes import load_recipe, shipped
 from harness.policies.rmpc import parse_arch
 from harness.policies.runs import run_paths, train_runs
-from harness.policies.training import CONSTRAINT_PENALTY, KINDS, OBJECTIVES, SCHEDULES, Trainer, TrainSettings
+from harness.policies.training import (
+    CONSTRAINT_PENALTY,
+    GRAD_CLIP,
+    KINDS,
+    OBJECTIVES,
+    SCHEDULES,
+    Trainer,
+    TrainSettings,
+)
 
 from harness.cliutil import MAX_PROCESSES, BadInput, problem_option
 from harness.problems import get_problem
@@ -30,6 +41,9 @@ FIXED_ON_RESUME = (
     "constraint_penalty",
     "lr_schedule",
     "warmup",
+    "grad_clip",
+    "imitation_iterations",
+    "imitation_weight",
 )
 #: option name -> TrainSettings field where they differ
 SETTING_OF = {"policy_kind": "kind", "horizon": "horizons", "imitation_dataset": "dataset"}
@@ -69,7 +83,43 @@ def settings_from_options(opts: dict[str, Any], seed: int) -> TrainSettings:
         lr_schedule=opts["lr_schedule"],
         warmup=opts["warmup"],
         decay_iterations=opts["iterations"] if opts["lr_schedule"] == "cosine" else 0,
+        grad_clip=opts["grad_clip"],
+        imitation_iterations=opts["imitation_iterations"],
+        imitation_weight=opts["imitation_weight"],
     )
+
+
+def apply_recipe(ctx: click.Context, opts: dict[str, Any]) -> None:
+    """Fill ``opts`` from ``--recipe``: every option it sets that the command line does not; its
+    values pass the options' own types. A recipe for another problem is refused."""
+    try:
+        recipe = load_recipe(opts["recipe"])
+    except PolicyError as err:
+        raise BadInput(str(err)) from None
+    given = {k for k in opts if ctx.get_parameter_source(k) == click.core.ParameterSource.COMMANDLINE}
+    if "problem" in given:
+        name = get_problem(opts["problem"]).name
+        if name != recipe.problem:
+            raise BadInput(
+                f"recipe {opts['recipe']} is for {recipe.problem}, not {name}; drop --problem or --recipe"
+            )
+    else:
+        opts["problem"] = recipe.problem
+    params = {p.name: p for p in ctx.command.params}
+    for key, value in recipe.train.items():
+        name = "policy_kind" if key == "policy" else key.replace("-", "_")
+        if name in given:
+            continue
+        try:
+            opts[name] = params[name].type_cast_value(ctx, value)
+        except click.BadParameter as err:
+            raise BadInput(f"recipe {opts['recipe']}: {key} = {value!r}: {err.message}") from None
+    if recipe.warm_start and opts["imitation_dataset"] is None:
+        args = shlex.join(recipe.dataset_args(recipe.problem, "DATA"))
+        raise BadInput(
+            f"recipe {opts['recipe']} starts with imitation: build its dataset (harness {args}) "
+            "and give it as --imitation-dataset DATA"
+        )
 
 
 def check_resume_options(ctx: click.Context, trainer: Trainer, opts: dict[str, Any]) -> None:
@@ -89,6 +139,12 @@ def check_resume_options(ctx: click.Context, trainer: Trainer, opts: dict[str, A
 
 @click.command()
 @problem_option()
+@click.option(
+    "--recipe",
+    help="A training recipe: a TOML file (harness tune writes one) or a shipped name "
+    f"({', '.join(shipped()) or 'none yet'}). It sets the problem, the policy and its options; "
+    "options given here win over it.",
+)
 @click.option(
     "--sampler",
     type=click.Path(path_type=Path),
@@ -130,6 +186,21 @@ def check_resume_options(ctx: click.Context, trainer: Trainer, opts: dict[str, A
     help="Dataset (harness build-dataset) whose u0*^N the imitation objective fits.",
 )
 @click.option(
+    "--imitation-iterations",
+    type=click.IntRange(0),
+    default=0,
+    show_default=True,
+    help="paper, balanced: a warm start of this many imitation iterations on --imitation-dataset "
+    "(the certified labels put the policy in the exact solution's basin), then the objective.",
+)
+@click.option(
+    "--imitation-weight",
+    type=click.FloatRange(0, max_open=True, max=float("inf")),
+    default=0.0,
+    show_default=True,
+    help="paper, balanced: the weight of the imitation loss kept beside the objective after the warm start.",
+)
+@click.option(
     "--balanced-fraction",
     type=click.FloatRange(0, 1),
     default=0.5,
@@ -159,6 +230,14 @@ def check_resume_options(ctx: click.Context, trainer: Trainer, opts: dict[str, A
     default=0,
     show_default=True,
     help="Iterations of linear lr warm-up up to --lr (the fast, accurate run uses 100).",
+)
+@click.option(
+    "--grad-clip",
+    type=click.FloatRange(0, max_open=True, max=float("inf")),
+    default=GRAD_CLIP,
+    show_default=True,
+    help="Clip each step's gradient norm at this (0: no clipping). The rollout loss is divided by the "
+    "problem's cost scale, so ~1 is a sensible norm on every problem.",
 )
 @click.option(
     "--batch", type=click.IntRange(1, 1_000_000), default=256, show_default=True, help="Batch size."
@@ -227,9 +306,18 @@ def train(ctx: click.Context, **opts: Any) -> None:
     at 1.2% after 3 minutes. The cosine decay matters: at a constant 1e-2, e_N swung back up.
 
     Writes a checkpoint (weights + JSON config, loadable as rmpc:PATH, mlp:PATH or stepmlp:PATH)
-    and a JSON Lines log with the loss and, with --eval-dataset, e_N per horizon over wall time.
+    and a JSON Lines log with the loss, the gradient norm, the share of saturated outputs and,
+    with --eval-dataset, e_N per horizon over wall time. A run that stops learning (its outputs
+    frozen or saturated over three records) says so in the log and in its summary.
+
+    Exit codes: 0 trained, 1 a run stalled (its checkpoint and log are kept), 2 bad input or a
+    diverged run.
     """
     quiet = bool((ctx.obj or {}).get("quiet"))
+    if opts["recipe"] is not None:
+        if opts["resume"] is not None:
+            raise BadInput("--resume continues the checkpoint's own settings; drop --recipe")
+        apply_recipe(ctx, opts)
     time_limit = parse_duration(opts["time_limit"])
     try:
         if opts["resume"] is not None:
@@ -270,3 +358,7 @@ def train(ctx: click.Context, **opts: Any) -> None:
     if failed:
         raise BadInput("; ".join(failed))
     click.echo(f"log: {log_path}")
+    stalled = [o.run for o in outcomes if o.stalled]
+    if stalled:
+        click.echo(f"stalled: run(s) {', '.join(map(str, stalled))} stopped learning (see above)", err=True)
+        ctx.exit(1)

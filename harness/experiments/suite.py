@@ -37,17 +37,13 @@ from harness.experiments.layout import SuiteLayout
 from harness.experiments.pipeline import Call, Run, RunError, Stage, StageFailed
 from harness.experiments.stages import bench_stage, dataset_stage, parallel, train_stage, verify_stage
 from harness.parallel import SchedulerError, connect
+from harness.policies.recipes import FAMILIES
 from harness.problems import Problem, get_problem, parse_overrides, problem_from_stored
 
-#: learned policies of the suite: name -> ``harness train`` options (besides the shared ones)
-POLICIES: dict[str, dict[str, str]] = {
-    "rmpc-balanced": {"policy": "rmpc", "objective": "balanced"},
-    "rmpc-paper": {"policy": "rmpc", "objective": "paper"},
-    "stepmlp": {"policy": "stepmlp", "objective": "balanced"},
-    "mlp": {"policy": "mlp", "objective": "paper"},
-}
+#: learned policies of the suite: the policy families, name -> ``harness train`` options
+POLICIES = FAMILIES
 #: the policy kind each trains (the spec verify and bench load it by)
-KIND = {"rmpc-balanced": "rmpc", "rmpc-paper": "rmpc", "stepmlp": "stepmlp", "mlp": "mlp"}
+KIND = {name: options["policy"] for name, options in FAMILIES.items()}
 #: the six standard problems
 PROBLEMS = ("vehicle", "double_integrator", "cartpole", "cstr", "chain", "quadrotor")
 #: verify's checks for the leaderboard's columns

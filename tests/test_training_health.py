@@ -1,0 +1,243 @@
+"""Training that cannot silently die: health records, stalls, clipping, the loss scale, recipes."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+from harness.policies.health import STALL_WINDOW, Health, saturation
+from harness.policies.recipes import RECIPE_OPTIONS, dump_recipe, load_recipe, parse_recipe, shipped
+from harness.policies.rmpc import Arch
+from harness.policies.training import LEGACY, PolicyError, Trainer, TrainSettings, cost_scale
+
+from harness.cli import main
+from harness.problems import get_problem
+
+DI = {"name": "double_integrator", "params": {}}
+TINY = Arch(hidden=8, head=(8,), activation="relu")
+
+
+def settings(**kw):
+    base = dict(problem=DI, arch=TINY, horizons=(5,), lr=1e-2, batch=32, seed=1, objective="balanced")
+    return TrainSettings(**{**base, **kw})
+
+
+def test_saturation_counts_outputs_whose_tanh_derivative_vanished():
+    low, high = np.array([-2.0]), np.array([2.0])
+    u = np.array([[0.0], [1.9], [2.0], [-2.0]])  # tanh 0, 0.95, 1, -1
+    assert saturation(u, low, high) == 0.5
+
+
+def test_health_calls_frozen_controls_a_stall_and_moving_ones_ok():
+    low, high = np.array([-1.0]), np.array([1.0])
+    frozen, moving = Health(low, high), Health(low, high)
+    u = np.linspace(-0.5, 0.5, 10)[:, None]
+    for k in range(STALL_WINDOW + 1):
+        frozen.measure(u)
+        moving.measure(u + 1e-3 * k)
+    assert frozen.verdict() == "stalled" and "moved at most" in frozen.explain()
+    assert moving.verdict() == "ok" and moving.explain() == ""
+
+
+def test_health_calls_outputs_pinned_to_the_bounds_a_stall_even_when_they_flip():
+    low, high = np.array([-1.0]), np.array([1.0])
+    health = Health(low, high)
+    for k in range(STALL_WINDOW + 1):
+        rec = health.measure(np.full((10, 1), (-1.0) ** k))  # bang-bang, flipping every record
+    assert rec["moved"] == 1.0 and rec["saturated"] == 1.0  # the whole range, every record
+    assert health.verdict() == "stalled" and "saturated" in health.explain()
+    once = Health(low, high)
+    once.measure(np.ones((10, 1)))
+    assert once.verdict() == "saturated" and once.explain().startswith("warning")
+
+
+def recipe_file(tmp_path, name="r.toml", **train):
+    text = dump_recipe(
+        parse_recipe({"problem": "double_integrator", "family": "rmpc-balanced", "train": train}, name)
+    )
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def run_recipe(tmp_path, recipe, *extra):
+    out = tmp_path / "p.pt"
+    args = [
+        "train",
+        "--recipe",
+        str(recipe),
+        "--out",
+        str(out),
+        "--eval-every",
+        "10",
+        "--threads",
+        "1",
+        *extra,
+    ]
+    res = CliRunner().invoke(main, ["--quiet", *args])
+    records = [json.loads(line) for line in out.with_suffix(".jsonl").read_text().splitlines()]
+    return res, records
+
+
+def test_a_planted_saturating_recipe_is_reported_stalled_and_a_sound_one_is_not(tmp_path):
+    common = {"arch": "gru=8,head=8x1", "horizon": 5, "batch": 32, "iterations": 80}
+    bad = recipe_file(tmp_path, "bad.toml", **common, lr=1.0, **{"grad-clip": 0})
+    res, records = run_recipe(tmp_path, bad)
+    assert res.exit_code == 1, res.output
+    assert "stalled:" in res.output and "lower the lr" in res.output
+    assert records[-1]["status"] == "stalled" and records[-1]["saturated"] >= 0.9
+    assert all("grad_norm" in r for r in records)
+    good = recipe_file(tmp_path, "good.toml", **common, lr=1e-2)
+    res, records = run_recipe(tmp_path, good)
+    assert res.exit_code == 0, res.output
+    assert "stalled" not in res.output and all("status" not in r for r in records)
+
+
+def test_gradient_clipping_bounds_the_step_and_is_logged():
+    clipped, free = Trainer(settings(grad_clip=1e-3)), Trainer(settings(grad_clip=0.0))
+    clipped.step(), free.step()
+    assert clipped.grad_norms == pytest.approx(free.grad_norms)  # the same first batch and net
+    assert clipped.grad_norms[0] > 1e-3
+    norm = torch.linalg.vector_norm(torch.cat([p.grad.flatten() for p in clipped.net.parameters()]))
+    assert float(norm) == pytest.approx(1e-3, rel=1e-4)
+    assert clipped.measure()["clipped"] == 1.0 and "clipped" not in free.measure()
+
+
+def test_the_loss_scale_is_the_cost_of_the_centred_controls_and_is_stored():
+    trainer = Trainer(settings())
+    pb = get_problem(DI)
+    x0, ref = trainer.probe
+    assert trainer.settings.loss_scale == pytest.approx(cost_scale(pb, x0, ref))
+    assert trainer.settings.loss_scale == pytest.approx(
+        float(np.mean(pb.cost(x0, np.zeros((*ref.shape[:2], 1)), ref)))
+    )
+    stored = trainer.checkpoint().config["training"]
+    assert stored["loss_scale"] == trainer.settings.loss_scale and stored["grad_clip"] == 1.0
+
+
+def test_a_run_stored_before_clipping_and_scaling_resumes_as_it_was_trained():
+    stored = settings().as_dict()
+    for key in ("grad_clip", "loss_scale"):
+        del stored[key]
+    old = TrainSettings.from_dict(stored)
+    assert (old.grad_clip, old.loss_scale) == (LEGACY["grad_clip"], LEGACY["loss_scale"]) == (0.0, 1.0)
+    assert Trainer(old).settings.loss_scale == 1.0
+
+
+def test_a_warm_start_imitates_first_then_minimises_the_cost(tmp_path, di_dataset):
+    trainer = Trainer(settings(dataset=str(di_dataset), imitation_iterations=3))
+    phases = []
+    for _ in range(5):
+        phases.append(trainer.imitating())
+        trainer.step()
+    assert phases == [True, True, True, False, False]
+    x0, ref, rows = trainer.imitation_batch()
+    assert float(trainer.imitation_loss(x0, ref, rows).detach()) >= 0
+    with pytest.raises(PolicyError, match="needs a dataset"):
+        settings(imitation_iterations=3)
+    with pytest.raises(PolicyError, match="paper or balanced"):
+        settings(objective="imitation", dataset=str(di_dataset), imitation_iterations=3)
+
+
+@pytest.fixture(scope="module")
+def di_dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("data") / "di"
+    res = CliRunner().invoke(
+        main,
+        [
+            "--quiet",
+            "build-dataset",
+            "--problem",
+            "double_integrator",
+            "--horizons",
+            "1-5",
+            "--samples",
+            "8",
+            "--workers",
+            "1",
+            "--out",
+            str(out),
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    return out
+
+
+@pytest.mark.parametrize(
+    "table, message",
+    [
+        (
+            {"problem": "double_integrator", "family": "rmpc-balanced", "train": {"out": "/etc/passwd"}},
+            "may not set out",
+        ),
+        (
+            {"problem": "double_integrator", "family": "rmpc-balanced", "train": {"sampler": "x.toml"}},
+            "may not set",
+        ),
+        (
+            {"problem": "double_integrator", "family": "rmpc-balanced", "train": {"imitation-dataset": "d"}},
+            "may not",
+        ),
+        ({"problem": "pkg.mod:Class", "family": "rmpc-balanced"}, "registered problem"),
+        ({"problem": "double_integrator", "family": "gpt"}, "family must be"),
+        ({"problem": "double_integrator", "family": "mlp", "code": "import os"}, "unknown key"),
+        ({"problem": "double_integrator", "family": "mlp", "train": {"lr": [1]}}, "number or a string"),
+        ({"problem": "double_integrator", "family": "mlp", "imitation": {"out": "x"}}, "not 'out'"),
+        ({"problem": "double_integrator", "family": "mlp", "train": {"imitation-iterations": 5}}, "samples"),
+    ],
+)
+def test_a_recipe_names_option_values_only(table, message):
+    with pytest.raises(PolicyError, match=message):
+        parse_recipe(table, "r.toml")
+
+
+def test_recipe_options_are_train_options_without_paths():
+    from harness.commands.train import train
+
+    names = {p.name for p in train.params}
+    assert {o.replace("-", "_") for o in RECIPE_OPTIONS} <= names
+    assert not {"out", "log_path", "sampler", "imitation_dataset", "eval_dataset", "resume"} & set(
+        RECIPE_OPTIONS
+    )
+
+
+def test_train_refuses_a_recipe_for_another_problem_and_lets_the_command_line_win(tmp_path):
+    recipe = recipe_file(tmp_path, lr=1.0, iterations=2, arch="gru=8,head=8x1", horizon=3)
+    res = CliRunner().invoke(main, ["train", "--recipe", str(recipe), "--problem", "vehicle"])
+    assert res.exit_code == 2 and "is for double_integrator, not vehicle" in res.output
+    res = CliRunner().invoke(main, ["train", "--recipe", str(recipe), "--lr", "abc"])
+    assert res.exit_code == 2
+    res, _ = run_recipe(tmp_path, recipe, "--lr", "0.001")
+    assert res.exit_code == 0, res.output
+    from harness.policies.checkpoint import load_checkpoint
+
+    training = load_checkpoint(tmp_path / "p.pt").config["training"]
+    assert training["lr"] == 0.001 and training["batch"] == 256
+    assert training["horizons"] == [3] and training["objective"] == "balanced"
+    bad = tmp_path / "bad.toml"
+    bad.write_text('problem = "double_integrator"\nfamily = "rmpc-balanced"\n[train]\nlr = "fast"\n')
+    res = CliRunner().invoke(main, ["train", "--recipe", str(bad)])
+    assert res.exit_code == 2 and "lr = 'fast'" in res.output
+
+
+def test_a_warm_start_recipe_without_its_dataset_says_how_to_build_it(tmp_path):
+    path = tmp_path / "w.toml"
+    path.write_text(
+        'problem = "double_integrator"\nfamily = "rmpc-balanced"\n[train]\nimitation-iterations = 100\n'
+        "[imitation]\nsamples = 400\nseed = 11\n"
+    )
+    res = CliRunner().invoke(main, ["train", "--recipe", str(path)])
+    assert res.exit_code == 2
+    assert (
+        "harness build-dataset --problem double_integrator --out DATA --samples 400 --seed 11" in res.output
+    )
+
+
+def test_every_shipped_recipe_loads():
+    for name in shipped():
+        recipe = load_recipe(name)
+        assert recipe.source.endswith(f"{name}.toml")
+        get_problem(recipe.problem)
