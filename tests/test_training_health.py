@@ -241,3 +241,16 @@ def test_every_shipped_recipe_loads():
         recipe = load_recipe(name)
         assert recipe.source.endswith(f"{name}.toml")
         get_problem(recipe.problem)
+
+
+def test_the_suite_summary_of_a_stalled_training_log_says_stalled(tmp_path):
+    from harness.experiments.records import training_summary
+
+    log = tmp_path / "t.jsonl"
+    first, last = '{"iteration": 10, "wall_s": 1.0}', '{"iteration": 20, "wall_s": 2.0, "status": "stalled"}'
+    log.write_text(f"{first}\n{last}\n")
+    assert training_summary(log) == {"train_s": 2.0, "iterations": 20, "train_status": "stalled"}
+    log.write_text('{"iteration": 20, "wall_s": 2.0, "status": "rm -rf"}\n')
+    assert "damaged" in training_summary(log)["train_note"]
+    log.write_text('{"iteration": 20, "wall_s": 2.0}\n')
+    assert "train_status" not in training_summary(log)

@@ -217,7 +217,8 @@ def table_lines(t: dict[str, Any]) -> list[str]:
                 if "violation_share" in r
                 else r.get("constraints", "—"),
                 "train s (it)": r.get("train_note")
-                or f"{_num(r.get('train_s'), '.0f')} ({r.get('iterations', '—')})",
+                or f"{_num(r.get('train_s'), '.0f')} ({r.get('iterations', '—')})"
+                + (f" {r['train_status']}" if r.get("train_status") else ""),
                 "latency us": f"{_num(1e6 * r['latency_s'] if 'latency_s' in r else None, '.1f')}"
                 + (f" ({r['latency_backend']})" if "latency_backend" in r else ""),
                 "x fastest exact": _num(r.get("x_fastest_exact"), ".1f"),

@@ -76,7 +76,11 @@ VERIFY_TYPES_V1: dict[str, Any] = {
     },
 }
 #: likewise for the last record of a training log
-LOG_TYPES: dict[str, Any] = {"wall_s?": NUMBER, "iteration?": COUNT}
+LOG_TYPES: dict[str, Any] = {
+    "wall_s?": NUMBER,
+    "iteration?": COUNT,
+    "status?": (lambda v: v in ("stalled", "saturated"), "stalled or saturated"),
+}
 
 
 def wrong_type(value: Any, types: Any, where: str = "") -> str | None:
@@ -171,7 +175,8 @@ def read_training_log(path: Path) -> list[dict[str, Any]]:
 
 
 def training_summary(path: Path) -> dict[str, Any]:
-    """Wall time and iterations from a training log's last record; a log that cannot be read says so."""
+    """Wall time, iterations and a health warning (stalled, saturated: :mod:`harness.policies.health`)
+    from a training log's last record; a log that cannot be read says so."""
     if not path.exists():
         return {}
     try:
@@ -184,7 +189,10 @@ def training_summary(path: Path) -> dict[str, Any]:
     last = records[-1][1] if records else {}
     if why := wrong_type(last, LOG_TYPES):
         return {"train_note": f"damaged training log (line {records[-1][0]}: {why})"}
-    return {"train_s": last.get("wall_s"), "iterations": last.get("iteration")} if last else {}
+    if not last:
+        return {}
+    summary = {"train_s": last.get("wall_s"), "iterations": last.get("iteration")}
+    return {**summary, "train_status": last["status"]} if last.get("status") else summary
 
 
 def made_with(record: dict[str, Any]) -> str:
