@@ -81,6 +81,13 @@ class PolicyController:
         return ask(self.policy, x, ref, [c])[:, c - 1]
 
 
+def policy_controller(policy: Any) -> Controller:
+    """The closed-loop controller of a policy: its own (a stateful one, such as the safety layer's)
+    or :class:`PolicyController`."""
+    own = getattr(policy, "controller", None)
+    return own() if callable(own) else PolicyController(policy)
+
+
 class MPCController:
     """Exact MPC at ``N = L`` for one state, warm-started with its shifted previous solution.
 
@@ -154,7 +161,7 @@ def shrinking_horizon_rollout(policy: Any, x0: np.ndarray, ref: np.ndarray, hori
     produces if it learned the principle of optimality.
     """
     run = simulate(
-        PolicyController(policy),
+        policy_controller(policy),
         model_step(policy.problem),
         x0,
         from_first(ref),

@@ -38,6 +38,7 @@ BUILTIN: dict[str, str] = {
     "stepmlp": "harness.policies.loaders:stepmlp",
     "onnx": "harness.policies.loaders:onnx",
     "casadi": "harness.policies.loaders:casadi",
+    "safe": "harness.policies.loaders:safe",
 }
 
 

@@ -84,6 +84,16 @@ PRETRAINED = Path(__file__).resolve().parent / "pretrained"
 _SUFFIX = {"rmpc": ".pt", "mlp": ".pt", "stepmlp": ".pt", "onnx": ".onnx", "casadi": ".casadi"}
 
 
+def safe(arg: str, problem: Problem | None) -> Policy:
+    """``safe:SPEC``: the policy ``SPEC`` behind the safety layer (:mod:`harness.policies.safety`)."""
+    from harness.policies import load_policy
+    from harness.policies.safety import safety_layer
+
+    if not arg:
+        raise PolicyError("safe:SPEC needs a policy to protect, e.g. safe:rmpc:pretrained/double_integrator")
+    return safety_layer(load_policy(arg, problem))
+
+
 def shipped(kind: str) -> list[str]:
     """The ``pretrained/NAME`` specs of ``kind`` the package ships."""
     tail = f"-{kind}{_SUFFIX.get(kind, '')}"

@@ -39,9 +39,9 @@ from harness.progress import bar
 from harness.report import plot_tracking, pyplot, save_figure
 from harness.simulation import (
     MPCRun,
-    PolicyController,
     closed_loop_cost,
     mpc_closed_loop,
+    policy_controller,
     reference_values,
     simulate,
 )
@@ -85,7 +85,7 @@ def policy_runs(
 ) -> tuple[np.ndarray, np.ndarray]:
     """The policy at every c: states ``(C, K, steps+1, n_x)`` and controls ``(C, K, steps, n_u)``."""
     runs = [
-        simulate(PolicyController(policy), plant.step, x0, r, steps, c)
+        simulate(policy_controller(policy), plant.step, x0, r, steps, c)
         for c in bar(cycles, desc=f"policy closed loop ({plant.spec})", unit="c", progress=progress)
     ]
     return np.stack([run.x for run in runs]), np.stack([run.u for run in runs])

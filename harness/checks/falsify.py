@@ -54,10 +54,10 @@ from harness.problems import Problem
 from harness.report import pyplot, save_figure
 from harness.sampling import FAMILIES, Sampler, _range, make_sampler
 from harness.simulation import (
-    PolicyController,
     closed_loop_cost,
     model_step,
     mpc_closed_loop,
+    policy_controller,
     reference_values,
     simulate,
 )
@@ -321,7 +321,7 @@ def closed_loop_search(ctx: Context, loops: int, seed: int) -> dict[str, Any]:
                                    x, r, steps, c) for x in x0]  # fmt: skip
         runs = [f.result() for f in futures]
         lm = closed_loop_cost(pb, np.stack([m.x for m in runs]), np.stack([m.u for m in runs]), r)
-        run = simulate(PolicyController(ctx.policy), model_step(pb), x0, r, steps, c)
+        run = simulate(policy_controller(ctx.policy), model_step(pb), x0, r, steps, c)
         lp = closed_loop_cost(pb, run.x, run.u, r)
         ratio = np.where(lm > 0, lp / np.maximum(lm, 1e-300), np.nan)
         ratio[~np.isfinite(lp)] = math.inf

@@ -229,6 +229,21 @@ class Problem(ABC):
         """Terminal cost ``V_f(x_N, r_N)``; problems that have none leave this alone."""
         return None
 
+    def terminal_set(self, x: Any, ops: Ops) -> Any:
+        """``h_f(x) <= 0``: a set the :meth:`backup` controller keeps every constraint in and never
+        leaves (control invariant), which a safety layer's guarantee rests on; None when a problem
+        declares none (its safety layer then checks each candidate's horizon only)."""
+        return None
+
+    def backup(self, x: Any, ops: Ops) -> Any:
+        """``kappa_f(x)``: the controller that keeps :meth:`terminal_set` invariant (within the
+        control bounds); None with no terminal set."""
+        return None
+
+    @property
+    def has_terminal_set(self) -> bool:
+        return type(self).terminal_set is not Problem.terminal_set
+
     @property
     def n_h(self) -> int:
         return len(self.constraint_names)

@@ -82,6 +82,17 @@ class DoubleIntegrator(Problem):
         """Both sides compare a speed with ``v_max``."""
         return np.full(2, self.params.v_max)
 
+    def terminal_set(self, x: Any, ops: Ops) -> Any:
+        """``|v| <= v_max``, the constraint set itself: braking (:meth:`backup`) never speeds up."""
+        _, v = ops.split(x)
+        return ops.join([v - self.params.v_max, -v - self.params.v_max])
+
+    def backup(self, x: Any, ops: Ops) -> Any:
+        """Brake: ``a = clip(-v / dt, -u_max, u_max)``, so ``|v+| <= |v|`` within the control bound."""
+        _, v = ops.split(x)
+        a, limit = -v / self.dt, self.params.u_max
+        return ops.join([ops.where(a > limit, limit, ops.where(a < -limit, -limit, a))])
+
     # -- the oracle ------------------------------------------------------------------------
     def qp(self, horizon: int) -> dict[str, np.ndarray]:
         """The condensed QP ``min U'HU/2 + (G z)'U`` s.t. ``lba <= A U + E z <= uba``, box on U,
