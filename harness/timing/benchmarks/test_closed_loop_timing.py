@@ -19,7 +19,10 @@ Controllers, each at N = c = 15:
   ``failed_steps`` counts failed QPs;
 - ``rmpc native``: the pretrained policy's native kernel, ``NativeRMPC.control`` (only ``pi^c``);
 - ``rmpc torch``: the pretrained policy itself through :class:`harness.simulation.PolicyController`
-  (single-threaded torch).
+  (single-threaded torch);
+- ``rmpc native safe``, ``rmpc torch safe``: either behind the safety layer
+  (:mod:`harness.policies.safety`): each step rolls a 15-step candidate out on the model and checks
+  it, so its price against the bare policy and against RTI is read off the same run.
 
 ``extra_info`` holds the per-step median, 99th percentile and worst case (``step_*_s``), the
 mean ``L`` over the initial states and each one's; the report divides by ipopt's ``L``. The
@@ -53,7 +56,9 @@ STATES = 3
 STEPS = 200
 DISABLED_STEPS = 20
 SHIPPED = PRETRAINED / "vehicle-rmpc.pt"
-CONTROLLERS = ("ipopt", "acados", "acados-rti", "rmpc native", "rmpc torch")
+CONTROLLERS = (
+    "ipopt", "acados", "acados-rti", "rmpc native", "rmpc torch", "rmpc native safe", "rmpc torch safe",
+)  # fmt: skip
 #: acados SQP converges to ipopt's optimum every step: its L must match ipopt's this closely
 SAME_OPTIMUM_L = 1e-4
 #: L of each controller run in this session (the acados check compares with ipopt's)
@@ -102,12 +107,17 @@ def pretrained(bench_problem):
 def make_controller(bench_problem, pretrained):
     """``make(name) -> (fresh controller factory, certified-or-None)``: backends built once."""
     from harness.policies.native import NativeRMPC
+    from harness.policies.safety import SafetyLayer
 
     built: dict = {}
 
     def make(name: str):
         if name not in built:
-            if name.startswith("rmpc"):
+            if name.endswith("safe"):
+                native = NativeRMPC(pretrained) if "native" in name else None
+                layer = SafetyLayer(native or pretrained)
+                built[name] = (layer.controller, None)
+            elif name.startswith("rmpc"):
                 if name == "rmpc native":
                     native = NativeRMPC(pretrained)
                     built[name] = (lambda: KernelController(native), None)
