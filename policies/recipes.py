@@ -53,6 +53,8 @@ RECIPE_OPTIONS = (
     "arch",
     "balanced-fraction",
     "constraint-penalty",
+    "constraint-method",
+    "constraint-margin",
     "lr",
     "lr-schedule",
     "warmup",

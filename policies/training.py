@@ -18,6 +18,15 @@ labels, which puts the policy in the basin of the exact solution), then the roll
 so that the cost, not only the labels, is minimised; ``imitation_weight`` keeps the imitation
 loss in the sum after the warm start.
 
+The penalty's inexactness has two remedies, both options. ``constraint_method =
+"augmented-lagrangian"`` adds one multiplier per constraint, ``lambda_j E_j`` with ``E_j`` the
+row's summed excess, and raises ``lambda_j`` by ``rho / MULTIPLIER_PERIOD`` times each batch's
+mean excess: a constraint that stays violated gets an ever larger linear price, which, unlike
+the quadratic one, does not vanish as the violation shrinks, so the violations are driven to
+zero rather than to ``~lambda / (2 rho)``. ``constraint_margin`` trains on tightened constraints
+``h_j + margin max(1, |scale_j|) <= 0``: a policy that keeps clear of its limits has candidates a
+safety layer accepts (:mod:`harness.policies.safety`).
+
 The rollout losses are divided by the problem's cost scale (:func:`cost_scale`), so they are
 about 1 for an untrained policy on every problem, and every step's gradient norm is clipped at
 ``grad_clip``. Each log record carries the health fields of :mod:`harness.policies.health`
@@ -56,7 +65,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -92,10 +101,21 @@ COSINE_FLOOR = 0.01
 CONSTRAINT_PENALTY = 1e3
 #: the weight of a run stored before the penalty existed: those trained without it
 LEGACY_CONSTRAINT_PENALTY = 0.0
+#: how path constraints enter the rollout losses (see the module doc)
+CONSTRAINT_METHODS = ("penalty", "augmented-lagrangian")
+#: the augmented Lagrangian's multipliers move by ``rho / MULTIPLIER_PERIOD`` times each batch's mean
+#: excess: on average ``rho`` times the mean excess every MULTIPLIER_PERIOD steps
+MULTIPLIER_PERIOD = 50
 #: gradient-norm clipping of a new run (the rollout loss is in units of the cost scale, so ~1)
 GRAD_CLIP = 1.0
 #: fields a run stored before they existed was trained with: no clipping, an unscaled loss
-LEGACY = {"constraint_penalty": LEGACY_CONSTRAINT_PENALTY, "grad_clip": 0.0, "loss_scale": 1.0}
+LEGACY = {
+    "constraint_penalty": LEGACY_CONSTRAINT_PENALTY,
+    "grad_clip": 0.0,
+    "loss_scale": 1.0,
+    "constraint_method": "penalty",
+    "constraint_margin": 0.0,
+}
 #: the fixed seed of the probe batch every run is measured on (cost scale, health)
 PROBE_SEED = 0x5EED
 
@@ -126,6 +146,10 @@ class TrainSettings:
     warmup: int = 0
     #: the cosine schedule's length (the run's planned iterations; later ones stay at the floor)
     decay_iterations: int = 0
+    #: ``penalty`` (the quadratic penalty alone) or ``augmented-lagrangian`` (plus multipliers)
+    constraint_method: str = "penalty"
+    #: train on constraints tightened by this share of their scale, so the policy keeps clear of them
+    constraint_margin: float = 0.0
     #: the largest gradient norm a step uses (0: no clipping)
     grad_clip: float = GRAD_CLIP
     #: the rollout losses are divided by this; None: the problem's :func:`cost_scale`, fixed at the
@@ -169,7 +193,11 @@ class TrainSettings:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise PolicyError(f"{name} must be an integer >= 0, got {value!r}")
-        for name in ("grad_clip", "imitation_weight"):
+        if self.constraint_method not in CONSTRAINT_METHODS:
+            raise PolicyError(
+                f"unknown constraint method {self.constraint_method!r}; use {' or '.join(CONSTRAINT_METHODS)}"
+            )
+        for name in ("grad_clip", "imitation_weight", "constraint_margin"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float) or not 0 <= value < math.inf:
                 raise PolicyError(f"{name.replace('_', ' ')} must be a finite number >= 0, got {value!r}")
@@ -210,6 +238,8 @@ class TrainSettings:
             "lr_schedule": self.lr_schedule,
             "warmup": self.warmup,
             "decay_iterations": self.decay_iterations,
+            "constraint_method": self.constraint_method,
+            "constraint_margin": self.constraint_margin,
             "grad_clip": self.grad_clip,
             "loss_scale": self.loss_scale,
             "imitation_iterations": self.imitation_iterations,
@@ -258,11 +288,20 @@ def imitation_objective(
     return total / len(targets)
 
 
-def constraint_violation(problem: Problem, x_next: Tensor, u: Tensor) -> Tensor:
-    """``sum_j max(0, h_j(x_i, u_{i-1}))^2`` per row (torch): 0 where feasible, differentiable."""
+def constraint_excess(problem: Problem, x_next: Tensor, u: Tensor, margin: float = 0.0) -> Tensor:
+    """``max(0, h_j(x_i, u_{i-1}) + margin_j)`` per row and constraint ``(B, n_h)`` (torch), with
+    ``margin_j = margin * max(1, |scale_j|)`` (a tightened constraint: the policy keeps clear of it)."""
     if not problem.n_h:
-        return torch.zeros(x_next.shape[:-1], dtype=x_next.dtype)
-    return torch.relu(problem.constraints(x_next, u, torch_ops())).square().sum(dim=-1)
+        return torch.zeros((*x_next.shape[:-1], 0), dtype=x_next.dtype)
+    h = problem.constraints(x_next, u, torch_ops())
+    if margin:
+        h = h + margin * torch.as_tensor(np.maximum(1.0, np.abs(problem.constraint_scale)), dtype=h.dtype)
+    return torch.relu(h)
+
+
+def constraint_violation(problem: Problem, x_next: Tensor, u: Tensor, margin: float = 0.0) -> Tensor:
+    """``sum_j max(0, h_j(x_i, u_{i-1}) + margin_j)^2`` per row (torch): 0 where feasible, differentiable."""
+    return constraint_excess(problem, x_next, u, margin).square().sum(dim=-1)
 
 
 def terminal_cost(problem: Problem, x_last: Tensor, r_last: Tensor) -> Tensor | None:
@@ -270,11 +309,20 @@ def terminal_cost(problem: Problem, x_last: Tensor, r_last: Tensor) -> Tensor | 
     return problem.terminal_cost(x_last, r_last, torch_ops()) if problem.has_terminal_cost else None
 
 
+class Rollout(NamedTuple):
+    """Per row: the cost ``V``, the squared violation ``P`` and the excess per constraint ``E (B, n_h)``."""
+
+    cost: Tensor
+    violation: Tensor
+    excess: Tensor
+
+
 def rollout_terms(
-    net: Any, problem: Problem, x0: Tensor, ref: Tensor, starts: Tensor | None
-) -> tuple[Tensor, Tensor]:
-    """Per row ``(V, P)`` of the shrinking-horizon rollout ``u_{i-1} = pi^{N-i+1}(x_{i-1}, r_{i..N})``:
-    ``V = sum_i l(x_i, r_i, u_{i-1}) + V_f(x_N, r_N)`` and ``P = sum_i sum_j max(0, h_j(x_i, u_{i-1}))^2``.
+    net: Any, problem: Problem, x0: Tensor, ref: Tensor, starts: Tensor | None, margin: float = 0.0
+) -> Rollout:
+    """Per row ``(V, P, E)`` of the shrinking-horizon rollout ``u_{i-1} = pi^{N-i+1}(x_{i-1}, r_{i..N})``:
+    ``V = sum_i l(x_i, r_i, u_{i-1}) + V_f(x_N, r_N)``, ``P = sum_i sum_j e_ij^2`` and
+    ``E_j = sum_i e_ij`` with ``e_ij = max(0, h_j(x_i, u_{i-1}) + margin_j)`` (:func:`constraint_excess`).
 
     ``V`` is the differentiable twin of :func:`harness.simulation.shrinking_horizon_rollout`'s
     cost (a test proves they agree). ``starts`` (B,) gives each row's first step (1 = the paper's
@@ -297,6 +345,7 @@ def rollout_terms(
         active = torch.searchsorted(starts[order].contiguous(), steps, right=True).tolist()
     x = x0
     total = torch.zeros(n_rows, dtype=x0.dtype)
+    excess = torch.zeros((n_rows, problem.n_h), dtype=x0.dtype)
     violation = torch.zeros(n_rows, dtype=x0.dtype)
     for i, m in enumerate(active, start=1):
         if m == 0:
@@ -305,20 +354,23 @@ def rollout_terms(
         u = net.last(xa, ref[:m, i - 1 :])
         x_next = problem.step(xa, u, ops)
         total = total + pad_rows(problem.utility(x_next, ref[:m, i - 1], u, ops), n_rows)
-        violation = violation + pad_rows(constraint_violation(problem, x_next, u), n_rows)
+        if problem.n_h:
+            e = constraint_excess(problem, x_next, u, margin)
+            violation = violation + pad_rows(e.square().sum(dim=-1), n_rows)
+            excess = excess + pad_rows(e, n_rows)
         x = x_next if m == n_rows else torch.cat([x_next, x[m:]])
     final = terminal_cost(problem, x, ref[:, -1])
     if final is not None:
         total = total + final
     if order is None:
-        return total, violation
+        return Rollout(total, violation, excess)
     inverse = torch.argsort(order)
-    return total[inverse], violation[inverse]
+    return Rollout(total[inverse], violation[inverse], excess[inverse])
 
 
 def masked_rollout_terms(
-    net: Any, problem: Problem, x0: Tensor, ref: Tensor, starts: Tensor | None
-) -> tuple[Tensor, Tensor]:
+    net: Any, problem: Problem, x0: Tensor, ref: Tensor, starts: Tensor | None, margin: float = 0.0
+) -> Rollout:
     """:func:`rollout_terms` as it was first written: every row at every step, the unstarted
     ones masked out. Kept as the reference the prefix evaluation is tested against, and as the
     baseline code path of the time-to-accuracy benchmark."""
@@ -326,33 +378,50 @@ def masked_rollout_terms(
     x = x0
     total = torch.zeros(x0.shape[0], dtype=x0.dtype)
     violation = torch.zeros(x0.shape[0], dtype=x0.dtype)
+    excess = torch.zeros((x0.shape[0], problem.n_h), dtype=x0.dtype)
     for i in range(1, ref.shape[1] + 1):
         u = net.last(x, ref[:, i - 1 :])
         x_next = problem.step(x, u, ops)
         cost = problem.utility(x_next, ref[:, i - 1], u, ops)
-        excess = constraint_violation(problem, x_next, u)
+        e = constraint_excess(problem, x_next, u, margin)
         if starts is None:
-            x, total, violation = x_next, total + cost, violation + excess
+            x, total = x_next, total + cost
         else:
             active = starts <= i
             x = torch.where(active[:, None], x_next, x)
             total = total + torch.where(active, cost, torch.zeros_like(cost))
-            violation = violation + torch.where(active, excess, torch.zeros_like(excess))
+            e = torch.where(active[:, None], e, torch.zeros_like(e))
+        excess, violation = excess + e, violation + e.square().sum(dim=-1)
     final = terminal_cost(problem, x, ref[:, -1])
-    return (total if final is None else total + final), violation
+    return Rollout(total if final is None else total + final, violation, excess)
 
 
 def pad_rows(v: Tensor, n_rows: int) -> Tensor:
-    """``v`` (m,) extended with zeros to ``n_rows``: the rows that have not started add nothing."""
-    return v if v.shape[0] == n_rows else torch.cat([v, v.new_zeros(n_rows - v.shape[0])])
+    """``v`` (m, ...) extended with zero rows to ``n_rows``: the rows that have not started add nothing."""
+    return v if v.shape[0] == n_rows else torch.cat([v, v.new_zeros((n_rows - v.shape[0], *v.shape[1:]))])
+
+
+def constraint_loss(rollout: Rollout, penalty: float = 0.0, multipliers: Tensor | None = None) -> Tensor:
+    """Per row ``penalty * P + sum_j lambda_j E_j``: the quadratic penalty, plus the multipliers'
+    linear term of the augmented Lagrangian."""
+    loss = penalty * rollout.violation if penalty else torch.zeros_like(rollout.cost)
+    return loss if multipliers is None else loss + rollout.excess @ multipliers
 
 
 def rollout_cost(
-    net: Any, problem: Problem, x0: Tensor, ref: Tensor, starts: Tensor | None, penalty: float = 0.0
+    net: Any,
+    problem: Problem,
+    x0: Tensor,
+    ref: Tensor,
+    starts: Tensor | None,
+    penalty: float = 0.0,
+    margin: float = 0.0,
+    multipliers: Tensor | None = None,
 ) -> Tensor:
-    """Per row ``V + penalty * P`` of :func:`rollout_terms` (``penalty = 0``: the MPC cost ``V``)."""
-    cost, violation = rollout_terms(net, problem, x0, ref, starts)
-    return cost + penalty * violation if penalty else cost
+    """Per row ``V`` of :func:`rollout_terms` plus its :func:`constraint_loss` (``penalty = 0`` and
+    no multipliers: the MPC cost ``V``)."""
+    rollout = rollout_terms(net, problem, x0, ref, starts, margin)
+    return rollout.cost + constraint_loss(rollout, penalty, multipliers)
 
 
 def rmpc_objective(
@@ -362,19 +431,37 @@ def rmpc_objective(
     return rollout_cost(net, problem, x0, ref, starts, penalty).mean()
 
 
-def mlp_objective(bank: MLPBank, problem: Problem, x0: Tensor, ref: Tensor, penalty: float = 0.0) -> Tensor:
+def mlp_objective(
+    bank: MLPBank,
+    problem: Problem,
+    x0: Tensor,
+    ref: Tensor,
+    penalty: float = 0.0,
+    margin: float = 0.0,
+    multipliers: Tensor | None = None,
+    excess: list[Tensor] | None = None,
+) -> Tensor:
     """Sum over the bank's horizons of the mean N-step cost of network N's sequence (stage costs,
-    terminal cost, and ``penalty`` times the constraint violation of its open-loop states)."""
+    terminal cost, and the :func:`constraint_loss` of its open-loop states); the batch mean of
+    each horizon's excess per constraint is appended to ``excess`` when given."""
     ops = torch_ops()
     total = torch.zeros(())
     for n in bank.horizons:
         u = bank.nets[str(n)].sequence(x0, ref)
         x = x0
+        sums = torch.zeros((x0.shape[0], problem.n_h), dtype=x0.dtype)
         for i in range(n):
             x = problem.step(x, u[:, i], ops)
             total = total + problem.utility(x, ref[:, i], u[:, i], ops).mean()
-            if penalty:
-                total = total + penalty * constraint_violation(problem, x, u[:, i]).mean()
+            if problem.n_h and (penalty or multipliers is not None):
+                e = constraint_excess(problem, x, u[:, i], margin)
+                sums = sums + e
+                if penalty:
+                    total = total + penalty * e.square().sum(dim=-1).mean()
+        if multipliers is not None:
+            total = total + (sums @ multipliers).mean()
+        if excess is not None:
+            excess.append(sums.mean(dim=0).detach())
         final = terminal_cost(problem, x, ref[:, n - 1])
         if final is not None:
             total = total + final.mean()
@@ -451,6 +538,11 @@ class Trainer:
         self.wall_s = 0.0
         self.data = self._imitation_data() if settings.imitates else None
         self.health = Health(self.problem.u_min, self.problem.u_max)
+        al = settings.constraint_method == "augmented-lagrangian" and self.problem.n_h
+        #: the augmented Lagrangian's multipliers, one per path constraint (None: the penalty alone)
+        self.multipliers: Tensor | None = torch.zeros(self.problem.n_h) if al else None
+        #: the last rollout batch's mean excess per constraint (what the multipliers follow)
+        self.excess: Tensor | None = None
         #: the pre-clipping gradient norms since the last record
         self.grad_norms: list[float] = []
 
@@ -509,12 +601,17 @@ class Trainer:
         """The imitation loss (control-range units) or the rollout loss over the cost scale."""
         if self.imitating():
             return self.imitation_loss(x0, ref, extra)
-        penalty = self.settings.constraint_penalty
-        if self.settings.kind == "mlp":
-            cost = mlp_objective(self.net, self.problem, x0, ref, penalty)
+        s = self.settings
+        penalty, margin, multipliers = s.constraint_penalty, s.constraint_margin, self.multipliers
+        if s.kind == "mlp":
+            seen: list[Tensor] = []
+            cost = mlp_objective(self.net, self.problem, x0, ref, penalty, margin, multipliers, seen)
+            self.excess = torch.stack(seen).mean(dim=0) if seen else None
         else:
-            cost = rmpc_objective(self.net, self.problem, x0, ref, extra, penalty)
-        return cost / self.settings.loss_scale
+            rollout = rollout_terms(self.net, self.problem, x0, ref, extra, margin)
+            cost = (rollout.cost + constraint_loss(rollout, penalty, multipliers)).mean()
+            self.excess = rollout.excess.mean(dim=0).detach()
+        return cost / s.loss_scale
 
     def imitation_loss(self, x0: Tensor, ref: Tensor, rows: Tensor) -> Tensor:
         targets = {n: torch.tensor(u[rows.numpy()], dtype=torch.float32) for n, u in self.data.u0.items()}
@@ -546,6 +643,9 @@ class Trainer:
         for group in self.optimizer.param_groups:
             group["lr"] = lr
         self.optimizer.step()
+        if self.multipliers is not None and self.excess is not None and not self.imitating():
+            step = self.settings.constraint_penalty / MULTIPLIER_PERIOD
+            self.multipliers = self.multipliers + step * self.excess
         self.iteration += 1
         return float(loss.detach())
 
@@ -559,6 +659,8 @@ class Trainer:
             if self.settings.grad_clip:
                 rec["clipped"] = float(np.mean(norms > self.settings.grad_clip))
             self.grad_norms.clear()
+        if self.multipliers is not None:
+            rec["multipliers"] = [float(v) for v in self.multipliers]
         x0, ref = self.probe
         return {**rec, **self.health.measure(self.policy().controls(x0, ref))}
 
@@ -583,6 +685,7 @@ class Trainer:
         single = s.kind in SINGLE_HORIZON
         config["horizon" if single else "horizons"] = s.horizons[0] if single else list(s.horizons)
         resume = {
+            **({"multipliers": self.multipliers.tolist()} if self.multipliers is not None else {}),
             "optimizer": self.optimizer.state_dict(),
             "numpy_rng": json.dumps(self.rng.bit_generator.state),
             "torch_rng": torch.get_rng_state(),
@@ -618,6 +721,10 @@ class Trainer:
             trainer.optimizer.load_state_dict(resume["optimizer"])
             trainer.rng.bit_generator.state = json.loads(resume["numpy_rng"])
             torch.set_rng_state(resume["torch_rng"])
+            if trainer.multipliers is not None:
+                trainer.multipliers = torch.tensor(resume["multipliers"], dtype=torch.float32)
+                if trainer.multipliers.shape != (trainer.problem.n_h,):
+                    raise ValueError(f"{trainer.problem.n_h} multipliers expected")
         except (KeyError, TypeError, ValueError, RuntimeError) as err:
             raise CheckpointError(f"{path}: unusable optimizer/RNG state ({err})".splitlines()[0]) from None
         trainer.iteration, trainer.wall_s = iteration, wall_s

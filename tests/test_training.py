@@ -86,7 +86,7 @@ def test_skipping_unstarted_rows_gives_the_masked_rollout_and_its_gradients(prob
     for new, old in zip(*terms, strict=True):
         torch.testing.assert_close(new, old, rtol=1e-6, atol=1e-6)
     assert problem == "lq" or float(terms[1][1].detach().max()) > 0  # the penalty term is exercised
-    grads = [torch.autograd.grad((cost + 10 * pen).mean(), params) for cost, pen in terms]
+    grads = [torch.autograd.grad((cost + 10 * pen + e.sum(-1)).mean(), params) for cost, pen, e in terms]
     for new, old in zip(*grads, strict=True):
         torch.testing.assert_close(new, old, rtol=1e-5, atol=1e-6)
 

@@ -82,7 +82,7 @@ def test_the_penalty_is_zero_for_a_feasible_rollout_and_equals_the_hand_computat
     pb = DoubleIntegrator()
     net = constant_net(pb)
     x0, ref = batch([0.5, -0.9])  # v_5 = 0.75 and -0.65: inside |v| <= 1
-    cost, violation = rollout_terms(net, pb, x0, ref, None)
+    cost, violation, _ = rollout_terms(net, pb, x0, ref, None)
     assert torch.equal(violation, torch.zeros(2))
     assert torch.equal(rollout_cost(net, pb, x0, ref, None, penalty=1e3), cost)
     np.testing.assert_allclose(cost.detach().numpy(), by_hand(pb, x0, ref)["stage"], rtol=1e-12)
@@ -93,7 +93,7 @@ def test_a_violating_rollout_is_penalised_and_the_gradient_flows():
     net = constant_net(pb)
     x0, ref = batch([0.5, 0.95])  # row 2 reaches v = 1.2 > 1 from step 2 on
     hand = by_hand(pb, x0, ref)
-    cost, violation = rollout_terms(net, pb, x0, ref, None)
+    cost, violation, _ = rollout_terms(net, pb, x0, ref, None)
     assert violation[0] == 0 and violation[1] > 0
     np.testing.assert_allclose(violation.detach().numpy(), hand["violation"], rtol=1e-12)
     penalised = rollout_cost(net, pb, x0, ref, None, penalty=1e3)
@@ -116,11 +116,11 @@ def test_the_terminal_cost_enters_the_rollout_cost_also_for_late_starts():
     pb = WithTerminal()
     net = constant_net(pb)
     x0, ref = batch([0.2, -0.4])
-    cost, _ = rollout_terms(net, pb, x0, ref, None)
+    cost, _, _ = rollout_terms(net, pb, x0, ref, None)
     hand = by_hand(pb, x0, ref)
     np.testing.assert_allclose(cost.detach().numpy(), hand["stage"] + hand["terminal"], rtol=1e-12)
     # balanced restarts: a row that starts at step 3 still ends, and pays V_f, at step N
-    late, _ = rollout_terms(net, pb, x0, ref, torch.tensor([1, 3]))
+    late, _, _ = rollout_terms(net, pb, x0, ref, torch.tensor([1, 3]))
     hand_late = by_hand(pb, x0[1:], ref[1:], first=3)
     np.testing.assert_allclose(late[0].item(), cost[0].item(), rtol=1e-12)
     np.testing.assert_allclose(
@@ -189,9 +189,55 @@ def test_the_trainer_loss_adds_its_penalty_times_the_mean_violation_over_the_cos
     x0, ref = (t.float() for t in batch([0.5, 0.95]))
     for trainer in trainers:
         constant(trainer.net.head[-1])
-    _, violation = rollout_terms(trainers[0].net, trainers[0].problem, x0, ref[:, :3], None)
+    _, violation, _ = rollout_terms(trainers[0].net, trainers[0].problem, x0, ref[:, :3], None)
     assert violation[1] > 0
     plain, penalised = (float(t.loss(x0, ref[:, :3], None).detach()) for t in trainers)
     scale = trainers[0].settings.loss_scale
     assert scale == trainers[1].settings.loss_scale and scale != 1.0
     assert penalised - plain == pytest.approx(1e3 * float(violation.mean()) / scale, rel=1e-5)
+
+
+def test_a_margin_tightens_every_constraint_by_its_share_of_the_scale():
+    from harness.policies.training import constraint_excess
+
+    pb = DoubleIntegrator()
+    x = torch.tensor([[0.0, 0.99], [0.0, 0.5], [0.0, -1.2]], dtype=torch.float64)
+    u = torch.zeros(3, 1, dtype=torch.float64)
+    plain, tight = constraint_excess(pb, x, u), constraint_excess(pb, x, u, margin=0.02)
+    torch.testing.assert_close(plain, torch.tensor([[0.0, 0.0], [0.0, 0.0], [0.0, 0.2]], dtype=torch.float64))
+    torch.testing.assert_close(
+        tight, torch.tensor([[0.01, 0.0], [0.0, 0.0], [0.0, 0.22]], dtype=torch.float64)
+    )
+
+
+def test_augmented_lagrangian_multipliers_rise_with_the_excess_and_enter_the_loss():
+    x0, ref = (t.float() for t in batch([0.5, 0.95]))  # row 2 violates v <= 1
+    al = Trainer(settings(constraint_method="augmented-lagrangian"))
+    plain = Trainer(settings())
+    assert plain.multipliers is None and torch.equal(al.multipliers, torch.zeros(2))
+    for trainer in (al, plain):
+        constant(trainer.net.head[-1])
+    al.multipliers = torch.tensor([3.0, 0.0])
+    rollout = rollout_terms(al.net, al.problem, x0, ref[:, :3], None)
+    assert rollout.excess[1, 0] > 0 and torch.all(rollout.excess[:, 1] == 0)
+    gap = float(al.loss(x0, ref[:, :3], None) - plain.loss(x0, ref[:, :3], None))
+    assert gap == pytest.approx(3.0 * float(rollout.excess[:, 0].mean()) / al.settings.loss_scale, rel=1e-5)
+    before = al.multipliers.clone()
+    al.step()
+    moved = al.multipliers - before
+    assert torch.all(moved >= 0)
+    torch.testing.assert_close(moved, al.settings.constraint_penalty / 50 * al.excess)
+
+
+def test_a_resumed_augmented_lagrangian_run_continues_its_multipliers_exactly(tmp_path):
+    s = settings(constraint_method="augmented-lagrangian", lr=1e-2, batch=32)
+    straight = Trainer(s)
+    straight.run(12, quiet=True)
+    first = Trainer(s)
+    first.run(6, quiet=True, checkpoint_path=tmp_path / "a.pt")
+    resumed = Trainer.resume(tmp_path / "a.pt")
+    assert torch.equal(resumed.multipliers, first.multipliers) and float(first.multipliers.sum()) > 0
+    resumed.run(12, quiet=True)
+    assert torch.equal(resumed.multipliers, straight.multipliers)
+    for a, b in zip(resumed.net.parameters(), straight.net.parameters(), strict=True):
+        assert torch.equal(a, b)

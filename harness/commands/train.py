@@ -12,6 +12,7 @@ from harness.policies.recipes import load_recipe, shipped
 from harness.policies.rmpc import parse_arch
 from harness.policies.runs import run_paths, train_runs
 from harness.policies.training import (
+    CONSTRAINT_METHODS,
     CONSTRAINT_PENALTY,
     GRAD_CLIP,
     KINDS,
@@ -44,6 +45,8 @@ FIXED_ON_RESUME = (
     "grad_clip",
     "imitation_iterations",
     "imitation_weight",
+    "constraint_method",
+    "constraint_margin",
 )
 #: option name -> TrainSettings field where they differ
 SETTING_OF = {"policy_kind": "kind", "horizon": "horizons", "imitation_dataset": "dataset"}
@@ -84,6 +87,8 @@ def settings_from_options(opts: dict[str, Any], seed: int) -> TrainSettings:
         warmup=opts["warmup"],
         decay_iterations=opts["iterations"] if opts["lr_schedule"] == "cosine" else 0,
         grad_clip=opts["grad_clip"],
+        constraint_method=opts["constraint_method"],
+        constraint_margin=opts["constraint_margin"],
         imitation_iterations=opts["imitation_iterations"],
         imitation_weight=opts["imitation_weight"],
     )
@@ -214,6 +219,22 @@ def check_resume_options(ctx: click.Context, trainer: Trainer, opts: dict[str, A
     show_default=True,
     help="rho of the path-constraint penalty rho * sum_i sum_j max(0, h_j(x_i, u_{i-1}))^2 added to "
     "the loss (violations shrink like 1/rho; 0: train on the cost alone). No effect without constraints.",
+)
+@click.option(
+    "--constraint-method",
+    type=click.Choice(CONSTRAINT_METHODS),
+    default="penalty",
+    show_default=True,
+    help="penalty: the quadratic penalty alone; augmented-lagrangian: plus one multiplier per path "
+    "constraint, raised by rho times the mean excess every 50 steps until the rollouts are feasible.",
+)
+@click.option(
+    "--constraint-margin",
+    type=click.FloatRange(0, max_open=True, max=float("inf")),
+    default=0.0,
+    show_default=True,
+    help="Train on the path constraints tightened by this share of their scale (h + margin <= 0), so "
+    "the policy keeps clear of them and a safety layer's candidates pass.",
 )
 @click.option("--lr", type=float, default=2e-4, show_default=True, help="Adam learning rate (the peak one).")
 @click.option(
