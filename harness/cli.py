@@ -20,6 +20,7 @@ COMMANDS = {
     "build-dataset": "harness.commands.dataset:build_dataset_cmd",
     "dataset": "harness.commands.dataset:dataset",
     "train": "harness.commands.train:train",
+    "tune": "harness.commands.tune:tune",
     "export": "harness.commands.export:export",
     "problems": "harness.commands.problems:problems",
     "suite": "harness.commands.suite:suite",

@@ -47,6 +47,13 @@ FAMILIES: dict[str, dict[str, str]] = {
     "stepmlp": {"policy": "stepmlp", "objective": "balanced"},
     "mlp": {"policy": "mlp", "objective": "paper"},
 }
+def family_options(family: str, n_max: int) -> dict[str, str]:
+    """``harness train`` options of a family at a problem's ``N_max``: the kind, its objective and the
+    horizon (the mlp bank: one network per N = 1..N_max)."""
+    options = FAMILIES[family]
+    return {**options, "horizon": f"1-{n_max}" if options["policy"] == "mlp" else str(n_max)}
+
+
 #: the ``harness train`` options a recipe may set (no paths, no sampler, no problem code)
 RECIPE_OPTIONS = (
     "horizon",

@@ -37,7 +37,7 @@ from harness.experiments.layout import SuiteLayout
 from harness.experiments.pipeline import Call, Run, RunError, Stage, StageFailed
 from harness.experiments.stages import bench_stage, dataset_stage, parallel, train_stage, verify_stage
 from harness.parallel import SchedulerError, connect
-from harness.policies.recipes import FAMILIES
+from harness.policies.recipes import FAMILIES, family_options
 from harness.problems import Problem, get_problem, parse_overrides, problem_from_stored
 
 #: learned policies of the suite: the policy families, name -> ``harness train`` options
@@ -184,8 +184,7 @@ class Plan:
 def train_options(spec: str, pb: Problem, policy: str) -> dict[str, Any]:
     """``harness train`` options of one suite policy on one problem: its kind and objective, the
     small architecture, N_max (the mlp bank: one network per N = 1..N_max)."""
-    horizon = f"1-{pb.N_max}" if KIND[policy] == "mlp" else str(pb.N_max)
-    return {"problem": spec, **POLICIES[policy], "horizon": horizon, "arch": "small"}
+    return {"problem": spec, **family_options(policy, pb.N_max), "arch": "small"}
 
 
 def cycles(pb: Problem) -> list[int]:

@@ -1,0 +1,151 @@
+"""``harness tune``: a budgeted search for a training recipe (optuna TPE with pruning)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import click
+from harness.policies.base import PolicyError
+from harness.policies.recipes import FAMILIES, dump_recipe
+from harness.policies.tuning import Study, best_recipe, search
+
+from harness.checks.policy_error import ERROR_FROM
+from harness.cliutil import BadInput, problem_option
+from harness.commands.train import parse_duration, settings_from_options, train
+from harness.io import write_atomic
+from harness.problems import get_problem
+
+
+def settings_maker(ctx: click.Context, problem: str) -> Any:
+    """Recipe options (long names) -> TrainSettings, through the train command's own option types
+    and defaults, so a tuned recipe trains exactly as ``harness train --recipe`` will."""
+    params = {p.name: p for p in train.params}
+    defaults = train.make_context("train", [], parent=ctx, resilient_parsing=True).params
+
+    def make(options: dict[str, Any], seed: int) -> Any:
+        opts = {**defaults, "problem": problem}
+        for key, value in options.items():
+            name = "policy_kind" if key == "policy" else key.replace("-", "_")
+            opts[name] = params[name].type_cast_value(ctx, value) if value is not None else None
+        return settings_from_options(opts, seed)
+
+    return make
+
+
+def imitation_table(path: Path) -> dict[str, Any]:
+    """The build-dataset options that rebuild an imitation dataset (its size, seed and horizons)."""
+    from harness.dataset import load_dataset
+
+    spec = load_dataset(path).manifest["spec"]
+    n = spec["horizons"]
+    horizons = f"{n[0]}-{n[-1]}" if n == list(range(n[0], n[-1] + 1)) else ",".join(map(str, n))
+    return {"samples": spec["samples"], "seed": spec["seed"], "horizons": horizons}
+
+
+@click.command()
+@problem_option()
+@click.option(
+    "--family",
+    type=click.Choice(list(FAMILIES)),
+    default="rmpc-balanced",
+    show_default=True,
+    help="The policy family: a kind and its objective (rmpc-balanced, rmpc-paper, stepmlp, mlp).",
+)
+@click.option(
+    "--budget", default="20m", show_default=True, help="Wall time of the whole search (90s, 20m, 1h)."
+)
+@click.option(
+    "--trials", type=click.IntRange(1), help="Stop after this many trials (default: when the budget ends)."
+)
+@click.option(
+    "--iterations", type=click.IntRange(1), default=3000, show_default=True, help="Iterations per trial."
+)
+@click.option(
+    "--trial-time",
+    default="10m",
+    show_default=True,
+    help="Wall-time cap per trial (a recipe must train in it).",
+)
+@click.option(
+    "--eval-dataset",
+    type=click.Path(path_type=Path),
+    required=True,
+    help="Held-out dataset whose e_N scores the trials (not the one they imitate).",
+)
+@click.option(
+    "--imitation-dataset",
+    type=click.Path(path_type=Path),
+    help="Training dataset for the imitation warm start (then the search decides whether to use it).",
+)
+@click.option("--eval-every", type=click.IntRange(1), default=250, show_default=True, help="Report period.")
+@click.option(
+    "--seed", type=int, default=0, show_default=True, help="Seed of the sampler and of every trial."
+)
+@click.option(
+    "--scheduler", help="Dask scheduler address: trials run on its workers (they must see --study)."
+)
+@click.option(
+    "--study",
+    type=click.Path(path_type=Path),
+    help="Folder of the study's journal (default: OUT's name + .study); a rerun continues it.",
+)
+@click.option(
+    "--out", type=click.Path(path_type=Path), required=True, help="The recipe file to write (TOML)."
+)
+@click.pass_context
+def tune(ctx: click.Context, **opts: Any) -> None:
+    """Search the training options of one policy family on one problem; write the best as a recipe.
+
+    \b
+    harness tune --problem cartpole --family rmpc-balanced --budget 20m \\
+        --eval-dataset data/cartpole-eval --imitation-dataset data/cartpole-train --out cartpole.toml
+    harness train --recipe cartpole.toml --imitation-dataset data/cartpole-train
+
+    Each trial trains with options drawn by optuna's TPE sampler and is scored by its largest
+    held-out e_N over the gated horizons (N >= 5, verify's gate); the median pruner stops trials
+    that fall behind, and a stalled or diverged one is pruned. Give every family the same
+    --budget to compare them fairly.
+    """
+    pb = get_problem(opts["problem"])
+    budget, trial_time = parse_duration(opts["budget"]), parse_duration(opts["trial_time"])
+    for name in ("eval_dataset", "imitation_dataset"):
+        path = opts[name]
+        if path is not None and not Path(path).is_dir():
+            raise BadInput(f"--{name.replace('_', '-')} {path} is not a dataset folder")
+    out: Path = opts["out"]
+    folder = opts["study"] or out.with_name(out.stem + ".study")
+    study_name = f"{pb.name}-{opts['family']}-seed{opts['seed']}"
+    spec = Study(
+        problem=pb,
+        family=opts["family"],
+        settings=settings_maker(ctx, opts["problem"]),
+        eval_dataset=opts["eval_dataset"],
+        imitation_dataset=opts["imitation_dataset"],
+        iterations=opts["iterations"],
+        budget_s=budget,
+        trial_time_s=trial_time,
+        error_from=ERROR_FROM.default,
+        eval_every=opts["eval_every"],
+        seed=opts["seed"],
+        trials=opts["trials"],
+        echo=click.echo,
+    )
+    client = None
+    if opts["scheduler"]:
+        from harness.parallel import connect
+
+        client = connect(opts["scheduler"])
+    try:
+        study = search(spec, folder, study_name, client)
+        imitation = imitation_table(opts["imitation_dataset"]) if opts["imitation_dataset"] else {}
+        recipe = best_recipe(study, spec, imitation)
+    except PolicyError as err:
+        raise BadInput(str(err)) from None
+    finally:
+        if client is not None:
+            client.close()
+    write_atomic(out, dump_recipe(recipe).encode())
+    found = recipe.found
+    click.echo(f"best max e_N (N >= {spec.error_from}) {found['max_e_N']:.2%} in trial {found['trial']}")
+    click.echo(f"recipe: {out} (study: {folder})")
