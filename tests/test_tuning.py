@@ -1,0 +1,88 @@
+"""``harness tune``: a search that writes a recipe train can use, prunes dead trials, and runs on Dask."""
+
+from __future__ import annotations
+
+import os
+
+import optuna
+import pytest
+from click.testing import CliRunner
+from harness.policies import tuning
+from harness.policies.recipes import load_recipe
+
+from harness.cli import main
+from harness.dataset import build_dataset
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    """Two small double-integrator datasets at N_max = 15: one to imitate, one held out."""
+    root = tmp_path_factory.mktemp("tune")
+    for name, seed in (("train", 0), ("eval", 5)):
+        kwargs = {"horizons": range(1, 16), "samples": 6, "seed": seed, "workers": 1, "progress": False}
+        build_dataset(root / name, "double_integrator", **kwargs)
+    return root
+
+
+def tune(data, out, *extra):
+    args = [
+        "--quiet", "tune", "--problem", "double_integrator", "--iterations", "30", "--eval-every", "10",
+        "--eval-dataset", str(data / "eval"), "--imitation-dataset", str(data / "train"), "--out", str(out),
+        *extra,
+    ]  # fmt: skip
+    return CliRunner().invoke(main, args)
+
+
+def test_tune_writes_a_recipe_that_train_uses(data, tmp_path):
+    out = tmp_path / "di.toml"
+    res = tune(data, out, "--trials", "3")
+    assert res.exit_code == 0, res.output
+    recipe = load_recipe(out)
+    assert recipe.problem == "double_integrator" and recipe.family == "rmpc-balanced"
+    assert recipe.found["trials"] == 3 and 0 <= recipe.found["max_e_N"] < 1
+    study = optuna.load_study(
+        study_name="double_integrator-rmpc-balanced-seed0",
+        storage=tuning.study_storage(tmp_path / "di.study"),
+    )
+    best = min((t for t in study.trials if t.value is not None), key=lambda t: t.value)
+    assert recipe.found["max_e_N"] == round(best.value, 6) and recipe.found["trial"] == best.number
+    args = ["--quiet", "train", "--recipe", str(out), "--iterations", "5", "--out", str(tmp_path / "p.pt")]
+    if recipe.warm_start:
+        args += ["--imitation-dataset", str(data / "train")]
+    res = CliRunner().invoke(main, args)
+    assert res.exit_code == 0, res.output
+
+
+def test_a_stalled_trial_is_pruned_with_its_reason(data, monkeypatch, tmp_path):
+    def saturating(trial, family, problem, imitation, iterations):
+        trial.suggest_float("lr", 1e-4, 3e-2, log=True)
+        return {"arch": "gru=8,head=8x1", "lr": 1.0, "grad-clip": 0.0, "batch": 32, "iterations": 80}
+
+    monkeypatch.setattr(tuning, "suggest", saturating)
+    out = tmp_path / "bad.toml"
+    res = tune(data, out, "--trials", "1", "--iterations", "80")
+    assert res.exit_code == 2 and "no trial finished" in res.output
+    study = optuna.load_study(
+        study_name="double_integrator-rmpc-balanced-seed0",
+        storage=tuning.study_storage(tmp_path / "bad.study"),
+    )
+    (trial,) = study.trials
+    assert trial.state == optuna.trial.TrialState.PRUNED
+    assert not out.exists()
+
+
+def test_trials_run_on_the_dask_workers(data, tmp_path):
+    from distributed import Client, LocalCluster
+
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        with Client(cluster) as client:
+            out = tmp_path / "dask.toml"
+            res = tune(data, out, "--trials", "2", "--scheduler", cluster.scheduler_address)
+            assert res.exit_code == 0, res.output
+            workers = set(client.run(os.getpid).values())
+    study = optuna.load_study(
+        study_name="double_integrator-rmpc-balanced-seed0",
+        storage=tuning.study_storage(tmp_path / "dask.study"),
+    )
+    pids = {t.user_attrs.get("pid") for t in study.trials}
+    assert len(study.trials) >= 2 and pids <= workers and os.getpid() not in pids
