@@ -135,8 +135,8 @@ class TrainSettings:
     lr: float = 2e-4
     batch: int = 256
     seed: int = 0
-    #: the dataset the ``imitation`` objective fits
-    dataset: str | None = None
+    #: the dataset the ``imitation`` objective fits (a tuple: several, pooled)
+    dataset: str | tuple[str, ...] | None = None
     #: ``rho`` of the path-constraint penalty of the rollout objectives (0: constraints ignored;
     #: ``imitation`` fits feasible optima and has none); see the module doc
     constraint_penalty: float = CONSTRAINT_PENALTY
@@ -217,6 +217,12 @@ class TrainSettings:
             raise PolicyError("the cosine lr schedule needs decay_iterations >= 1 (the run's iterations)")
 
     @property
+    def datasets(self) -> tuple[str, ...]:
+        """The imitation datasets, none, one or several."""
+        d = self.dataset
+        return () if d is None else (d,) if isinstance(d, str) else tuple(d)
+
+    @property
     def imitates(self) -> bool:
         """Whether the run fits a dataset's optimal controls at some point."""
         return self.objective == "imitation" or bool(self.imitation_iterations or self.imitation_weight)
@@ -233,7 +239,7 @@ class TrainSettings:
             "lr": self.lr,
             "batch": self.batch,
             "seed": self.seed,
-            "dataset": self.dataset,
+            "dataset": self.dataset if not isinstance(self.dataset, tuple) else list(self.dataset),
             "constraint_penalty": self.constraint_penalty,
             "lr_schedule": self.lr_schedule,
             "warmup": self.warmup,
@@ -257,6 +263,7 @@ class TrainSettings:
                 **d,
                 "arch": Arch.from_dict(d["arch"]),
                 "horizons": tuple(d["horizons"]),
+                "dataset": tuple(d["dataset"]) if isinstance(d.get("dataset"), list) else d.get("dataset"),
             }
         )
 
@@ -266,10 +273,13 @@ def learning_rate(settings: TrainSettings, iteration: int) -> float:
 
     Linear warm-up over ``warmup`` steps (a high ``lr`` on a fresh GRU otherwise starts with
     oversized Adam steps), then constant or a cosine from ``lr`` to ``COSINE_FLOOR * lr`` at
-    ``decay_iterations``.
+    ``decay_iterations``. After an imitation warm start the warm-up is run again: the rollout
+    loss's gradients are orders of magnitude larger than the imitation loss's, and Adam's fresh
+    moments (:meth:`Trainer.step` resets them there) would otherwise take full-size steps at once.
     """
     s = settings
-    scale = min(1.0, (iteration + 1) / s.warmup) if s.warmup else 1.0
+    since = iteration - s.imitation_iterations if 0 < s.imitation_iterations <= iteration else iteration
+    scale = min(1.0, (since + 1) / s.warmup) if s.warmup else 1.0
     if s.lr_schedule == "cosine":
         done = min(1.0, iteration / s.decay_iterations)
         scale *= COSINE_FLOOR + (1 - COSINE_FLOOR) * 0.5 * (1 + math.cos(math.pi * done))
@@ -547,18 +557,31 @@ class Trainer:
         self.grad_norms: list[float] = []
 
     def _imitation_data(self) -> Evaluator:
-        """The dataset's points and targets, restricted to the horizons this policy learns."""
-        data = Evaluator.from_dataset(Path(self.settings.dataset), self.problem)
+        """The datasets' points and targets (pooled), restricted to the horizons this policy learns;
+        a horizon one dataset lacks has NaN targets there (skipped by the loss)."""
         n_max = max(self.settings.horizons)
-        if data.ref.shape[1] < n_max:
-            raise PolicyError(f"dataset references cover {data.ref.shape[1]} steps, fewer than N = {n_max}")
         wanted = self.settings.horizons if self.settings.kind == "mlp" else range(1, n_max + 1)
-        missing = sorted(set(wanted) - set(data.u0))
-        if self.settings.kind == "mlp" and missing:
-            raise PolicyError(f"dataset has no optimal controls for horizon(s) {missing}")
-        self.span = torch.tensor(control_range(data.u0), dtype=torch.float32)
-        u0 = {n: u for n, u in data.u0.items() if n in set(wanted)}
-        return Evaluator(data.x0, data.ref[:, :n_max], u0)
+        parts = []
+        for path in self.settings.datasets:
+            data = Evaluator.from_dataset(Path(path), self.problem)
+            if data.ref.shape[1] < n_max:
+                raise PolicyError(
+                    f"dataset {path}: references cover {data.ref.shape[1]} steps, fewer than N = {n_max}"
+                )
+            missing = sorted(set(wanted) - set(data.u0))
+            if self.settings.kind == "mlp" and missing:
+                raise PolicyError(f"dataset {path} has no optimal controls for horizon(s) {missing}")
+            parts.append(data)
+        x0 = np.concatenate([d.x0 for d in parts])
+        ref = np.concatenate([d.ref[:, :n_max] for d in parts])
+        n_u = self.problem.n_u
+        u0 = {
+            n: np.concatenate([d.u0.get(n, np.full((len(d.x0), n_u), np.nan)) for d in parts])
+            for n in wanted
+            if any(n in d.u0 for d in parts)
+        }
+        self.span = torch.tensor(control_range(u0), dtype=torch.float32)
+        return Evaluator(x0, ref, u0)
 
     def _build(self) -> torch.nn.Module:
         s = self.settings
@@ -628,7 +651,12 @@ class Trainer:
         return loss
 
     def step(self) -> float:
-        """One Adam step; a non-finite loss or gradient raises before the weights are touched."""
+        """One Adam step; a non-finite loss or gradient raises before the weights are touched.
+
+        At the end of an imitation warm start Adam's moments are reset: those of the imitation
+        loss say nothing about the rollout loss's scale."""
+        if self.iteration == self.settings.imitation_iterations > 0:
+            self.optimizer.state.clear()
         loss = self.objective()
         if not torch.isfinite(loss):
             raise PolicyError(f"training diverged at iteration {self.iteration + 1} (loss {float(loss)})")

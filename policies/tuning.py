@@ -97,7 +97,7 @@ class Study:
         settings = self.settings(
             {
                 **options,
-                "imitation-dataset": str(self.imitation_dataset)
+                "imitation-dataset": [str(self.imitation_dataset)]
                 if opts.get("imitation-iterations") or opts.get("imitation-weight")
                 else None,
             },

@@ -254,3 +254,52 @@ def test_the_suite_summary_of_a_stalled_training_log_says_stalled(tmp_path):
     assert "damaged" in training_summary(log)["train_note"]
     log.write_text('{"iteration": 20, "wall_s": 2.0}\n')
     assert "train_status" not in training_summary(log)
+
+
+def test_the_warm_start_ends_with_fresh_adam_moments_and_a_new_warm_up(di_dataset):
+    from harness.policies.training import learning_rate
+
+    s = settings(dataset=str(di_dataset), imitation_iterations=3, warmup=4, lr=1e-2)
+    assert [learning_rate(s, i) for i in range(8)] == pytest.approx(
+        [1e-2 * k / 4 for k in (1, 2, 3)] + [1e-2 * k / 4 for k in (1, 2, 3, 4)] + [1e-2]
+    )
+    trainer = Trainer(s)
+    for _ in range(3):
+        trainer.step()
+    moments = trainer.optimizer.state[next(iter(trainer.net.parameters()))]["step"]
+    assert float(moments) == 3
+    trainer.step()  # the first rollout step: counted from 1 again
+    assert float(trainer.optimizer.state[next(iter(trainer.net.parameters()))]["step"]) == 1
+
+
+def test_visited_states_become_points_and_pooled_datasets_train(tmp_path, di_dataset):
+    """One DAgger round: the states a policy visits, labelled by build-dataset --points, pooled."""
+    from harness.policies import load_policy
+
+    from harness.dataset import load_dataset
+    from harness.experiments.visits import visited_points, write_points
+    from harness.simulation import from_first, model_step, policy_controller, simulate
+
+    policy = load_policy("rmpc:pretrained/double_integrator", "double_integrator")
+    points = visited_points(policy, None, states=2, steps=4, horizon=5, seed=3)
+    assert [p["id"] for p in points] == [f"visit-3-{i}-{k}" for i in range(2) for k in range(1, 4)]
+    # the points are the closed loop's own states and reference windows
+    from harness.sampling import make_sampler
+
+    x0, ref = make_sampler(policy.problem, None, n_ref=9).draw(np.random.default_rng(3), 2)
+    run = simulate(policy_controller(policy), model_step(policy.problem), x0, from_first(ref), 4, 5)
+    assert np.allclose(points[4]["x0"], run.x[1, 2]) and np.allclose(points[4]["ref"], ref[1, 2:7])
+    write_points(points, tmp_path / "v.jsonl")
+    res = CliRunner().invoke(
+        main,
+        ["--quiet", "build-dataset", "--problem", "double_integrator", "--points", str(tmp_path / "v.jsonl"),
+         "--horizons", "1-5", "--workers", "1", "--out", str(tmp_path / "visited")],
+    )  # fmt: skip
+    assert res.exit_code == 0, res.output
+    assert len(load_dataset(tmp_path / "visited").x0) == len(points)
+    pooled = Trainer(settings(objective="imitation", dataset=(str(di_dataset), str(tmp_path / "visited"))))
+    assert len(pooled.data.x0) == 8 + len(points)
+    pooled.step()
+    training = pooled.checkpoint().config["training"]
+    stored = TrainSettings.from_dict({k: v for k, v in training.items() if k not in ("iteration", "wall_s")})
+    assert stored.datasets == (str(di_dataset), str(tmp_path / "visited"))

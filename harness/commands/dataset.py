@@ -8,10 +8,11 @@ from pathlib import Path
 import click
 
 from harness import mpc_cache
-from harness.cliutil import MAX_PROCESSES, parse_key_values, problem_option, starts_options
+from harness.cliutil import MAX_PROCESSES, BadInput, parse_key_values, problem_option, starts_options
 from harness.dataset import build_dataset, check_dataset, describe, format_summary
 from harness.io import strict_json
 from harness.ranges import parse_int_list
+from harness.sampling import load_spec
 
 
 @click.command("build-dataset")
@@ -189,6 +190,46 @@ def check(path: Path, problem: str | None) -> None:
     else:
         click.echo("OK: every part is intact and agrees with the manifest and the problem")
     sys.exit(1 if problems else 0)
+
+
+@dataset.command()
+@click.option("--policy", "policy_spec", required=True, help="The policy to run (rmpc:PATH, mlp:PATH, ...).")
+@problem_option("The policy's problem when its spec does not store one. ")
+@click.option("--sampler", help="Sampler of the initial states and references (default: the problem's own).")
+@click.option("--states", type=click.IntRange(1), default=20, show_default=True, help="Closed loops to run.")
+@click.option("--steps", type=click.IntRange(2), default=40, show_default=True, help="Steps per closed loop.")
+@click.option(
+    "--horizon", type=click.IntRange(1), help="The horizon the policy answers at (default: its N_max)."
+)
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the initial states.")
+@click.option(
+    "--out", type=click.Path(path_type=Path), required=True, help="Points file to write (JSON Lines)."
+)
+def visit(policy_spec: str, problem: str, sampler: str | None, states: int, steps: int, horizon: int | None,
+          seed: int, out: Path) -> None:  # fmt: skip
+    """Write the states a policy visits in closed loop as points to label (one DAgger round).
+
+    \b
+    harness dataset visit --policy rmpc:run.pt --problem cartpole --out visits.jsonl
+    harness build-dataset --problem cartpole --points visits.jsonl --horizons 1-20 --out visited
+    harness train ... --imitation-dataset train --imitation-dataset visited
+
+    Runs --states closed loops of --steps steps on the model from the sampler's initial states
+    and references, and writes every visited state after the first with its reference window.
+    """
+    from harness.policies import load_policy
+
+    from harness.experiments.visits import visited_points, write_points
+
+    policy = load_policy(policy_spec, problem)
+    n = horizon or policy.max_cycles
+    if n > policy.max_cycles:
+        raise BadInput(f"--horizon {n}: {policy.name} answers for 1..{policy.max_cycles} cycles")
+    points = visited_points(
+        policy, load_spec(sampler, policy.problem) if sampler else None, states, steps, n, seed
+    )
+    write_points(points, out)
+    click.echo(f"{len(points)} visited states of {states} closed loops written to {out}")
 
 
 CACHE_DIR = click.option(

@@ -81,7 +81,7 @@ def settings_from_options(opts: dict[str, Any], seed: int) -> TrainSettings:
         lr=opts["lr"],
         batch=opts["batch"],
         seed=seed,
-        dataset=str(opts["imitation_dataset"]) if opts["imitation_dataset"] else None,
+        dataset=imitation_datasets(opts["imitation_dataset"]),
         constraint_penalty=opts["constraint_penalty"],
         lr_schedule=opts["lr_schedule"],
         warmup=opts["warmup"],
@@ -92,6 +92,12 @@ def settings_from_options(opts: dict[str, Any], seed: int) -> TrainSettings:
         imitation_iterations=opts["imitation_iterations"],
         imitation_weight=opts["imitation_weight"],
     )
+
+
+def imitation_datasets(paths: tuple[Path, ...] | None) -> str | tuple[str, ...] | None:
+    """``--imitation-dataset``, given none, once or several times."""
+    names = tuple(str(p) for p in paths or ())
+    return None if not names else names[0] if len(names) == 1 else names
 
 
 def apply_recipe(ctx: click.Context, opts: dict[str, Any]) -> None:
@@ -119,7 +125,7 @@ def apply_recipe(ctx: click.Context, opts: dict[str, Any]) -> None:
             opts[name] = params[name].type_cast_value(ctx, value)
         except click.BadParameter as err:
             raise BadInput(f"recipe {opts['recipe']}: {key} = {value!r}: {err.message}") from None
-    if recipe.warm_start and opts["imitation_dataset"] is None:
+    if recipe.warm_start and not opts["imitation_dataset"]:
         args = shlex.join(recipe.dataset_args(recipe.problem, "DATA"))
         raise BadInput(
             f"recipe {opts['recipe']} starts with imitation: build its dataset (harness {args}) "
@@ -188,7 +194,9 @@ def check_resume_options(ctx: click.Context, trainer: Trainer, opts: dict[str, A
 @click.option(
     "--imitation-dataset",
     type=click.Path(path_type=Path),
-    help="Dataset (harness build-dataset) whose u0*^N the imitation objective fits.",
+    multiple=True,
+    help="Dataset (harness build-dataset) whose u0*^N the imitation objective fits; repeat to pool "
+    "several (the sampled one and the states a policy visited: harness dataset visit).",
 )
 @click.option(
     "--imitation-iterations",
