@@ -70,7 +70,10 @@ RECIPE_OPTIONS = (
     "grad-clip",
     "imitation-iterations",
     "imitation-weight",
+    "imitation-tails",
 )
+#: the recipe options that are true or false
+FLAGS = ("imitation-tails",)
 #: the ``harness build-dataset`` options of a recipe's ``[imitation]`` table, and their types
 IMITATION_OPTIONS: dict[str, type] = {"samples": int, "seed": int, "horizons": str}
 #: shipped recipes
@@ -148,7 +151,7 @@ def parse_recipe(data: dict[str, Any], source: str) -> Recipe:
             f"a recipe sets {', '.join(RECIPE_OPTIONS)}"
         )
     for key, value in train.items():
-        if isinstance(value, bool) or not isinstance(value, int | float | str):
+        if not isinstance(value, int | float | str) or (isinstance(value, bool) and key not in FLAGS):
             raise PolicyError(f"recipe {source}: [train] {key} must be a number or a string, got {value!r}")
     for key, value in found.items():
         if not isinstance(value, int | float | str):
@@ -170,6 +173,8 @@ def dump_recipe(recipe: Recipe) -> str:
     """The TOML text of a recipe (what ``harness tune`` writes)."""
 
     def value(v: Any) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
         if isinstance(v, str):
             return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
         return repr(v) if isinstance(v, float) else str(v)

@@ -159,6 +159,8 @@ class TrainSettings:
     imitation_iterations: int = 0
     #: paper, balanced: the weight of the imitation loss kept beside the rollout loss after them
     imitation_weight: float = 0.0
+    #: imitate the tails of the datasets' optimal trajectories too (:func:`tail_points`)
+    imitation_tails: bool = False
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -209,6 +211,10 @@ class TrainSettings:
         n = self.imitation_iterations
         if isinstance(n, bool) or not isinstance(n, int) or n < 0:
             raise PolicyError(f"imitation iterations must be an integer >= 0, got {n!r}")
+        if not isinstance(self.imitation_tails, bool):
+            raise PolicyError(f"imitation tails must be true or false, got {self.imitation_tails!r}")
+        if self.imitation_tails and not self.imitates:
+            raise PolicyError("--imitation-tails adds rows to imitation: it needs --imitation-dataset")
         if self.objective == "imitation" and (n or self.imitation_weight):
             raise PolicyError(
                 "--imitation-iterations and --imitation-weight add imitation to paper or balanced"
@@ -250,6 +256,7 @@ class TrainSettings:
             "loss_scale": self.loss_scale,
             "imitation_iterations": self.imitation_iterations,
             "imitation_weight": self.imitation_weight,
+            "imitation_tails": self.imitation_tails,
         }
 
     @classmethod
@@ -289,13 +296,17 @@ def learning_rate(settings: TrainSettings, iteration: int) -> float:
 def imitation_objective(
     net: Any, x0: Tensor, ref: Tensor, targets: dict[int, Tensor], span: Tensor
 ) -> Tensor:
-    """Mean over horizons of the squared error to ``u0*^N``, in units of the control range."""
+    """Mean over the horizons labelled in the batch of the squared error to ``u0*^N``, in units of
+    the control range."""
     u = net(x0, ref)
     total = torch.zeros(())
+    used = 0
     for n, target in targets.items():
         ok = torch.isfinite(target).all(dim=-1)
-        total = total + (((u[ok, n - 1] - target[ok]) / span) ** 2).mean()
-    return total / len(targets)
+        if ok.any():  # a batch of tails may hold no label of a long horizon
+            total = total + (((u[ok, n - 1] - target[ok]) / span) ** 2).mean()
+            used += 1
+    return total / max(used, 1)
 
 
 def constraint_excess(problem: Problem, x_next: Tensor, u: Tensor, margin: float = 0.0) -> Tensor:
@@ -496,6 +507,8 @@ class Evaluator:
     x0: np.ndarray
     ref: np.ndarray
     u0: dict[int, np.ndarray]
+    #: which rows are the sampled points (the others are tails, :func:`tail_points`); None: all
+    base: np.ndarray | None = None
 
     def __call__(self, policy: Policy) -> dict[int, float]:
         cycles = min(policy.max_cycles, self.ref.shape[1], max(self.u0))
@@ -505,7 +518,9 @@ class Evaluator:
         return policy_error(wanted, u)
 
     @classmethod
-    def from_dataset(cls, path: Path, problem: Problem) -> Evaluator:
+    def from_dataset(cls, path: Path, problem: Problem, tails: bool = False) -> Evaluator:
+        """A dataset's points and first optimal controls; with ``tails``, also every later state of
+        each optimal trajectory (:func:`tail_points`)."""
         from harness.dataset import load_dataset
 
         data = load_dataset(path, problem=problem)
@@ -513,7 +528,34 @@ class Evaluator:
             raise PolicyError(
                 f"eval dataset {path} is for {json.dumps(data.problem.spec)}, not {json.dumps(problem.spec)}"
             )
-        return cls(np.asarray(data.x0), np.asarray(data.ref), data.u0())
+        points = cls(np.asarray(data.x0), np.asarray(data.ref), data.u0())
+        return tail_points(points, data.x, data.u) if tails else points
+
+
+def tail_points(points: Evaluator, x: dict[int, np.ndarray], u: dict[int, np.ndarray]) -> Evaluator:
+    """``points`` plus the tails of every optimal trajectory, by the principle of optimality: the
+    tail ``u_k..u_(N-1)`` of an optimal N-step sequence from ``x_0`` is optimal for the (N-k)-step
+    problem from ``x_k`` with references ``r_(k+1..N)``, so each N-step label gives N-1 more, one
+    horizon each (``u0[N-k]`` at ``x_k``; the other horizons NaN there, skipped by the loss). They
+    are states the optimal closed loop visits, which sampling rarely draws. A failed solve
+    (NaN) gives no tail."""
+    n_ref, n_u = points.ref.shape[1], next(iter(points.u0.values())).shape[-1]
+    rows_x, rows_ref, rows_u = [points.x0], [points.ref], {n: [v] for n, v in points.u0.items()}
+    for n in sorted(u):
+        for k in range(1, n):
+            ok = np.all(np.isfinite(x[n][:, k]), axis=-1) & np.all(np.isfinite(u[n][:, k]), axis=-1)
+            if not ok.any():
+                continue
+            tail = points.ref[ok, k:]
+            pad = np.repeat(tail[:, -1:], k, axis=1)  # beyond r_N: the last reference held
+            rows_x.append(x[n][ok, k])
+            rows_ref.append(np.concatenate([tail, pad], axis=1)[:, :n_ref])
+            for m in rows_u:
+                rows_u[m].append(u[n][ok, k] if m == n - k else np.full((int(ok.sum()), n_u), np.nan))
+    base = np.zeros(sum(len(r) for r in rows_x), dtype=bool)
+    base[: len(points.x0)] = True
+    u0 = {m: np.concatenate(v) for m, v in rows_u.items()}
+    return Evaluator(np.concatenate(rows_x), np.concatenate(rows_ref), u0, base)
 
 
 @dataclass
@@ -563,7 +605,7 @@ class Trainer:
         wanted = self.settings.horizons if self.settings.kind == "mlp" else range(1, n_max + 1)
         parts = []
         for path in self.settings.datasets:
-            data = Evaluator.from_dataset(Path(path), self.problem)
+            data = Evaluator.from_dataset(Path(path), self.problem, tails=self.settings.imitation_tails)
             if data.ref.shape[1] < n_max:
                 raise PolicyError(
                     f"dataset {path}: references cover {data.ref.shape[1]} steps, fewer than N = {n_max}"
@@ -581,7 +623,12 @@ class Trainer:
             if any(n in d.u0 for d in parts)
         }
         self.span = torch.tensor(control_range(u0), dtype=torch.float32)
-        return Evaluator(x0, ref, u0)
+        base = np.concatenate(
+            [d.base if d.base is not None else np.ones(len(d.x0), dtype=bool) for d in parts]
+        )
+        #: row numbers of the sampled points and of the tails (an imitation batch draws half from each)
+        self.base_rows, self.tail_rows = np.flatnonzero(base), np.flatnonzero(~base)
+        return Evaluator(x0, ref, u0, base)
 
     def _build(self) -> torch.nn.Module:
         s = self.settings
@@ -598,8 +645,20 @@ class Trainer:
         return self.imitation_batch() if self.imitating() else self.rollout_batch()
 
     def imitation_batch(self) -> tuple[Tensor, Tensor, Tensor]:
-        """Dataset rows: their ``x0, ref`` and row numbers."""
-        rows = self.rng.integers(len(self.data.x0), size=self.settings.batch)
+        """Dataset rows: their ``x0, ref`` and row numbers; with tails, half the batch from the sampled
+        points (every horizon's label) and half from the tails (one each), so long horizons, which
+        have few tails, keep their share."""
+        b = self.settings.batch
+        if self.tail_rows.size:
+            half = b // 2
+            rows = np.concatenate(
+                [
+                    self.base_rows[self.rng.integers(self.base_rows.size, size=b - half)],
+                    self.tail_rows[self.rng.integers(self.tail_rows.size, size=half)],
+                ]
+            )
+        else:
+            rows = self.rng.integers(len(self.data.x0), size=b)
         x0, ref = self.data.x0[rows], self.data.ref[rows]
         as_float = torch.float32
         return torch.tensor(x0, dtype=as_float), torch.tensor(ref, dtype=as_float), torch.tensor(rows)

@@ -171,8 +171,9 @@ def test_tiny_suite_on_a_local_cluster(tmp_path):
     assert done.get("solve_part", 0) >= 1, done
     assert done.get("mpc_closed_loop") == tiny.initial_states * len(cycles(get_problem(spec))), done
     board = json.loads((out / "leaderboard.json").read_text())
-    (row,) = board["problems"][0]["policies"]
+    row, safe = board["problems"][0]["policies"]  # the double integrator has constraints: a safety row
     assert row["method"] == "rmpc-balanced" and "max_e_all" in row and "latency_s" in row
+    assert safe["method"] == "rmpc-balanced-safe" and safe["safety_layer"] and "max_e_all" in safe
 
 
 @pytest.mark.slow
@@ -197,7 +198,7 @@ def assert_a_finished_quick_run(out: Path) -> None:
     import math
 
     from harness.experiments.leaderboard import outcome
-    from harness.experiments.suite import KIND, cycles
+    from harness.experiments.suite import KIND, SAFE_ROWS, cycles, methods
     from harness.problems import get_problem
 
     quick = PROFILES["quick"]
@@ -217,7 +218,7 @@ def assert_a_finished_quick_run(out: Path) -> None:
     rows = []
     for t in board["problems"]:
         pb = get_problem(t["problem"])
-        assert [r["method"] for r in t["policies"]] == list(POLICIES)
+        assert [r["method"] for r in t["policies"]] == methods(pb, list(POLICIES))
         ipopt = [s for s in t["solvers"] if s["method"].startswith("ipopt")]
         assert ipopt and all(s["latency_s"] > 0 for s in ipopt), t["solvers"]
         for r in t["policies"]:
@@ -230,12 +231,12 @@ def assert_a_finished_quick_run(out: Path) -> None:
             assert r["max_e_gated"] == max(e for n, e in per_n.items() if n >= 5)  # ERROR_FROM
             assert r["c_max"] == max(ratios) and r["L_ratio"] == ratios[r["c_max"]]
             assert all(math.isfinite(r[k]) for k in ("max_e_gated", "L_ratio", "train_s")), r
-            assert r["latency_s"] > 0 and r["iterations"] >= 1, r
+            assert r["iterations"] >= 1 and (r["method"] in SAFE_ROWS or r["latency_s"] > 0), r
             shown = markdown_row(text, f"### `{t['problem']}`", {"method": r["method"]})
             assert shown["status"] == r["status"] and shown["max e_N (N>=5)"] == f"{r['max_e_gated']:.2%}"
             listed = f"`{t['problem']}` {r['method']}: {r['status']}" in failing
             assert listed == (outcome(r) == "failing"), (r["status"], failing)
-    assert rows == [(spec, policy) for spec in quick.problems for policy in POLICIES]
+    assert rows == [(spec, m) for spec in quick.problems for m in methods(get_problem(spec), list(POLICIES))]
     rmpc = [(spec, policy) for spec in quick.problems for policy in POLICIES if KIND[policy] == "rmpc"]
     assert rmpc and [(c["problem"], c["policy"]) for c in board["claims"]] == rmpc
     for claim in board["claims"]:  # the e_N and L claims are measured on every row

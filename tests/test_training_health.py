@@ -303,3 +303,28 @@ def test_visited_states_become_points_and_pooled_datasets_train(tmp_path, di_dat
     training = pooled.checkpoint().config["training"]
     stored = TrainSettings.from_dict({k: v for k, v in training.items() if k not in ("iteration", "wall_s")})
     assert stored.datasets == (str(di_dataset), str(tmp_path / "visited"))
+
+
+def test_trajectory_tails_are_the_exact_optima_of_the_shorter_problems(di_dataset):
+    """The principle of optimality, checked against the double integrator's QP oracle."""
+    from harness.policies.training import Evaluator
+
+    pb = get_problem(DI)
+    plain = Evaluator.from_dataset(di_dataset, pb)
+    tails = Evaluator.from_dataset(di_dataset, pb, tails=True)
+    assert tails.base.sum() == len(plain.x0) == 8 and len(tails.x0) == 8 + 8 * sum(n - 1 for n in range(1, 6))
+    rows = np.flatnonzero(~tails.base)
+    checked = 0
+    for m, u in tails.u0.items():
+        mine = rows[np.isfinite(u[rows, 0])]
+        if not len(mine):  # N = 5, the longest, is no other horizon's tail
+            assert m == 5
+            continue
+        exact = pb.optimal_controls(tails.x0[mine], tails.ref[mine], m)[:, 0]
+        np.testing.assert_allclose(u[mine], exact, atol=1e-6)
+        checked += len(mine)
+    assert checked == len(rows)  # every tail row has exactly one label
+    trainer = Trainer(settings(objective="imitation", dataset=str(di_dataset), imitation_tails=True))
+    x0, ref, batch_rows = trainer.imitation_batch()
+    assert tails.base[batch_rows.numpy()].sum() == trainer.settings.batch - trainer.settings.batch // 2
+    assert float(trainer.loss(x0, ref, batch_rows).detach()) >= 0

@@ -45,6 +45,7 @@ FIXED_ON_RESUME = (
     "grad_clip",
     "imitation_iterations",
     "imitation_weight",
+    "imitation_tails",
     "constraint_method",
     "constraint_margin",
 )
@@ -91,6 +92,7 @@ def settings_from_options(opts: dict[str, Any], seed: int) -> TrainSettings:
         constraint_margin=opts["constraint_margin"],
         imitation_iterations=opts["imitation_iterations"],
         imitation_weight=opts["imitation_weight"],
+        imitation_tails=opts["imitation_tails"],
     )
 
 
@@ -212,6 +214,14 @@ def check_resume_options(ctx: click.Context, trainer: Trainer, opts: dict[str, A
     default=0.0,
     show_default=True,
     help="paper, balanced: the weight of the imitation loss kept beside the objective after the warm start.",
+)
+@click.option(
+    "--imitation-tails/--no-imitation-tails",
+    default=False,
+    show_default=True,
+    help="Imitate every later state of each optimal trajectory too (the tail of an optimal N-step "
+    "sequence is optimal for the shorter problem from there): N-1 more labels per solve, at states "
+    "the optimal closed loop visits.",
 )
 @click.option(
     "--balanced-fraction",

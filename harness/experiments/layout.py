@@ -100,6 +100,10 @@ class SuiteLayout(Layout):
         return f"dataset-{slug(spec)}"
 
     @staticmethod
+    def imitation_stage(spec: str) -> str:
+        return f"dataset-train-{slug(spec)}"
+
+    @staticmethod
     def train_stage(spec: str, policy: str) -> str:
         return f"train-{slug(spec)}-{policy}"
 
@@ -120,6 +124,10 @@ class SuiteLayout(Layout):
     # -- files
     def dataset(self, spec: str) -> Path:
         return self.problem_dir(spec) / "dataset"
+
+    def imitation_dataset(self, spec: str) -> Path:
+        """The training dataset of the recipes' warm starts (not the held-out ``dataset``)."""
+        return self.problem_dir(spec) / "train-dataset"
 
     def checkpoint(self, spec: str, policy: str) -> Path:
         return self.problem_dir(spec) / "train" / f"{policy}.pt"

@@ -21,7 +21,7 @@ from harness.errors import HarnessError
 from harness.experiments import claims, markers, records
 from harness.experiments.layout import SuiteLayout
 from harness.experiments.pipeline import RunError, read_record
-from harness.experiments.suite import CHECKS, KIND, POLICIES, PROFILES, record_problems
+from harness.experiments.suite import CHECKS, KIND, POLICIES, PROFILES, base_family, methods, record_problems
 from harness.io import InputError, make_folder, read_json, strict_json, write_text_atomic
 from harness.problems import Problem
 from harness.report import SCHEMA, format_table, pyplot, reported_checks, save_figure, verify_status
@@ -43,9 +43,12 @@ def _stage_state(record: dict[str, Any], name: str, failed: dict[str, str]) -> s
 def policy_row(out: Path, spec: str, policy: str, record: dict[str, Any], failed: dict[str, str]) -> dict:
     """One learned policy on one problem: its verify numbers, training time and status."""
     at = SuiteLayout(out)
-    row: dict[str, Any] = {"method": policy, "kind": KIND.get(policy, policy)}
-    row.update(records.training_summary(at.training_log(spec, policy)))
-    state = _stage_state(record, at.train_stage(spec, policy), failed) or _stage_state(
+    base = base_family(policy)
+    row: dict[str, Any] = {"method": policy, "kind": KIND.get(base, base)}
+    if policy != base:
+        row["safety_layer"] = True
+    row.update(records.training_summary(at.training_log(spec, base)))
+    state = _stage_state(record, at.train_stage(spec, base), failed) or _stage_state(
         record, at.verify_stage(spec, policy), failed
     )
     path = at.verify_report(spec, policy)
@@ -143,7 +146,7 @@ def problem_table(
     problem: Problem,
 ) -> dict[str, Any]:
     """Everything the leaderboard shows for one problem, ``spec`` (also its JSON)."""
-    rows = [policy_row(out, spec, p, record, failed) for p in policies]
+    rows = [policy_row(out, spec, p, record, failed) for p in methods(problem, policies)]
     latency = latency_rows(out, spec, policies)
     timed = latency.get("rows", [])
     exact = [r for r in timed if r.get("kind") != "policy"]
@@ -270,7 +273,7 @@ def claim_rows(tables: list[dict[str, Any]]) -> list[dict[str, Any]]:
         {"problem": t["problem"], "policy": r["method"]} | {h: c.cell() for h, c in row_claims(r).items()}
         for t in tables
         for r in t["policies"]
-        if r["kind"] == "rmpc"
+        if r["kind"] == "rmpc" and not r.get("safety_layer")  # the paper's claims are the network's
     ]
 
 

@@ -51,11 +51,12 @@ def train_stage(
     name: str, /, checkpoint: Path, inputs: Sequence[Path] = (), runs: int = 1, **options: Any
 ) -> Stage:
     """``harness train ... --out CHECKPOINT --log LOG``: the log beside the checkpoint, and with
-    ``runs`` > 1 one checkpoint per run (as ``harness train --runs`` names them)."""
+    ``runs`` > 1 one checkpoint per run (as ``harness train --runs`` names them). A run that
+    stalled (exit 1) is a result: its policy is verified and shown failing, with the log's reason."""
     log = checkpoint.with_suffix(".jsonl")
     args = command("train", **options, runs=runs if runs > 1 else None, out=checkpoint, log=log)
     made = [run_path(checkpoint, runs, r) for r in range(runs)]
-    return Stage(name, args, [*made, log], inputs=list(inputs), owned=[*made, log])
+    return Stage(name, args, [*made, log], RESULT_CODES, inputs=list(inputs), owned=[*made, log])
 
 
 def verify_stage(name: str, /, out: Path, inputs: Sequence[Path] = (), **options: Any) -> Stage:

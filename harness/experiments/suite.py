@@ -37,13 +37,34 @@ from harness.experiments.layout import SuiteLayout
 from harness.experiments.pipeline import Call, Run, RunError, Stage, StageFailed
 from harness.experiments.stages import bench_stage, dataset_stage, parallel, train_stage, verify_stage
 from harness.parallel import SchedulerError, connect
-from harness.policies.recipes import FAMILIES, family_options
+from harness.policies.recipes import FAMILIES, Recipe, family_options, load_recipe, recipe_path, shipped
 from harness.problems import Problem, get_problem, parse_overrides, problem_from_stored
 
 #: learned policies of the suite: the policy families, name -> ``harness train`` options
 POLICIES = FAMILIES
 #: the policy kind each trains (the spec verify and bench load it by)
 KIND = {name: options["policy"] for name, options in FAMILIES.items()}
+#: rows that verify a family's policy behind the safety layer, on problems with path constraints:
+#: row name -> the family whose checkpoint it wraps
+SAFE_ROWS = {"rmpc-balanced-safe": "rmpc-balanced"}
+
+
+def methods(pb: Problem, policies: tuple[str, ...] | list[str]) -> list[str]:
+    """The rows of a problem: every policy, and the safety-layer rows where it has constraints."""
+    safe = [row for row, base in SAFE_ROWS.items() if base in policies and pb.n_h]
+    return [*policies, *safe]
+
+
+def base_family(method: str) -> str:
+    """The family whose training a row shows (a safety row: the policy it wraps)."""
+    return SAFE_ROWS.get(method, method)
+
+
+def policy_spec(method: str, checkpoint: Path) -> str:
+    """The spec verify loads a row's policy by: ``KIND:CHECKPOINT``, behind ``safe:`` for a safety row."""
+    base = base_family(method)
+    spec = f"{KIND[base]}:{checkpoint}"
+    return f"safe:{spec}" if method in SAFE_ROWS else spec
 #: the six standard problems
 PROBLEMS = ("vehicle", "double_integrator", "cartpole", "cstr", "chain", "quadrotor")
 #: verify's checks for the leaderboard's columns
@@ -69,6 +90,9 @@ class SuiteProfile:
     #: chain sizes (masses) whose latency is measured for the latency-against-n_x figure
     chain_sizes: tuple[int, ...]
     expected: str
+    #: train each family with its shipped recipe (``harness train --recipe PROBLEM-FAMILY``) where
+    #: there is one, its warm start on a training dataset of its own; else the options below
+    recipes: bool = False
 
 
 PROFILES = {
@@ -111,6 +135,7 @@ PROFILES = {
         bench=("--quick",),
         chain_sizes=(3, 4, 5),
         expected="6 problems x 4 policies, <= 3 minutes of training each: about 50 minutes on 2 cores",
+        recipes=True,
     ),
 }
 
@@ -187,6 +212,24 @@ def train_options(spec: str, pb: Problem, policy: str) -> dict[str, Any]:
     return {"problem": spec, **family_options(policy, pb.N_max), "arch": "small"}
 
 
+def shipped_recipe(pb: Problem, family: str) -> Recipe | None:
+    """The shipped recipe ``PROBLEM-FAMILY`` (with its name), or None."""
+    name = f"{pb.name}-{family}"
+    if name not in shipped():
+        return None
+    return dataclasses.replace(load_recipe(name), source=name)
+
+
+def imitation_stage(at: SuiteLayout, spec: str, recipe: Recipe, solve: dict[str, Any]) -> SuiteStage:
+    """The training dataset a recipe's warm start imitates (never the held-out one)."""
+    table = recipe.imitation
+    build = dataset_stage(
+        at.imitation_stage(spec), at.imitation_dataset(spec), problem=spec, solver="ipopt", **table, **solve
+    )
+    budget = f"{table.get('samples')} training samples x N = {table.get('horizons', '1-N_max')} (ipopt)"
+    return SuiteStage(build, "dataset", budget=budget)
+
+
 def cycles(pb: Problem) -> list[int]:
     """The cycle counts a suite verify closes the loop at: 1, N_max and three between."""
     n = pb.N_max
@@ -226,33 +269,43 @@ def plan(
         result.stages.append(SuiteStage(build, "dataset", budget=budget))
         iterations = p.iterations.get(pb.name, p.iterations["default"])
         for policy in result.policies:
-            train = train_stage(
-                at.train_stage(spec, policy),
-                at.checkpoint(spec, policy),
-                inputs=[data],
-                **train_options(spec, pb, policy),
-                lr="1e-2",
-                batch=128,
-                lr_schedule="cosine",
-                warmup=100,
-                iterations=iterations,
-                time_limit=p.time_limit,
-                threads=1,
-                eval_dataset=data,
-                eval_every=p.eval_every,
-                seed=0,
-            )
-            budget = f"{iterations} iterations or {p.time_limit}, whichever comes first"
+            recipe = shipped_recipe(pb, policy) if p.recipes else None
+            common = {
+                "time_limit": p.time_limit, "threads": 1, "eval_dataset": data, "eval_every": p.eval_every,
+                "seed": 0,
+            }  # fmt: skip
             needs = (at.dataset_stage(spec),)
+            inputs = [data]
+            if recipe is None:
+                options = {
+                    **train_options(spec, pb, policy), "lr": "1e-2", "batch": 128, "lr_schedule": "cosine",
+                    "warmup": 100, "iterations": iterations,
+                }  # fmt: skip
+                budget = f"{iterations} iterations or {p.time_limit}, whichever comes first"
+            else:
+                options = {"problem": spec, "recipe": recipe.source}
+                inputs.append(recipe_path(recipe.source))  # a changed recipe trains again
+                if recipe.warm_start:
+                    imitation = imitation_stage(at, spec, recipe, solve)
+                    if imitation.stage.name not in {s.stage.name for s in result.stages}:
+                        result.stages.append(imitation)
+                    needs += (imitation.stage.name,)
+                    options["imitation_dataset"] = at.imitation_dataset(spec)
+                    inputs.append(at.imitation_dataset(spec))
+                its = recipe.train.get("iterations", "?")
+                budget = f"recipe {recipe.source}: {its} iterations or {p.time_limit}, whichever comes first"
+            train = train_stage(
+                at.train_stage(spec, policy), at.checkpoint(spec, policy), inputs=inputs, **options, **common
+            )
             result.stages.append(SuiteStage(train, "train", needs=needs, budget=budget))
         cs = cycles(pb)
-        for policy in result.policies:
-            ckpt = at.checkpoint(spec, policy)
+        for policy in methods(pb, result.policies):
+            ckpt = at.checkpoint(spec, base_family(policy))
             check = verify_stage(
                 at.verify_stage(spec, policy),
                 at.verify(spec, policy),
                 inputs=[ckpt, data],
-                policy=f"{KIND[policy]}:{ckpt}",
+                policy=policy_spec(policy, ckpt),
                 dataset=data,
                 checks=CHECKS,
                 cycles=",".join(map(str, cs)),
@@ -262,7 +315,7 @@ def plan(
             )
             at_c = ",".join(map(str, cs))
             budget = f"{p.initial_states} initial states x {p.steps} steps at c = {at_c}; MPC ipopt"
-            needs = (at.dataset_stage(spec), at.train_stage(spec, policy))
+            needs = (at.dataset_stage(spec), at.train_stage(spec, base_family(policy)))
             result.stages.append(SuiteStage(check, "verify", needs=needs, budget=budget))
         timed = {policy: at.checkpoint(spec, policy) for policy in result.policies}
         timing = bench_stage(
