@@ -70,6 +70,7 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 from harness.policies.base import Policy, PolicyError
+from harness.policies.bridge import BridgedProblem
 from harness.policies.checkpoint import (
     Checkpoint,
     CheckpointError,
@@ -85,7 +86,7 @@ from torch import Tensor
 
 from harness.metrics import control_range, policy_error
 from harness.ops import torch_ops
-from harness.problems import Problem, get_problem, problem_from_stored
+from harness.problems import ContinuousTimeProblem, Problem, get_problem, problem_from_stored
 from harness.progress import bar as progress_bar
 from harness.sampling import Sampler, make_sampler
 
@@ -115,7 +116,19 @@ LEGACY = {
     "loss_scale": 1.0,
     "constraint_method": "penalty",
     "constraint_margin": 0.0,
+    "dynamics": "torch",
 }
+#: how a training rollout steps the dynamics (see TrainSettings.dynamics)
+DYNAMICS = ("auto", "torch", "casadi")
+
+
+def auto_dynamics(problem: Problem) -> str:
+    """``casadi`` for a problem integrated in time (RK4 substeps: thousands of tiny torch ops per
+    iteration, 3-9x faster compiled), ``torch`` for a discrete map of a few ops (the bridge's
+    call overhead, ~0.5 ms a step, is more than the map costs in torch)."""
+    return "casadi" if isinstance(problem, ContinuousTimeProblem) else "torch"
+
+
 #: the fixed seed of the probe batch every run is measured on (cost scale, health)
 PROBE_SEED = 0x5EED
 
@@ -150,6 +163,10 @@ class TrainSettings:
     constraint_method: str = "penalty"
     #: train on constraints tightened by this share of their scale, so the policy keeps clear of them
     constraint_margin: float = 0.0
+    #: how the rollouts step the dynamics: ``torch`` (the problem's ops), ``casadi`` (its compiled
+    #: CasADi step, :mod:`harness.policies.bridge`) or ``auto`` (casadi for an integrated
+    #: continuous-time problem, where it pays; fixed at the first run and stored)
+    dynamics: str = "auto"
     #: the largest gradient norm a step uses (0: no clipping)
     grad_clip: float = GRAD_CLIP
     #: the rollout losses are divided by this; None: the problem's :func:`cost_scale`, fixed at the
@@ -195,6 +212,8 @@ class TrainSettings:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise PolicyError(f"{name} must be an integer >= 0, got {value!r}")
+        if self.dynamics not in DYNAMICS:
+            raise PolicyError(f"unknown dynamics {self.dynamics!r}; use {', '.join(DYNAMICS)}")
         if self.constraint_method not in CONSTRAINT_METHODS:
             raise PolicyError(
                 f"unknown constraint method {self.constraint_method!r}; use {' or '.join(CONSTRAINT_METHODS)}"
@@ -252,6 +271,7 @@ class TrainSettings:
             "decay_iterations": self.decay_iterations,
             "constraint_method": self.constraint_method,
             "constraint_margin": self.constraint_margin,
+            "dynamics": self.dynamics,
             "grad_clip": self.grad_clip,
             "loss_scale": self.loss_scale,
             "imitation_iterations": self.imitation_iterations,
@@ -575,6 +595,12 @@ class Trainer:
 
     def __init__(self, settings: TrainSettings) -> None:
         self.problem = get_problem(settings.problem)
+        if settings.dynamics == "auto":
+            settings = dataclasses.replace(settings, dynamics=auto_dynamics(self.problem))
+        #: the problem the rollouts step: its CasADi step through :mod:`harness.policies.bridge`, or itself
+        self.dynamics = (
+            BridgedProblem(self.problem, settings.batch) if settings.dynamics == "casadi" else self.problem
+        )
         self.sampler: Sampler = make_sampler(self.problem, settings.sampler, n_ref=max(settings.horizons))
         self.probe = self.sampler.draw(np.random.default_rng(PROBE_SEED), PROBE_SIZE)
         if settings.loss_scale is None:
@@ -687,10 +713,10 @@ class Trainer:
         penalty, margin, multipliers = s.constraint_penalty, s.constraint_margin, self.multipliers
         if s.kind == "mlp":
             seen: list[Tensor] = []
-            cost = mlp_objective(self.net, self.problem, x0, ref, penalty, margin, multipliers, seen)
+            cost = mlp_objective(self.net, self.dynamics, x0, ref, penalty, margin, multipliers, seen)
             self.excess = torch.stack(seen).mean(dim=0) if seen else None
         else:
-            rollout = rollout_terms(self.net, self.problem, x0, ref, extra, margin)
+            rollout = rollout_terms(self.net, self.dynamics, x0, ref, extra, margin)
             cost = (rollout.cost + constraint_loss(rollout, penalty, multipliers)).mean()
             self.excess = rollout.excess.mean(dim=0).detach()
         return cost / s.loss_scale
