@@ -486,3 +486,46 @@ def test_every_experiment_names_its_profiles_by_the_same_sizes():
     assert set(REPRODUCE) == set(PROFILES) == set(profiles.LEVELS)
     assert REPRODUCE[profiles.resolve("paper")].arch == "paper"
     assert all(p.name == name for table in (REPRODUCE, PROFILES) for name, p in table.items())
+
+
+def test_the_full_profile_trains_with_a_shipped_recipe_and_adds_safety_rows(tmp_path, monkeypatch):
+    """A family with a shipped recipe trains with it (its warm start on a training dataset of its own,
+    never the held-out one), one without trains with the suite's options; a problem with path
+    constraints gets a verify of the policy behind the safety layer."""
+    from harness.policies import recipes
+
+    folder = tmp_path / "recipes"
+    folder.mkdir()
+    (folder / "cartpole-rmpc-balanced.toml").write_text(
+        'problem = "cartpole"\nfamily = "rmpc-balanced"\n[train]\narch = "small"\nlr = 0.001\n'
+        "iterations = 4000\nimitation-iterations = 1000\n[imitation]\nsamples = 400\nseed = 11\n"
+        'horizons = "1-20"\n'
+    )
+    monkeypatch.setattr(recipes, "RECIPES", folder)
+    out = tmp_path / "suite"
+    the_plan = plan(
+        PROFILES["full"], out, problems=("cartpole", "double_integrator"), policies=("rmpc-balanced", "mlp")
+    )
+    stages = {s.stage.name: s for s in the_plan.stages}
+    train = stages["train-cartpole-rmpc-balanced"]
+    args = train.stage.args
+    assert args[args.index("--recipe") + 1] == "cartpole-rmpc-balanced" and "--lr" not in args
+    data = Path(args[args.index("--imitation-dataset") + 1])
+    assert (
+        data == out.absolute() / "cartpole" / "train-dataset" != Path(args[args.index("--eval-dataset") + 1])
+    )
+    assert folder / "cartpole-rmpc-balanced.toml" in train.stage.inputs  # a changed recipe trains again
+    build = stages["dataset-train-cartpole"]
+    assert build.stage.args[:1] == ["build-dataset"] and "dataset-train-cartpole" in train.needs
+    for flag, value in (("--samples", "400"), ("--seed", "11"), ("--horizons", "1-20")):
+        assert build.stage.args[build.stage.args.index(flag) + 1] == value
+    mlp = stages["train-cartpole-mlp"].stage.args
+    assert "--recipe" not in mlp and mlp[mlp.index("--lr") + 1] == "1e-2"
+    assert "train-double_integrator-rmpc-balanced" in stages  # no recipe there: the suite's options
+    assert (
+        "verify-double_integrator-rmpc-balanced-safe" in stages
+        and "verify-cartpole-rmpc-balanced-safe" not in stages
+    )
+    safe = stages["verify-double_integrator-rmpc-balanced-safe"].stage.args
+    assert safe[safe.index("--policy") + 1].startswith("safe:rmpc:")
+    assert stages["train-cartpole-rmpc-balanced"].stage.ok_codes == (0, 1)  # a stalled run is verified
