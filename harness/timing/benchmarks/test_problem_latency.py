@@ -18,7 +18,7 @@ ipopt solves each point, its first control is applied, and the timed problem is 
 - ``acados`` (converged SQP) and ``acados-rti`` (one SQP-RTI iteration): the generated solver's
   call alone, each point loaded beforehand (untimed);
 - every policy at batch 1: ``torch`` (``policy.controls`` for one state, every column, one torch
-  thread) and ``native`` (``NativeRMPC.control``, only ``pi^c``; RMPC policies only).
+  thread) and ``native`` (``NativeRMPC.control`` or ``NativeMLP.control``, only ``pi^c``).
 
 A solver's accuracy is recorded, not asserted (a solver that misses the optimum on a problem is
 a result of the benchmark): ``reached_rate`` (share of points within ``U_TOL`` of ipopt's optimum),
@@ -30,7 +30,8 @@ enabled) a solver or native kernel that cannot be built here is skipped with the
 recorded in the JSON's ``"unavailable"`` list (:data:`~harness.timing.benchmarks.conftest.UNAVAILABLE`);
 in the test run (``--benchmark-disable``: ``make``'s setup, the default problem and its committed
 policy) it fails instead, since ``make`` installs acados and the machine has a C compiler. A policy
-with no native kernel at all (not RMPC) is skipped in both; ipopt, the reference, must build.
+with no native kernel at all (not RMPC, mlp or stepmlp) is skipped in both; ipopt, the reference,
+must build.
 
 ``extra_info``: ``kind="problem_latency"``, ``role`` (solver | rti | policy), ``problem`` (the
 spec as asked), ``problem_spec``, ``label``, ``backend``, ``n_x``, ``n_u``, ``N``, ``points``,
@@ -49,8 +50,11 @@ from typing import Any
 import numpy as np
 import pytest
 
+from harness.policies.mlp import MLPPolicy
 from harness.policies.native import NativeError, NativeRMPC
+from harness.policies.native_mlp import NativeMLP
 from harness.policies.rmpc import RMPCPolicy
+from harness.policies.stepmlp import StepMLPPolicy
 from harness.problems import Problem, get_problem
 from harness.solvers import SolverError, get_solver, solver_status
 from harness.timing.benchmarks.conftest import UNAVAILABLE, sample_points
@@ -106,11 +110,12 @@ def build_solver(problem: Problem, name: str) -> Any:
 
 
 def build_native(policy: Any) -> Any:
-    """The policy's native kernel, or (a str) why there is none."""
-    if not isinstance(policy, RMPCPolicy):
-        return f"no native kernel for {type(policy).__name__} (policies/native.py compiles RMPC's GRU only)"
+    """The policy's native kernel (RMPC's GRU, or the mlp and stepmlp networks), or (a str) why
+    there is none."""
+    if not isinstance(policy, RMPCPolicy | MLPPolicy | StepMLPPolicy):
+        return f"no native kernel for {type(policy).__name__} (RMPC, mlp and stepmlp have one)"
     try:
-        return NativeRMPC(policy)
+        return NativeRMPC(policy) if isinstance(policy, RMPCPolicy) else NativeMLP(policy)
     except NativeError as err:
         return str(err).partition("\n")[0]
 
@@ -232,8 +237,8 @@ def test_policy_latency(benchmark, latency_case, spec, policy_spec, backend):
         return case.get((what, policy_spec), make, label, "policy", backend, required)
 
     policy = built("policy", lambda: load_latency_policy(pb, policy_spec), benchmark.disabled)
-    if backend == "native":  # an RMPC policy has a kernel: one not built here is missing a compiler
-        kernel = benchmark.disabled and isinstance(policy, RMPCPolicy)
+    if backend == "native":  # a learned policy has a kernel: one not built here is missing a compiler
+        kernel = benchmark.disabled and isinstance(policy, RMPCPolicy | MLPPolicy | StepMLPPolicy)
         call = built("native", lambda: build_native(policy), kernel).control
         inputs = [(x1, ref1) for x1, ref1, *_ in case.rows]
     else:
