@@ -245,7 +245,8 @@ def assert_a_finished_quick_run(out: Path) -> None:
 
 
 def test_publish_ships_finished_balanced_runs_with_their_command(tmp_path):
-    """publish copies each finished rmpc-balanced run (not the vehicle's, nor an unfinished one)."""
+    """publish copies each finished rmpc-balanced run (not the vehicle's, nor an unfinished or a
+    stalled one)."""
     out, dest = tmp_path / "suite", tmp_path / "pretrained"
     dest.mkdir()
     the_plan = plan(PROFILES["quick"], out, policies=("rmpc-balanced",))
@@ -256,7 +257,7 @@ def test_publish_ships_finished_balanced_runs_with_their_command(tmp_path):
     for spec in PROFILES["quick"].problems:  # the fake wrote the checkpoint; the log is written here
         (out / spec / "train" / "rmpc-balanced.jsonl").write_text('{"iteration": 1}\n')
     shipped = publish(out, dest)
-    assert shipped == [dest / "double_integrator-rmpc.pt"]  # cartpole's training failed
+    assert shipped == [dest / "double_integrator-rmpc.pt"]  # cartpole's training stalled (exit 1)
     manifest = json.loads((dest / "suite-policies.json").read_text())
     assert set(manifest) == {"double_integrator"}
     assert manifest["double_integrator"]["command"].startswith("harness train --problem double_integrator")

@@ -68,9 +68,9 @@ def _same_bytes(path: Path, data: bytes) -> bool:
 
 
 def publish(out: Path, dest: Path, skip: tuple[str, ...] = ("vehicle",)) -> list[Path]:
-    """Copy each problem's finished ``rmpc-balanced`` run of the suite at ``out`` to
-    ``dest/PROBLEM-rmpc.pt`` with its log, and record where it came from and the command that
-    trained it in ``dest/suite-policies.json`` (problems in ``skip`` keep their own policy).
+    """Copy each problem's finished ``rmpc-balanced`` run of the suite at ``out`` (exit 0: not one
+    that stalled) to ``dest/PROBLEM-rmpc.pt`` with its log, and record where it came from and the
+    command that trained it in ``dest/suite-policies.json`` (problems in ``skip`` keep their own policy).
 
     Everything is checked before anything is written: the record's types and problems (registered
     ones only), each shipped file (a regular file of the run, not a link, not missing), and each
@@ -95,8 +95,8 @@ def publish(out: Path, dest: Path, skip: tuple[str, ...] = ("vehicle",)) -> list
     for spec in problems:
         name = slug(spec)
         rec = record["stages"].get(at.train_stage(spec, SHIPPED_POLICY), {})
-        if spec in skip or not rec.get("finished"):
-            continue
+        if spec in skip or not rec.get("finished") or rec.get("returncode") != 0:
+            continue  # unfinished, or stalled (exit 1): verified and shown, never shipped
         ckpt = at.checkpoint(spec, SHIPPED_POLICY)
         target = at.published(dest, spec)
         pair = [
