@@ -95,9 +95,13 @@ class SafetyLayer:
         predicted states ``(K, L+1, n_x)``, for ``L = ref.shape[1]``."""
         n = ref.shape[1]
         xs, us = [x], []
+        fast = getattr(self.policy, "control", None) if x.shape[0] == 1 else None  # a native kernel's pi^c
         for i in range(n):
             c = n - i
-            u = np.asarray(ask(self.policy, xs[-1], ref[:, i:], [c])[:, c - 1], dtype=float)
+            if fast is not None:
+                u = np.asarray(fast(xs[-1][0], ref[0, i:]), dtype=float)[None]
+            else:
+                u = np.asarray(ask(self.policy, xs[-1], ref[:, i:], [c])[:, c - 1], dtype=float)
             us.append(u)
             xs.append(self.problem.step(xs[-1], u, numpy_ops))
         return np.stack(us, axis=1), np.stack(xs, axis=1)

@@ -530,3 +530,17 @@ def test_the_full_profile_trains_with_a_shipped_recipe_and_adds_safety_rows(tmp_
     safe = stages["verify-double_integrator-rmpc-balanced-safe"].stage.args
     assert safe[safe.index("--policy") + 1].startswith("safe:rmpc:")
     assert stages["train-cartpole-rmpc-balanced"].stage.ok_codes == (0, 1)  # a stalled run is verified
+
+
+def test_a_failed_training_drops_its_safety_row_from_the_timing_too(tmp_path):
+    the_plan = plan(
+        PROFILES["quick"], tmp_path, problems=("double_integrator",), policies=("rmpc-balanced", "mlp")
+    )
+    timing = next(s for s in the_plan.stages if s.stage.name == "timing-double_integrator")
+    policies = [a for a in timing.stage.args if a.startswith("double_integrator=")]
+    assert [p.partition("=")[2].partition(":")[0] for p in policies] == ["rmpc", "mlp", "safe"]
+    ckpt = tmp_path.absolute() / "double_integrator" / "train" / "rmpc-balanced.pt"
+    assert timing.stage.inputs.count(ckpt) == 1
+    left = timing.without({"train-double_integrator-rmpc-balanced": "failed (exit 2)"})
+    assert [a for a in left.args if a.startswith("double_integrator=")] == [policies[1]]
+    assert ckpt not in left.inputs

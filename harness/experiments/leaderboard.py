@@ -21,7 +21,16 @@ from harness.errors import HarnessError
 from harness.experiments import claims, markers, records
 from harness.experiments.layout import SuiteLayout
 from harness.experiments.pipeline import RunError, read_record
-from harness.experiments.suite import CHECKS, KIND, POLICIES, PROFILES, base_family, methods, record_problems
+from harness.experiments.suite import (
+    CHECKS,
+    KIND,
+    POLICIES,
+    PROFILES,
+    SAFE_ROWS,
+    base_family,
+    methods,
+    record_problems,
+)
 from harness.io import InputError, make_folder, read_json, strict_json, write_text_atomic
 from harness.problems import Problem
 from harness.report import SCHEMA, format_table, pyplot, reported_checks, save_figure, verify_status
@@ -186,7 +195,11 @@ def problem_table(
 
 
 def checkpoint_name(spec: str) -> str:
-    """``rmpc:OUT/P/train/rmpc-balanced.pt`` -> ``rmpc-balanced``: which suite policy a timed spec is."""
+    """``rmpc:OUT/P/train/rmpc-balanced.pt`` -> ``rmpc-balanced``: which suite row a timed spec is
+    (``safe:rmpc:...`` -> the safety row of that family)."""
+    if spec.startswith("safe:"):
+        base = checkpoint_name(spec.partition(":")[2])
+        return next((row for row, family in SAFE_ROWS.items() if family == base), f"{base}-safe")
     return Path(spec.partition(":")[2]).stem
 
 

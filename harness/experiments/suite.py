@@ -65,6 +65,8 @@ def policy_spec(method: str, checkpoint: Path) -> str:
     base = base_family(method)
     spec = f"{KIND[base]}:{checkpoint}"
     return f"safe:{spec}" if method in SAFE_ROWS else spec
+
+
 #: the six standard problems
 PROBLEMS = ("vehicle", "double_integrator", "cartpole", "cstr", "chain", "quadrotor")
 #: verify's checks for the leaderboard's columns
@@ -176,18 +178,19 @@ class SuiteStage:
     budget: str = ""
     #: stages this one can do without: name -> the arguments (and input) dropped when it failed, so
     #: one diverged training does not cost its problem the timing of every other policy
-    optional: dict[str, tuple[list[str], Path]] = field(default_factory=dict)
+    optional: dict[str, list[tuple[list[str], Path]]] = field(default_factory=dict)
 
     def without(self, failed: dict[str, str]) -> Stage:
         """The stage with the parts of failed optional stages removed."""
-        gone = [self.optional[n] for n in self.optional if n in failed]
+        gone = [part for n in self.optional if n in failed for part in self.optional[n]]
         if not gone:
             return self.stage
         args, inputs = list(self.stage.args), list(self.stage.inputs)
         for part, path in gone:
             i = next(i for i in range(len(args)) if args[i : i + len(part)] == part)
             del args[i : i + len(part)]
-            inputs.remove(path)
+            if path in inputs:  # a safety row shares its family's checkpoint
+                inputs.remove(path)
         return dataclasses.replace(self.stage, args=args, inputs=inputs)
 
 
@@ -317,21 +320,21 @@ def plan(
             budget = f"{p.initial_states} initial states x {p.steps} steps at c = {at_c}; MPC ipopt"
             needs = (at.dataset_stage(spec), at.train_stage(spec, base_family(policy)))
             result.stages.append(SuiteStage(check, "verify", needs=needs, budget=budget))
-        timed = {policy: at.checkpoint(spec, policy) for policy in result.policies}
+        timed = {policy: at.checkpoint(spec, base_family(policy)) for policy in methods(pb, result.policies)}
         timing = bench_stage(
             at.timing_stage(spec),
             at.timing(spec),
             at.latency(spec),
             [*p.bench, "--problem", spec, "-k", "test_problem_latency"],
-            inputs=list(timed.values()),
-            policy=[f"{spec}={KIND[policy]}:{ckpt}" for policy, ckpt in timed.items()],
+            inputs=list(dict.fromkeys(timed.values())),
+            policy=[f"{spec}={policy_spec(policy, ckpt)}" for policy, ckpt in timed.items()],
             name="latency",
         )
         # one diverged training does not cost its problem the timing of every other policy
-        optional = {
-            at.train_stage(spec, policy): (["--policy", f"{spec}={KIND[policy]}:{ckpt}"], ckpt)
-            for policy, ckpt in timed.items()
-        }
+        optional: dict[str, list[tuple[list[str], Path]]] = {}
+        for policy, ckpt in timed.items():
+            part = (["--policy", f"{spec}={policy_spec(policy, ckpt)}"], ckpt)
+            optional.setdefault(at.train_stage(spec, base_family(policy)), []).append(part)
         budget = f"batch-1 latency at c = N = {pb.N_max}: " + " ".join(p.bench)
         result.stages.append(SuiteStage(timing, "timing", budget=budget, optional=optional))
     if p.chain_sizes:

@@ -18,7 +18,9 @@ ipopt solves each point, its first control is applied, and the timed problem is 
 - ``acados`` (converged SQP) and ``acados-rti`` (one SQP-RTI iteration): the generated solver's
   call alone, each point loaded beforehand (untimed);
 - every policy at batch 1: ``torch`` (``policy.controls`` for one state, every column, one torch
-  thread) and ``native`` (``NativeRMPC.control`` or ``NativeMLP.control``, only ``pi^c``).
+  thread) and ``native`` (``NativeRMPC.control`` or ``NativeMLP.control``, only ``pi^c``); a policy
+  behind the safety layer (``safe:SPEC``) is timed by its closed-loop step (:class:`SafeStep`), over
+  torch or over the native kernel.
 
 A solver's accuracy is recorded, not asserted (a solver that misses the optimum on a problem is
 a result of the benchmark): ``reached_rate`` (share of points within ``U_TOL`` of ipopt's optimum),
@@ -54,6 +56,7 @@ from harness.policies.mlp import MLPPolicy
 from harness.policies.native import NativeError, NativeRMPC
 from harness.policies.native_mlp import NativeMLP
 from harness.policies.rmpc import RMPCPolicy
+from harness.policies.safety import SafetyLayer
 from harness.policies.stepmlp import StepMLPPolicy
 from harness.problems import Problem, get_problem
 from harness.solvers import SolverError, get_solver, solver_status
@@ -109,9 +112,24 @@ def build_solver(problem: Problem, name: str) -> Any:
     return solver
 
 
+class SafeStep:
+    """A safety layer's deployed step for one state, ``control(x (n_x,), ref (c, n_r)) -> u``: its
+    closed-loop controller's (the candidate rolled out and checked), not its memoryless
+    ``controls``, which checks a candidate for every column."""
+
+    def __init__(self, layer: SafetyLayer) -> None:
+        self.controller = layer.controller()
+
+    def control(self, x: np.ndarray, ref: np.ndarray) -> np.ndarray:
+        return self.controller.control(0, x[None], ref[None])[0]
+
+
 def build_native(policy: Any) -> Any:
-    """The policy's native kernel (RMPC's GRU, or the mlp and stepmlp networks), or (a str) why
-    there is none."""
+    """The policy's native kernel (RMPC's GRU, or the mlp and stepmlp networks; a safety layer over
+    its policy's kernel), or (a str) why there is none."""
+    if isinstance(policy, SafetyLayer):
+        inner = build_native(policy.policy)
+        return inner if isinstance(inner, str) else SafeStep(SafetyLayer(inner))
     if not isinstance(policy, RMPCPolicy | MLPPolicy | StepMLPPolicy):
         return f"no native kernel for {type(policy).__name__} (RMPC, mlp and stepmlp have one)"
     try:
@@ -241,6 +259,8 @@ def test_policy_latency(benchmark, latency_case, spec, policy_spec, backend):
         kernel = benchmark.disabled and isinstance(policy, RMPCPolicy | MLPPolicy | StepMLPPolicy)
         call = built("native", lambda: build_native(policy), kernel).control
         inputs = [(x1, ref1) for x1, ref1, *_ in case.rows]
+    elif isinstance(policy, SafetyLayer):
+        call, inputs = SafeStep(policy).control, [(x1, ref1) for x1, ref1, *_ in case.rows]
     else:
         call, inputs = policy.controls, [(x1[None], ref1[None]) for x1, ref1, *_ in case.rows]
     u = np.array([np.ravel(call(*args))[-pb.n_u :] for args in inputs])  # the applied control, pi^c
