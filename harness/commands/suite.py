@@ -108,7 +108,7 @@ def run_cmd(
             out,
             {"profile": p.name, "workers": workers},
             reuse_committed=reuse_committed,
-            carry=("problems", "policies", "failed"),
+            carry=("problems", "policies", "planned", "failed"),
         )
         click.echo(
             f"harness suite run --profile {p.name}: expect {p.expected}; results in {out}/leaderboard.md"

@@ -155,7 +155,11 @@ def problem_table(
     problem: Problem,
 ) -> dict[str, Any]:
     """Everything the leaderboard shows for one problem, ``spec`` (also its JSON)."""
-    rows = [policy_row(out, spec, p, record, failed) for p in methods(problem, policies)]
+    at = SuiteLayout(out)
+    planned = {*record.get("planned", []), *record.get("stages", {})}
+    # a safety row is shown where the run planned it (a run made before them has none), run or not
+    shown = [m for m in methods(problem, policies) if m in policies or at.verify_stage(spec, m) in planned]
+    rows = [policy_row(out, spec, p, record, failed) for p in shown]
     latency = latency_rows(out, spec, policies)
     timed = latency.get("rows", [])
     exact = [r for r in timed if r.get("kind") != "policy"]

@@ -106,6 +106,7 @@ RECORD_FIELDS: dict[str, tuple[Callable[[Any], bool], str]] = {
     "machine": (_machine, 'an object {"cpu": string, "cores": integer or null}'),
     "problems": (_texts, "a list of strings"),
     "policies": (_texts, "a list of strings"),
+    "planned": (_texts, "a list of strings"),
     "failed": (_text_map, "an object of strings"),
     "total_seconds": (_seconds, "a number of seconds"),
 }

@@ -444,7 +444,12 @@ def execute(
     for s in the_plan.stages:  # a linked folder in any stage's way is refused before one runs
         run.owned(s.stage)
     with run.lock:  # a run in parts (--problems) adds to what earlier parts covered
-        for key, names in (("problems", the_plan.problems), ("policies", the_plan.policies)):
+        planned = tuple(s.stage.name for s in the_plan.stages)
+        for key, names in (
+            ("problems", the_plan.problems),
+            ("policies", the_plan.policies),
+            ("planned", planned),
+        ):
             run.record[key] = list(dict.fromkeys([*run.record.get(key, []), *names]))
         run.record["failed"] = {
             k: v
