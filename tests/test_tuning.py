@@ -86,3 +86,17 @@ def test_trials_run_on_the_dask_workers(data, tmp_path):
     )
     pids = {t.user_attrs.get("pid") for t in study.trials}
     assert len(study.trials) >= 2 and pids <= workers and os.getpid() not in pids
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--budget", "abc"], "--budget must look like"),
+        (["--trial-time", "-5"], "--trial-time must"),
+        (["--eval-dataset", "/nonexistent"], "is not a dataset folder"),
+    ],
+)
+def test_tune_refuses_bad_input_in_one_line_with_exit_2(data, tmp_path, extra, message):
+    res = tune(data, tmp_path / "r.toml", *extra)
+    assert res.exit_code == 2 and message in res.output and len(res.output.strip().splitlines()) == 1
+    assert not (tmp_path / "r.toml").exists()

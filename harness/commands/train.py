@@ -53,17 +53,17 @@ FIXED_ON_RESUME = (
 SETTING_OF = {"policy_kind": "kind", "horizon": "horizons", "imitation_dataset": "dataset"}
 
 
-def parse_duration(text: str | None) -> float | None:
-    """``90``, ``90s``, ``20m`` or ``1.5h`` -> seconds."""
+def parse_duration(text: str | None, flag: str = "--time-limit") -> float | None:
+    """``90``, ``90s``, ``20m`` or ``1.5h`` -> seconds (``flag`` names the option in errors)."""
     if text is None:
         return None
     scale = {"s": 1, "m": 60, "h": 3600}.get(text[-1:].lower(), None)
     try:
         value = float(text[:-1] if scale else text) * (scale or 1)
     except ValueError:
-        raise BadInput(f"--time-limit must look like 90, 90s, 20m or 1.5h, got {text!r}") from None
+        raise BadInput(f"{flag} must look like 90, 90s, 20m or 1.5h, got {text!r}") from None
     if not value > 0:
-        raise BadInput("--time-limit must be positive")
+        raise BadInput(f"{flag} must be positive")
     return value
 
 

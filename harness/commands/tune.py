@@ -108,7 +108,8 @@ def tune(ctx: click.Context, **opts: Any) -> None:
     --budget to compare them fairly.
     """
     pb = get_problem(opts["problem"])
-    budget, trial_time = parse_duration(opts["budget"]), parse_duration(opts["trial_time"])
+    budget = parse_duration(opts["budget"], "--budget")
+    trial_time = parse_duration(opts["trial_time"], "--trial-time")
     for name in ("eval_dataset", "imitation_dataset"):
         path = opts[name]
         if path is not None and not Path(path).is_dir():
