@@ -27,6 +27,7 @@ the command line win over the recipe's. Shipped recipes live beside this module,
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -74,6 +75,8 @@ RECIPE_OPTIONS = (
 )
 #: the recipe options that are true or false
 FLAGS = ("imitation-tails",)
+#: the recipe options that are whole numbers (a float would be cut silently by the option's type)
+INTEGERS = ("batch", "iterations", "warmup", "imitation-iterations")
 #: the ``harness build-dataset`` options of a recipe's ``[imitation]`` table, and their types
 IMITATION_OPTIONS: dict[str, type] = {"samples": int, "seed": int, "horizons": str}
 #: shipped recipes
@@ -153,6 +156,8 @@ def parse_recipe(data: dict[str, Any], source: str) -> Recipe:
     for key, value in train.items():
         if not isinstance(value, int | float | str) or (isinstance(value, bool) and key not in FLAGS):
             raise PolicyError(f"recipe {source}: [train] {key} must be a number or a string, got {value!r}")
+        if key in INTEGERS and (isinstance(value, bool) or not isinstance(value, int)):
+            raise PolicyError(f"recipe {source}: [train] {key} must be a whole number, got {value!r}")
     for key, value in found.items():
         if not isinstance(value, int | float | str):
             raise PolicyError(f"recipe {source}: [found] {key} must be a number, a string or a boolean")
@@ -176,7 +181,7 @@ def dump_recipe(recipe: Recipe) -> str:
         if isinstance(v, bool):
             return "true" if v else "false"
         if isinstance(v, str):
-            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+            return json.dumps(v)  # JSON's string escapes are TOML's (control characters included)
         return repr(v) if isinstance(v, float) else str(v)
 
     lines = [f"problem = {value(recipe.problem)}", f"family = {value(recipe.family)}", "", "[train]"]

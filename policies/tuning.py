@@ -162,7 +162,8 @@ def search(spec: Study, folder: Path, name: str, client: Any = None) -> optuna.S
     as it has workers. Returns the study (its journal stays in ``folder``, so a rerun continues it)."""
     study = make_study(spec, folder, name)
     start = time.monotonic()
-    done = lambda: len([t for t in study.trials if t.state.is_finished()])  # noqa: E731
+    scored = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED)
+    done = lambda: len([t for t in study.trials if t.state in scored])  # noqa: E731
     while time.monotonic() - start < spec.budget_s and (spec.trials is None or done() < spec.trials):
         if client is None:
             study.optimize(spec.objective, n_trials=1, catch=())

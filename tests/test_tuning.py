@@ -24,6 +24,13 @@ def data(tmp_path_factory):
     return root
 
 
+def only_study(folder):
+    """The one study a tune run keeps in its folder (its name is keyed on the settings)."""
+    storage = tuning.study_storage(folder)
+    (name,) = optuna.get_all_study_names(storage)
+    return optuna.load_study(study_name=name, storage=storage)
+
+
 def tune(data, out, *extra):
     args = [
         "--quiet", "tune", "--problem", "double_integrator", "--iterations", "30", "--eval-every", "10",
@@ -40,10 +47,7 @@ def test_tune_writes_a_recipe_that_train_uses(data, tmp_path):
     recipe = load_recipe(out)
     assert recipe.problem == "double_integrator" and recipe.family == "rmpc-balanced"
     assert recipe.found["trials"] == 3 and 0 <= recipe.found["max_e_N"] < 1
-    study = optuna.load_study(
-        study_name="double_integrator-rmpc-balanced-seed0",
-        storage=tuning.study_storage(tmp_path / "di.study"),
-    )
+    study = only_study(tmp_path / "di.study")
     best = min((t for t in study.trials if t.value is not None), key=lambda t: t.value)
     assert recipe.found["max_e_N"] == round(best.value, 6) and recipe.found["trial"] == best.number
     args = ["--quiet", "train", "--recipe", str(out), "--iterations", "5", "--out", str(tmp_path / "p.pt")]
@@ -62,10 +66,7 @@ def test_a_stalled_trial_is_pruned_with_its_reason(data, monkeypatch, tmp_path):
     out = tmp_path / "bad.toml"
     res = tune(data, out, "--trials", "1", "--iterations", "80")
     assert res.exit_code == 2 and "no trial finished" in res.output
-    study = optuna.load_study(
-        study_name="double_integrator-rmpc-balanced-seed0",
-        storage=tuning.study_storage(tmp_path / "bad.study"),
-    )
+    study = only_study(tmp_path / "bad.study")
     (trial,) = study.trials
     assert trial.state == optuna.trial.TrialState.PRUNED
     assert not out.exists()
@@ -80,10 +81,7 @@ def test_trials_run_on_the_dask_workers(data, tmp_path):
             res = tune(data, out, "--trials", "2", "--scheduler", cluster.scheduler_address)
             assert res.exit_code == 0, res.output
             workers = set(client.run(os.getpid).values())
-    study = optuna.load_study(
-        study_name="double_integrator-rmpc-balanced-seed0",
-        storage=tuning.study_storage(tmp_path / "dask.study"),
-    )
+    study = only_study(tmp_path / "dask.study")
     pids = {t.user_attrs.get("pid") for t in study.trials}
     assert len(study.trials) >= 2 and pids <= workers and os.getpid() not in pids
 
@@ -100,3 +98,61 @@ def test_tune_refuses_bad_input_in_one_line_with_exit_2(data, tmp_path, extra, m
     res = tune(data, tmp_path / "r.toml", *extra)
     assert res.exit_code == 2 and message in res.output and len(res.output.strip().splitlines()) == 1
     assert not (tmp_path / "r.toml").exists()
+
+
+def test_a_rerun_with_other_data_is_another_study_and_a_failed_trial_does_not_block_it(data, tmp_path):
+    out = tmp_path / "r.toml"
+    res = tune(data, out, "--trials", "1", "--iterations", "5")
+    assert res.exit_code == 0, res.output
+    res = tune(data, out, "--trials", "1", "--iterations", "6")  # other settings: a new study, one new trial
+    assert res.exit_code == 0, res.output
+    names = optuna.get_all_study_names(tuning.study_storage(tmp_path / "r.study"))
+    assert len(names) == 2 and load_recipe(out).train["iterations"] == 6
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--problem", "double_integrator:v_max=2"], "at its defaults"),
+        (["--seed", "-1"], "-1"),
+        (["--out", "."], "is a directory"),
+    ],
+)
+def test_tune_refuses_what_it_could_not_finish_before_searching(data, extra, message):
+    res = tune(data, "r.toml", *extra)
+    assert res.exit_code == 2 and message in res.output, res.output
+
+
+def test_tune_refuses_to_score_on_the_imitated_data_and_points_it_cannot_rebuild(data, tmp_path):
+    args = [
+        "--quiet",
+        "tune",
+        "--problem",
+        "double_integrator",
+        "--iterations",
+        "5",
+        "--out",
+        str(tmp_path / "r.toml"),
+    ]
+    same = CliRunner().invoke(
+        main, [*args, "--eval-dataset", str(data / "eval"), "--imitation-dataset", str(data / "eval")]
+    )
+    assert same.exit_code == 2 and "held-out" in same.output
+    points = tmp_path / "p.jsonl"
+    points.write_text('{"x0": [0.0, 0.0], "ref": ' + str([[1.0]] * 15) + "}\n")
+    built = tmp_path / "pts"
+    build = [
+        "--quiet",
+        "build-dataset",
+        "--problem",
+        "double_integrator",
+        "--points",
+        str(points),
+        "--workers",
+        "1",
+    ]
+    assert CliRunner().invoke(main, [*build, "--out", str(built)]).exit_code == 0
+    res = CliRunner().invoke(
+        main, [*args, "--eval-dataset", str(data / "eval"), "--imitation-dataset", str(built)]
+    )
+    assert res.exit_code == 2 and "--points" in res.output

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 from typing import Any
 
@@ -13,8 +14,24 @@ from harness.policies.tuning import Study, best_recipe, search
 from harness.checks.policy_error import ERROR_FROM
 from harness.cliutil import BadInput, problem_option
 from harness.commands.train import parse_duration, settings_from_options, train
-from harness.io import write_atomic
+from harness.io import OutputError, writable_file, write_atomic
 from harness.problems import get_problem
+
+
+def dataset_digests(eval_path: Path, imitation_path: Path | None) -> list[str]:
+    """The datasets' content hashes (checked as loaded); the held-out one must not be imitated."""
+    from harness.dataset import load_dataset
+    from harness.errors import HarnessError
+
+    try:
+        digests = [load_dataset(p).content_hash for p in (eval_path, imitation_path) if p is not None]
+    except HarnessError as err:
+        raise BadInput(str(err).splitlines()[0]) from None
+    if len(digests) == 2 and digests[0] == digests[1]:
+        raise BadInput(
+            "--eval-dataset and --imitation-dataset are the same data: trials are scored on held-out points"
+        )
+    return digests
 
 
 def settings_maker(ctx: click.Context, problem: str) -> Any:
@@ -34,10 +51,16 @@ def settings_maker(ctx: click.Context, problem: str) -> Any:
 
 
 def imitation_table(path: Path) -> dict[str, Any]:
-    """The build-dataset options that rebuild an imitation dataset (its size, seed and horizons)."""
+    """The build-dataset options that rebuild an imitation dataset (its size, seed and horizons);
+    a dataset built from --points cannot be rebuilt by a recipe (:class:`BadInput`)."""
     from harness.dataset import load_dataset
 
     spec = load_dataset(path).manifest["spec"]
+    if "samples" not in spec or "seed" not in spec:
+        raise BadInput(
+            f"--imitation-dataset {path} was built from --points: a recipe's warm start is rebuilt by "
+            "build-dataset --samples --seed, so tune from a sampled dataset (pool the visited one in train)"
+        )
     n = spec["horizons"]
     horizons = f"{n[0]}-{n[-1]}" if n == list(range(n[0], n[-1] + 1)) else ",".join(map(str, n))
     return {"samples": spec["samples"], "seed": spec["seed"], "horizons": horizons}
@@ -80,7 +103,11 @@ def imitation_table(path: Path) -> dict[str, Any]:
 )
 @click.option("--eval-every", type=click.IntRange(1), default=250, show_default=True, help="Report period.")
 @click.option(
-    "--seed", type=int, default=0, show_default=True, help="Seed of the sampler and of every trial."
+    "--seed",
+    type=click.IntRange(0, 2**32 - 1),
+    default=0,
+    show_default=True,
+    help="Seed of the sampler and of every trial.",
 )
 @click.option(
     "--scheduler", help="Dask scheduler address: trials run on its workers (they must see --study)."
@@ -108,6 +135,11 @@ def tune(ctx: click.Context, **opts: Any) -> None:
     --budget to compare them fairly.
     """
     pb = get_problem(opts["problem"])
+    if pb.spec != get_problem(pb.name).spec:
+        raise BadInput(
+            f"tune searches a problem at its defaults: a recipe names {pb.name}, not its parameters "
+            f"({opts['problem']})"
+        )
     budget = parse_duration(opts["budget"], "--budget")
     trial_time = parse_duration(opts["trial_time"], "--trial-time")
     for name in ("eval_dataset", "imitation_dataset"):
@@ -115,8 +147,26 @@ def tune(ctx: click.Context, **opts: Any) -> None:
         if path is not None and not Path(path).is_dir():
             raise BadInput(f"--{name.replace('_', '-')} {path} is not a dataset folder")
     out: Path = opts["out"]
+    try:
+        writable_file(out, "recipe file --out")
+    except OutputError as err:
+        raise BadInput(str(err)) from None
+    imitation = imitation_table(opts["imitation_dataset"]) if opts["imitation_dataset"] else {}
+    digests = dataset_digests(opts["eval_dataset"], opts["imitation_dataset"])
     folder = opts["study"] or out.with_name(out.stem + ".study")
-    study_name = f"{pb.name}-{opts['family']}-seed{opts['seed']}"
+    # a rerun continues the study only with the same settings and data: they name it
+    key = [
+        pb.name,
+        opts["family"],
+        opts["seed"],
+        opts["iterations"],
+        opts["eval_every"],
+        trial_time,
+        *digests,
+    ]
+    study_name = (
+        f"{pb.name}-{opts['family']}-seed{opts['seed']}-" + hashlib.sha256(str(key).encode()).hexdigest()[:10]
+    )
     spec = Study(
         problem=pb,
         family=opts["family"],
@@ -139,7 +189,6 @@ def tune(ctx: click.Context, **opts: Any) -> None:
         client = connect(opts["scheduler"])
     try:
         study = search(spec, folder, study_name, client)
-        imitation = imitation_table(opts["imitation_dataset"]) if opts["imitation_dataset"] else {}
         recipe = best_recipe(study, spec, imitation)
     except PolicyError as err:
         raise BadInput(str(err)) from None
