@@ -49,9 +49,11 @@ def tanh_share(u: np.ndarray, u_min: np.ndarray, u_max: np.ndarray) -> np.ndarra
 
 
 def saturation(u: np.ndarray, u_min: np.ndarray, u_max: np.ndarray) -> float:
-    """Share of outputs whose tanh derivative is below :data:`SATURATED`."""
-    t = tanh_share(np.asarray(u, dtype=np.float64), u_min, u_max)
-    return float(np.mean(1.0 - t**2 < SATURATED))
+    """Share of the outputs (the finite ones: an mlp bank leaves its missing horizons NaN) whose
+    tanh derivative is below :data:`SATURATED`."""
+    u = np.asarray(u, dtype=np.float64)
+    t = tanh_share(u, u_min, u_max)[np.isfinite(u)]
+    return float(np.mean(1.0 - t**2 < SATURATED)) if t.size else 0.0
 
 
 @dataclass
@@ -72,7 +74,9 @@ class Health:
         span = self.u_max - self.u_min
         rec: dict[str, Any] = {"saturated": round(saturation(u, self.u_min, self.u_max), 6)}
         if self.previous is not None and self.previous.shape == u.shape:
-            moved = float(np.max(np.abs(u - self.previous) / span)) if u.size else 0.0
+            change = np.abs(u - self.previous) / span
+            change = change[np.isfinite(change)]  # the columns it answers for
+            moved = float(np.max(change)) if change.size else 0.0
             self.moves.append(moved)
             rec["moved"] = moved
         self.previous = u

@@ -221,7 +221,15 @@ class SafeController:
 
 
 def safety_layer(policy: Any) -> SafetyLayer:
-    """``policy`` behind the layer (a :class:`PolicyError` for one that cannot be wrapped)."""
+    """``policy`` behind the layer (a :class:`PolicyError` for one that cannot be wrapped: a layer
+    already, or a policy without ``pi^c`` for every ``c``, which no candidate can be made from)."""
     if isinstance(policy, SafetyLayer):
         raise PolicyError(f"{policy.name} already has a safety layer")
+    horizons = getattr(policy, "horizons", None)
+    n = min(policy.max_cycles, policy.problem.N_max)
+    if horizons is not None and not set(range(1, n + 1)) <= set(horizons):
+        raise PolicyError(
+            f"the safety layer's candidate needs pi^c for every c = 1..{n}; {policy.name} answers for "
+            f"{sorted(horizons)} only (train the mlp bank with --horizon 1-{n})"
+        )
     return SafetyLayer(policy)

@@ -106,3 +106,15 @@ class DragCart(ContinuousTimeProblem):
         p, _ = ops.split(x_next)
         (ref,) = ops.split(r)
         return (p - ref) ** 2
+
+
+class Raising(FullThrottle):
+    """A policy whose own code raises, as a user's can: the harness reports it in one line."""
+
+    def controls(self, x0: np.ndarray, ref: np.ndarray) -> np.ndarray:
+        raise ValueError("boom")
+
+
+def raising(problem: Problem) -> Raising:
+    """``load_policy("tests.policies_for_tests:raising", problem)``."""
+    return Raising(problem)

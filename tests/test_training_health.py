@@ -328,3 +328,66 @@ def test_trajectory_tails_are_the_exact_optima_of_the_shorter_problems(di_datase
     x0, ref, batch_rows = trainer.imitation_batch()
     assert tails.base[batch_rows.numpy()].sum() == trainer.settings.batch - trainer.settings.batch // 2
     assert float(trainer.loss(x0, ref, batch_rows).detach()) >= 0
+
+
+def test_health_measures_only_the_horizons_a_bank_answers_for():
+    low, high = np.array([-1.0]), np.array([1.0])
+    health = Health(low, high)
+    u = np.full((4, 15, 1), np.nan)
+    for _ in range(STALL_WINDOW + 1):
+        u[:, [4, 14]] = 1.0  # a 5,15 bank pinned to the bound, the other columns NaN
+        rec = health.measure(u)
+    assert rec["saturated"] == 1.0 and rec["moved"] == 0.0 and health.verdict() == "stalled"
+
+
+def test_dataset_visit_takes_the_policys_problem_and_refuses_in_one_line(tmp_path):
+    run = CliRunner().invoke
+    out = tmp_path / "v.jsonl"
+    res = run(main, ["dataset", "visit", "--policy", "rmpc:pretrained/double_integrator", "--states", "1",
+                     "--steps", "3", "--out", str(out)])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    assert len(json.loads(out.read_text().splitlines()[0])["ref"]) == 15  # N_max, the default horizon
+    zero = ["dataset", "visit", "--policy", "zero", "--problem", "double_integrator", "--states", "1"]
+    res = run(main, [*zero, "--steps", "3", "--out", str(out)])
+    assert res.exit_code == 0 and len(json.loads(out.read_text().splitlines()[0])["ref"]) == 15  # not 10^6
+    for extra, message in (
+        (["--out", str(tmp_path)], "is a directory"),
+        (["--out", str(tmp_path / "v.jsonl"), "--seed", "-1"], "-1"),
+        (
+            [
+                "--out",
+                str(out),
+                "--policy",
+                "tests.policies_for_tests:raising",
+                "--problem",
+                "double_integrator",
+            ],
+            "raised",
+        ),
+        (["--out", str(out), "--policy", "tests.policies_for_tests:raising"], "cannot load policy"),
+    ):
+        args = [
+            "dataset",
+            "visit",
+            "--policy",
+            "rmpc:pretrained/double_integrator",
+            "--states",
+            "1",
+            "--steps",
+            "3",
+        ]
+        res = run(main, [*args, *extra])
+        assert res.exit_code == 2 and message in res.output and "Traceback" not in res.output, res.output
+
+
+def test_the_safety_layer_refuses_a_bank_without_every_horizon(tmp_path):
+    from harness.policies import load_policy
+
+    out = tmp_path / "m.pt"
+    res = CliRunner().invoke(
+        main, ["--quiet", "train", "--problem", "double_integrator", "--policy", "mlp", "--horizon", "5,15",
+               "--arch", "gru=8,head=8x1", "--iterations", "2", "--out", str(out)],
+    )  # fmt: skip
+    assert res.exit_code == 0, res.output
+    with pytest.raises(PolicyError, match="every c = 1..15"):
+        load_policy(f"safe:mlp:{out}", "double_integrator")

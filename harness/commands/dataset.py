@@ -194,23 +194,29 @@ def check(path: Path, problem: str | None) -> None:
 
 @dataset.command()
 @click.option("--policy", "policy_spec", required=True, help="The policy to run (rmpc:PATH, mlp:PATH, ...).")
-@problem_option("The policy's problem when its spec does not store one. ")
-@click.option("--sampler", help="Sampler of the initial states and references (default: the problem's own).")
-@click.option("--states", type=click.IntRange(1), default=20, show_default=True, help="Closed loops to run.")
-@click.option("--steps", type=click.IntRange(2), default=40, show_default=True, help="Steps per closed loop.")
 @click.option(
-    "--horizon", type=click.IntRange(1), help="The horizon the policy answers at (default: its N_max)."
+    "--problem", help="The policy's problem, for a spec that does not store one (zero, solver:...)."
 )
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the initial states.")
+@click.option("--sampler", help="Sampler of the initial states and references (default: the problem's own).")
+@click.option(
+    "--states", type=click.IntRange(1, 100_000), default=20, show_default=True, help="Closed loops."
+)
+@click.option(
+    "--steps", type=click.IntRange(2, 100_000), default=40, show_default=True, help="Steps per loop."
+)
+@click.option("--horizon", type=click.IntRange(1), help="The horizon the policy answers at (default: N_max).")
+@click.option(
+    "--seed", type=click.IntRange(0), default=0, show_default=True, help="Seed of the initial states."
+)
 @click.option(
     "--out", type=click.Path(path_type=Path), required=True, help="Points file to write (JSON Lines)."
 )
-def visit(policy_spec: str, problem: str, sampler: str | None, states: int, steps: int, horizon: int | None,
-          seed: int, out: Path) -> None:  # fmt: skip
+def visit(policy_spec: str, problem: str | None, sampler: str | None, states: int, steps: int,
+          horizon: int | None, seed: int, out: Path) -> None:  # fmt: skip
     """Write the states a policy visits in closed loop as points to label (one DAgger round).
 
     \b
-    harness dataset visit --policy rmpc:run.pt --problem cartpole --out visits.jsonl
+    harness dataset visit --policy rmpc:run.pt --out visits.jsonl
     harness build-dataset --problem cartpole --points visits.jsonl --horizons 1-20 --out visited
     harness train ... --imitation-dataset train --imitation-dataset visited
 
@@ -219,15 +225,32 @@ def visit(policy_spec: str, problem: str, sampler: str | None, states: int, step
     """
     from harness.policies import load_policy
 
+    from harness.errors import HarnessError
     from harness.experiments.visits import visited_points, write_points
+    from harness.io import OutputError, writable_file
 
-    policy = load_policy(policy_spec, problem)
-    n = horizon or policy.max_cycles
+    try:
+        writable_file(out, "points file --out")
+    except OutputError as err:
+        raise BadInput(str(err)) from None
+    try:
+        policy = load_policy(policy_spec, problem)
+    except HarnessError:
+        raise
+    except Exception as err:  # noqa: BLE001 - a user's factory: its failure, in one line
+        raise BadInput(
+            f"cannot load policy {policy_spec!r}: {type(err).__name__}: {err}".splitlines()[0]
+        ) from None
+    n = horizon or min(policy.max_cycles, policy.problem.N_max)
     if n > policy.max_cycles:
         raise BadInput(f"--horizon {n}: {policy.name} answers for 1..{policy.max_cycles} cycles")
-    points = visited_points(
-        policy, load_spec(sampler, policy.problem) if sampler else None, states, steps, n, seed
-    )
+    spec = load_spec(sampler, policy.problem) if sampler else None
+    try:
+        points = visited_points(policy, spec, states, steps, n, seed)
+    except HarnessError:
+        raise
+    except Exception as err:  # noqa: BLE001 - a policy's own code: its failure, in one line
+        raise BadInput(f"policy {policy.name!r} raised {type(err).__name__}: {err}".splitlines()[0]) from None
     write_points(points, out)
     click.echo(f"{len(points)} visited states of {states} closed loops written to {out}")
 

@@ -98,7 +98,7 @@ def settings_from_options(opts: dict[str, Any], seed: int) -> TrainSettings:
 
 def imitation_datasets(paths: tuple[Path, ...] | None) -> str | tuple[str, ...] | None:
     """``--imitation-dataset``, given none, once or several times."""
-    names = tuple(str(p) for p in paths or ())
+    names = tuple(str(Path(p).absolute()) for p in paths or ())  # a resume may run from elsewhere
     return None if not names else names[0] if len(names) == 1 else names
 
 
