@@ -44,11 +44,13 @@ def write_policy(path, horizon: int, **settings) -> str:
 
 @pytest.fixture(scope="module")
 def policies(tmp_path_factory):
-    """An RMPC policy of the small preset and an MLP, both at c = N_max, as policy specs."""
+    """An RMPC policy of the small preset, an MLP, both at c = N_max, and the closed form (no
+    network, so no native kernel), as policy specs."""
     root, n = tmp_path_factory.mktemp("policies"), get_problem(PROBLEM).N_max
     return {
         "rmpc": f"rmpc:{write_policy(root / 'rmpc.pt', n, arch=PRESETS['small'])}",
         "mlp": f"mlp:{write_policy(root / 'mlp.pt', n, kind='mlp', arch=Arch(hidden=8, head=(8,)))}",
+        "closed-form": "closed-form",
     }
 
 
@@ -76,11 +78,13 @@ def test_every_row_is_timed_with_ratios_against_the_same_run(latency_run, polici
     entry, pb = table[PROBLEM], get_problem(PROBLEM)
     assert (entry["n_x"], entry["n_u"], entry["N"]) == (pb.n_x, pb.n_u, pb.N_max)
     runnable = [name for name in (*EXACT, RTI) if solver_status()[name] is None]
-    rmpc, mlp = policies["rmpc"], policies["mlp"]
+    rmpc, mlp, other = policies["rmpc"], policies["mlp"], policies["closed-form"]
     expected = {f"{name} (warm)" for name in runnable} | {
         f"{rmpc} (torch)",
         f"{rmpc} (native)",
         f"{mlp} (torch)",
+        f"{mlp} (native)",
+        f"{other} (torch)",
     }
     rows = {r["label"]: r for r in entry["rows"]}
     assert set(rows) == expected
@@ -102,10 +106,10 @@ def test_every_row_is_timed_with_ratios_against_the_same_run(latency_run, polici
         assert r["ratio_vs_fastest_exact"] == pytest.approx(fastest["median_s"] / r["median_s"])
         assert r["ratio_vs_rti"] == (None if rti is None else pytest.approx(rti["median_s"] / r["median_s"]))
         assert (r["certified"] is None) == (r["kind"] != "solver")
-    assert rows[f"{rmpc} (native)"]["policy"] == rmpc
-    # the MLP has no native kernel: listed with why, not dropped
-    (native,) = [u for u in entry["unavailable"] if u["label"] == f"{mlp} (native)"]
-    assert native["kind"] == "policy" and "no native kernel for MLPPolicy" in native["reason"]
+    assert rows[f"{rmpc} (native)"]["policy"] == rmpc and rows[f"{mlp} (native)"]["policy"] == mlp
+    # the closed form has no native kernel: listed with why, not dropped
+    (native,) = [u for u in entry["unavailable"] if u["label"] == f"{other} (native)"]
+    assert native["kind"] == "policy" and "no native kernel for ClosedFormPolicy" in native["reason"]
 
 
 def test_a_solver_that_cannot_be_built_is_listed_with_its_reason(tmp_path):
