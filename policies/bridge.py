@@ -15,6 +15,10 @@ Tests check it against the torch path (states and gradients) and against finite 
 
 from __future__ import annotations
 
+import atexit
+import os
+import shutil
+import tempfile
 from functools import cache
 from typing import Any
 
@@ -24,9 +28,21 @@ import torch
 
 from harness.problems import Problem
 
-#: CasADi's JIT: the step and its reverse derivative compiled to C by the system compiler (the
-#: one the native kernel uses); about 5x faster than CasADi's interpreter on the CSTR's RK4 step
-JIT = {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O2"], "verbose": False}}
+
+@cache
+def jit_options() -> dict[str, Any]:
+    """CasADi's JIT: the step and its reverse derivative compiled to C by the system compiler (the
+    one the native kernel uses); about 5x faster than CasADi's interpreter on the CSTR's RK4 step.
+    Its files go to a temporary folder of this process's own, removed at exit: by default they are
+    written to the working directory and left there when a run is killed."""
+    folder = tempfile.mkdtemp(prefix="rmpc-harness-jit-")
+    atexit.register(shutil.rmtree, folder, True)
+    return {
+        "jit": True,
+        "compiler": "shell",
+        "jit_cleanup": False,
+        "jit_options": {"flags": ["-O2"], "verbose": False, "directory": folder + os.sep, "cleanup": False},
+    }
 
 
 def compiled(f: casadi.Function, name: str) -> casadi.Function:
@@ -34,7 +50,7 @@ def compiled(f: casadi.Function, name: str) -> casadi.Function:
     pay CasADi's call overhead per column), or as it is, interpreted, where no compiler works."""
     args = f.mx_in()
     try:
-        return casadi.Function(name, args, f.call(args), JIT)
+        return casadi.Function(name, args, f.call(args), jit_options())
     except RuntimeError:
         return f
 

@@ -48,6 +48,8 @@ FAMILIES: dict[str, dict[str, str]] = {
     "stepmlp": {"policy": "stepmlp", "objective": "balanced"},
     "mlp": {"policy": "mlp", "objective": "paper"},
 }
+
+
 def family_options(family: str, n_max: int) -> dict[str, str]:
     """``harness train`` options of a family at a problem's ``N_max``: the kind, its objective and the
     horizon (the mlp bank: one network per N = 1..N_max)."""
@@ -72,6 +74,7 @@ RECIPE_OPTIONS = (
     "imitation-iterations",
     "imitation-weight",
     "imitation-tails",
+    "imitation-loss",
 )
 #: the recipe options that are true or false
 FLAGS = ("imitation-tails",)

@@ -91,6 +91,10 @@ from harness.progress import bar as progress_bar
 from harness.sampling import Sampler, make_sampler
 
 OBJECTIVES = ("paper", "balanced", "imitation")
+#: the imitation loss per control, in units of the control range: ``squared``, or ``absolute``
+#: (e_N's own measure; where u0* jumps across a switching surface the squared loss's best fit is
+#: the midpoint, wrong on both sides, and the absolute loss's is the median, right on one)
+IMITATION_LOSSES = ("squared", "absolute")
 KINDS = ("rmpc", "mlp", "stepmlp")
 #: the kinds trained for one N_max that answer every horizon 1..N_max (checkpoint field ``horizon``)
 SINGLE_HORIZON = ("rmpc", "stepmlp")
@@ -117,6 +121,7 @@ LEGACY = {
     "constraint_method": "penalty",
     "constraint_margin": 0.0,
     "dynamics": "torch",
+    "imitation_loss": "squared",
 }
 #: how a training rollout steps the dynamics (see TrainSettings.dynamics)
 DYNAMICS = ("auto", "torch", "casadi")
@@ -178,6 +183,8 @@ class TrainSettings:
     imitation_weight: float = 0.0
     #: imitate the tails of the datasets' optimal trajectories too (:func:`tail_points`)
     imitation_tails: bool = False
+    #: one of :data:`IMITATION_LOSSES`
+    imitation_loss: str = "absolute"
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -232,6 +239,10 @@ class TrainSettings:
             raise PolicyError(f"imitation iterations must be an integer >= 0, got {n!r}")
         if not isinstance(self.imitation_tails, bool):
             raise PolicyError(f"imitation tails must be true or false, got {self.imitation_tails!r}")
+        if self.imitation_loss not in IMITATION_LOSSES:
+            raise PolicyError(
+                f"unknown imitation loss {self.imitation_loss!r}; use {' or '.join(IMITATION_LOSSES)}"
+            )
         if self.imitation_tails and not self.imitates:
             raise PolicyError("--imitation-tails adds rows to imitation: it needs --imitation-dataset")
         if self.objective == "imitation" and (n or self.imitation_weight):
@@ -277,6 +288,7 @@ class TrainSettings:
             "imitation_iterations": self.imitation_iterations,
             "imitation_weight": self.imitation_weight,
             "imitation_tails": self.imitation_tails,
+            "imitation_loss": self.imitation_loss,
         }
 
     @classmethod
@@ -314,17 +326,18 @@ def learning_rate(settings: TrainSettings, iteration: int) -> float:
 
 
 def imitation_objective(
-    net: Any, x0: Tensor, ref: Tensor, targets: dict[int, Tensor], span: Tensor
+    net: Any, x0: Tensor, ref: Tensor, targets: dict[int, Tensor], span: Tensor, loss: str = "squared"
 ) -> Tensor:
-    """Mean over the horizons labelled in the batch of the squared error to ``u0*^N``, in units of
-    the control range."""
+    """Mean over the horizons labelled in the batch of the squared or absolute error to ``u0*^N``,
+    in units of the control range (:data:`IMITATION_LOSSES`)."""
     u = net(x0, ref)
     total = torch.zeros(())
     used = 0
     for n, target in targets.items():
         ok = torch.isfinite(target).all(dim=-1)
         if ok.any():  # a batch of tails may hold no label of a long horizon
-            total = total + (((u[ok, n - 1] - target[ok]) / span) ** 2).mean()
+            err = (u[ok, n - 1] - target[ok]) / span
+            total = total + (err.abs() if loss == "absolute" else err.square()).mean()
             used += 1
     return total / max(used, 1)
 
@@ -723,7 +736,7 @@ class Trainer:
 
     def imitation_loss(self, x0: Tensor, ref: Tensor, rows: Tensor) -> Tensor:
         targets = {n: torch.tensor(u[rows.numpy()], dtype=torch.float32) for n, u in self.data.u0.items()}
-        return imitation_objective(self.net, x0, ref, targets, self.span)
+        return imitation_objective(self.net, x0, ref, targets, self.span, self.settings.imitation_loss)
 
     def objective(self) -> Tensor:
         """This step's loss on fresh batches; after a warm start, plus the weighted imitation loss."""

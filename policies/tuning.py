@@ -9,7 +9,7 @@ stalls (:mod:`harness.policies.health`) is pruned with its reason.
 
 The search space (:func:`suggest`) covers the learning rate and its schedule, the batch, the
 architecture, the balanced objective's restart share, gradient clipping, the imitation warm
-start and weight (with an imitation dataset) and, on a problem with path constraints, the
+start, its weight, tails and loss (with an imitation dataset) and, on a problem with path constraints, the
 constraint method, penalty and margin. Every family searches the same space over the same
 budget, so the comparison between families stays fair.
 
@@ -38,7 +38,7 @@ from harness.problems import Problem
 #: the architectures a study chooses from
 ARCHES = ("small", "gru=32,head=32x2", "gru=128,head=128x2")
 #: warm-start lengths a study chooses from, as shares of the trial's iterations
-WARM_SHARES = (0.0, 0.1, 0.25, 0.5)
+WARM_SHARES = (0.0, 0.1, 0.25, 0.5, 0.9)
 
 
 def suggest(
@@ -60,6 +60,9 @@ def suggest(
         share = trial.suggest_categorical("warm-share", WARM_SHARES)
         opts["imitation-iterations"] = int(share * iterations)
         opts["imitation-weight"] = trial.suggest_categorical("imitation-weight", [0.0, 0.1, 1.0])
+        if opts["imitation-iterations"] or opts["imitation-weight"]:
+            opts["imitation-tails"] = trial.suggest_categorical("imitation-tails", [False, True])
+            opts["imitation-loss"] = trial.suggest_categorical("imitation-loss", ["absolute", "squared"])
     if problem.n_h:
         opts["constraint-method"] = trial.suggest_categorical(
             "constraint-method", ["penalty", "augmented-lagrangian"]

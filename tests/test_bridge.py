@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -62,3 +66,22 @@ def test_training_through_the_bridge_has_the_torch_loss():
     x0, ref, starts = bridged.rollout_batch()
     losses = [float(t.loss(x0, ref, starts).detach()) for t in (bridged, plain)]
     assert losses[0] == pytest.approx(losses[1], rel=1e-5)
+
+
+def test_the_jit_leaves_the_working_directory_clean(tmp_path):
+    """CasADi's shell compiler writes its C source and library to the working directory unless told
+    otherwise; the bridge's go to a folder of its own, removed when the process exits."""
+    code = (
+        "import sys, torch; from harness.policies.bridge import BridgedProblem, jit_options;"
+        "from harness.ops import torch_ops; from harness.problems import get_problem;"
+        "pb = get_problem('cstr'); x = torch.zeros(2, pb.n_x, dtype=torch.float64);"
+        "u = torch.zeros(2, pb.n_u, dtype=torch.float64); BridgedProblem(pb, 2).step(x, u, torch_ops());"
+        "folder = jit_options()['jit_options']['directory']; import os;"
+        "files = os.listdir(folder or '.'); assert any(f.endswith('.so') for f in files), files;"
+        "print(folder or '.')"
+    )
+    run = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    folder = Path(run.stdout.split()[-1])
+    assert list(tmp_path.iterdir()) == [] and not folder.exists()
+    assert "WARNING" not in run.stderr

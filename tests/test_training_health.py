@@ -11,7 +11,14 @@ from click.testing import CliRunner
 from harness.policies.health import STALL_WINDOW, Health, saturation
 from harness.policies.recipes import RECIPE_OPTIONS, dump_recipe, load_recipe, parse_recipe, shipped
 from harness.policies.rmpc import Arch
-from harness.policies.training import LEGACY, PolicyError, Trainer, TrainSettings, cost_scale
+from harness.policies.training import (
+    LEGACY,
+    PolicyError,
+    Trainer,
+    TrainSettings,
+    cost_scale,
+    imitation_objective,
+)
 
 from harness.cli import main
 from harness.problems import get_problem
@@ -391,3 +398,38 @@ def test_the_safety_layer_refuses_a_bank_without_every_horizon(tmp_path):
     assert res.exit_code == 0, res.output
     with pytest.raises(PolicyError, match="every c = 1..15"):
         load_policy(f"safe:mlp:{out}", "double_integrator")
+
+
+class _Constant(torch.nn.Module):
+    """A policy answering one learnable control for every state: the best fit of a jump in u0*."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.c = torch.nn.Parameter(torch.tensor(0.5))
+
+    def forward(self, x0, ref):
+        return self.c.expand(x0.shape[0], 1, 1)
+
+
+@pytest.mark.parametrize("loss, fit", [("squared", 1 / 3), ("absolute", 0.0)])
+def test_the_absolute_imitation_loss_fits_one_side_of_a_jump_and_the_squared_the_mean(loss, fit):
+    """Labels 0, 0, 1 across a switching surface: the squared loss's best constant is their mean (e_N
+    0.44), the absolute loss's their median (e_N 0.33, the least e_N a constant can have)."""
+    net = _Constant()
+    targets = {1: torch.tensor([[0.0], [0.0], [1.0]])}
+    opt = torch.optim.Adam(net.parameters(), lr=1e-2)
+    for _ in range(2000):
+        opt.zero_grad()
+        x0, ref = torch.zeros(3, 2), torch.zeros(3, 1, 1)
+        imitation_objective(net, x0, ref, targets, torch.ones(1), loss).backward()
+        opt.step()
+    assert float(net.c) == pytest.approx(fit, abs=0.01)
+
+
+def test_a_run_stored_before_the_imitation_loss_option_resumes_with_the_squared_loss():
+    stored = settings(objective="imitation", dataset="d").as_dict()
+    del stored["imitation_loss"]
+    assert TrainSettings.from_dict(stored).imitation_loss == "squared"
+    assert settings().imitation_loss == "absolute"
+    with pytest.raises(PolicyError, match="unknown imitation loss"):
+        settings(imitation_loss="huber")

@@ -15,6 +15,7 @@ from harness.policies.training import (
     CONSTRAINT_METHODS,
     CONSTRAINT_PENALTY,
     GRAD_CLIP,
+    IMITATION_LOSSES,
     KINDS,
     OBJECTIVES,
     SCHEDULES,
@@ -46,6 +47,7 @@ FIXED_ON_RESUME = (
     "imitation_iterations",
     "imitation_weight",
     "imitation_tails",
+    "imitation_loss",
     "constraint_method",
     "constraint_margin",
 )
@@ -93,6 +95,7 @@ def settings_from_options(opts: dict[str, Any], seed: int) -> TrainSettings:
         imitation_iterations=opts["imitation_iterations"],
         imitation_weight=opts["imitation_weight"],
         imitation_tails=opts["imitation_tails"],
+        imitation_loss=opts["imitation_loss"],
     )
 
 
@@ -222,6 +225,14 @@ def check_resume_options(ctx: click.Context, trainer: Trainer, opts: dict[str, A
     help="Imitate every later state of each optimal trajectory too (the tail of an optimal N-step "
     "sequence is optimal for the shorter problem from there): N-1 more labels per solve, at states "
     "the optimal closed loop visits.",
+)
+@click.option(
+    "--imitation-loss",
+    type=click.Choice(IMITATION_LOSSES),
+    default="absolute",
+    show_default=True,
+    help="The imitation loss per control: absolute (e_N's own measure: across a switching surface "
+    "of u0* it fits one side, not the midpoint) or squared (runs stored before this option).",
 )
 @click.option(
     "--balanced-fraction",
