@@ -59,6 +59,7 @@ at a mean cost 0.1% above the exact optimum.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 import time
@@ -185,6 +186,9 @@ class TrainSettings:
     imitation_tails: bool = False
     #: one of :data:`IMITATION_LOSSES`
     imitation_loss: str = "absolute"
+    #: the checkpoint whose weights the run starts from (the same kind, architecture, horizon and
+    #: problem), and its file's SHA-256: a fine-tuning or a closed-loop data round; None: fresh weights
+    init_from: dict[str, str] | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -289,6 +293,7 @@ class TrainSettings:
             "imitation_weight": self.imitation_weight,
             "imitation_tails": self.imitation_tails,
             "imitation_loss": self.imitation_loss,
+            "init_from": self.init_from,
         }
 
     @classmethod
@@ -623,6 +628,8 @@ class Trainer:
         self.box = {**default_box(self.problem), "x_low": low.tolist(), "x_high": high.tolist()}
         torch.manual_seed(settings.seed)
         self.net = self._build()
+        if settings.init_from is not None:
+            self.net = self._initial_weights(settings.init_from)
         self.optimizer = torch.optim.Adam(self.net.parameters(), lr=settings.lr)
         self.rng = np.random.default_rng(settings.seed)
         self.iteration = 0
@@ -636,6 +643,28 @@ class Trainer:
         self.excess: Tensor | None = None
         #: the pre-clipping gradient norms since the last record
         self.grad_norms: list[float] = []
+
+    def _initial_weights(self, init: dict[str, str]) -> torch.nn.Module:
+        """The network of ``init``'s checkpoint, refused unless it is the file named (by its SHA-256)
+        and was trained as this run would be: the same kind, problem, horizons and architecture."""
+        path = Path(init["path"])
+        digest = hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else None
+        if digest != init["sha256"]:
+            raise PolicyError(f"--init-from {path}: {'missing' if digest is None else 'changed since'}")
+        ckpt = load_checkpoint(path, self.settings.kind)
+        training = ckpt.config.get("training") or {}
+        theirs = {
+            **{k: ckpt.config.get(k) for k in ("kind", "problem", "arch")},
+            "horizons": training.get("horizons"),
+        }
+        mine = {**self.settings.as_dict(), "problem": self.problem.spec}
+        for key in ("kind", "problem", "horizons", "arch"):
+            if theirs.get(key) != mine[key]:
+                raise PolicyError(
+                    f"--init-from {path} was trained with another {key} ({json.dumps(theirs.get(key))}, "
+                    f"not {json.dumps(mine[key])})"
+                )
+        return restore(self._build, ckpt, path)
 
     def _imitation_data(self) -> Evaluator:
         """The datasets' points and targets (pooled), restricted to the horizons this policy learns;
@@ -839,7 +868,8 @@ class Trainer:
         except (AttributeError, KeyError, TypeError, ValueError) as err:
             raise CheckpointError(f"{path}: no usable training settings ({err})".splitlines()[0]) from None
         problem_from_stored(settings.problem, problem, source=str(path))  # a checkpoint never picks code
-        trainer = cls(settings)
+        trainer = cls(dataclasses.replace(settings, init_from=None))
+        trainer.settings = settings
         trainer.net = restore(trainer._build, ckpt, path)
         trainer.optimizer = torch.optim.Adam(trainer.net.parameters(), lr=settings.lr)
         resume = ckpt.resume

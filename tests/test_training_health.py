@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 
 import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
+from harness.policies.checkpoint import load_checkpoint
 from harness.policies.health import STALL_WINDOW, Health, saturation
 from harness.policies.recipes import RECIPE_OPTIONS, dump_recipe, load_recipe, parse_recipe, shipped
 from harness.policies.rmpc import Arch
@@ -433,3 +435,42 @@ def test_a_run_stored_before_the_imitation_loss_option_resumes_with_the_squared_
     assert settings().imitation_loss == "absolute"
     with pytest.raises(PolicyError, match="unknown imitation loss"):
         settings(imitation_loss="huber")
+
+
+def _trained(tmp_path, name="base.pt", **kw):
+    runner = CliRunner()
+    args = ["train", "--problem", "double_integrator", "--policy", "rmpc", "--arch", "gru=8,head=8x1"]
+    args += ["--horizon", "5", "--batch", "16", "--iterations", "3", "--eval-every", "100"]
+    res = runner.invoke(main, [*args, "--out", str(tmp_path / name), *kw.get("extra", [])])
+    return res
+
+
+def test_a_run_initialised_from_a_checkpoint_starts_at_its_weights_and_records_it(tmp_path):
+    assert _trained(tmp_path).exit_code == 0
+    base = tmp_path / "base.pt"
+    digest = hashlib.sha256(base.read_bytes()).hexdigest()
+    s = settings(arch=Arch(8, (8,)), init_from={"path": str(base), "sha256": digest})
+    theirs = load_checkpoint(base, "rmpc").weights
+    mine = Trainer(s).net.state_dict()
+    assert all(torch.equal(mine[k], theirs[k]) for k in theirs)
+    fresh = Trainer(settings(arch=Arch(8, (8,)))).net.state_dict()
+    assert not all(torch.equal(fresh[k], theirs[k]) for k in theirs)  # the positive control
+    res = _trained(tmp_path, "tuned.pt", extra=["--init-from", str(base), "--objective", "paper"])
+    assert res.exit_code == 0, res.output
+    stored = load_checkpoint(tmp_path / "tuned.pt", "rmpc").config["training"]["init_from"]
+    assert stored == {"path": str(base.absolute()), "sha256": digest}
+    base.unlink()  # a resume continues its own weights and never reads the initial ones again
+    res = CliRunner().invoke(main, ["train", "--resume", str(tmp_path / "tuned.pt"), "--iterations", "4"])
+    assert res.exit_code == 0, res.output
+
+
+def test_init_from_refuses_another_architecture_a_changed_file_and_a_missing_one(tmp_path):
+    assert _trained(tmp_path).exit_code == 0
+    base = tmp_path / "base.pt"
+    digest = hashlib.sha256(base.read_bytes()).hexdigest()
+    with pytest.raises(PolicyError, match="another arch"):
+        Trainer(settings(arch=Arch(16, (8,)), init_from={"path": str(base), "sha256": digest}))
+    with pytest.raises(PolicyError, match="changed since"):
+        Trainer(settings(arch=Arch(8, (8,)), init_from={"path": str(base), "sha256": "0" * 64}))
+    res = _trained(tmp_path, "x.pt", extra=["--init-from", str(tmp_path / "none.pt")])
+    assert res.exit_code == 2 and "--init-from" in res.output and "Traceback" not in res.output

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import shlex
 from pathlib import Path
 from typing import Any
@@ -48,6 +49,7 @@ FIXED_ON_RESUME = (
     "imitation_weight",
     "imitation_tails",
     "imitation_loss",
+    "init_from",
     "constraint_method",
     "constraint_margin",
 )
@@ -96,7 +98,19 @@ def settings_from_options(opts: dict[str, Any], seed: int) -> TrainSettings:
         imitation_weight=opts["imitation_weight"],
         imitation_tails=opts["imitation_tails"],
         imitation_loss=opts["imitation_loss"],
+        init_from=initial_checkpoint(opts["init_from"]),
     )
+
+
+def initial_checkpoint(path: Path | None) -> dict[str, str] | None:
+    """``--init-from``: the checkpoint's absolute path and its file's SHA-256 (the run records both)."""
+    if path is None:
+        return None
+    try:
+        data = Path(path).read_bytes()
+    except OSError as err:
+        raise BadInput(f"--init-from {path}: {err.strerror or err}") from None
+    return {"path": str(Path(path).absolute()), "sha256": hashlib.sha256(data).hexdigest()}
 
 
 def imitation_datasets(paths: tuple[Path, ...] | None) -> str | tuple[str, ...] | None:
@@ -225,6 +239,13 @@ def check_resume_options(ctx: click.Context, trainer: Trainer, opts: dict[str, A
     help="Imitate every later state of each optimal trajectory too (the tail of an optimal N-step "
     "sequence is optimal for the shorter problem from there): N-1 more labels per solve, at states "
     "the optimal closed loop visits.",
+)
+@click.option(
+    "--init-from",
+    type=click.Path(path_type=Path, dir_okay=False),
+    default=None,
+    help="Start from this checkpoint's weights (same kind, problem, horizon and architecture) with "
+    "fresh optimizer moments: fine-tuning, or a round of closed-loop data (harness dataset visit).",
 )
 @click.option(
     "--imitation-loss",
