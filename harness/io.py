@@ -114,9 +114,11 @@ def write_atomic(path: Path, data: bytes) -> None:
     The temporary file gets a unique name in the same directory (``mkstemp``, which never
     follows an existing symlink, so a planted link cannot redirect the write); it is
     fsynced, renamed over ``path`` and the directory is fsynced so the rename survives a
-    power cut. On any failure the temporary file is removed.
+    power cut. On any failure the temporary file is removed. Missing folders are made (what
+    :func:`writable_file` promises).
     """
     path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as fh:

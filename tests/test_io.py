@@ -18,6 +18,11 @@ def test_write_atomic_replaces_the_file_and_leaves_no_temporary(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["data.json"]
 
 
+def test_write_atomic_makes_missing_folders(tmp_path):
+    write_atomic(tmp_path / "a" / "b" / "file", b"x")
+    assert (tmp_path / "a" / "b" / "file").read_bytes() == b"x"
+
+
 def test_write_atomic_gives_the_mode_open_would(tmp_path):
     (tmp_path / "plain").write_bytes(b"")
     write_atomic(tmp_path / "atomic", b"")

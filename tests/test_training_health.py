@@ -351,7 +351,7 @@ def test_health_measures_only_the_horizons_a_bank_answers_for():
 
 def test_dataset_visit_takes_the_policys_problem_and_refuses_in_one_line(tmp_path):
     run = CliRunner().invoke
-    out = tmp_path / "v.jsonl"
+    out = tmp_path / "new" / "folder" / "v.jsonl"  # missing folders are made
     res = run(main, ["dataset", "visit", "--policy", "rmpc:pretrained/double_integrator", "--states", "1",
                      "--steps", "3", "--out", str(out)])  # fmt: skip
     assert res.exit_code == 0, res.output
