@@ -231,3 +231,14 @@ def user_cache_root() -> Path:
     ``$XDG_CACHE_HOME/rmpc-harness`` on Linux, ``~/.cache/rmpc-harness`` when that is unset): the one
     default root of the closed-loop, acados and native caches (each has its own override variable)."""
     return Path(platformdirs.user_cache_dir("rmpc-harness", appauthor=False))
+
+
+def shipped_file(source: str | Path, folder: Path) -> Path:
+    """``source`` as a file: a path that exists (or names a folder), else the ``.toml`` of that name
+    shipped in ``folder`` (``vehicle-lane-change`` or ``vehicle-lane-change.toml``), else the path as
+    given (reading it then says what is missing)."""
+    path = Path(source)
+    if path.exists() or path.parent != Path("."):
+        return path
+    shipped = folder / (path.name if path.suffix == ".toml" else f"{path.name}.toml")
+    return shipped if shipped.is_file() else path

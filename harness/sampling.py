@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from harness.io import InputError, read_text
+from harness.io import InputError, read_text, shipped_file
 from harness.problems import Problem, ProblemError
 
 try:
@@ -226,13 +226,8 @@ def shipped_samplers() -> list[str]:
 
 
 def sampler_path(source: str | Path) -> Path:
-    """``source`` as a file: a path that exists, else a shipped sampler's name (``vehicle-lane-change``
-    or ``vehicle-lane-change.toml``), else the path as given (reading it then names the problem)."""
-    path = Path(source)
-    if path.exists() or path.parent != Path("."):
-        return path
-    shipped = SAMPLERS / (path.name if path.suffix == ".toml" else f"{path.name}.toml")
-    return shipped if shipped.is_file() else path
+    """``source`` as a file: a path, or a shipped sampler's name (:func:`~harness.io.shipped_file`)."""
+    return shipped_file(source, SAMPLERS)
 
 
 def default_spec(problem: Problem | None) -> dict[str, Any]:

@@ -34,7 +34,7 @@ from typing import Any
 
 from harness.policies.base import PolicyError
 
-from harness.io import InputError, read_text
+from harness.io import InputError, read_text, shipped_file
 
 try:
     import tomllib
@@ -111,12 +111,8 @@ class Recipe:
 
 
 def recipe_path(source: str | Path) -> Path:
-    """``source`` as a file: a path that exists (or has a folder), else a shipped recipe's name."""
-    path = Path(source)
-    if path.exists() or path.parent != Path("."):
-        return path
-    shipped = RECIPES / (path.name if path.suffix == ".toml" else f"{path.name}.toml")
-    return shipped if shipped.is_file() else path
+    """``source`` as a file: a path, or a shipped recipe's name (:func:`~harness.io.shipped_file`)."""
+    return shipped_file(source, RECIPES)
 
 
 def shipped() -> list[str]:
