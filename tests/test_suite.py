@@ -15,7 +15,7 @@ from click.testing import CliRunner
 
 from harness.cli import main
 from harness.experiments.leaderboard import write_leaderboard
-from harness.experiments.pipeline import Run
+from harness.experiments.pipeline import Run, RunError
 from harness.experiments.publish import publish
 from harness.experiments.suite import POLICIES, PROFILES, dask_call, execute, plan
 
@@ -530,6 +530,27 @@ def test_the_full_profile_trains_with_a_shipped_recipe_and_adds_safety_rows(tmp_
     safe = stages["verify-double_integrator-rmpc-balanced-safe"].stage.args
     assert safe[safe.index("--policy") + 1].startswith("safe:rmpc:")
     assert stages["train-cartpole-rmpc-balanced"].stage.ok_codes == (0, 1)  # a stalled run is verified
+
+
+def test_recipes_of_one_problem_that_disagree_on_their_warm_start_data_are_refused(tmp_path, monkeypatch):
+    """A problem has one warm-start training dataset: a second recipe asking for another is an error,
+    not silently trained on the first one's data."""
+    from harness.policies import recipes
+
+    folder = tmp_path / "recipes"
+    folder.mkdir()
+    for family, samples in (("rmpc-balanced", 400), ("stepmlp", 400), ("mlp", 800)):
+        (folder / f"cartpole-{family}.toml").write_text(
+            f'problem = "cartpole"\nfamily = "{family}"\n[train]\nimitation-iterations = 10\n'
+            f"[imitation]\nsamples = {samples}\n"
+        )
+    monkeypatch.setattr(recipes, "RECIPES", folder)
+    shared = plan(
+        PROFILES["full"], tmp_path / "a", problems=("cartpole",), policies=("rmpc-balanced", "stepmlp")
+    )
+    assert sum(s.stage.name == "dataset-train-cartpole" for s in shared.stages) == 1
+    with pytest.raises(RunError, match="different warm-start datasets"):
+        plan(PROFILES["full"], tmp_path / "b", problems=("cartpole",), policies=("rmpc-balanced", "mlp"))
 
 
 def test_a_failed_training_drops_its_safety_row_from_the_timing_too(tmp_path):

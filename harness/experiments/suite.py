@@ -290,8 +290,14 @@ def plan(
                 inputs.append(recipe_path(recipe.source))  # a changed recipe trains again
                 if recipe.warm_start:
                     imitation = imitation_stage(at, spec, recipe, solve)
-                    if imitation.stage.name not in {s.stage.name for s in result.stages}:
+                    same = [s for s in result.stages if s.stage.name == imitation.stage.name]
+                    if not same:
                         result.stages.append(imitation)
+                    elif same[0].stage.args != imitation.stage.args:  # one training dataset per problem
+                        raise RunError(
+                            f"the recipes of {pb.name} build different warm-start datasets ([imitation] of "
+                            f"{recipe.source} differs from an earlier one); give them the same table"
+                        )
                     needs += (imitation.stage.name,)
                     options["imitation_dataset"] = at.imitation_dataset(spec)
                     inputs.append(at.imitation_dataset(spec))
