@@ -1,10 +1,14 @@
 """Recipes found by search: a budgeted optuna study of ``harness train``'s options.
 
 Each trial trains one policy of a fixed family (kind and objective) with options drawn by
-optuna's TPE sampler (seeded), and is scored by the largest held-out ``e_N`` over the gated
-horizons (``N >= error_from``, the verify gate's). Every evaluation is reported to the trial,
-so the median pruner stops a trial that is worse than the median of the earlier trials at the
-same iteration: most of the budget goes to the promising ones. A trial that diverges or
+optuna's TPE sampler (seeded), and is scored by how far it is from passing verify's two
+open-loop gates on the held-out dataset: the larger of its largest ``e_N`` over the gated
+horizons (``N >= error_from``) over the e_N gate, and its largest mean Bellman gap ``V/V* - 1``
+(the cost of its shrinking-horizon rollout, every horizon) over the Bellman gate. A score
+<= 1 passes both; a policy that imitates the first controls well but whose own rollouts cost
+more is not the best. Every evaluation's ``e_N`` ratio is reported to the trial, so the median
+pruner stops a trial that is worse than the median of the earlier trials at the same
+iteration: most of the budget goes to the promising ones. A trial that diverges or
 stalls (:mod:`harness.policies.health`) is pruned with its reason.
 
 The search space (:func:`suggest`) covers the learning rate and its schedule, the batch, the
@@ -28,12 +32,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import optuna
 from harness.policies.base import PolicyError
 from harness.policies.recipes import FAMILIES, Recipe, family_options
 from harness.policies.training import Evaluator, Trainer, TrainSettings
 
+from harness.checks.bellman_policy import MAX_COST_GAP
+from harness.checks.policy_error import MAX_ERROR
 from harness.problems import Problem
+from harness.simulation import shrinking_horizon_rollout
 
 #: the architectures a study chooses from
 ARCHES = ("small", "gru=32,head=32x2", "gru=128,head=128x2")
@@ -118,7 +126,7 @@ class Study:
             )
             score = max(gated)
             scores.append(score)
-            trial.report(score, rec["iteration"])
+            trial.report(score / MAX_ERROR.default, rec["iteration"])
             if rec.get("status") == "stalled":
                 raise optuna.TrialPruned(f"stalled at iteration {rec['iteration']}")
             if trial.should_prune():
@@ -131,10 +139,48 @@ class Study:
             )  # fmt: skip
         except PolicyError as err:  # diverged
             raise optuna.TrialPruned(str(err)) from None
+        if not scores:
+            return math.inf
+        gap = bellman_gap(trainer.policy(), self.eval_dataset, trainer.problem)
         trial.set_user_attr("wall_s", trainer.wall_s)
         trial.set_user_attr("pid", os.getpid())
         trial.set_user_attr("stopped", result.stopped)
-        return scores[-1] if scores else math.inf
+        trial.set_user_attr("max_e_N", scores[-1])
+        trial.set_user_attr("bellman_gap", gap)
+        return max(scores[-1] / MAX_ERROR.default, gap / MAX_COST_GAP.default)
+
+
+def bellman_gap(policy: Any, path: Path, problem: Problem) -> float:
+    """The largest mean ``V/V* - 1`` over the dataset's horizons of ``policy``'s shrinking-horizon
+    rollout (verify's Bellman check, without its intervals); inf where a rollout is not finite."""
+    from harness.dataset import load_dataset
+
+    data = load_dataset(path, problem=problem)
+    worst = 0.0
+    for n in sorted(data.cost):
+        if n > policy.max_cycles:
+            continue
+        u = shrinking_horizon_rollout(policy, data.x0, data.ref, n)
+        with np.errstate(all="ignore"):
+            v = problem.cost(data.x0, u, data.ref[:, :n])
+        usable = data.success[n] & np.isfinite(data.cost[n]) & (data.cost[n] > 0)
+        gap = v[usable] / data.cost[n][usable] - 1.0
+        if gap.size:
+            worst = max(worst, float(np.mean(gap)) if np.all(np.isfinite(gap)) else math.inf)
+    return worst
+
+
+def search_code() -> str:
+    """SHA-256 of the code a trial's score depends on (the search, training and policies' sources):
+    a study names itself by it, so trials scored by other code are never mixed into a rerun."""
+    import hashlib
+
+    import harness.policies as policies
+
+    h = hashlib.sha256()
+    for path in sorted(Path(policies.__file__).parent.glob("*.py")):
+        h.update(path.name.encode() + b"\0" + path.read_bytes())
+    return h.hexdigest()
 
 
 def study_storage(folder: Path) -> optuna.storages.BaseStorage:
@@ -181,12 +227,17 @@ def search(spec: Study, folder: Path, name: str, client: Any = None) -> optuna.S
 
 def trial_line(trial: optuna.trial.FrozenTrial, study: optuna.Study) -> str:
     """One progress line: the trial's state, score and the best so far."""
-    value = "—" if trial.value is None else f"{trial.value:.2%}"
     best = (
         next((t for t in study.best_trials), None) if any(t.value is not None for t in study.trials) else None
     )
-    best_text = f"; best {best.value:.2%} (trial {best.number})" if best else ""
-    return f"trial {trial.number}: {trial.state.name.lower()}, max e_N {value}{best_text}"
+    best_text = f"; best {best.value:.2f} (trial {best.number})" if best else ""
+    if trial.value is None:
+        return f"trial {trial.number}: {trial.state.name.lower()}{best_text}"
+    e, gap = trial.user_attrs.get("max_e_N", math.nan), trial.user_attrs.get("bellman_gap", math.nan)
+    return (
+        f"trial {trial.number}: {trial.state.name.lower()}, score {trial.value:.2f} (max e_N {e:.2%}, "
+        f"Bellman gap {gap:.2%}; <= 1 passes both){best_text}"
+    )
 
 
 def best_recipe(study: optuna.Study, spec: Study, imitation: dict[str, Any]) -> Recipe:
@@ -200,7 +251,9 @@ def best_recipe(study: optuna.Study, spec: Study, imitation: dict[str, Any]) -> 
     states = [t.state for t in study.trials]
     train = {**family_options(spec.family, spec.problem.N_max), **best.user_attrs["options"]}
     found = {
-        "max_e_N": round(best.value, 6),
+        "score": round(best.value, 6),
+        "max_e_N": round(best.user_attrs["max_e_N"], 6),
+        "bellman_gap": round(best.user_attrs["bellman_gap"], 6),
         "error_from": spec.error_from,
         "trial": best.number,
         "trials": len(states),

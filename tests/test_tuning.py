@@ -49,12 +49,33 @@ def test_tune_writes_a_recipe_that_train_uses(data, tmp_path):
     assert recipe.found["trials"] == 3 and 0 <= recipe.found["max_e_N"] < 1
     study = only_study(tmp_path / "di.study")
     best = min((t for t in study.trials if t.value is not None), key=lambda t: t.value)
-    assert recipe.found["max_e_N"] == round(best.value, 6) and recipe.found["trial"] == best.number
+    assert recipe.found["score"] == round(best.value, 6) and recipe.found["trial"] == best.number
+    # the score is the worse of the two open-loop gates, each as a share of its threshold
+    e, gap = best.user_attrs["max_e_N"], best.user_attrs["bellman_gap"]
+    assert best.value == pytest.approx(max(e / 0.02, gap / 0.05)) and gap >= 0
     args = ["--quiet", "train", "--recipe", str(out), "--iterations", "5", "--out", str(tmp_path / "p.pt")]
     if recipe.warm_start:
         args += ["--imitation-dataset", str(data / "train")]
     res = CliRunner().invoke(main, args)
     assert res.exit_code == 0, res.output
+
+
+def test_the_bellman_gap_is_verifys_and_ranks_a_worse_rollout_worse(data):
+    """The score's Bellman term is the verify check's mean gap (its planted control: the zero policy,
+    whose rollout costs far more than V*, scores far worse than the exact solver)."""
+    from harness.policies import load_policy
+
+    from harness.problems import get_problem
+
+    pb = get_problem("double_integrator")
+    exact = tuning.bellman_gap(load_policy("solver:ipopt", pb), data / "eval", pb)
+    zero = tuning.bellman_gap(load_policy("zero", pb), data / "eval", pb)
+    assert abs(exact) < 1e-6 and zero > 0.5
+
+
+def test_a_study_is_named_by_the_code_that_scores_it(monkeypatch):
+    first = tuning.search_code()
+    assert len(first) == 64 and tuning.search_code() == first
 
 
 def test_a_stalled_trial_is_pruned_with_its_reason(data, monkeypatch, tmp_path):

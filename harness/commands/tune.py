@@ -9,7 +9,7 @@ from typing import Any
 import click
 from harness.policies.base import PolicyError
 from harness.policies.recipes import FAMILIES, dump_recipe
-from harness.policies.tuning import Study, best_recipe, search
+from harness.policies.tuning import Study, best_recipe, search, search_code
 
 from harness.checks.policy_error import ERROR_FROM
 from harness.cliutil import BadInput, problem_option
@@ -163,6 +163,7 @@ def tune(ctx: click.Context, **opts: Any) -> None:
         opts["eval_every"],
         trial_time,
         *digests,
+        search_code(),
     ]
     study_name = (
         f"{pb.name}-{opts['family']}-seed{opts['seed']}-" + hashlib.sha256(str(key).encode()).hexdigest()[:10]
@@ -197,5 +198,8 @@ def tune(ctx: click.Context, **opts: Any) -> None:
             client.close()
     write_atomic(out, dump_recipe(recipe).encode())
     found = recipe.found
-    click.echo(f"best max e_N (N >= {spec.error_from}) {found['max_e_N']:.2%} in trial {found['trial']}")
+    click.echo(
+        f"best score {found['score']:.2f} in trial {found['trial']}: max e_N (N >= {spec.error_from}) "
+        f"{found['max_e_N']:.2%}, Bellman gap {found['bellman_gap']:.2%} (<= 1 passes both gates)"
+    )
     click.echo(f"recipe: {out} (study: {folder})")
