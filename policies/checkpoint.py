@@ -137,7 +137,8 @@ def load_checkpoint(path: Path, kind: str | None = None) -> Checkpoint:
     try:
         payload = torch.load(path, weights_only=True, map_location="cpu")
     except Exception as err:  # truncated zip, foreign pickle: all mean "not ours"
-        raise _unreadable(path, f"truncated or foreign file: {err}") from None
+        why = str(err).split(". ")[0].strip() or type(err).__name__  # never torch's advice to unpickle
+        raise _unreadable(path, f"truncated or foreign file: {why}") from None
     if not isinstance(payload, dict) or not {"config", "digest", "weights"} <= payload.keys():
         raise _unreadable(path, "no config, digest and weights")
     config_text, digest, weights = payload["config"], payload["digest"], payload["weights"]

@@ -661,7 +661,7 @@ class Trainer:
         for key in ("kind", "problem", "horizons", "arch"):
             if theirs.get(key) != mine[key]:
                 raise PolicyError(
-                    f"--init-from {path} was trained with another {key} ({json.dumps(theirs.get(key))}, "
+                    f"--init-from {path} was trained with other {key} ({json.dumps(theirs.get(key))}, "
                     f"not {json.dumps(mine[key])})"
                 )
         return restore(self._build, ckpt, path)

@@ -57,7 +57,8 @@ def suggest(
         "arch": trial.suggest_categorical("arch", ARCHES),
         "lr": trial.suggest_float("lr", 1e-4, 3e-2, log=True),
         "lr-schedule": trial.suggest_categorical("lr-schedule", ["constant", "cosine"]),
-        "warmup": trial.suggest_categorical("warmup", [0, 100]),
+        # a warm-up is at most a tenth of the run (a longer one never reaches the recorded lr)
+        "warmup": min(trial.suggest_categorical("warmup", [0, 100]), iterations // 10),
         "batch": trial.suggest_categorical("batch", [64, 128, 256]),
         "grad-clip": trial.suggest_float("grad-clip", 0.1, 10.0, log=True),
         "iterations": iterations,
@@ -139,6 +140,9 @@ class Study:
             )  # fmt: skip
         except PolicyError as err:  # diverged
             raise optuna.TrialPruned(str(err)) from None
+        if result.stopped == "time-limit":  # a recipe must train in --trial-time, as scored
+            cut = f"cut by the trial time at iteration {trainer.iteration} of {self.iterations}"
+            raise optuna.TrialPruned(cut)
         if not scores:
             return math.inf
         gap = bellman_gap(trainer.policy(), self.eval_dataset, trainer.problem)

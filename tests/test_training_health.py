@@ -291,13 +291,13 @@ def test_visited_states_become_points_and_pooled_datasets_train(tmp_path, di_dat
 
     policy = load_policy("rmpc:pretrained/double_integrator", "double_integrator")
     points = visited_points(policy, None, states=2, steps=4, horizon=5, seed=3)
-    assert [p["id"] for p in points] == [f"visit-3-{i}-{k}" for i in range(2) for k in range(1, 4)]
+    assert [p["id"] for p in points] == [f"visit-3-{i}-{k}" for i in range(2) for k in range(1, 5)]
     # the points are the closed loop's own states and reference windows
     from harness.sampling import make_sampler
 
     x0, ref = make_sampler(policy.problem, None, n_ref=9).draw(np.random.default_rng(3), 2)
     run = simulate(policy_controller(policy), model_step(policy.problem), x0, from_first(ref), 4, 5)
-    assert np.allclose(points[4]["x0"], run.x[1, 2]) and np.allclose(points[4]["ref"], ref[1, 2:7])
+    assert np.allclose(points[5]["x0"], run.x[1, 2]) and np.allclose(points[5]["ref"], ref[1, 2:7])
     write_points(points, tmp_path / "v.jsonl")
     res = CliRunner().invoke(
         main,
@@ -468,9 +468,37 @@ def test_init_from_refuses_another_architecture_a_changed_file_and_a_missing_one
     assert _trained(tmp_path).exit_code == 0
     base = tmp_path / "base.pt"
     digest = hashlib.sha256(base.read_bytes()).hexdigest()
-    with pytest.raises(PolicyError, match="another arch"):
+    with pytest.raises(PolicyError, match="other arch"):
         Trainer(settings(arch=Arch(16, (8,)), init_from={"path": str(base), "sha256": digest}))
     with pytest.raises(PolicyError, match="changed since"):
         Trainer(settings(arch=Arch(8, (8,)), init_from={"path": str(base), "sha256": "0" * 64}))
     res = _trained(tmp_path, "x.pt", extra=["--init-from", str(tmp_path / "none.pt")])
     assert res.exit_code == 2 and "--init-from" in res.output and "Traceback" not in res.output
+
+
+def test_train_refuses_init_from_with_resume_a_loss_without_imitation_and_a_dataset_twice(
+    tmp_path, di_dataset
+):
+    assert _trained(tmp_path).exit_code == 0
+    base = str(tmp_path / "base.pt")
+    runner = CliRunner()
+    res = runner.invoke(main, ["train", "--resume", base, "--iterations", "4", "--init-from", base])
+    assert res.exit_code == 2 and "drop --init-from" in res.output
+    res = _trained(tmp_path, "l.pt", extra=["--imitation-loss", "squared"])
+    assert res.exit_code == 2 and "needs --imitation-dataset" in res.output
+    twice = ["--objective", "imitation", "--imitation-dataset", str(di_dataset)]
+    res = _trained(
+        tmp_path, "t.pt", extra=[*twice, "--imitation-dataset", str(di_dataset / ".." / di_dataset.name)]
+    )
+    assert res.exit_code == 2 and "given twice" in res.output
+
+
+def test_dataset_visit_writes_every_visited_state_after_the_first(tmp_path):
+    out = tmp_path / "v.jsonl"
+    res = CliRunner().invoke(
+        main,
+        ["dataset", "visit", "--policy", "rmpc:pretrained/double_integrator", "--states", "2", "--steps", "5",
+         "--out", str(out)],
+    )  # fmt: skip
+    assert res.exit_code == 0, res.output
+    assert len(out.read_text().splitlines()) == 2 * 5  # x_1..x_5 of each loop

@@ -177,3 +177,50 @@ def test_tune_refuses_to_score_on_the_imitated_data_and_points_it_cannot_rebuild
         main, [*args, "--eval-dataset", str(data / "eval"), "--imitation-dataset", str(built)]
     )
     assert res.exit_code == 2 and "--points" in res.output
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--budget", "inf"], "positive finite"),
+        (["--budget", "1e400"], "positive finite"),
+        (["--study", "FILE"], "study folder --study"),
+    ],
+)
+def test_tune_refuses_an_endless_budget_and_an_unusable_study_folder_before_any_trial(
+    data, tmp_path, extra, message
+):
+    (tmp_path / "FILE").write_text("")
+    extra = [str(tmp_path / "FILE") if a == "FILE" else a for a in extra]
+    res = tune(data, tmp_path / "r.toml", "--trials", "1", *extra)
+    assert res.exit_code == 2 and message in res.output and "Traceback" not in res.output, res.output
+    assert not (tmp_path / "r.study").exists()
+
+
+def test_tune_refuses_a_dataset_of_another_problem_before_any_trial(data, tmp_path):
+    other = tmp_path / "lq"
+    build_dataset(other, "lq", horizons=range(1, 4), samples=2, seed=0, workers=1, progress=False)
+    args = [
+        "--quiet",
+        "tune",
+        "--problem",
+        "double_integrator",
+        "--trials",
+        "1",
+        "--eval-dataset",
+        str(other),
+    ]
+    res = CliRunner().invoke(main, [*args, "--out", str(tmp_path / "r.toml")])
+    assert res.exit_code == 2 and "not double_integrator" in res.output, res.output
+    assert not (tmp_path / "r.study").exists()
+
+
+def test_a_trial_cut_by_the_trial_time_is_pruned_and_warm_up_fits_the_run(data, tmp_path):
+    """A recipe must train in --trial-time as it was scored; a warm-up is at most a tenth of the run."""
+    res = tune(data, tmp_path / "t.toml", "--trials", "1", "--trial-time", "0.01s")
+    assert res.exit_code == 2 and "no trial finished" in res.output
+    (trial,) = only_study(tmp_path / "t.study").trials
+    assert trial.state == optuna.trial.TrialState.PRUNED
+    res = tune(data, tmp_path / "w.toml", "--trials", "2")
+    assert res.exit_code == 0, res.output
+    assert load_recipe(tmp_path / "w.toml").train["warmup"] <= 3  # 30 iterations

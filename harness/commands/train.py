@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import hashlib
+import math
+import os
 import shlex
 from pathlib import Path
 from typing import Any
@@ -66,8 +68,8 @@ def parse_duration(text: str | None, flag: str = "--time-limit") -> float | None
         value = float(text[:-1] if scale else text) * (scale or 1)
     except ValueError:
         raise BadInput(f"{flag} must look like 90, 90s, 20m or 1.5h, got {text!r}") from None
-    if not value > 0:
-        raise BadInput(f"{flag} must be positive")
+    if not 0 < value < math.inf:
+        raise BadInput(f"{flag} must be a positive finite duration, got {text!r}")
     return value
 
 
@@ -115,7 +117,10 @@ def initial_checkpoint(path: Path | None) -> dict[str, str] | None:
 
 def imitation_datasets(paths: tuple[Path, ...] | None) -> str | tuple[str, ...] | None:
     """``--imitation-dataset``, given none, once or several times."""
-    names = tuple(str(Path(p).absolute()) for p in paths or ())  # a resume may run from elsewhere
+    names = tuple(os.path.abspath(p) for p in paths or ())  # a resume may run from elsewhere
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise BadInput(f"--imitation-dataset {twice[0]} is given twice (it would weigh double)")
     return None if not names else names[0] if len(names) == 1 else names
 
 
@@ -394,6 +399,8 @@ def train(ctx: click.Context, **opts: Any) -> None:
         if opts["resume"] is not None:
             if opts["runs"] != 1:
                 raise BadInput("--resume continues one run; drop --runs")
+            if opts["init_from"] is not None:
+                raise BadInput("--resume continues a run from its own checkpoint; drop --init-from")
             named = ctx.get_parameter_source("problem") == click.core.ParameterSource.COMMANDLINE
             trainer = Trainer.resume(opts["resume"], problem=opts["problem"] if named else None)
             check_resume_options(ctx, trainer, opts)
@@ -402,6 +409,9 @@ def train(ctx: click.Context, **opts: Any) -> None:
             outs = [base]
         else:
             trainers = [Trainer(settings_from_options(opts, opts["seed"] + r)) for r in range(opts["runs"])]
+            loss_given = ctx.get_parameter_source("imitation_loss") == click.core.ParameterSource.COMMANDLINE
+            if loss_given and not trainers[0].settings.imitates:
+                raise BadInput("--imitation-loss is the imitation objective's: it needs --imitation-dataset")
             kind, name = opts["policy_kind"], trainers[0].problem.name
             base = opts["out"] or Path("checkpoints") / f"{kind}-{name}.pt"
             outs = run_paths(base, opts["runs"])

@@ -14,19 +14,27 @@ from harness.policies.tuning import Study, best_recipe, search, search_code
 from harness.checks.policy_error import ERROR_FROM
 from harness.cliutil import BadInput, problem_option
 from harness.commands.train import parse_duration, settings_from_options, train
-from harness.io import OutputError, writable_file, write_atomic
+from harness.io import OutputError, writable_dir, writable_file, write_atomic
 from harness.problems import get_problem
 
 
-def dataset_digests(eval_path: Path, imitation_path: Path | None) -> list[str]:
-    """The datasets' content hashes (checked as loaded); the held-out one must not be imitated."""
+def dataset_digests(eval_path: Path, imitation_path: Path | None, problem: Any) -> list[str]:
+    """The datasets' content hashes (checked as loaded, and for ``problem``); the held-out one must
+    not be imitated."""
     from harness.dataset import load_dataset
     from harness.errors import HarnessError
 
-    try:
-        digests = [load_dataset(p).content_hash for p in (eval_path, imitation_path) if p is not None]
-    except HarnessError as err:
-        raise BadInput(str(err).splitlines()[0]) from None
+    digests = []
+    for flag, path in (("--eval-dataset", eval_path), ("--imitation-dataset", imitation_path)):
+        if path is None:
+            continue
+        try:
+            data = load_dataset(path)
+        except HarnessError as err:
+            raise BadInput(str(err).splitlines()[0]) from None
+        if data.problem.spec != problem.spec:
+            raise BadInput(f"{flag} {path} is for {data.problem.name}, not {problem.name} (its spec differs)")
+        digests.append(data.content_hash)
     if len(digests) == 2 and digests[0] == digests[1]:
         raise BadInput(
             "--eval-dataset and --imitation-dataset are the same data: trials are scored on held-out points"
@@ -152,8 +160,12 @@ def tune(ctx: click.Context, **opts: Any) -> None:
     except OutputError as err:
         raise BadInput(str(err)) from None
     imitation = imitation_table(opts["imitation_dataset"]) if opts["imitation_dataset"] else {}
-    digests = dataset_digests(opts["eval_dataset"], opts["imitation_dataset"])
+    digests = dataset_digests(opts["eval_dataset"], opts["imitation_dataset"], pb)
     folder = opts["study"] or out.with_name(out.stem + ".study")
+    try:
+        writable_dir(folder, "study folder --study")
+    except OutputError as err:
+        raise BadInput(str(err)) from None
     # a rerun continues the study only with the same settings and data: they name it
     key = [
         pb.name,

@@ -32,7 +32,7 @@ def visited_points(
     run = simulate(policy_controller(policy), model_step(problem), x0, from_first(ref), steps, horizon)
     points = []
     for i in range(states):
-        for k in range(1, steps):
+        for k in range(1, steps + 1):
             x, window = run.x[i, k], ref[i, k : k + horizon]
             if np.all(np.isfinite(x)):
                 points.append({"id": f"visit-{seed}-{i}-{k}", "x0": x.tolist(), "ref": window.tolist()})
