@@ -295,9 +295,11 @@ def test_visited_states_become_points_and_pooled_datasets_train(tmp_path, di_dat
     # the points are the closed loop's own states and reference windows
     from harness.sampling import make_sampler
 
-    x0, ref = make_sampler(policy.problem, None, n_ref=9).draw(np.random.default_rng(3), 2)
+    # (each window is N_max = 15 steps long, though the loop ran at 5: a policy trained on the
+    # points takes N_max steps of reference)
+    x0, ref = make_sampler(policy.problem, None, n_ref=4 + 15).draw(np.random.default_rng(3), 2)
     run = simulate(policy_controller(policy), model_step(policy.problem), x0, from_first(ref), 4, 5)
-    assert np.allclose(points[5]["x0"], run.x[1, 2]) and np.allclose(points[5]["ref"], ref[1, 2:7])
+    assert np.allclose(points[5]["x0"], run.x[1, 2]) and np.allclose(points[5]["ref"], ref[1, 2:17])
     write_points(points, tmp_path / "v.jsonl")
     res = CliRunner().invoke(
         main,

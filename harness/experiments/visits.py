@@ -25,17 +25,20 @@ def visited_points(
     policy: Policy, sampler: Any, states: int, steps: int, horizon: int, seed: int
 ) -> list[dict[str, Any]]:
     """``id``, ``x0`` and ``ref`` of every finite state visited after step 0, ``states`` closed loops
-    of ``steps`` steps each from the sampler's draws (seeded), the policy answering at ``horizon``."""
+    of ``steps`` steps each from the sampler's draws (seeded), the policy answering at ``horizon``.
+    Each reference window covers ``max(horizon, N_max)`` steps: labels are solved at ``horizon`` or
+    less, and a policy trained on them takes N_max steps of reference."""
     problem = policy.problem
-    draw = make_sampler(problem, sampler, n_ref=steps + horizon)
+    window = max(horizon, problem.N_max)
+    draw = make_sampler(problem, sampler, n_ref=steps + window)
     x0, ref = draw.draw(np.random.default_rng(seed), states)
     run = simulate(policy_controller(policy), model_step(problem), x0, from_first(ref), steps, horizon)
     points = []
     for i in range(states):
         for k in range(1, steps + 1):
-            x, window = run.x[i, k], ref[i, k : k + horizon]
+            x, r = run.x[i, k], ref[i, k : k + window]
             if np.all(np.isfinite(x)):
-                points.append({"id": f"visit-{seed}-{i}-{k}", "x0": x.tolist(), "ref": window.tolist()})
+                points.append({"id": f"visit-{seed}-{i}-{k}", "x0": x.tolist(), "ref": r.tolist()})
     return points
 
 
