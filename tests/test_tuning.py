@@ -7,11 +7,11 @@ import os
 import optuna
 import pytest
 from click.testing import CliRunner
-from harness.policies import tuning
 from harness.policies.recipes import load_recipe
 
 from harness.cli import main
 from harness.dataset import build_dataset
+from harness.experiments import tuning
 
 
 @pytest.fixture(scope="module")

@@ -9,11 +9,11 @@ from typing import Any
 import click
 from harness.policies.base import PolicyError
 from harness.policies.recipes import FAMILIES, dump_recipe
-from harness.policies.tuning import Study, best_recipe, search, search_code
 
 from harness.checks.policy_error import ERROR_FROM
 from harness.cliutil import BadInput, problem_option
 from harness.commands.train import parse_duration, settings_from_options, train
+from harness.experiments.tuning import Study, best_recipe, search, search_code
 from harness.io import OutputError, writable_dir, writable_file, write_atomic
 from harness.problems import get_problem
 

@@ -34,12 +34,12 @@ from typing import Any
 
 import numpy as np
 import optuna
-from harness.policies.base import PolicyError
-from harness.policies.recipes import FAMILIES, Recipe, family_options
-from harness.policies.training import Evaluator, Trainer, TrainSettings
 
 from harness.checks.bellman_policy import MAX_COST_GAP
 from harness.checks.policy_error import MAX_ERROR
+from harness.policies.base import PolicyError
+from harness.policies.recipes import FAMILIES, Recipe, family_options
+from harness.policies.training import Evaluator, Trainer, TrainSettings
 from harness.problems import Problem
 from harness.simulation import shrinking_horizon_rollout
 
@@ -175,14 +175,14 @@ def bellman_gap(policy: Any, path: Path, problem: Problem) -> float:
 
 
 def search_code() -> str:
-    """SHA-256 of the code a trial's score depends on (the search, training and policies' sources):
+    """SHA-256 of the code a trial's score depends on (this search's and the policies' sources):
     a study names itself by it, so trials scored by other code are never mixed into a rerun."""
     import hashlib
 
     import harness.policies as policies
 
     h = hashlib.sha256()
-    for path in sorted(Path(policies.__file__).parent.glob("*.py")):
+    for path in [Path(__file__), *sorted(Path(policies.__file__).parent.glob("*.py"))]:
         h.update(path.name.encode() + b"\0" + path.read_bytes())
     return h.hexdigest()
 
