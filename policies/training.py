@@ -247,6 +247,15 @@ class TrainSettings:
             raise PolicyError(
                 f"unknown imitation loss {self.imitation_loss!r}; use {' or '.join(IMITATION_LOSSES)}"
             )
+        init = self.init_from
+        if init is not None and not (
+            isinstance(init, dict)
+            and set(init) == {"path", "sha256"}
+            and isinstance(init["path"], str)
+            and isinstance(init["sha256"], str)
+            and len(init["sha256"]) == 64
+        ):
+            raise PolicyError(f"init from must name a checkpoint's path and sha256, got {str(init)[:80]}")
         if self.imitation_tails and not self.imitates:
             raise PolicyError("--imitation-tails adds rows to imitation: it needs --imitation-dataset")
         if self.objective == "imitation" and (n or self.imitation_weight):

@@ -472,6 +472,8 @@ def test_init_from_refuses_another_architecture_a_changed_file_and_a_missing_one
     digest = hashlib.sha256(base.read_bytes()).hexdigest()
     with pytest.raises(PolicyError, match="other arch"):
         Trainer(settings(arch=Arch(16, (8,)), init_from={"path": str(base), "sha256": digest}))
+    with pytest.raises(PolicyError, match="path and sha256"):
+        settings(init_from={"path": str(base)})
     with pytest.raises(PolicyError, match="changed since"):
         Trainer(settings(arch=Arch(8, (8,)), init_from={"path": str(base), "sha256": "0" * 64}))
     res = _trained(tmp_path, "x.pt", extra=["--init-from", str(tmp_path / "none.pt")])
