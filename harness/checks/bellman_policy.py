@@ -11,6 +11,7 @@ the same map, so both gaps grow away from its own horizon.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
@@ -27,6 +28,21 @@ def _stat(values: np.ndarray, fn) -> float:
     return float(fn(values)) if values.size else float("nan")
 
 
+def rollout_gaps(
+    policy: Any, data: Any, problem: Any, n: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The policy's shrinking-horizon controls ``u (S, n, n_u)`` from the dataset's points, which rows
+    have a usable ``V*`` (solved, finite, positive), which rollouts are finite, and the usable rows'
+    gaps ``V/V* - 1``: the one definition of the Bellman gap (the check's, and the recipe search's)."""
+    u = shrinking_horizon_rollout(policy, data.x0, data.ref, n)
+    with np.errstate(all="ignore"):
+        v = problem.cost(data.x0, u, data.ref[:, :n])
+    v_star = data.cost[n]
+    usable = data.success[n] & np.isfinite(v_star) & (v_star > 0)
+    finite = np.all(np.isfinite(u), axis=(1, 2)) & np.isfinite(v)
+    return u, usable, finite, v[usable] / v_star[usable] - 1.0
+
+
 class BellmanCheck(Check):
     name = "bellman"
     needs = frozenset({"dataset"})
@@ -37,12 +53,7 @@ class BellmanCheck(Check):
         """Cost gap ``V/V* - 1`` and sequence error per N; passes when every mean gap <= the gate."""
         max_cost_gap, data, problem, rows = ctx.thresholds["max_cost_gap"], ctx.data, ctx.problem, []
         for n in bar(ctx.horizons, desc="bellman (policy rollouts)", unit="N", progress=ctx.progress):
-            u = shrinking_horizon_rollout(ctx.policy, data.x0, data.ref, n)
-            v = problem.cost(data.x0, u, data.ref[:, :n])
-            v_star = data.cost[n]
-            usable = data.success[n] & np.isfinite(v_star) & (v_star > 0)
-            finite = np.all(np.isfinite(u), axis=(1, 2)) & np.isfinite(v)
-            gap = v[usable] / v_star[usable] - 1.0
+            u, usable, finite, gap = rollout_gaps(ctx.policy, data, problem, n)
             seq = np.abs(u - data.u[n]).max(axis=(1, 2))[usable]
             ci = bootstrap_ci(gap)
             mean, lo, hi = ci["estimate"], *(math.nan if b is None else b for b in (ci["low"], ci["high"]))

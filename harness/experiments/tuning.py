@@ -35,13 +35,12 @@ from typing import Any
 import numpy as np
 import optuna
 
-from harness.checks.bellman_policy import MAX_COST_GAP
+from harness.checks.bellman_policy import MAX_COST_GAP, rollout_gaps
 from harness.checks.policy_error import MAX_ERROR
 from harness.policies.base import PolicyError
 from harness.policies.recipes import FAMILIES, Recipe, family_options
 from harness.policies.training import Evaluator, Trainer, TrainSettings
 from harness.problems import Problem
-from harness.simulation import shrinking_horizon_rollout
 
 #: the architectures a study chooses from
 ARCHES = ("small", "gru=32,head=32x2", "gru=128,head=128x2")
@@ -164,13 +163,9 @@ def bellman_gap(policy: Any, path: Path, problem: Problem) -> float:
     for n in sorted(data.cost):
         if n > policy.max_cycles:
             continue
-        u = shrinking_horizon_rollout(policy, data.x0, data.ref, n)
-        with np.errstate(all="ignore"):
-            v = problem.cost(data.x0, u, data.ref[:, :n])
-        usable = data.success[n] & np.isfinite(data.cost[n]) & (data.cost[n] > 0)
-        gap = v[usable] / data.cost[n][usable] - 1.0
+        _, usable, finite, gap = rollout_gaps(policy, data, problem, n)
         if gap.size:
-            worst = max(worst, float(np.mean(gap)) if np.all(np.isfinite(gap)) else math.inf)
+            worst = max(worst, float(np.mean(gap)) if np.all(finite[usable]) else math.inf)
     return worst
 
 
