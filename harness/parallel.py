@@ -46,9 +46,14 @@ def connect(address: str, timeout: str | None = None) -> Any:
     in the same process (a library user's, another test's) is not sent to a Client that never was."""
     import dask
     from distributed import Client
+    from distributed.comm import parse_address
+    from distributed.comm.registry import get_backend
 
     before = dask.config.get("scheduler", None)
     try:
+        # an unknown scheme is refused before a Client starts its event-loop thread: right after a
+        # failed Client that thread may still be stopping, and a new one then trips an internal assert
+        get_backend(parse_address(address)[0])
         return Client(address, **({"timeout": timeout} if timeout else {}))
     except (OSError, ValueError, TypeError) as err:
         dask.config.set(scheduler=before)
