@@ -570,7 +570,11 @@ class Evaluator:
         each optimal trajectory (:func:`tail_points`)."""
         from harness.dataset import load_dataset
 
-        data = load_dataset(path, problem=problem)
+        return cls.from_data(load_dataset(path, problem=problem), problem, tails, str(path))
+
+    @classmethod
+    def from_data(cls, data: Any, problem: Problem, tails: bool = False, path: str = "") -> Evaluator:
+        """:meth:`from_dataset` of a dataset already loaded (``path`` names it in errors)."""
         if data.problem.spec != problem.spec:
             raise PolicyError(
                 f"eval dataset {path} is for {json.dumps(data.problem.spec)}, not {json.dumps(problem.spec)}"

@@ -10,7 +10,7 @@ from click.testing import CliRunner
 from harness.policies.recipes import load_recipe
 
 from harness.cli import main
-from harness.dataset import build_dataset
+from harness.dataset import build_dataset, load_dataset
 from harness.experiments import tuning
 
 
@@ -68,8 +68,9 @@ def test_the_bellman_gap_is_verifys_and_ranks_a_worse_rollout_worse(data):
     from harness.problems import get_problem
 
     pb = get_problem("double_integrator")
-    exact = tuning.bellman_gap(load_policy("solver:ipopt", pb), data / "eval", pb)
-    zero = tuning.bellman_gap(load_policy("zero", pb), data / "eval", pb)
+    held_out = load_dataset(data / "eval", problem=pb)
+    exact = tuning.bellman_gap(load_policy("solver:ipopt", pb), held_out, pb)
+    zero = tuning.bellman_gap(load_policy("zero", pb), held_out, pb)
     assert abs(exact) < 1e-6 and zero > 0.5
 
 

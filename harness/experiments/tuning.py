@@ -37,6 +37,7 @@ import optuna
 
 from harness.checks.bellman_policy import MAX_COST_GAP, rollout_gaps
 from harness.checks.policy_error import MAX_ERROR
+from harness.dataset import load_dataset
 from harness.policies.base import PolicyError
 from harness.policies.recipes import FAMILIES, Recipe, family_options
 from harness.policies.training import Evaluator, Trainer, TrainSettings
@@ -115,7 +116,8 @@ class Study:
             self.seed,
         )
         trainer = Trainer(settings)
-        evaluator = Evaluator.from_dataset(self.eval_dataset, trainer.problem)
+        held_out = load_dataset(self.eval_dataset, problem=trainer.problem)  # read once per trial
+        evaluator = Evaluator.from_data(held_out, trainer.problem, path=str(self.eval_dataset))
         scores: list[float] = []
 
         def report(rec: dict[str, Any]) -> None:
@@ -144,7 +146,7 @@ class Study:
             raise optuna.TrialPruned(cut)
         if not scores:
             return math.inf
-        gap = bellman_gap(trainer.policy(), self.eval_dataset, trainer.problem)
+        gap = bellman_gap(trainer.policy(), held_out, trainer.problem)
         trial.set_user_attr("wall_s", trainer.wall_s)
         trial.set_user_attr("pid", os.getpid())
         trial.set_user_attr("stopped", result.stopped)
@@ -153,12 +155,9 @@ class Study:
         return max(scores[-1] / MAX_ERROR.default, gap / MAX_COST_GAP.default)
 
 
-def bellman_gap(policy: Any, path: Path, problem: Problem) -> float:
-    """The largest mean ``V/V* - 1`` over the dataset's horizons of ``policy``'s shrinking-horizon
+def bellman_gap(policy: Any, data: Any, problem: Problem) -> float:
+    """The largest mean ``V/V* - 1`` over a loaded dataset's horizons of ``policy``'s shrinking-horizon
     rollout (verify's Bellman check, without its intervals); inf where a rollout is not finite."""
-    from harness.dataset import load_dataset
-
-    data = load_dataset(path, problem=problem)
     worst = 0.0
     for n in sorted(data.cost):
         if n > policy.max_cycles:
