@@ -1,4 +1,5 @@
-"""Shared pieces of the command line: the exit-2 error, the ``--problem`` option, small parsers."""
+"""Shared pieces of the command line: the exit-2 error, the ``--problem`` and ``--threads`` options,
+small parsers."""
 
 from __future__ import annotations
 
@@ -8,6 +9,8 @@ import click
 
 #: the most processes or threads an option may ask for (a typo must not exhaust the machine)
 MAX_PROCESSES = 256
+#: a finite number >= 0 (weights, penalties, margins, clipping norms)
+NONNEGATIVE = click.FloatRange(0, max_open=True, max=float("inf"))
 
 
 class BadInput(click.ClickException):
@@ -21,6 +24,13 @@ def problem_option(help_text: str = "") -> Callable:
     spec = "vehicle, lq, vehicle:mass=1650,mu=0.8 or package.module:Class[:key=value]"
     return click.option(
         "--problem", default="vehicle", show_default=True, help=f"{help_text}Problem spec: {spec}."
+    )
+
+
+def threads_option(help_text: str) -> Callable:
+    """``--threads``, torch's threads, as training and the recipe search take it (1 by default)."""
+    return click.option(
+        "--threads", type=click.IntRange(1, MAX_PROCESSES), default=1, show_default=True, help=help_text
     )
 
 

@@ -75,6 +75,7 @@ RECIPE_OPTIONS = (
     "imitation-weight",
     "imitation-tails",
     "imitation-loss",
+    "imitation-sobolev",
 )
 #: the recipe options that are true or false
 FLAGS = ("imitation-tails",)
@@ -174,7 +175,9 @@ def parse_recipe(data: dict[str, Any], source: str) -> Recipe:
 
 
 def dump_recipe(recipe: Recipe) -> str:
-    """The TOML text of a recipe (what ``harness tune`` writes)."""
+    """The TOML text of a recipe (what ``harness tune`` writes), checked as :func:`load_recipe` checks
+    a file: its options come from a study's journal, a data file, so a key or value that file was
+    given (a TOML line break in a key, an option a recipe may not set) is refused, not written."""
 
     def value(v: Any) -> str:
         if isinstance(v, bool):
@@ -189,4 +192,17 @@ def dump_recipe(recipe: Recipe) -> str:
         table = getattr(recipe, name)
         if table:
             lines += ["", f"[{name}]", *(f"{k} = {value(v)}" for k, v in table.items())]
-    return "\n".join(lines) + "\n"
+    text = "\n".join(lines) + "\n"
+    bare = [
+        k
+        for t in (recipe.train, recipe.imitation, recipe.found)
+        for k in t
+        if not str(k).replace("-", "_").isidentifier()
+    ]
+    if bare:
+        raise PolicyError(f"recipe of {recipe.problem}: a key is not a name: {bare[0]!r}")
+    try:
+        parse_recipe(tomllib.loads(text), "the recipe written")
+    except tomllib.TOMLDecodeError as err:
+        raise PolicyError(f"recipe of {recipe.problem} is not valid TOML: {err}") from None
+    return text

@@ -63,7 +63,7 @@ import hashlib
 import json
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -123,6 +123,7 @@ LEGACY = {
     "constraint_margin": 0.0,
     "dynamics": "torch",
     "imitation_loss": "squared",
+    "imitation_sobolev": 0.0,
 }
 #: how a training rollout steps the dynamics (see TrainSettings.dynamics)
 DYNAMICS = ("auto", "torch", "casadi")
@@ -186,6 +187,9 @@ class TrainSettings:
     imitation_tails: bool = False
     #: one of :data:`IMITATION_LOSSES`
     imitation_loss: str = "absolute"
+    #: the weight of the Sobolev term beside the imitation loss: the network's derivative along a
+    #: random direction in x0 against the labels' own, ``du0*/dx0`` (:func:`label_jacobians`); 0: none
+    imitation_sobolev: float = 0.0
     #: the checkpoint whose weights the run starts from (the same kind, architecture, horizon and
     #: problem), and its file's SHA-256: a fine-tuning or a closed-loop data round; None: fresh weights
     init_from: dict[str, str] | None = None
@@ -229,7 +233,7 @@ class TrainSettings:
             raise PolicyError(
                 f"unknown constraint method {self.constraint_method!r}; use {' or '.join(CONSTRAINT_METHODS)}"
             )
-        for name in ("grad_clip", "imitation_weight", "constraint_margin"):
+        for name in ("grad_clip", "imitation_weight", "constraint_margin", "imitation_sobolev"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float) or not 0 <= value < math.inf:
                 raise PolicyError(f"{name.replace('_', ' ')} must be a finite number >= 0, got {value!r}")
@@ -258,6 +262,8 @@ class TrainSettings:
             raise PolicyError(f"init from must name a checkpoint's path and sha256, got {str(init)[:80]}")
         if self.imitation_tails and not self.imitates:
             raise PolicyError("--imitation-tails adds rows to imitation: it needs --imitation-dataset")
+        if self.imitation_sobolev and not self.imitates:
+            raise PolicyError("--imitation-sobolev adds a term to imitation: it needs --imitation-dataset")
         if self.objective == "imitation" and (n or self.imitation_weight):
             raise PolicyError(
                 "--imitation-iterations and --imitation-weight add imitation to paper or balanced"
@@ -302,6 +308,7 @@ class TrainSettings:
             "imitation_weight": self.imitation_weight,
             "imitation_tails": self.imitation_tails,
             "imitation_loss": self.imitation_loss,
+            "imitation_sobolev": self.imitation_sobolev,
             "init_from": self.init_from,
         }
 
@@ -354,6 +361,18 @@ def imitation_objective(
             total = total + (err.abs() if loss == "absolute" else err.square()).mean()
             used += 1
     return total / max(used, 1)
+
+
+def sobolev_objective(
+    net: Any, x0: Tensor, ref: Tensor, horizon: Tensor, jac: Tensor, v: Tensor, span: Tensor, loss: str
+) -> Tensor:
+    """Mean error of the network's derivative along ``v (B, n_x)`` at ``x0``, column ``horizon - 1``
+    of each row, against the label's ``jac (B, n_u, n_x) @ v`` (forward mode, :func:`torch.func.jvp`),
+    in units of the control range, squared or absolute like the imitation loss."""
+    _, du = torch.func.jvp(lambda x: net(x, ref), (x0,), (v,))
+    pred = du[torch.arange(len(x0)), horizon - 1]
+    err = (pred - torch.einsum("bij,bj->bi", jac, v)) / span
+    return (err.abs() if loss == "absolute" else err.square()).mean()
 
 
 def constraint_excess(problem: Problem, x_next: Tensor, u: Tensor, margin: float = 0.0) -> Tensor:
@@ -583,30 +602,95 @@ class Evaluator:
         return tail_points(points, data.x, data.u) if tails else points
 
 
-def tail_points(points: Evaluator, x: dict[int, np.ndarray], u: dict[int, np.ndarray]) -> Evaluator:
-    """``points`` plus the tails of every optimal trajectory, by the principle of optimality: the
-    tail ``u_k..u_(N-1)`` of an optimal N-step sequence from ``x_0`` is optimal for the (N-k)-step
-    problem from ``x_k`` with references ``r_(k+1..N)``, so each N-step label gives N-1 more, one
-    horizon each (``u0[N-k]`` at ``x_k``; the other horizons NaN there, skipped by the loss). They
-    are states the optimal closed loop visits, which sampling rarely draws. A failed solve
-    (NaN) gives no tail."""
-    n_ref, n_u = points.ref.shape[1], next(iter(points.u0.values())).shape[-1]
-    rows_x, rows_ref, rows_u = [points.x0], [points.ref], {n: [v] for n, v in points.u0.items()}
+def tails(
+    ref: np.ndarray, x: dict[int, np.ndarray], u: dict[int, np.ndarray]
+) -> Iterator[tuple[int, int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """Every tail of the optimal trajectories ``x[N], u[N]`` from points with references ``ref``:
+    ``(N, k, ok, x_k, r, u_k..u_(N-1))`` for ``k = 1..N-1``, over the points ``ok`` whose solve
+    gave one (a failed solve, NaN, gives none); ``r`` is ``r_(k+1..)`` padded with the last
+    reference to ``ref``'s length. By the principle of optimality the tail is optimal for the
+    (N-k)-step problem from ``x_k``."""
+    n_ref = ref.shape[1]
     for n in sorted(u):
         for k in range(1, n):
             ok = np.all(np.isfinite(x[n][:, k]), axis=-1) & np.all(np.isfinite(u[n][:, k]), axis=-1)
             if not ok.any():
                 continue
-            tail = points.ref[ok, k:]
+            tail = ref[ok, k:]
             pad = np.repeat(tail[:, -1:], k, axis=1)  # beyond r_N: the last reference held
-            rows_x.append(x[n][ok, k])
-            rows_ref.append(np.concatenate([tail, pad], axis=1)[:, :n_ref])
-            for m in rows_u:
-                rows_u[m].append(u[n][ok, k] if m == n - k else np.full((int(ok.sum()), n_u), np.nan))
+            yield n, k, ok, x[n][ok, k], np.concatenate([tail, pad], axis=1)[:, :n_ref], u[n][ok, k:]
+
+
+def tail_points(points: Evaluator, x: dict[int, np.ndarray], u: dict[int, np.ndarray]) -> Evaluator:
+    """``points`` plus the tails of every optimal trajectory (:func:`tails`), by the principle of
+    optimality: each N-step label gives N-1 more, one horizon each (``u0[N-k]`` at ``x_k``; the
+    other horizons NaN there, skipped by the loss). They are states the optimal closed loop
+    visits, which sampling rarely draws."""
+    n_u = next(iter(points.u0.values())).shape[-1]
+    # every horizon a tail gives, also those the dataset was not labelled at (N = 5, 10, ... give
+    # the ones between): NaN for the sampled points there
+    horizons = sorted({*points.u0, *(n - k for n in u for k in range(1, n))})
+    rows_x, rows_ref = [points.x0], [points.ref]
+    rows_u = {m: [points.u0.get(m, np.full((len(points.x0), n_u), np.nan))] for m in horizons}
+    for n, k, ok, x_k, r, u_k in tails(points.ref, x, u):
+        rows_x.append(x_k)
+        rows_ref.append(r)
+        for m in rows_u:
+            rows_u[m].append(u_k[:, 0] if m == n - k else np.full((int(ok.sum()), n_u), np.nan))
     base = np.zeros(sum(len(r) for r in rows_x), dtype=bool)
     base[: len(points.x0)] = True
     u0 = {m: np.concatenate(v) for m, v in rows_u.items()}
     return Evaluator(np.concatenate(rows_x), np.concatenate(rows_ref), u0, base)
+
+
+@dataclass
+class Jacobians:
+    """Labels' first-control sensitivities: per row its state, references, horizon and ``du0*/dx0``."""
+
+    x0: np.ndarray
+    ref: np.ndarray
+    horizon: np.ndarray
+    jac: np.ndarray
+
+
+def label_jacobians(
+    problem: Problem,
+    data: Any,
+    with_tails: bool = False,
+    progress: bool = False,
+    horizons: Any = None,
+    n_ref: int | None = None,
+) -> Jacobians:
+    """``du0*/dx0`` of every certified label of a loaded dataset (and of their :func:`tails`) at
+    ``horizons`` (default: all), by :class:`~harness.solvers.sensitivity.Sensitivity`, with
+    references cut to ``n_ref`` steps; degenerate points (no derivative) are left out."""
+    from harness.solvers.sensitivity import Sensitivity
+
+    sens = Sensitivity(problem)
+    n_ref = n_ref or data.ref.shape[1]
+    groups = [(n, np.asarray(data.x0), np.asarray(data.ref), data.u[n]) for n in sorted(data.u)]
+    if with_tails:
+        groups += [
+            (n - k, x_k, r, u_k) for n, k, _, x_k, r, u_k in tails(np.asarray(data.ref), data.x, data.u)
+        ]
+    if horizons is not None:
+        wanted = set(horizons)
+        groups = [g for g in groups if g[0] in wanted]
+    rows: list[tuple[np.ndarray, np.ndarray, int, np.ndarray]] = []
+    total = sum(len(g[1]) for g in groups)
+    with progress_bar(total=total, desc="label sensitivities", unit="label", progress=progress) as done:
+        for n, x0, ref, u in groups:
+            for i in range(len(x0)):
+                jac = sens.first_control(x0[i], ref[i], u[i][:n])
+                if np.all(np.isfinite(jac)):
+                    rows.append((x0[i], ref[i][:n_ref], n, jac))
+            done.update(len(x0))
+    if not rows:
+        raise PolicyError(
+            "no label has a sensitivity (every point degenerate or failed): drop --imitation-sobolev"
+        )
+    x0s, refs, ns, jacs = zip(*rows, strict=True)
+    return Jacobians(np.stack(x0s), np.stack(refs), np.asarray(ns), np.stack(jacs))
 
 
 @dataclass
@@ -624,7 +708,7 @@ class RunResult:
 class Trainer:
     """One training run; ``Trainer.resume(path)`` continues one exactly."""
 
-    def __init__(self, settings: TrainSettings) -> None:
+    def __init__(self, settings: TrainSettings, progress: bool = False) -> None:
         self.problem = get_problem(settings.problem)
         if settings.dynamics == "auto":
             settings = dataclasses.replace(settings, dynamics=auto_dynamics(self.problem))
@@ -647,7 +731,7 @@ class Trainer:
         self.rng = np.random.default_rng(settings.seed)
         self.iteration = 0
         self.wall_s = 0.0
-        self.data = self._imitation_data() if settings.imitates else None
+        self.data = self._imitation_data(progress) if settings.imitates else None
         self.health = Health(self.problem.u_min, self.problem.u_max)
         al = settings.constraint_method == "augmented-lagrangian" and self.problem.n_h
         #: the augmented Lagrangian's multipliers, one per path constraint (None: the penalty alone)
@@ -679,14 +763,18 @@ class Trainer:
                 )
         return restore(self._build, ckpt, path)
 
-    def _imitation_data(self) -> Evaluator:
+    def _imitation_data(self, progress: bool = False) -> Evaluator:
         """The datasets' points and targets (pooled), restricted to the horizons this policy learns;
         a horizon one dataset lacks has NaN targets there (skipped by the loss)."""
+        from harness.dataset import load_dataset
+
         n_max = max(self.settings.horizons)
         wanted = self.settings.horizons if self.settings.kind == "mlp" else range(1, n_max + 1)
-        parts = []
+        parts, jacobians, loadeds = [], [], []
         for path in self.settings.datasets:
-            data = Evaluator.from_dataset(Path(path), self.problem, tails=self.settings.imitation_tails)
+            loaded = load_dataset(Path(path), problem=self.problem)
+            loadeds.append(loaded)
+            data = Evaluator.from_data(loaded, self.problem, self.settings.imitation_tails, str(path))
             if data.ref.shape[1] < n_max:
                 raise PolicyError(
                     f"dataset {path}: references cover {data.ref.shape[1]} steps, fewer than N = {n_max}"
@@ -695,6 +783,10 @@ class Trainer:
             if self.settings.kind == "mlp" and missing:
                 raise PolicyError(f"dataset {path} has no optimal controls for horizon(s) {missing}")
             parts.append(data)
+        for loaded in loadeds:  # after the cheap checks
+            if self.settings.imitation_sobolev:
+                tails_too = self.settings.imitation_tails
+                jacobians.append(label_jacobians(self.problem, loaded, tails_too, progress, wanted, n_max))
         x0 = np.concatenate([d.x0 for d in parts])
         ref = np.concatenate([d.ref[:, :n_max] for d in parts])
         n_u = self.problem.n_u
@@ -709,6 +801,14 @@ class Trainer:
         )
         #: row numbers of the sampled points and of the tails (an imitation batch draws half from each)
         self.base_rows, self.tail_rows = np.flatnonzero(base), np.flatnonzero(~base)
+        #: the labels' sensitivities, pooled (None: no Sobolev term)
+        self.jacobians = (
+            Jacobians(
+                *(np.concatenate([getattr(j, f) for j in jacobians]) for f in ("x0", "ref", "horizon", "jac"))
+            )
+            if jacobians
+            else None
+        )
         return Evaluator(x0, ref, u0, base)
 
     def _build(self) -> torch.nn.Module:
@@ -777,8 +877,24 @@ class Trainer:
         return cost / s.loss_scale
 
     def imitation_loss(self, x0: Tensor, ref: Tensor, rows: Tensor) -> Tensor:
+        """The imitation loss of a batch of rows; with a Sobolev weight, plus the weighted Sobolev
+        term on a batch of the labels' sensitivities (drawn here, after the rows)."""
+        s = self.settings
         targets = {n: torch.tensor(u[rows.numpy()], dtype=torch.float32) for n, u in self.data.u0.items()}
-        return imitation_objective(self.net, x0, ref, targets, self.span, self.settings.imitation_loss)
+        loss = imitation_objective(self.net, x0, ref, targets, self.span, s.imitation_loss)
+        if not s.imitation_sobolev:
+            return loss
+        j = self.jacobians
+        pick = self.rng.integers(len(j.x0), size=s.batch)
+        low, high = (np.asarray(self.box[k]) for k in ("x_low", "x_high"))
+        # a direction of a box-sized step in every coordinate, so each state moves on its own scale
+        v = self.rng.standard_normal((s.batch, len(low))) * (high - low) / 2
+        as_float = lambda a: torch.tensor(a, dtype=torch.float32)  # noqa: E731
+        term = sobolev_objective(
+            self.net, as_float(j.x0[pick]), as_float(j.ref[pick]), torch.tensor(j.horizon[pick]),
+            as_float(j.jac[pick]), as_float(v), self.span, s.imitation_loss,
+        )  # fmt: skip
+        return loss + s.imitation_sobolev * term
 
     def objective(self) -> Tensor:
         """This step's loss on fresh batches; after a warm start, plus the weighted imitation loss."""

@@ -40,7 +40,7 @@ to 1e-9..1e-10).
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Any, NamedTuple
 
 import casadi
 import numpy as np
@@ -97,6 +97,35 @@ def verdict(residuals: dict[str, float], solver_success: bool, status: str) -> s
     return "infeasible" if "infeasib" in status.lower() else "solver_failed"
 
 
+class Reduced(NamedTuple):
+    """The N-step problem with its dynamics eliminated, symbolic (CasADi SX): controls ``u (n_u, N)``,
+    ``x0``, references ``ref (n_r, N)``; the cost ``V``, ``h`` stacked by step, the states ``x_1..x_N``."""
+
+    u: casadi.SX
+    x0: casadi.SX
+    ref: casadi.SX
+    cost: casadi.SX
+    h: casadi.SX
+    states: casadi.SX
+
+
+def reduced_problem(problem: Any, horizon: int) -> Reduced:
+    """:class:`Reduced` of ``problem`` at ``horizon``, from its single-source step, utility,
+    terminal cost and constraints: what the certificate and the sensitivities judge a label on."""
+    pb = problem
+    u = casadi.SX.sym("u", pb.n_u, horizon)
+    x0 = casadi.SX.sym("x0", pb.n_x)
+    ref = casadi.SX.sym("r", pb.n_r, horizon)
+    x, cost, h, states = x0, 0, [], []
+    for k in range(horizon):
+        x = pb.casadi_step(x, u[:, k])
+        states.append(x)
+        cost += pb.casadi_utility(x, ref[:, k], u[:, k])
+        h.append(pb.casadi_constraints(x, u[:, k]))
+    cost += pb.casadi_terminal(x, ref[:, horizon - 1])
+    return Reduced(u, x0, ref, cost, casadi.vertcat(*h), casadi.vertcat(*states))
+
+
 class Certifier:
     """Certificates for one problem; the reduced-gradient function is built once per horizon."""
 
@@ -107,21 +136,10 @@ class Certifier:
     def _grad(self, horizon: int) -> Buffered:
         """``(V, dV/du, h, dh/du, x_1..x_N)`` of the controls; ``h`` stacks ``h(x_i, u_{i-1})`` by step."""
         if horizon not in self._grads:
-            pb = self.problem
-            u = casadi.SX.sym("u", pb.n_u, horizon)
-            x0 = casadi.SX.sym("x0", pb.n_x)
-            ref = casadi.SX.sym("r", pb.n_r, horizon)
-            x, cost, h, states = x0, 0, [], []
-            for k in range(horizon):
-                x = pb.casadi_step(x, u[:, k])
-                states.append(x)
-                cost += pb.casadi_utility(x, ref[:, k], u[:, k])
-                h.append(pb.casadi_constraints(x, u[:, k]))
-            cost += pb.casadi_terminal(x, ref[:, horizon - 1])
-            h = casadi.vertcat(*h)
-            jac = casadi.densify(casadi.jacobian(h, casadi.vec(u)))
-            outputs = [cost, casadi.gradient(cost, u), h, jac.T, casadi.vertcat(*states)]
-            self._grads[horizon] = Buffered(casadi.Function("dV", [u, x0, ref], outputs))
+            r = reduced_problem(self.problem, horizon)
+            jac = casadi.densify(casadi.jacobian(r.h, casadi.vec(r.u)))
+            outputs = [r.cost, casadi.gradient(r.cost, r.u), r.h, jac.T, r.states]
+            self._grads[horizon] = Buffered(casadi.Function("dV", [r.u, r.x0, r.ref], outputs))
         return self._grads[horizon]
 
     def residuals(

@@ -341,6 +341,28 @@ def test_trajectory_tails_are_the_exact_optima_of_the_shorter_problems(di_datase
     assert float(trainer.loss(x0, ref, batch_rows).detach()) >= 0
 
 
+def test_tails_label_the_horizons_between_those_a_dataset_was_labelled_at(tmp_path):
+    """Labels at N = 2, 4 alone give N = 1 and 3 through their tails (QP oracle), not dead rows."""
+    from harness.policies.training import Evaluator
+
+    from harness.dataset import build_dataset
+
+    pb = get_problem(DI)
+    build_dataset(tmp_path / "d", DI, horizons=[2, 4], samples=3, seed=0, workers=1, progress=False)
+    tails = Evaluator.from_dataset(tmp_path / "d", pb, tails=True)
+    assert sorted(tails.u0) == [1, 2, 3, 4]
+    rows = np.flatnonzero(~tails.base)
+    labelled = np.zeros(len(tails.x0), dtype=int)
+    for m, u in tails.u0.items():
+        mine = rows[np.isfinite(u[rows, 0])]
+        if len(mine):
+            np.testing.assert_allclose(
+                u[mine], pb.optimal_controls(tails.x0[mine], tails.ref[mine], m)[:, 0], atol=1e-6
+            )
+        labelled[mine] += 1
+    assert np.all(labelled[rows] == 1)  # every tail row has its label
+
+
 def test_health_measures_only_the_horizons_a_bank_answers_for():
     low, high = np.array([-1.0]), np.array([1.0])
     health = Health(low, high)

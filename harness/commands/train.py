@@ -26,7 +26,7 @@ from harness.policies.training import (
     TrainSettings,
 )
 
-from harness.cliutil import MAX_PROCESSES, BadInput, problem_option
+from harness.cliutil import MAX_PROCESSES, NONNEGATIVE, BadInput, problem_option, threads_option
 from harness.problems import get_problem
 from harness.ranges import parse_int_list
 from harness.sampling import load_spec
@@ -51,6 +51,7 @@ FIXED_ON_RESUME = (
     "imitation_weight",
     "imitation_tails",
     "imitation_loss",
+    "imitation_sobolev",
     "init_from",
     "constraint_method",
     "constraint_margin",
@@ -100,6 +101,7 @@ def settings_from_options(opts: dict[str, Any], seed: int) -> TrainSettings:
         imitation_weight=opts["imitation_weight"],
         imitation_tails=opts["imitation_tails"],
         imitation_loss=opts["imitation_loss"],
+        imitation_sobolev=opts["imitation_sobolev"],
         init_from=initial_checkpoint(opts["init_from"]),
     )
 
@@ -232,7 +234,7 @@ def check_resume_options(ctx: click.Context, trainer: Trainer, opts: dict[str, A
 )
 @click.option(
     "--imitation-weight",
-    type=click.FloatRange(0, max_open=True, max=float("inf")),
+    type=NONNEGATIVE,
     default=0.0,
     show_default=True,
     help="paper, balanced: the weight of the imitation loss kept beside the objective after the warm start.",
@@ -253,6 +255,15 @@ def check_resume_options(ctx: click.Context, trainer: Trainer, opts: dict[str, A
     "fresh optimizer moments: fine-tuning, or a round of closed-loop data (harness dataset visit).",
 )
 @click.option(
+    "--imitation-sobolev",
+    type=NONNEGATIVE,
+    default=0.0,
+    show_default=True,
+    help="Weight of a Sobolev term beside imitation: the network's derivative along a random "
+    "direction in x0 against the labels' du0*/dx0, from the KKT conditions of each certified label "
+    "(implicit function theorem; degenerate labels left out). 0: none.",
+)
+@click.option(
     "--imitation-loss",
     type=click.Choice(IMITATION_LOSSES),
     default="absolute",
@@ -269,7 +280,7 @@ def check_resume_options(ctx: click.Context, trainer: Trainer, opts: dict[str, A
 )
 @click.option(
     "--constraint-penalty",
-    type=click.FloatRange(0, max_open=True, max=float("inf")),
+    type=NONNEGATIVE,
     default=CONSTRAINT_PENALTY,
     show_default=True,
     help="rho of the path-constraint penalty rho * sum_i sum_j max(0, h_j(x_i, u_{i-1}))^2 added to "
@@ -285,7 +296,7 @@ def check_resume_options(ctx: click.Context, trainer: Trainer, opts: dict[str, A
 )
 @click.option(
     "--constraint-margin",
-    type=click.FloatRange(0, max_open=True, max=float("inf")),
+    type=NONNEGATIVE,
     default=0.0,
     show_default=True,
     help="Train on the path constraints tightened by this share of their scale (h + margin <= 0), so "
@@ -309,7 +320,7 @@ def check_resume_options(ctx: click.Context, trainer: Trainer, opts: dict[str, A
 )
 @click.option(
     "--grad-clip",
-    type=click.FloatRange(0, max_open=True, max=float("inf")),
+    type=NONNEGATIVE,
     default=GRAD_CLIP,
     show_default=True,
     help="Clip each step's gradient norm at this (0: no clipping). The rollout loss is divided by the "
@@ -352,13 +363,9 @@ def check_resume_options(ctx: click.Context, trainer: Trainer, opts: dict[str, A
 @click.option(
     "--checkpoint-every", type=click.IntRange(1), default=500, show_default=True, help="Save period."
 )
-@click.option(
-    "--threads",
-    type=click.IntRange(1, MAX_PROCESSES),
-    default=1,
-    show_default=True,
-    help="torch threads. 1 by default: a GRU-64 step is many small ops, so on 2 cores a second thread "
-    "gained <= 10% when idle and ran 5x slower at load 3 (20x at load 6) when other jobs held a core.",
+@threads_option(
+    "torch threads. 1 by default: a GRU-64 step is many small ops, so on 2 cores a second thread "
+    "gained <= 10% when idle and ran 5x slower at load 3 (20x at load 6) when other jobs held a core."
 )
 @click.option(
     "--workers",
@@ -408,7 +415,10 @@ def train(ctx: click.Context, **opts: Any) -> None:
             base = opts["out"] or opts["resume"]
             outs = [base]
         else:
-            trainers = [Trainer(settings_from_options(opts, opts["seed"] + r)) for r in range(opts["runs"])]
+            trainers = [
+                Trainer(settings_from_options(opts, opts["seed"] + r), progress=not quiet)
+                for r in range(opts["runs"])
+            ]
             loss_given = ctx.get_parameter_source("imitation_loss") == click.core.ParameterSource.COMMANDLINE
             if loss_given and not trainers[0].settings.imitates:
                 raise BadInput("--imitation-loss is the imitation objective's: it needs --imitation-dataset")
