@@ -522,6 +522,8 @@ def test_the_full_profile_trains_with_a_shipped_recipe_and_adds_safety_rows(tmp_
         assert build.stage.args[build.stage.args.index(flag) + 1] == value
     mlp = stages["train-cartpole-mlp"].stage.args
     assert "--recipe" not in mlp and mlp[mlp.index("--lr") + 1] == "1e-2"
+    # a recipe trains within the trial time it was found under, the suite's own options in 3 minutes
+    assert args[args.index("--time-limit") + 1] == "10m" and mlp[mlp.index("--time-limit") + 1] == "3m"
     assert "train-double_integrator-rmpc-balanced" in stages  # no recipe there: the suite's options
     assert (
         "verify-double_integrator-rmpc-balanced-safe" in stages

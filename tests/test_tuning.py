@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 
 import optuna
@@ -35,14 +36,21 @@ def tune(data, out, *extra):
     args = [
         "--quiet", "tune", "--problem", "double_integrator", "--iterations", "30", "--eval-every", "10",
         "--eval-dataset", str(data / "eval"), "--imitation-dataset", str(data / "train"), "--out", str(out),
-        *extra,
+        "--initial-states", "2", "--steps", "10", *extra,
     ]  # fmt: skip
     return CliRunner().invoke(main, args)
 
 
 def test_tune_writes_a_recipe_that_train_uses(data, tmp_path):
+    import torch
+
     out = tmp_path / "di.toml"
-    res = tune(data, out, "--trials", "3")
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)  # planted: a trial must not inherit the caller's threads
+    try:
+        res = tune(data, out, "--trials", "3")
+    finally:
+        torch.set_num_threads(before)
     assert res.exit_code == 0, res.output
     recipe = load_recipe(out)
     assert recipe.problem == "double_integrator" and recipe.family == "rmpc-balanced"
@@ -50,9 +58,23 @@ def test_tune_writes_a_recipe_that_train_uses(data, tmp_path):
     study = only_study(tmp_path / "di.study")
     best = min((t for t in study.trials if t.value is not None), key=lambda t: t.value)
     assert recipe.found["score"] == round(best.value, 6) and recipe.found["trial"] == best.number
-    # the score is the worse of the two open-loop gates, each as a share of its threshold
-    e, gap = best.user_attrs["max_e_N"], best.user_attrs["bellman_gap"]
-    assert best.value == pytest.approx(max(e / 0.02, gap / 0.05)) and gap >= 0
+    # the first trial is the prior every family starts from (all of it: imitation data, constraints)
+    assert study.trials[0].params == tuning.PRIOR and study.trials[1].params != tuning.PRIOR
+    # a trial trains on one thread, as the suite does (torch's default is every core)
+    assert {t.user_attrs["threads"] for t in study.trials} == {1}
+    # the score is the worst of the three gates, each as a share of its threshold
+    e, gap, excess = (best.user_attrs[k] for k in ("max_e_N", "bellman_gap", "cost_excess"))
+    assert best.value == pytest.approx(max(e / 0.02, gap / 0.05, excess / 0.05)) and gap >= 0
+    report = tmp_path / "di.study" / "reports" / f"trial-{best.number}" / "report.json"
+    report = json.loads(report.read_text())
+    assert report["header"]["policy"].startswith("safe(")  # the double integrator has path constraints
+    rows = report["checks"]["closed_loop"]["cycles"]
+    assert [r["c"] for r in rows] == [7, 11, 15]  # the suite's cycle counts that verify gates
+    # exact MPC's loops were solved before the first trial, outside every trial's budget
+    first = json.loads((tmp_path / "di.study" / "reports" / "trial-0" / "report.json").read_text())
+    sources = first["checks"]["closed_loop"]["mpc_source"]
+    assert all(source.startswith("cache ") for source in sources), sources
+    assert excess == pytest.approx(max(abs(r["ratio"] - 1) for r in rows))
     args = ["--quiet", "train", "--recipe", str(out), "--iterations", "5", "--out", str(tmp_path / "p.pt")]
     if recipe.warm_start:
         args += ["--imitation-dataset", str(data / "train")]
@@ -72,6 +94,80 @@ def test_the_bellman_gap_is_verifys_and_ranks_a_worse_rollout_worse(data):
     exact = tuning.bellman_gap(load_policy("solver:ipopt", pb), held_out, pb)
     zero = tuning.bellman_gap(load_policy("zero", pb), held_out, pb)
     assert abs(exact) < 1e-6 and zero > 0.5
+
+
+def test_the_budget_counts_every_run_of_a_study(data, tmp_path):
+    """A rerun (after a crash, or of a campaign) spends only what is left of the study's budget."""
+    out = tmp_path / "b.toml"
+    for _ in range(2):
+        res = tune(data, out, "--budget", "1s")  # a trial takes longer: the first one spends it
+        assert res.exit_code == 0, res.output
+    study = only_study(tmp_path / "b.study")
+    assert len(study.trials) == 1 and tuning.spent_s(study) >= 1
+    assert load_recipe(out).found["spent_s"] >= 1
+
+
+def test_the_closed_loop_term_is_verifys_and_ranks_a_worse_loop_worse(data, tmp_path):
+    """Its planted control: the zero policy's loops cost far more than exact MPC's."""
+    from harness.policies import load_policy
+
+    from harness.problems import get_problem
+
+    pb = get_problem("double_integrator")
+    held_out = load_dataset(data / "eval", problem=pb)
+    loop = tuning.ClosedLoop(initial_states=2, steps=10)
+    exact = tuning.closed_loop_excess(load_policy("solver:ipopt", pb), held_out, loop, tmp_path / "a")
+    zero = tuning.closed_loop_excess(load_policy("zero", pb), held_out, loop, tmp_path / "b")
+    assert exact < 1e-6 and zero > 0.5
+
+
+def test_a_trial_left_running_by_a_killed_run_is_failed_on_rerun(data, tmp_path):
+    """Only a trial of a process that is gone; its time is not counted, a live one is kept."""
+    import socket
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "k.toml"
+    res = tune(data, out, "--trials", "1")
+    assert res.exit_code == 0, res.output
+    study = only_study(tmp_path / "k.study")
+    spent = tuning.spent_s(study)
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True)
+    for pid in (int(dead.stdout), os.getpid()):  # planted: a killed run's trial, and a live one
+        trial = study.ask()
+        trial.set_user_attr("pid", pid)
+        trial.set_user_attr("host", socket.gethostname())
+    time.sleep(1)
+    res = tune(data, out, "--trials", "2")
+    assert res.exit_code == 0, res.output
+    study = only_study(tmp_path / "k.study")
+    states = [t.state for t in study.trials]
+    assert states.count(optuna.trial.TrialState.RUNNING) == 1  # the live one
+    assert (
+        states.count(optuna.trial.TrialState.FAIL) == 1
+        and states.count(optuna.trial.TrialState.COMPLETE) == 2
+    )
+    third = next(t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE and t.number > 0)
+    assert tuning.spent_s(study) == pytest.approx(
+        spent + (third.datetime_complete - third.datetime_start).total_seconds()
+    )  # the failed trial's second of downtime is not
+
+
+def test_without_closed_loops_the_score_says_so_and_other_families_run_bare(data, tmp_path):
+    out = tmp_path / "o.toml"
+    res = tune(data, out, "--trials", "1", "--initial-states", "0")
+    assert res.exit_code == 0 and "not scored" in res.output, res.output
+    recipe = load_recipe(out)
+    assert "cost_excess" not in recipe.found
+    (trial,) = only_study(tmp_path / "o.study").trials
+    assert trial.value == pytest.approx(
+        max(trial.user_attrs["max_e_N"] / 0.02, trial.user_attrs["bellman_gap"] / 0.05)
+    )
+    res = tune(data, tmp_path / "s.toml", "--trials", "1", "--family", "stepmlp")
+    assert res.exit_code == 0, res.output
+    report = json.loads((tmp_path / "s.study" / "reports" / "trial-0" / "report.json").read_text())
+    assert not report["header"]["policy"].startswith("safe(")  # the suite judges stepmlp bare
 
 
 def test_a_study_is_named_by_the_code_that_scores_it(monkeypatch):
@@ -225,3 +321,55 @@ def test_a_trial_cut_by_the_trial_time_is_pruned_and_warm_up_fits_the_run(data, 
     res = tune(data, tmp_path / "w.toml", "--trials", "2")
     assert res.exit_code == 0, res.output
     assert load_recipe(tmp_path / "w.toml").train["warmup"] <= 3  # 30 iterations
+
+
+def test_options_the_data_cannot_train_prune_the_trial_instead_of_ending_the_search(
+    data, tmp_path, monkeypatch
+):
+    """An mlp bank imitating a dataset labelled at N = 5, 10, 15 only, without tails (planted)."""
+    build_dataset(
+        tmp_path / "d5",
+        "double_integrator",
+        horizons=[5, 10, 15],
+        samples=3,
+        seed=1,
+        workers=1,
+        progress=False,
+    )
+    real = tuning.suggest
+
+    def no_tails(trial, family, problem, imitation, iterations):
+        return {**real(trial, family, problem, imitation, iterations), "imitation-tails": False}
+
+    monkeypatch.setattr(tuning, "suggest", no_tails)
+    args = ["--quiet", "tune", "--problem", "double_integrator", "--family", "mlp", "--trials", "1"]
+    args += ["--iterations", "20", "--initial-states", "0", "--eval-dataset", str(data / "eval")]
+    args += ["--imitation-dataset", str(tmp_path / "d5"), "--out", str(tmp_path / "m.toml")]
+    res = CliRunner().invoke(main, args)
+    assert res.exit_code == 2 and "no trial finished" in res.output, res.output
+    (trial,) = only_study(tmp_path / "m.study").trials
+    assert trial.state == optuna.trial.TrialState.PRUNED
+
+
+@pytest.mark.parametrize(
+    "options, message",
+    [
+        ({"lr": 0.001, 'out = "/etc/x"\nbatch': 1}, "a key is not a name"),
+        ({"lr": 0.001, "out": "/tmp/elsewhere.pt"}, "may not set out"),
+        ("not a table", "has no options table"),
+    ],
+)
+def test_a_recipe_from_a_tampered_journal_is_refused_not_written(data, tmp_path, options, message):
+    """The journal is a data file: a trial's options there never reach the recipe unchecked."""
+    out = tmp_path / "j.toml"
+    res = tune(data, out, "--trials", "1")
+    assert res.exit_code == 0, res.output
+    written = out.read_bytes()
+    study = only_study(tmp_path / "j.study")
+    planted = study.ask()  # the best trial, with options a hostile file gave it
+    for key, value in {"options": options, "max_e_N": 0.0, "bellman_gap": 0.0}.items():
+        planted.set_user_attr(key, value)
+    study.tell(planted, -1.0)
+    res = tune(data, out, "--trials", "2")
+    assert res.exit_code == 2 and message in res.output, res.output
+    assert out.read_bytes() == written

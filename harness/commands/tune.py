@@ -11,9 +11,9 @@ from harness.policies.base import PolicyError
 from harness.policies.recipes import FAMILIES, dump_recipe
 
 from harness.checks.policy_error import ERROR_FROM
-from harness.cliutil import BadInput, problem_option
+from harness.cliutil import BadInput, problem_option, threads_option
 from harness.commands.train import parse_duration, settings_from_options, train
-from harness.experiments.tuning import Study, best_recipe, search, search_code
+from harness.experiments.tuning import ClosedLoop, Study, best_recipe, search, search_code
 from harness.io import OutputError, writable_dir, writable_file, write_atomic
 from harness.problems import get_problem
 
@@ -84,7 +84,11 @@ def imitation_table(path: Path) -> dict[str, Any]:
     help="The policy family: a kind and its objective (rmpc-balanced, rmpc-paper, stepmlp, mlp).",
 )
 @click.option(
-    "--budget", default="20m", show_default=True, help="Wall time of the whole search (90s, 20m, 1h)."
+    "--budget",
+    default="20m",
+    show_default=True,
+    help="Trial time of the whole study (90s, 20m, 1h), summed over its trials and its reruns: a "
+    "rerun spends what is left (on one worker, the wall time of the search).",
 )
 @click.option(
     "--trials", type=click.IntRange(1), help="Stop after this many trials (default: when the budget ends)."
@@ -118,6 +122,18 @@ def imitation_table(path: Path) -> dict[str, Any]:
     help="Seed of the sampler and of every trial.",
 )
 @click.option(
+    "--initial-states",
+    type=click.IntRange(0, 1000),
+    default=10,
+    show_default=True,
+    help="Closed-loop initial states of a trial's score (drawn with seed 1000 + --seed, never verify's "
+    "default seed; 0: score on the open-loop gates only). Exact MPC's loops are cached after the first.",
+)
+@click.option(
+    "--steps", type=click.IntRange(1, 100_000), default=100, show_default=True, help="Closed-loop steps."
+)
+@threads_option("torch threads per trial (1, as the suite trains: two searches share 2 cores).")
+@click.option(
     "--scheduler", help="Dask scheduler address: trials run on its workers (they must see --study)."
 )
 @click.option(
@@ -137,10 +153,17 @@ def tune(ctx: click.Context, **opts: Any) -> None:
         --eval-dataset data/cartpole-eval --imitation-dataset data/cartpole-train --out cartpole.toml
     harness train --recipe cartpole.toml --imitation-dataset data/cartpole-train
 
-    Each trial trains with options drawn by optuna's TPE sampler and is scored by its largest
-    held-out e_N over the gated horizons (N >= 5, verify's gate); the median pruner stops trials
-    that fall behind, and a stalled or diverged one is pruned. Give every family the same
-    --budget to compare them fairly.
+    The first trial trains a prior recipe, the same for every family (imitation of the labels,
+    then the family's objective); each later one draws its options by optuna's TPE sampler. A
+    trial is scored by the worst of verify's gates, each over its threshold: on the held-out
+    dataset max e_N over N >= 5 over 2% and the largest mean Bellman gap over 5%, and in closed
+    loop (--initial-states states of a seed of its own, at the suite's gated cycle counts; behind
+    the safety layer for the family the suite deploys so on a problem with path constraints) the
+    largest |L/L_mpc - 1| over 5%; <= 1 passes all three. Exact MPC's loops are solved before the
+    first trial, outside the budget. The median pruner stops trials that fall behind; a stalled
+    or diverged one, or one whose options cannot train on the data, is pruned. A trial trains on
+    --threads threads, as the suite's training does. Give every family the same --budget to
+    compare them fairly.
     """
     pb = get_problem(opts["problem"])
     if pb.spec != get_problem(pb.name).spec:
@@ -174,6 +197,9 @@ def tune(ctx: click.Context, **opts: Any) -> None:
         opts["iterations"],
         opts["eval_every"],
         trial_time,
+        opts["initial_states"],
+        opts["steps"],
+        opts["threads"],
         *digests,
         search_code(),
     ]
@@ -193,6 +219,11 @@ def tune(ctx: click.Context, **opts: Any) -> None:
         eval_every=opts["eval_every"],
         seed=opts["seed"],
         trials=opts["trials"],
+        threads=opts["threads"],
+        closed_loop=ClosedLoop(opts["initial_states"], opts["steps"], 1000 + opts["seed"])
+        if opts["initial_states"]
+        else None,
+        folder=folder,
         echo=click.echo,
     )
     client = None
@@ -203,15 +234,18 @@ def tune(ctx: click.Context, **opts: Any) -> None:
     try:
         study = search(spec, folder, study_name, client)
         recipe = best_recipe(study, spec, imitation)
+        text = dump_recipe(recipe)
     except PolicyError as err:
         raise BadInput(str(err)) from None
     finally:
         if client is not None:
             client.close()
-    write_atomic(out, dump_recipe(recipe).encode())
+    write_atomic(out, text.encode())
     found = recipe.found
     click.echo(
         f"best score {found['score']:.2f} in trial {found['trial']}: max e_N (N >= {spec.error_from}) "
-        f"{found['max_e_N']:.2%}, Bellman gap {found['bellman_gap']:.2%} (<= 1 passes both gates)"
+        f"{found['max_e_N']:.2%}, Bellman gap {found['bellman_gap']:.2%}, closed-loop |L/L_mpc - 1| "
+        + (f"{found['cost_excess']:.2%}" if "cost_excess" in found else "not scored (--initial-states 0)")
+        + " (<= 1 passes every gate scored)"
     )
     click.echo(f"recipe: {out} (study: {folder})")

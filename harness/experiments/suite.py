@@ -95,6 +95,8 @@ class SuiteProfile:
     #: train each family with its shipped recipe (``harness train --recipe PROBLEM-FAMILY``) where
     #: there is one, its warm start on a training dataset of its own; else the options below
     recipes: bool = False
+    #: the wall-time cap of a recipe's training: the trial time ``harness tune`` found it under
+    recipe_time_limit: str = "10m"
 
 
 PROFILES = {
@@ -274,8 +276,8 @@ def plan(
         for policy in result.policies:
             recipe = shipped_recipe(pb, policy) if p.recipes else None
             common = {
-                "time_limit": p.time_limit, "threads": 1, "eval_dataset": data, "eval_every": p.eval_every,
-                "seed": 0,
+                "time_limit": p.time_limit if recipe is None else p.recipe_time_limit, "threads": 1,
+                "eval_dataset": data, "eval_every": p.eval_every, "seed": 0,
             }  # fmt: skip
             needs = (at.dataset_stage(spec),)
             inputs = [data]
@@ -302,7 +304,8 @@ def plan(
                     options["imitation_dataset"] = at.imitation_dataset(spec)
                     inputs.append(at.imitation_dataset(spec))
                 its = recipe.train.get("iterations", "?")
-                budget = f"recipe {recipe.source}: {its} iterations or {p.time_limit}, whichever comes first"
+                cap = p.recipe_time_limit
+                budget = f"recipe {recipe.source}: {its} iterations or {cap}, whichever comes first"
             train = train_stage(
                 at.train_stage(spec, policy), at.checkpoint(spec, policy), inputs=inputs, **options, **common
             )

@@ -1,21 +1,24 @@
 """Recipes found by search: a budgeted optuna study of ``harness train``'s options.
 
 Each trial trains one policy of a fixed family (kind and objective) with options drawn by
-optuna's TPE sampler (seeded), and is scored by how far it is from passing verify's two
-open-loop gates on the held-out dataset: the larger of its largest ``e_N`` over the gated
-horizons (``N >= error_from``) over the e_N gate, and its largest mean Bellman gap ``V/V* - 1``
-(the cost of its shrinking-horizon rollout, every horizon) over the Bellman gate. A score
-<= 1 passes both; a policy that imitates the first controls well but whose own rollouts cost
-more is not the best. Every evaluation's ``e_N`` ratio is reported to the trial, so the median
-pruner stops a trial that is worse than the median of the earlier trials at the same
-iteration: most of the budget goes to the promising ones. A trial that diverges or
-stalls (:mod:`harness.policies.health`) is pruned with its reason.
+optuna's TPE sampler (seeded), and is scored by how far it is from passing verify's gates: the
+largest of its largest ``e_N`` over the gated horizons (``N >= error_from``) over the e_N gate,
+its largest mean Bellman gap ``V/V* - 1`` (the cost of its shrinking-horizon rollout, every
+horizon) over the Bellman gate, and its largest closed-loop ``|L/L_mpc - 1|`` at the gated cycle
+counts over the closed-loop gate (:class:`ClosedLoop`; behind the safety layer on a problem
+with path constraints). A score <= 1 passes all three; a policy that imitates the first
+controls well but whose own rollouts or loops cost more is not the best. Every evaluation's
+``e_N`` ratio is reported to the trial, so the median pruner stops a trial that is worse than
+the median of the earlier trials at the same iteration: most of the budget goes to the
+promising ones. A trial that diverges or stalls (:mod:`harness.policies.health`) is pruned with
+its reason.
 
-The search space (:func:`suggest`) covers the learning rate and its schedule, the batch, the
-architecture, the balanced objective's restart share, gradient clipping, the imitation warm
-start, its weight, tails and loss (with an imitation dataset) and, on a problem with path constraints, the
-constraint method, penalty and margin. Every family searches the same space over the same
-budget, so the comparison between families stays fair.
+The first trial of every study is the same prior point (:data:`PRIOR`), whatever the family;
+TPE's own draws follow. The search space (:func:`suggest`) covers the learning rate and its
+schedule, the batch, the architecture, the balanced objective's restart share, gradient
+clipping, the imitation warm start, its weight, tails and loss (with an imitation dataset) and,
+on a problem with path constraints, the constraint method, penalty and margin. Every family
+searches the same space over the same budget, so the comparison between families stays fair.
 
 Trials run here one after the other, or with a Dask scheduler as cluster tasks that share the
 study through optuna's journal file (the workers must see the study's folder: a LocalCluster or a
@@ -26,16 +29,18 @@ from __future__ import annotations
 
 import math
 import os
-import time
+import socket
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import optuna
+import torch
 
 from harness.checks.bellman_policy import MAX_COST_GAP, rollout_gaps
+from harness.checks.closed_loop import COST_FROM, MAX_COST_RATIO
 from harness.checks.policy_error import MAX_ERROR
 from harness.dataset import load_dataset
 from harness.policies.base import PolicyError
@@ -47,6 +52,21 @@ from harness.problems import Problem
 ARCHES = ("small", "gru=32,head=32x2", "gru=128,head=128x2")
 #: warm-start lengths a study chooses from, as shares of the trial's iterations
 WARM_SHARES = (0.0, 0.1, 0.25, 0.5, 0.9)
+#: the first trial of every study, the same for every family so that none starts from a better
+#: point: imitate the exact labels (tails included) for 90% of the run, then train on the family's
+#: objective with the labels kept, on the largest network; train's defaults elsewhere. A study
+#: uses the entries it searches (the imitation ones with an imitation dataset, the constraint
+#: ones on a problem with path constraints).
+PRIOR: dict[str, Any] = {
+    "arch": "gru=128,head=128x2", "lr": 1e-3, "lr-schedule": "cosine", "warmup": 100, "batch": 128,
+    "grad-clip": 1.0, "balanced-fraction": 0.5,
+    "warm-share": 0.9, "imitation-weight": 1.0, "imitation-tails": True, "imitation-loss": "absolute",
+    "constraint-method": "augmented-lagrangian", "constraint-penalty": 1e3, "constraint-margin": 0.0,
+}  # fmt: skip
+#: the trials that count: finished, scored or pruned (a failed one was killed or broke)
+SCORED = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED)
+IMITATION_PARAMS = ("warm-share", "imitation-weight", "imitation-tails", "imitation-loss")
+CONSTRAINT_PARAMS = ("constraint-method", "constraint-penalty", "constraint-margin")
 
 
 def suggest(
@@ -81,6 +101,17 @@ def suggest(
     return opts
 
 
+@dataclass(frozen=True)
+class ClosedLoop:
+    """The closed loops of a trial's score: verify's closed-loop check at the suite's gated cycle
+    counts, from initial states of a seed of their own (the suite verifies from seed 1, so a
+    recipe is never chosen on the states it is judged on)."""
+
+    initial_states: int = 10
+    steps: int = 100
+    seed: int = 1000
+
+
 @dataclass
 class Study:
     """What one search is: the family and problem, its data, its budget."""
@@ -98,9 +129,14 @@ class Study:
     eval_every: int = 250
     seed: int = 0
     trials: int | None = None
+    #: torch threads of a trial (set in the process that runs it, here or on a Dask worker)
+    threads: int = 1
+    #: the closed-loop part of the score (None: open-loop gates only); its verify reports go to
+    #: ``reports/TRIAL`` below ``folder``
+    closed_loop: ClosedLoop | None = ClosedLoop()
+    folder: Path | None = None
     #: progress lines (one per finished trial)
     echo: Callable[[str], None] = print
-    results: list[dict[str, Any]] = field(default_factory=list)
 
     def objective(self, trial: optuna.Trial) -> float:
         opts = suggest(trial, self.family, self.problem, self.imitation_dataset is not None, self.iterations)
@@ -115,7 +151,14 @@ class Study:
             },
             self.seed,
         )
-        trainer = Trainer(settings)
+        torch.set_num_threads(self.threads)
+        trial.set_user_attr("pid", os.getpid())  # set first: a rerun tells a killed run's trial by it
+        trial.set_user_attr("host", socket.gethostname())
+        try:
+            trainer = Trainer(settings)
+        # options this data cannot train (an mlp bank without tails on N = 5, 10, ...)
+        except PolicyError as err:
+            raise optuna.TrialPruned(f"cannot train: {err}") from None
         held_out = load_dataset(self.eval_dataset, problem=trainer.problem)  # read once per trial
         evaluator = Evaluator.from_data(held_out, trainer.problem, path=str(self.eval_dataset))
         scores: list[float] = []
@@ -146,13 +189,23 @@ class Study:
             raise optuna.TrialPruned(cut)
         if not scores:
             return math.inf
-        gap = bellman_gap(trainer.policy(), held_out, trainer.problem)
+        policy = trainer.policy()
+        gap = bellman_gap(policy, held_out, trainer.problem)
+        loop = self.closed_loop
+        excess = math.nan  # not scored
+        if loop is not None:
+            out = (self.folder or Path(".")) / "reports" / f"trial-{trial.number}"
+            excess = closed_loop_excess(policy, held_out, loop, out, safe=deployed_safe(self.family))
         trial.set_user_attr("wall_s", trainer.wall_s)
-        trial.set_user_attr("pid", os.getpid())
+        trial.set_user_attr("threads", torch.get_num_threads())
         trial.set_user_attr("stopped", result.stopped)
         trial.set_user_attr("max_e_N", scores[-1])
         trial.set_user_attr("bellman_gap", gap)
-        return max(scores[-1] / MAX_ERROR.default, gap / MAX_COST_GAP.default)
+        terms = [scores[-1] / MAX_ERROR.default, gap / MAX_COST_GAP.default]
+        if not math.isnan(excess):
+            trial.set_user_attr("cost_excess", excess)
+            terms.append(excess / MAX_COST_RATIO.default)
+        return max(terms)
 
 
 def bellman_gap(policy: Any, data: Any, problem: Problem) -> float:
@@ -168,15 +221,52 @@ def bellman_gap(policy: Any, data: Any, problem: Problem) -> float:
     return worst
 
 
+def gated_cycles(problem: Problem) -> list[int]:
+    """The suite's cycle counts that verify's closed-loop gate covers."""
+    from harness.experiments.suite import cycles
+
+    return [c for c in cycles(problem) if c >= COST_FROM.default]
+
+
+def deployed_safe(family: str) -> bool:
+    """Whether the suite deploys ``family`` behind the safety layer on a problem with path constraints."""
+    from harness.experiments.suite import SAFE_ROWS
+
+    return family in SAFE_ROWS.values()
+
+
+def closed_loop_excess(policy: Any, data: Any, loop: ClosedLoop, out: Path, safe: bool = True) -> float:
+    """The largest ``|L_policy/L_mpc - 1|`` (ratio of the means) over :func:`gated_cycles`, by verify's
+    closed-loop check (report in ``out``; exact MPC's loops come from the shared MPC cache after the
+    first trial); inf where a loop is not finite. With ``safe``, on a problem with path constraints
+    the policy runs behind the safety layer: the row the suite judges such a problem by."""
+    from harness.policies.safety import safety_layer
+    from harness.verification import verify
+
+    if safe and data.problem.n_h:
+        policy = safety_layer(policy)
+    report = verify(
+        policy, data, checks="closed_loop", out=out, cycles=gated_cycles(data.problem),
+        initial_states=loop.initial_states, steps=loop.steps, seed=loop.seed, workers=1, progress=False,
+    )  # fmt: skip
+    ratios = [row["ratio"] for row in report.sections["closed_loop"].details["cycles"]]
+    return max((abs(r - 1.0) if math.isfinite(r) else math.inf for r in ratios), default=0.0)
+
+
 def search_code() -> str:
-    """SHA-256 of the code a trial's score depends on (this search's and the policies' sources):
+    """SHA-256 of the code a trial's score depends on (this search, verify, its checks and simulation,
+    the suite's cycle counts, the policies):
     a study names itself by it, so trials scored by other code are never mixed into a rerun."""
     import hashlib
 
+    import harness
     import harness.policies as policies
 
+    root = Path(harness.__file__).parent
+    scorer = [root / "verification.py", root / "simulation.py", root / "experiments" / "suite.py"]
+    scorer += sorted((root / "checks").glob("*.py"))
     h = hashlib.sha256()
-    for path in [Path(__file__), *sorted(Path(policies.__file__).parent.glob("*.py"))]:
+    for path in [Path(__file__), *scorer, *sorted(Path(policies.__file__).parent.glob("*.py"))]:
         h.update(path.name.encode() + b"\0" + path.read_bytes())
     return h.hexdigest()
 
@@ -186,6 +276,16 @@ def study_storage(folder: Path) -> optuna.storages.BaseStorage:
     folder.mkdir(parents=True, exist_ok=True)
     backend = optuna.storages.journal.JournalFileBackend(str(folder / "study.journal"))
     return optuna.storages.JournalStorage(backend)
+
+
+def prior(spec: Study) -> dict[str, Any]:
+    """:data:`PRIOR`'s entries that ``spec``'s search space has."""
+    drop = (() if spec.imitation_dataset is not None else IMITATION_PARAMS) + (
+        () if spec.problem.n_h else CONSTRAINT_PARAMS
+    )
+    if FAMILIES[spec.family]["objective"] != "balanced":
+        drop += ("balanced-fraction",)
+    return {k: v for k, v in PRIOR.items() if k not in drop}
 
 
 def make_study(spec: Study, folder: Path, name: str) -> optuna.Study:
@@ -204,14 +304,58 @@ def run_trials(spec: Study, folder: Path, name: str, trials: int) -> None:
     study.optimize(spec.objective, n_trials=trials, catch=())
 
 
+def spent_s(study: optuna.Study) -> float:
+    """The trial time a study has used, over every run of it (its finished trials)."""
+    return sum(
+        (t.datetime_complete - t.datetime_start).total_seconds()
+        for t in study.trials
+        if t.state in SCORED and t.datetime_start is not None and t.datetime_complete is not None
+    )
+
+
+def warm_mpc_cache(spec: Study, folder: Path) -> None:
+    """Solve exact MPC's closed loops of the score before the first trial (the zero policy's loop
+    beside them): they are cached by content, so no trial, and no family, pays for them out of its
+    budget (the first trial on the chain spent 20 of its 24 minutes there)."""
+    if spec.closed_loop is None:
+        return
+    from harness.policies import load_policy
+
+    held_out = load_dataset(spec.eval_dataset, problem=spec.problem)
+    closed_loop_excess(
+        load_policy("zero", spec.problem), held_out, spec.closed_loop, folder / "reports" / "mpc"
+    )
+
+
+def alive(pid: Any) -> bool:
+    """Whether process ``pid`` runs on this machine."""
+    if not isinstance(pid, int):
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def search(spec: Study, folder: Path, name: str, client: Any = None) -> optuna.Study:
-    """Trials until the budget (or ``spec.trials``) is spent; on ``client`` (Dask), as many at once
-    as it has workers. Returns the study (its journal stays in ``folder``, so a rerun continues it)."""
+    """Trials until the study's trial time reaches the budget (or it has ``spec.trials``); on
+    ``client`` (Dask), as many at once as it has workers. The budget counts every run of the study
+    (its journal stays in ``folder``): a rerun after a crash spends only what is left, so every
+    study of a campaign gets the same budget however often it was interrupted."""
     study = make_study(spec, folder, name)
-    start = time.monotonic()
-    scored = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED)
-    done = lambda: len([t for t in study.trials if t.state in scored])  # noqa: E731
-    while time.monotonic() - start < spec.budget_s and (spec.trials is None or done() < spec.trials):
+    if client is None:  # a trial still running here whose process is gone was left by a killed run
+        for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
+            if t.user_attrs.get("host") == socket.gethostname() and not alive(t.user_attrs.get("pid")):
+                study.tell(t.number, state=optuna.trial.TrialState.FAIL)  # not counted in the budget
+    # the prior first (again, if it was the trial killed)
+    if not any(t.state in (*SCORED, optuna.trial.TrialState.WAITING) for t in study.trials):
+        study.enqueue_trial(prior(spec))
+    warm_mpc_cache(spec, folder)
+    done = lambda: len([t for t in study.trials if t.state in SCORED])  # noqa: E731
+    while spent_s(study) < spec.budget_s and (spec.trials is None or done() < spec.trials):
         if client is None:
             study.optimize(spec.objective, n_trials=1, catch=())
         else:
@@ -231,10 +375,12 @@ def trial_line(trial: optuna.trial.FrozenTrial, study: optuna.Study) -> str:
     best_text = f"; best {best.value:.2f} (trial {best.number})" if best else ""
     if trial.value is None:
         return f"trial {trial.number}: {trial.state.name.lower()}{best_text}"
-    e, gap = trial.user_attrs.get("max_e_N", math.nan), trial.user_attrs.get("bellman_gap", math.nan)
+    attrs = trial.user_attrs
+    e, gap = attrs.get("max_e_N", math.nan), attrs.get("bellman_gap", math.nan)
+    loop = f"{attrs['cost_excess']:.2%}" if "cost_excess" in attrs else "not scored"
     return (
         f"trial {trial.number}: {trial.state.name.lower()}, score {trial.value:.2f} (max e_N {e:.2%}, "
-        f"Bellman gap {gap:.2%}; <= 1 passes both){best_text}"
+        f"Bellman gap {gap:.2%}, closed-loop |L/L*-1| {loop}; <= 1 passes all){best_text}"
     )
 
 
@@ -247,16 +393,25 @@ def best_recipe(study: optuna.Study, spec: Study, imitation: dict[str, Any]) -> 
         raise PolicyError("no trial finished within the budget: give a longer --budget or fewer --iterations")
     best = min(complete, key=lambda t: t.value)
     states = [t.state for t in study.trials]
-    train = {**family_options(spec.family, spec.problem.N_max), **best.user_attrs["options"]}
+    options = best.user_attrs.get("options")
+    if not isinstance(options, dict):  # the journal is a data file
+        raise PolicyError(f"study journal: trial {best.number} has no options table")
+    train = {**family_options(spec.family, spec.problem.N_max), **options}
     found = {
         "score": round(best.value, 6),
         "max_e_N": round(best.user_attrs["max_e_N"], 6),
         "bellman_gap": round(best.user_attrs["bellman_gap"], 6),
+        **(
+            {"cost_excess": round(best.user_attrs["cost_excess"], 6)}
+            if "cost_excess" in best.user_attrs
+            else {}
+        ),
         "error_from": spec.error_from,
         "trial": best.number,
         "trials": len(states),
         "pruned": states.count(optuna.trial.TrialState.PRUNED),
         "budget_s": round(spec.budget_s),
+        "spent_s": round(spent_s(study)),
         "train_s": round(best.user_attrs.get("wall_s", 0.0), 1),
         "sampler": "optuna TPE, median pruner",
         "eval_dataset": spec.eval_dataset.name,
