@@ -75,11 +75,15 @@ def test_a_move_along_an_active_constraint_is_uncertified(di, points):
     """On an optimum with v at its limit, a perturbation that stays feasible loses stationarity."""
     x0, ref = points
     oracle = di.optimal_controls(x0, ref, HORIZON)
-    i = int(np.flatnonzero(velocity_active(di, x0, oracle))[0])
+    h = np.max(di.path_constraints(di.rollout(x0, oracle), oracle), axis=-2)  # (points, side)
+    side = np.where(h[:, 0] >= h[:, 1], 1.0, -1.0)  # +1: at +v_max, -1: at -v_max
+    # a point at its limit whose first control can move away from it (not at its own bound)
+    movable = velocity_active(di, x0, oracle) & (side * oracle[:, 0, 0] > -1 + 1e-3)
+    i = int(np.flatnonzero(movable)[0])
     cert = Certifier(di)
     assert cert.certify(x0[i], ref[i], oracle[i], True, "ok").certified
     moved = oracle[i].copy()
-    moved[0] -= 1e-3 * np.sign(x0[i, 1] or 1.0)  # slower at first: still feasible, not optimal
+    moved[0] -= 1e-3 * side[i]  # slower towards the limit at first: still feasible, not optimal
     res = cert.residuals(x0[i], ref[i], np.clip(moved, -1, 1))
     assert res["primal_infeasibility"] == 0.0 or res["primal_infeasibility"] < 1e-7
     assert res["stationarity"] > TOLERANCES["stationarity"], res

@@ -96,3 +96,28 @@ def test_verify_pretrained_block_shows_failures_first_with_signed_deviations(tmp
     assert "L_policy/L_mpc - 1 = -50.00% at c = 9" in block
     (model,) = [line for line in block.splitlines() if line.startswith("| `model` | means |")]
     assert "**-50.00%**" in model
+
+
+def test_recipes_block_lists_the_shipped_recipes_failures_first(tmp_path, monkeypatch):
+    """The table is read from the recipe files: a planted failing recipe (score > 1) comes first, in
+    bold, and an empty folder says that none is shipped."""
+    import harness.policies.recipes as recipes
+
+    from tools.readme import recipes_table
+
+    monkeypatch.setattr(recipes, "RECIPES", tmp_path)
+    assert recipes_table().startswith("No recipe is shipped yet")
+    found = {"trials": 7, "pruned": 3, "budget_s": 1200, "spent_s": 1210, "train_s": 300.0}
+    for family, score, excess in (("rmpc-balanced", 0.27, {"cost_excess": 0.0135}), ("mlp", 2.5, {})):
+        recipe = recipes.Recipe(
+            "vehicle",
+            family,
+            {"lr": 1e-3},
+            found={"score": score, "max_e_N": 0.0044, "bellman_gap": 3e-4, **excess, **found},
+        )
+        (tmp_path / f"vehicle-{family}.toml").write_text(recipes.dump_recipe(recipe))
+    rows = [line for line in recipes_table().splitlines() if line.startswith("| vehicle")]
+    assert rows[0].startswith(
+        "| vehicle | mlp | **2.50** | 0.44% | 0.03% | not scored | 7 (3) | 20 of 20 min"
+    )
+    assert rows[1].startswith("| vehicle | rmpc-balanced | 0.27 | 0.44% | 0.03% | 1.35% |")

@@ -128,3 +128,45 @@ def test_parse_reference():
     assert math.isclose(float(r(1.25)), 1.0)
     with pytest.raises(SamplerError, match="unknown reference"):
         parse_reference("zigzag")
+
+
+def reference_outside(problem, spec) -> list[str]:
+    """What of ``problem``'s closed-loop reference its sampler ``spec`` never draws: another
+    family, or a parameter outside the sampled range (a phase modulo 2 pi)."""
+    import inspect
+
+    from harness.sampling import FAMILIES
+
+    family = problem.closed_loop_reference.partition(":")[0]
+    drawn = make_sampler(problem, spec).reference
+    if drawn.get("family", "sine") != family:
+        return [f"family {family}, the sampler draws {drawn.get('family', 'sine')}"]
+    _, given_values = parse_reference(problem.closed_loop_reference)
+    signature = inspect.signature(FAMILIES[family][0]).parameters
+    defaults = {k: p.default for k, p in signature.items() if k != "t"}
+    ranges = {**FAMILIES[family][1], **{k: v for k, v in drawn.items() if k != "family"}}
+    out = []
+    for name, value in {**defaults, **given_values}.items():
+        low, high = (ranges[name], ranges[name]) if np.isscalar(ranges[name]) else ranges[name]
+        if name == "phase" and high - low >= 2 * math.pi:
+            continue
+        if not low - 1e-12 <= value <= high + 1e-12:
+            out.append(f"{name} = {value} outside [{low}, {high}]")
+    return out
+
+
+@pytest.mark.parametrize("name", ["vehicle", "double_integrator", "cartpole", "cstr", "chain", "quadrotor"])
+def test_the_closed_loop_reference_is_one_the_default_sampler_draws(name):
+    """A policy trained on the default sampler is judged in closed loop on references it was trained
+    on (a double integrator trained on set-points alone tracked verify's sine past its speed limit)."""
+    from harness.problems import get_problem
+
+    pb = get_problem(name)
+    assert reference_outside(pb, None) == []
+    # positive control: the set-points the double integrator's sampler used to draw
+    planted = {"reference": {"family": "constant", "value": [-3.0, 3.0]}}
+    wrong = {"reference": {"family": "sine", "amplitude": [0.0, 0.1]}}
+    assert reference_outside(get_problem("double_integrator"), planted) == [
+        "family sine, the sampler draws constant"
+    ]
+    assert reference_outside(get_problem("double_integrator"), wrong)[0].startswith("amplitude = 2.0 outside")

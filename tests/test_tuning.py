@@ -187,6 +187,9 @@ def test_a_stalled_trial_is_pruned_with_its_reason(data, monkeypatch, tmp_path):
     study = only_study(tmp_path / "bad.study")
     (trial,) = study.trials
     assert trial.state == optuna.trial.TrialState.PRUNED
+    why = trial.user_attrs["pruned"]  # kept in the journal, and the progress line says it
+    assert why.startswith(("stalled at iteration", "diverged", "training diverged")), why
+    assert f"trial 0: pruned, {why}" in res.output
     assert not out.exists()
 
 

@@ -1,7 +1,8 @@
 """Keep the READMEs' generated blocks equal to their source: the CLI reference (``harness --help``
-of every subcommand), the problem suite table (``harness problems``), the committed worst-case and
-full-size verify reports, and the scaling slopes of the newest committed benchmark JSON in
-``README.md``; the training tables of the committed logs in ``policies/pretrained/README.md``.
+of every subcommand), the problem suite table (``harness problems``), the shipped recipes, the
+committed worst-case and full-size verify reports, and the scaling slopes of the newest committed
+benchmark JSON in ``README.md``; the training tables of the committed logs in
+``policies/pretrained/README.md``.
 
 ``python -m tools.readme [FILE...]`` rewrites the blocks between their markers (both files by
 default); a test fails when a README is stale, so neither can drift from the code or the files.
@@ -48,6 +49,39 @@ def problem_table() -> str:
     from harness.problems import BUILTIN
 
     return markdown_table(problem_rows(list(BUILTIN)))
+
+
+def recipes_table() -> str:
+    """The shipped recipes (``policies/recipes``) and how each was found, from their ``[found]``
+    tables: the search's best trial by its score (<= 1 passes the three gates), failures first."""
+    from harness.policies.recipes import load_recipe, shipped
+
+    recipes = [load_recipe(name) for name in shipped()]
+    if not recipes:
+        return "No recipe is shipped yet: every family trains with the suite's own options."
+
+    def pct(found: dict, key: str) -> str:
+        return f"{found[key]:.2%}" if key in found else "not scored"
+
+    lines = [
+        "Shipped recipes (`policies/recipes/PROBLEM-FAMILY.toml`), each the best trial of its study "
+        "by the score (the worst of held-out max e_N over N >= 5 / 2%, Bellman gap / 5% and closed-loop "
+        "|L/L*-1| / 5%; <= 1 passes all three), failures first:",
+        "",
+        "| problem | family | score | max e_N | Bellman gap | closed-loop |L/L*-1| | trials (pruned) | "
+        "trial time of the study | training of the best |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in sorted(recipes, key=lambda r: (r.found.get("score", 0) <= 1, r.problem, r.family)):
+        f = r.found
+        bold = "**" * (f["score"] > 1)
+        lines.append(
+            f"| {r.problem} | {r.family} | {bold}{f['score']:.2f}{bold} | "
+            f"{pct(f, 'max_e_N')} | {pct(f, 'bellman_gap')} | {pct(f, 'cost_excess')} | "
+            f"{f['trials']} ({f['pruned']}) | {f['spent_s'] / 60:.0f} of {f['budget_s'] / 60:.0f} min | "
+            f"{f['train_s'] / 60:.1f} min |"
+        )
+    return "\n".join(lines)
 
 
 #: the committed worst-case run of the pretrained policy (``worst-case`` block)
@@ -241,6 +275,7 @@ BLOCKS = {
     "worst-case": worst_case_table,
     "verify-pretrained": verify_pretrained_block,
     "scaling": scaling_block,
+    "recipes": recipes_table,
 }
 
 #: the pretrained policies' training logs (``policies/pretrained/README.md``'s blocks)

@@ -158,7 +158,7 @@ class Study:
             trainer = Trainer(settings)
         # options this data cannot train (an mlp bank without tails on N = 5, 10, ...)
         except PolicyError as err:
-            raise optuna.TrialPruned(f"cannot train: {err}") from None
+            raise pruned(trial, f"cannot train: {err}") from None
         held_out = load_dataset(self.eval_dataset, problem=trainer.problem)  # read once per trial
         evaluator = Evaluator.from_data(held_out, trainer.problem, path=str(self.eval_dataset))
         scores: list[float] = []
@@ -173,9 +173,10 @@ class Study:
             scores.append(score)
             trial.report(score / MAX_ERROR.default, rec["iteration"])
             if rec.get("status") == "stalled":
-                raise optuna.TrialPruned(f"stalled at iteration {rec['iteration']}")
+                raise pruned(trial, f"stalled at iteration {rec['iteration']}")
             if trial.should_prune():
-                raise optuna.TrialPruned(f"pruned at iteration {rec['iteration']} (max e_N {score:.2%})")
+                at = rec["iteration"]
+                raise pruned(trial, f"behind the median at iteration {at} (max e_N {score:.2%})")
 
         try:
             result = trainer.run(
@@ -183,10 +184,10 @@ class Study:
                 eval_every=self.eval_every, log=report, quiet=True,
             )  # fmt: skip
         except PolicyError as err:  # diverged
-            raise optuna.TrialPruned(str(err)) from None
+            raise pruned(trial, str(err)) from None
         if result.stopped == "time-limit":  # a recipe must train in --trial-time, as scored
             cut = f"cut by the trial time at iteration {trainer.iteration} of {self.iterations}"
-            raise optuna.TrialPruned(cut)
+            raise pruned(trial, cut)
         if not scores:
             return math.inf
         policy = trainer.policy()
@@ -206,6 +207,12 @@ class Study:
             trial.set_user_attr("cost_excess", excess)
             terms.append(excess / MAX_COST_RATIO.default)
         return max(terms)
+
+
+def pruned(trial: optuna.Trial, why: str) -> optuna.TrialPruned:
+    """The exception that prunes ``trial``, with ``why`` kept in the journal for the progress line."""
+    trial.set_user_attr("pruned", why[:200])
+    return optuna.TrialPruned(why)
 
 
 def bellman_gap(policy: Any, data: Any, problem: Problem) -> float:
@@ -373,6 +380,9 @@ def trial_line(trial: optuna.trial.FrozenTrial, study: optuna.Study) -> str:
         next((t for t in study.best_trials), None) if any(t.value is not None for t in study.trials) else None
     )
     best_text = f"; best {best.value:.2f} (trial {best.number})" if best else ""
+    if trial.state == optuna.trial.TrialState.PRUNED:
+        why = trial.user_attrs.get("pruned", "no reason recorded")
+        return f"trial {trial.number}: pruned, {why}{best_text}"
     if trial.value is None:
         return f"trial {trial.number}: {trial.state.name.lower()}{best_text}"
     attrs = trial.user_attrs
