@@ -39,6 +39,7 @@ BUILTIN: dict[str, str] = {
     "onnx": "harness.policies.loaders:onnx",
     "casadi": "harness.policies.loaders:casadi",
     "safe": "harness.policies.loaders:safe",
+    "filter": "harness.policies.loaders:filter_",
 }
 
 

@@ -94,6 +94,17 @@ def safe(arg: str, problem: Problem | None) -> Policy:
     return safety_layer(load_policy(arg, problem))
 
 
+def filter_(arg: str, problem: Problem | None) -> Policy:
+    """``filter:SPEC``: the safety layer with the predictive filter's projection of each candidate
+    control (:mod:`harness.policies.safety`)."""
+    from harness.policies import load_policy
+    from harness.policies.safety import safety_layer
+
+    if not arg:
+        raise PolicyError("filter:SPEC needs a policy to protect, e.g. filter:rmpc:run.pt")
+    return safety_layer(load_policy(arg, problem), project=True)
+
+
 def shipped(kind: str) -> list[str]:
     """The ``pretrained/NAME`` specs of ``kind`` the package ships."""
     tail = f"-{kind}{_SUFFIX.get(kind, '')}"

@@ -23,6 +23,14 @@ only as long as a safe candidate comes at least once every L steps. On a plant t
 from the model the fallback is an open-loop prediction and nothing is guaranteed: the
 closed-loop check measures what happens.
 
+``filter:SPEC`` is the same layer with a one-step predictive safety filter inside the candidate:
+each control ``pi^(L-i)(x_i)`` that would break a path constraint at ``x_(i+1)`` is replaced by the
+smallest change of it (in units of the control range) that keeps them, found by a QP on the
+constraints linearised at the control (:class:`Projection`); the candidate so made is checked,
+and falls back, as above, so the guarantee is the same. A policy that rides a constraint (the
+double integrator's speed limit, which the exact optimum rides) keeps its own candidates instead
+of losing them to the fallback for an overshoot of 1e-3.
+
 The price is latency: a candidate is L policy calls (for RMPC ``pi^c`` costs c cycles, so
 ``L (L+1) / 2`` cycles instead of L) and L model steps, measured by the safety benchmark.
 
@@ -36,6 +44,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+import casadi
 import numpy as np
 from harness.policies.base import Policy, PolicyError, ask, check_inputs
 
@@ -45,6 +54,11 @@ from harness.problems import Problem
 #: a candidate is safe when every ``h_j <= TOL`` (the constraints check's own tolerance) and every
 #: control is within its bounds up to TOL of their range
 TOL = 1e-6
+#: the filter's projected control keeps this share of each path constraint's scale clear of it, so
+#: the exact check still passes where ``h`` curves away from its linearisation
+FILTER_MARGIN = 1e-4
+#: linearise-and-project rounds per control (one is exact for a constraint affine in u)
+FILTER_ROUNDS = 3
 
 
 @dataclass
@@ -55,6 +69,8 @@ class SafetyCounts:
     fallback: int = 0
     backup: int = 0
     unsafe: int = 0
+    #: the filter: candidate controls it changed (applied or not)
+    projected: int = 0
 
     def as_dict(self) -> dict[str, int]:
         return {
@@ -62,19 +78,63 @@ class SafetyCounts:
             "fallback": self.fallback,
             "backup": self.backup,
             "unsafe": self.unsafe,
+            "projected": self.projected,
         }
+
+
+class Projection:
+    """The smallest change of a control (in units of each control's range) that keeps the next
+    state's path constraints, ``h(f(x, u + d), u + d) <= -margin`` within the bounds: a QP on ``h``
+    linearised at ``u`` (qpsolvers' DAQP), again while ``h`` curves; the caller checks the result
+    exactly. Controls that keep the constraints are not touched."""
+
+    def __init__(self, problem: Problem) -> None:
+        x, u = casadi.SX.sym("x", problem.n_x), casadi.SX.sym("u", problem.n_u)
+        h = problem.casadi_constraints(problem.casadi_step(x, u), u)
+        self.linear = casadi.Function("dh", [x, u], [h, casadi.densify(casadi.jacobian(h, u))])
+        self.problem = problem
+        self.margin = FILTER_MARGIN * np.maximum(1.0, np.abs(problem.constraint_scale))
+        self.weight = np.diag(1.0 / (problem.u_max - problem.u_min) ** 2)
+
+    def __call__(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, int]:
+        """``u (K, n_u)`` at ``x (K, n_x)`` with every control that breaks a constraint projected,
+        and how many were."""
+        import qpsolvers
+
+        pb = self.problem
+        h = np.asarray(pb.constraints(pb.step(x, u, numpy_ops), u, numpy_ops), dtype=float)
+        finite = np.all(np.isfinite(x), axis=-1) & np.all(np.isfinite(u), axis=-1)
+        rows = np.flatnonzero(np.any(h > 0, axis=-1) & finite)
+        out = u.copy()
+        for k in rows:
+            v = u[k].copy()
+            for _ in range(FILTER_ROUNDS):
+                hk, jac = (np.asarray(a, dtype=float) for a in self.linear(x[k], v))
+                if np.all(hk.ravel() <= 0):
+                    break
+                d = qpsolvers.solve_qp(
+                    self.weight, np.zeros(pb.n_u), jac, -self.margin - hk.ravel(),
+                    lb=pb.u_min - v, ub=pb.u_max - v, solver="daqp",
+                )  # fmt: skip
+                if d is None:  # no control keeps them: left to the check (the fallback)
+                    break
+                v = v + d
+            out[k] = v
+        return out, len(rows)
 
 
 class SafetyLayer:
     """``safe:SPEC``: the policy ``SPEC`` behind the safety-augmented scheme (module doc)."""
 
-    def __init__(self, policy: Policy, tol: float = TOL) -> None:
+    def __init__(self, policy: Policy, tol: float = TOL, project: bool = False) -> None:
         self.policy = policy
         self.problem: Problem = policy.problem
         self.max_cycles = policy.max_cycles
-        self.name = f"safe({policy.name})"
+        self.name = f"{'filter' if project else 'safe'}({policy.name})"
         self.tol = tol
         self.counts = SafetyCounts()
+        #: ``filter:SPEC``: each candidate control projected onto the next step's constraints
+        self.projection = Projection(self.problem) if project and self.problem.n_h else None
 
     @property
     def guarantee(self) -> str:
@@ -102,6 +162,9 @@ class SafetyLayer:
                 u = np.asarray(fast(xs[-1][0], ref[0, i:]), dtype=float)[None]
             else:
                 u = np.asarray(ask(self.policy, xs[-1], ref[:, i:], [c])[:, c - 1], dtype=float)
+            if self.projection is not None:
+                u, changed = self.projection(xs[-1], u)
+                self.counts.projected += changed
             us.append(u)
             xs.append(self.problem.step(xs[-1], u, numpy_ops))
         return np.stack(us, axis=1), np.stack(xs, axis=1)
@@ -198,7 +261,9 @@ class SafeController:
         if not ok.any():
             return out
         cu, cx = np.zeros((rows, n, layer.problem.n_u)), np.zeros((rows, n + 1, layer.problem.n_x))
+        before = layer.counts.projected
         cu[ok], cx[ok] = layer.candidate(x[ok], ref[ok])
+        self.counts.projected += layer.counts.projected - before
         safe = np.zeros(rows, dtype=bool)
         safe[ok] = layer.safe(cu[ok], cx[ok])
         fallback = ok & ~safe & self.valid
@@ -220,9 +285,10 @@ class SafeController:
         return out
 
 
-def safety_layer(policy: Any) -> SafetyLayer:
-    """``policy`` behind the layer (a :class:`PolicyError` for one that cannot be wrapped: a layer
-    already, or a policy without ``pi^c`` for every ``c``, which no candidate can be made from)."""
+def safety_layer(policy: Any, project: bool = False) -> SafetyLayer:
+    """``policy`` behind the layer, with the filter's projection if ``project`` (a
+    :class:`PolicyError` for one that cannot be wrapped: a layer already, or a policy without
+    ``pi^c`` for every ``c``, which no candidate can be made from)."""
     if isinstance(policy, SafetyLayer):
         raise PolicyError(f"{policy.name} already has a safety layer")
     horizons = getattr(policy, "horizons", None)
@@ -232,4 +298,4 @@ def safety_layer(policy: Any) -> SafetyLayer:
             f"the safety layer's candidate needs pi^c for every c = 1..{n}; {policy.name} answers for "
             f"{sorted(horizons)} only (train the mlp bank with --horizon 1-{n})"
         )
-    return SafetyLayer(policy)
+    return SafetyLayer(policy, project=project)

@@ -108,3 +108,59 @@ def test_a_layer_needs_a_policy_and_is_not_stacked():
         load_policy("safe", DI)
     with pytest.raises(PolicyError, match="already has a safety layer"):
         load_policy(f"safe:safe:{FULL_THROTTLE}", DI)
+
+
+def test_the_filter_keeps_a_constraint_breaking_policy_on_its_own_candidates():
+    """filter:SPEC projects each breaking control instead of dropping the candidate: full throttle
+    rides v = 1 - margin (a = (1 - margin - v) / dt at the last step before it), never falls back,
+    and keeps every constraint."""
+    from harness.policies.safety import FILTER_MARGIN
+
+    x0 = np.array([[0.0, 0.0], [2.0, 0.5], [-2.0, -0.9], [0.0, 0.95]])
+    filtered, run, h = closed_loop(f"filter:{FULL_THROTTLE}", x0)
+    assert h.max() <= 0 and filtered.counts.fallback == 0 and filtered.counts.unsafe == 0
+    assert filtered.counts.candidate == x0.shape[0] * 40 and filtered.counts.projected > 0
+    assert run.u[3, 0, 0] == pytest.approx((1 - FILTER_MARGIN - 0.95) / DI.dt)
+    assert np.allclose(run.x[:, 25:, 1], 1 - FILTER_MARGIN, atol=1e-12)  # riding the limit, not braking
+    _, hose, _ = closed_loop(f"safe:{FULL_THROTTLE}", x0)
+    assert not np.allclose(hose.x[:, 25:, 1], 1 - FILTER_MARGIN, atol=1e-3)  # the plain layer brakes instead
+
+
+def test_the_filter_leaves_a_safe_policy_alone():
+    x0 = np.array([[0.0, 0.0], [1.0, -0.3]])
+    _, bare, _ = closed_loop("zero", x0)
+    filtered, run, _ = closed_loop("filter:zero", x0)
+    assert np.array_equal(run.u, bare.u) and filtered.counts.projected == 0
+
+
+def test_the_projection_is_the_smallest_change_that_keeps_a_nonlinear_constraint():
+    """On the CSTR (eight state bounds through RK4 substeps, two controls) random controls that break
+    a bound are projected inside every bound, and no control on a fine grid that keeps them is
+    closer (in units of the control ranges) by more than the grid's step."""
+    from harness.policies.safety import Projection
+
+    from harness.sampling import make_sampler
+
+    pb = get_problem("cstr")
+    x, _ = make_sampler(pb, n_ref=1).sample(0, range(200))
+    u = np.random.default_rng(0).uniform(pb.u_min, pb.u_max, size=(200, pb.n_u))
+    h = pb.constraints(pb.step(x, u, numpy_ops), u, numpy_ops)
+    breaking = np.flatnonzero(np.any(h > 0, axis=-1))
+    assert len(breaking) >= 10  # the planted defect: these controls break a bound
+    projected, count = Projection(pb)(x, u)
+    assert count == len(breaking)
+    keep = np.setdiff1d(np.arange(200), breaking)
+    assert np.array_equal(projected[keep], u[keep])
+    h_after = pb.constraints(pb.step(x, projected, numpy_ops), projected, numpy_ops)
+    assert h_after.max() <= 0
+    span = pb.u_max - pb.u_min
+    grid = np.stack(
+        np.meshgrid(*(np.linspace(lo, hi, 201) for lo, hi in zip(pb.u_min, pb.u_max, strict=True))), -1
+    )
+    grid = grid.reshape(-1, pb.n_u)
+    for k in breaking[:5]:
+        xs = np.repeat(x[k : k + 1], len(grid), axis=0)
+        ok = np.all(pb.constraints(pb.step(xs, grid, numpy_ops), grid, numpy_ops) <= 0, axis=-1)
+        best = np.min(np.linalg.norm((grid[ok] - u[k]) / span, axis=-1))
+        mine = np.linalg.norm((projected[k] - u[k]) / span)
+        assert mine <= best + np.sqrt(pb.n_u) / 200, (k, mine, best)
