@@ -285,6 +285,10 @@ class SafeController:
         return out
 
 
+#: the layers by spec prefix: whether each projects its candidates' controls (``filter:``) or not
+LAYERS = {"safe": False, "filter": True}
+
+
 def safety_layer(policy: Any, project: bool = False) -> SafetyLayer:
     """``policy`` behind the layer, with the filter's projection if ``project`` (a
     :class:`PolicyError` for one that cannot be wrapped: a layer already, or a policy without

@@ -530,7 +530,7 @@ def test_the_full_profile_trains_with_a_shipped_recipe_and_adds_safety_rows(tmp_
         and "verify-cartpole-rmpc-balanced-safe" not in stages
     )
     safe = stages["verify-double_integrator-rmpc-balanced-safe"].stage.args
-    assert safe[safe.index("--policy") + 1].startswith("safe:rmpc:")
+    assert safe[safe.index("--policy") + 1].startswith("filter:rmpc:")
     assert stages["train-cartpole-rmpc-balanced"].stage.ok_codes == (0, 1)  # a stalled run is verified
 
 
@@ -561,7 +561,7 @@ def test_a_failed_training_drops_its_safety_row_from_the_timing_too(tmp_path):
     )
     timing = next(s for s in the_plan.stages if s.stage.name == "timing-double_integrator")
     policies = [a for a in timing.stage.args if a.startswith("double_integrator=")]
-    assert [p.partition("=")[2].partition(":")[0] for p in policies] == ["rmpc", "mlp", "safe"]
+    assert [p.partition("=")[2].partition(":")[0] for p in policies] == ["rmpc", "mlp", "filter"]
     ckpt = tmp_path.absolute() / "double_integrator" / "train" / "rmpc-balanced.pt"
     assert timing.stage.inputs.count(ckpt) == 1
     left = timing.without({"train-double_integrator-rmpc-balanced": "failed (exit 2)"})

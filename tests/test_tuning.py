@@ -67,7 +67,7 @@ def test_tune_writes_a_recipe_that_train_uses(data, tmp_path):
     assert best.value == pytest.approx(max(e / 0.02, gap / 0.05, excess / 0.05)) and gap >= 0
     report = tmp_path / "di.study" / "reports" / f"trial-{best.number}" / "report.json"
     report = json.loads(report.read_text())
-    assert report["header"]["policy"].startswith("safe(")  # the double integrator has path constraints
+    assert report["header"]["policy"].startswith("filter(")  # the double integrator has path constraints
     rows = report["checks"]["closed_loop"]["cycles"]
     assert [r["c"] for r in rows] == [7, 11, 15]  # the suite's cycle counts that verify gates
     # exact MPC's loops were solved before the first trial, outside every trial's budget
@@ -167,7 +167,7 @@ def test_without_closed_loops_the_score_says_so_and_other_families_run_bare(data
     res = tune(data, tmp_path / "s.toml", "--trials", "1", "--family", "stepmlp")
     assert res.exit_code == 0, res.output
     report = json.loads((tmp_path / "s.study" / "reports" / "trial-0" / "report.json").read_text())
-    assert not report["header"]["policy"].startswith("safe(")  # the suite judges stepmlp bare
+    assert not report["header"]["policy"].startswith(("safe(", "filter("))  # the suite judges stepmlp bare
 
 
 def test_a_study_is_named_by_the_code_that_scores_it(monkeypatch):

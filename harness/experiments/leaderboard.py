@@ -200,8 +200,10 @@ def problem_table(
 
 def checkpoint_name(spec: str) -> str:
     """``rmpc:OUT/P/train/rmpc-balanced.pt`` -> ``rmpc-balanced``: which suite row a timed spec is
-    (``safe:rmpc:...`` -> the safety row of that family)."""
-    if spec.startswith("safe:"):
+    (``filter:rmpc:...`` or ``safe:rmpc:...`` -> the safety row of that family)."""
+    from harness.policies.safety import LAYERS
+
+    if spec.partition(":")[0] in LAYERS:
         base = checkpoint_name(spec.partition(":")[2])
         return next((row for row, family in SAFE_ROWS.items() if family == base), f"{base}-safe")
     return Path(spec.partition(":")[2]).stem

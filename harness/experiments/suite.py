@@ -47,6 +47,9 @@ KIND = {name: options["policy"] for name, options in FAMILIES.items()}
 #: rows that verify a family's policy behind the safety layer, on problems with path constraints:
 #: row name -> the family whose checkpoint it wraps
 SAFE_ROWS = {"rmpc-balanced-safe": "rmpc-balanced"}
+#: the layer those rows deploy (a prefix of ``LAYERS``): the filter keeps a policy that rides a
+#: constraint on its own candidates, where the plain layer fell back on 44-46% of the steps
+SAFETY_LAYER = "filter"
 
 
 def methods(pb: Problem, policies: tuple[str, ...] | list[str]) -> list[str]:
@@ -61,10 +64,11 @@ def base_family(method: str) -> str:
 
 
 def policy_spec(method: str, checkpoint: Path) -> str:
-    """The spec verify loads a row's policy by: ``KIND:CHECKPOINT``, behind ``safe:`` for a safety row."""
+    """The spec verify loads a row's policy by: ``KIND:CHECKPOINT``, behind :data:`SAFETY_LAYER`
+    for a safety row."""
     base = base_family(method)
     spec = f"{KIND[base]}:{checkpoint}"
-    return f"safe:{spec}" if method in SAFE_ROWS else spec
+    return f"{SAFETY_LAYER}:{spec}" if method in SAFE_ROWS else spec
 
 
 #: the six standard problems

@@ -247,11 +247,12 @@ def closed_loop_excess(policy: Any, data: Any, loop: ClosedLoop, out: Path, safe
     closed-loop check (report in ``out``; exact MPC's loops come from the shared MPC cache after the
     first trial); inf where a loop is not finite. With ``safe``, on a problem with path constraints
     the policy runs behind the safety layer: the row the suite judges such a problem by."""
-    from harness.policies.safety import safety_layer
+    from harness.experiments.suite import SAFETY_LAYER
+    from harness.policies.safety import LAYERS, safety_layer
     from harness.verification import verify
 
     if safe and data.problem.n_h:
-        policy = safety_layer(policy)
+        policy = safety_layer(policy, project=LAYERS[SAFETY_LAYER])
     report = verify(
         policy, data, checks="closed_loop", out=out, cycles=gated_cycles(data.problem),
         initial_states=loop.initial_states, steps=loop.steps, seed=loop.seed, workers=1, progress=False,
