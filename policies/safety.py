@@ -217,14 +217,17 @@ class SafetyLayer:
 
     # -- the policy protocol --------------------------------------------------------------
     def controls(self, x0: np.ndarray, ref: np.ndarray) -> np.ndarray:
-        """``(B, C, n_u)``: without memory, each column's candidate checked, the backup where not safe."""
+        """``(B, C, n_u)``: without memory, each column's candidate checked, the backup where not safe;
+        a safe column is its candidate's first control (the filter's projection, if any)."""
         x0, ref = check_inputs(self, x0, ref)
         out = np.asarray(self.policy.controls(x0, ref), dtype=float).copy()
         inside = self.in_terminal_set(x0)
         fallback = np.asarray(self.problem.backup(x0, numpy_ops), dtype=float) if inside.any() else None
         for c in range(1, ref.shape[1] + 1):
             u, x = self.candidate(x0, ref[:, :c])
-            replace = ~self.safe(u, x) & inside
+            safe = self.safe(u, x)
+            out[safe, c - 1] = u[safe, 0]
+            replace = ~safe & inside
             if replace.any():
                 out[replace, c - 1] = fallback[replace]
         return out

@@ -96,11 +96,14 @@ def test_verify_passes_the_constraints_check_with_the_layer_and_fails_without(tm
     build_dataset(data, "double_integrator", horizons=range(1, 6), samples=4, workers=1, progress=False)
     settings = {"cycles": [5], "steps": 20, "initial_states": 3, "workers": 1}
     bare = verify(FULL_THROTTLE, data, ["constraints"], tmp_path / "bare", progress=False, **settings)
-    safe = verify(
-        f"safe:{FULL_THROTTLE}", data, ["constraints"], tmp_path / "safe", progress=False, **settings
-    )
+    layer = load_policy(f"safe:{FULL_THROTTLE}", DI)
+    safe = verify(layer, data, ["constraints"], tmp_path / "safe", progress=False, **settings)
     assert not bare.sections["constraints"].passed
     assert safe.sections["constraints"].passed
+    # the closed loops ran the layer's own controller, with its fallback memory (not its memoryless
+    # open-loop answers): its counts saw every closed-loop step, fallbacks among them
+    counts = layer.counts
+    assert counts.candidate + counts.fallback + counts.backup >= 3 * 20 and counts.fallback > 0
 
 
 def test_a_layer_needs_a_policy_and_is_not_stacked():

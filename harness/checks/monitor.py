@@ -7,9 +7,11 @@ Not a check itself: :mod:`harness.checks.base` hands it to every check, and
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
-from harness.policies.base import Policy, checked_controls
+from harness.policies.base import Policy, PolicyError, checked_controls
 
 
 class BoundsMonitor:
@@ -35,6 +37,8 @@ class BoundsMonitor:
         #: the output is ``mid + half tanh(y)`` (then clipped for float rounding only)
         self.squashed = bool(getattr(policy, "squashed", False))
         self.pre = {"outside": 0, "deep": 0, "at_bound": 0, "max_y": 0.0}
+        if callable(getattr(policy, "controller", None)):  # a stateful one (the safety layer's)
+            self.controller = lambda: MonitoredController(self, policy.controller())
 
     #: forwards ``cycles`` to the policy; every column it answered is recorded (a column-selective
     #: policy answers only those asked: its NaN columns are not missing answers)
@@ -88,3 +92,20 @@ class BoundsMonitor:
             "max_abs_preactivation": self.pre["max_y"],
             "max_linear_excess": (half * max(self.pre["max_y"] - 1.0, 0.0)).tolist(),
         }
+
+
+class MonitoredController:
+    """A policy's own closed-loop controller (the safety layer's, with its fallback memory) as the
+    closed loops run it, each control recorded by the monitor: without it they ran the policy's
+    memoryless ``controls`` instead of the controller it deploys."""
+
+    def __init__(self, monitor: BoundsMonitor, inner: Any) -> None:
+        self.monitor, self.inner = monitor, inner
+
+    def control(self, k: int, x: np.ndarray, ref: np.ndarray) -> np.ndarray:
+        u = np.asarray(self.inner.control(k, x, ref), dtype=float)
+        if u.shape != (x.shape[0], self.monitor.problem.n_u):
+            want = (x.shape[0], self.monitor.problem.n_u)
+            raise PolicyError(f"{self.monitor.name}: its controller gave shape {u.shape}, not {want}")
+        self.monitor.record(u)
+        return u
