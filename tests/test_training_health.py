@@ -245,10 +245,10 @@ def test_a_warm_start_recipe_without_its_dataset_says_how_to_build_it(tmp_path):
     )
 
 
-def test_every_shipped_recipe_loads():
+def test_every_shipped_recipe_loads_under_the_name_the_suite_looks_it_up_by():
     for name in shipped():
         recipe = load_recipe(name)
-        assert recipe.source.endswith(f"{name}.toml")
+        assert recipe.source.endswith(f"{name}.toml") and name == f"{recipe.problem}-{recipe.family}"
         get_problem(recipe.problem)
 
 

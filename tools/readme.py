@@ -68,7 +68,7 @@ def recipes_table() -> str:
         "by the score (the worst of held-out max e_N over N >= 5 / 2%, Bellman gap / 5% and closed-loop "
         "|L/L*-1| / 5%; <= 1 passes all three), failures first:",
         "",
-        "| problem | family | score | max e_N | Bellman gap | closed-loop |L/L*-1| | trials (pruned) | "
+        "| problem | family | score | max e_N | Bellman gap | closed-loop L/L* - 1, abs. | trials (pruned) | "
         "trial time of the study | training of the best |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
