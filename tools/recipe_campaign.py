@@ -7,7 +7,10 @@ rebuilds), then runs one study per (problem, family) with the same budget, and w
 recipe to ``policies/recipes/PROBLEM-FAMILY.toml``. Everything is resumable: a dataset build
 continues, and a study continues its journal (in DIR) until its budget is spent; a finished one
 runs no trial and writes its recipe again.
-Studies run ``--jobs`` at a time, one torch thread each.
+Studies run ``--jobs`` at a time, one torch thread each. Keep DIR until the campaign ends: a study
+is named by its datasets' content hashes, and a rebuilt dataset (its rows record solve times) has
+new ones, so its studies would start again. Wall time per study on 2 cores, 2 at once: 21-28 min
+on the vehicle, 22-54 min on the chain (its first study solves exact MPC's loops first).
 """
 
 from __future__ import annotations
