@@ -84,25 +84,26 @@ PRETRAINED = Path(__file__).resolve().parent / "pretrained"
 _SUFFIX = {"rmpc": ".pt", "mlp": ".pt", "stepmlp": ".pt", "onnx": ".onnx", "casadi": ".casadi"}
 
 
-def safe(arg: str, problem: Problem | None) -> Policy:
-    """``safe:SPEC``: the policy ``SPEC`` behind the safety layer (:mod:`harness.policies.safety`)."""
+def behind_layer(prefix: str, arg: str, problem: Problem | None) -> Policy:
+    """``PREFIX:SPEC``: the policy ``SPEC`` behind the safety layer ``PREFIX`` names
+    (:data:`~harness.policies.safety.LAYERS`)."""
     from harness.policies import load_policy
-    from harness.policies.safety import safety_layer
+    from harness.policies.safety import LAYERS, safety_layer
 
     if not arg:
-        raise PolicyError("safe:SPEC needs a policy to protect, e.g. safe:rmpc:pretrained/double_integrator")
-    return safety_layer(load_policy(arg, problem))
+        example = f"{prefix}:rmpc:pretrained/double_integrator"
+        raise PolicyError(f"{prefix}:SPEC needs a policy to protect, e.g. {example}")
+    return safety_layer(load_policy(arg, problem), project=LAYERS[prefix])
+
+
+def safe(arg: str, problem: Problem | None) -> Policy:
+    """``safe:SPEC``: the policy behind the safety layer (:mod:`harness.policies.safety`)."""
+    return behind_layer("safe", arg, problem)
 
 
 def filter_(arg: str, problem: Problem | None) -> Policy:
-    """``filter:SPEC``: the safety layer with the predictive filter's projection of each candidate
-    control (:mod:`harness.policies.safety`)."""
-    from harness.policies import load_policy
-    from harness.policies.safety import safety_layer
-
-    if not arg:
-        raise PolicyError("filter:SPEC needs a policy to protect, e.g. filter:rmpc:run.pt")
-    return safety_layer(load_policy(arg, problem), project=True)
+    """``filter:SPEC``: the safety layer with the filter's projection of each candidate control."""
+    return behind_layer("filter", arg, problem)
 
 
 def shipped(kind: str) -> list[str]:
